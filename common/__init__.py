@@ -1,0 +1,1 @@
+"""Shared pieces of forcetrace: messages, keys, configuration, geometry and kinematics."""

@@ -1,0 +1,447 @@
+"""Scenario files: TOML loaded into frozen, validated config dataclasses.
+
+The top-level keys ``name, mode, seed`` and the sections ``[workpiece] [path] [task] [sensor]``
+are the public contract (see README). The other sections (``[probe] [robot] [controller]
+[estimator] [run]``) are forcetrace's own tuning knobs; every key has a default.
+
+Validation happens in ``__post_init__``; an unknown key, a wrong type or an out-of-range value
+raises :class:`ConfigError` naming the dotted key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from common.errors import ConfigError
+
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+
+WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder")
+PATH_KINDS = ("line", "polyline", "sine", "csv")
+MODES = ("lockstep", "realtime")
+ESTIMATOR_METHODS = ("friction", "raw")
+
+
+def _check(key: str, ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(key, message)
+
+
+def _positive(key: str, value: float) -> None:
+    _check(key, math.isfinite(value) and value > 0.0, f"must be > 0, got {value!r}")
+
+
+def _non_negative(key: str, value: float) -> None:
+    _check(key, math.isfinite(value) and value >= 0.0, f"must be >= 0, got {value!r}")
+
+
+def _in_range(key: str, value: float, lo: float, hi: float) -> None:
+    _check(key, lo <= value <= hi, f"must be in [{lo}, {hi}], got {value!r}")
+
+
+def _choice(key: str, value: str, choices: tuple[str, ...]) -> None:
+    _check(key, value in choices, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class WorkpieceConfig:
+    """The workpiece: surface kind, pose in the robot base frame and Coulomb friction."""
+
+    kind: str = "dome"
+    position: Vec3 = (0.55, 0.0, 0.10)  # m, origin of the workpiece frame in the base frame
+    rpy: Vec3 = (0.0, 0.0, 0.0)  # rad
+    friction: float = 0.3
+    size: Vec2 = (0.20, 0.20)  # m, plane and sine: [lx, ly]
+    amplitude: float = 0.004  # m, sine surface
+    wavelength: float = 0.08  # m, sine surface
+    radius: float = 0.15  # m, dome and cylinder
+    height: float = 0.05  # m, dome: cap height
+    length: float = 0.20  # m, cylinder
+    facet_deg: float = 0.4  # deg, sine surface: max normal turn per facet of the MuJoCo model
+
+    def __post_init__(self) -> None:
+        _choice("workpiece.kind", self.kind, WORKPIECE_KINDS)
+        _in_range("workpiece.friction", self.friction, 0.0, 2.0)
+        for i, v in enumerate(self.size):
+            _positive(f"workpiece.size[{i}]", v)
+        _positive("workpiece.amplitude", self.amplitude)
+        _positive("workpiece.wavelength", self.wavelength)
+        _positive("workpiece.radius", self.radius)
+        _positive("workpiece.height", self.height)
+        _positive("workpiece.length", self.length)
+        _in_range("workpiece.facet_deg", self.facet_deg, 0.05, 5.0)
+        if self.kind == "dome":
+            _check(
+                "workpiece.height",
+                self.height <= self.radius,
+                f"must be <= workpiece.radius ({self.radius}), got {self.height}",
+            )
+        for i, v in enumerate(self.rpy):
+            _in_range(f"workpiece.rpy[{i}]", v, -math.pi, math.pi)
+
+
+@dataclass(frozen=True)
+class PathConfig:
+    """The path in the workpiece frame's xy, projected onto the surface along -z."""
+
+    kind: str = "line"
+    start: Vec2 = (-0.06, 0.0)
+    end: Vec2 = (0.06, 0.0)
+    points: tuple[Vec2, ...] = ()
+    amplitude: float = 0.01  # m, sine path: lateral amplitude
+    wavelength: float = 0.06  # m, sine path
+    file: str = ""  # csv path: x,y,z points on the surface, robot base frame
+    speed: float = 0.015  # m/s along the path
+    accel: float = 0.1  # m/s^2, bound on the along-path acceleration at both ends
+    resolution: float = 0.0002  # m, arc-length spacing of the resampled path
+
+    def __post_init__(self) -> None:
+        _choice("path.kind", self.kind, PATH_KINDS)
+        _in_range("path.speed", self.speed, 1e-4, 0.2)
+        _in_range("path.accel", self.accel, 1e-3, 10.0)
+        _in_range("path.resolution", self.resolution, 1e-5, 0.005)
+        _positive("path.amplitude", self.amplitude)
+        _positive("path.wavelength", self.wavelength)
+        if self.kind == "polyline":
+            _check("path.points", len(self.points) >= 2, "polyline needs at least 2 points")
+        if self.kind == "csv":
+            _check("path.file", bool(self.file), "csv path needs path.file")
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    force: float = 2.0  # N, desired normal force pressing into the surface
+    normal_update: bool = True  # false: nominal normal of the first path point held fixed
+
+    def __post_init__(self) -> None:
+        _in_range("task.force", self.force, 0.1, 50.0)
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    noise: float = 0.03  # N, std of white noise on each force axis
+    torque_noise: float = 0.001  # N m, std on each torque axis
+    bias: tuple[float, float, float, float, float, float] = (0.0,) * 6  # N, N m; sensor frame
+
+    def __post_init__(self) -> None:
+        _in_range("sensor.noise", self.noise, 0.0, 5.0)
+        _in_range("sensor.torque_noise", self.torque_noise, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """Probe: F/T sensor on the flange, a rigid shaft, and a compliant ball tip on its axis."""
+
+    radius: float = 0.005  # m, ball tip radius
+    length: float = 0.10  # m, sensor face to nominal ball centre
+    sensor_offset: float = 0.015  # m, flange to sensor measuring frame
+    mass: float = 0.15  # kg, probe shaft (below the sensor)
+    ball_mass: float = 0.01  # kg
+    stiffness: float = 2000.0  # N/m, tip compliance along the probe axis
+    damping: float = 9.0  # N s/m
+
+    def __post_init__(self) -> None:
+        _in_range("probe.radius", self.radius, 0.001, 0.03)
+        _in_range("probe.length", self.length, 0.02, 0.3)
+        _in_range("probe.sensor_offset", self.sensor_offset, 0.0, 0.1)
+        _in_range("probe.mass", self.mass, 0.01, 2.0)
+        _in_range("probe.ball_mass", self.ball_mass, 0.001, 0.5)
+        _in_range("probe.stiffness", self.stiffness, 100.0, 1e6)
+        _in_range("probe.damping", self.damping, 0.0, 1e4)
+
+
+PANDA_READY = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    name: str = "panda"
+    # rad; default: probe tip 5 cm above the default workpiece origin, pointing down
+    q0: tuple[float, ...] = (0.0, 0.2362, 0.0, -2.2163, 0.0, 2.4525, 0.785)
+    command_timeout: float = 0.02  # s, a command older than this is replaced by zero velocity
+    servo_kp: float = 3000.0  # N m/rad, joint servo tracking the integrated velocity command
+    servo_kd: float = 120.0  # N m s/rad
+    armature: float = 0.1  # kg m^2, reflected rotor inertia per joint
+
+    def __post_init__(self) -> None:
+        _check(
+            "robot.name",
+            self.name.replace("_", "").replace("-", "").isalnum(),
+            f"must be letters, digits, '-' or '_', got {self.name!r}",
+        )
+        _check("robot.q0", len(self.q0) == 7, f"must have 7 joint angles, got {len(self.q0)}")
+        _in_range("robot.command_timeout", self.command_timeout, 0.002, 1.0)
+        _positive("robot.servo_kp", self.servo_kp)
+        _positive("robot.servo_kd", self.servo_kd)
+        _non_negative("robot.armature", self.armature)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains of the hybrid force-motion controller (eqs. 1-27, 39-49) and the phase logic."""
+
+    k_ee: float = 30.0  # 1/s, position feedback inside v_des (approach and trace)
+    k_i: float = 60.0  # 1/s^2, integral precision term on the motion-projected error
+    k_adm: float = 0.01  # (m/s)/N, admittance gain
+    k_f: float = 10.0  # 1/s, feedback to the admittance reference (force directions)
+    alpha: float = 1.0  # null-space alignment gain (eq. 39) in contact
+    alpha_free: float = 10.0  # the same before contact (approach), where slip cannot occur
+    k_posture: float = 0.5  # 1/s, null-space pull toward q0 (secondary to alignment)
+    damping: float = 1e-3  # damped least squares for J^+
+    approach_offset: float = 0.003  # m, d of eqs. (5)-(8): stand-off before contact seeking
+    approach_speed: float = 0.05  # m/s, cap during approach and retract
+    approach_tolerance: float = 0.0002  # m
+    seek_speed: float = 0.01  # m/s, cap on the normal speed while seeking contact
+    contact_force: float = 0.5  # N, contact declared above this normal force
+    settle_time: float = 0.3  # s, press before tracing starts
+    retract_distance: float = 0.02  # m
+    compensate_deflection: bool = True  # use the probe's calibrated stiffness
+
+    def __post_init__(self) -> None:
+        for name in ("k_ee", "k_adm", "approach_speed", "seek_speed", "contact_force"):
+            _positive(f"controller.{name}", getattr(self, name))
+        for name in ("k_i", "k_f", "alpha", "alpha_free", "k_posture", "damping", "settle_time"):
+            _non_negative(f"controller.{name}", getattr(self, name))
+        _in_range("controller.k_adm", self.k_adm, 1e-5, 0.1)
+        _in_range("controller.approach_offset", self.approach_offset, 0.0, 0.05)
+        _in_range("controller.approach_tolerance", self.approach_tolerance, 1e-5, 0.01)
+        _in_range("controller.retract_distance", self.retract_distance, 0.0, 0.2)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Algorithm 1 and the safety gates where the paper is silent (see README)."""
+
+    method: str = "friction"  # "friction" (Algorithm 1) | "raw" (f_s / ||f_s||)
+    window: int = 500  # m, number of past mu_k in the moving average
+    weights: str = "uniform"  # "uniform" | "linear" (newest weighs most)
+    v_eps: float = 0.002  # m/s, velocity threshold of Algorithm 1
+    mu0: float = 0.0  # initial mu estimate filling the window
+    mu_max: float = 1.5  # mu_k clipped to [0, mu_max]
+    f_min: float = 0.5  # N, no update below this contact force
+    max_step_deg: float = 20.0  # deg, a raw normal further than this from the estimate is dropped
+    filter_tau: float = 0.04  # s, first-order low-pass on the normal direction
+    warmup: float = 0.2  # s of moving mu samples before the normal is first updated
+    # v_hat: "contact" (commanded slip of the contact point) | "v_des" | "measured"
+    velocity: str = "measured"
+
+    def __post_init__(self) -> None:
+        _choice("estimator.method", self.method, ESTIMATOR_METHODS)
+        _in_range("estimator.window", self.window, 1, 100000)
+        _choice("estimator.weights", self.weights, ("uniform", "linear"))
+        _non_negative("estimator.v_eps", self.v_eps)
+        _in_range("estimator.mu0", self.mu0, 0.0, 2.0)
+        _in_range("estimator.mu_max", self.mu_max, 0.0, 5.0)
+        _non_negative("estimator.f_min", self.f_min)
+        _in_range("estimator.max_step_deg", self.max_step_deg, 0.1, 90.0)
+        _in_range("estimator.filter_tau", self.filter_tau, 0.0, 1.0)
+        _in_range("estimator.warmup", self.warmup, 0.0, 10.0)
+        _choice("estimator.velocity", self.velocity, ("contact", "v_des", "measured"))
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    dt: float = 0.001  # s, control and simulation period
+    max_time: float = 60.0  # s of simulated time before the run is cut
+    lockstep_timeout: float = 10.0  # s of wall time a lockstep peer may stay silent
+
+    def __post_init__(self) -> None:
+        _in_range("run.dt", self.dt, 1e-4, 0.01)
+        _in_range("run.max_time", self.max_time, 0.1, 3600.0)
+        _in_range("run.lockstep_timeout", self.lockstep_timeout, 0.1, 600.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = "dome_arc"
+    mode: str = "lockstep"
+    seed: int = 0
+    workpiece: WorkpieceConfig = field(default_factory=WorkpieceConfig)
+    path: PathConfig = field(default_factory=PathConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    base_dir: str = field(default=".", metadata={"internal": True})  # for relative csv files
+
+    def __post_init__(self) -> None:
+        _check("name", bool(self.name), "must not be empty")
+        _choice("mode", self.mode, MODES)
+        _in_range("seed", self.seed, 0, 2**32 - 1)
+
+    def replace(self, **changes: Any) -> Scenario:
+        return dataclasses.replace(self, **changes)
+
+
+# --------------------------------------------------------------------------------------------
+# Generic, strict dict -> dataclass conversion
+
+
+def _convert(key: str, value: Any, tp: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(key, f"must be a table, got {type(value).__name__}")
+        return _build(tp, value, key + ".")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(key, f"must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(key, f"must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(key, f"must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(key, f"must be finite, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(key, f"must be a string, got {value!r}")
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(key, f"must be an array, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(f"{key}[{i}]", v, args[0]) for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(key, f"must have {len(args)} elements, got {len(value)}")
+        return tuple(_convert(f"{key}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args)))
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(key, "union types are not supported")  # pragma: no cover
+    raise ConfigError(key, f"unsupported type {tp!r}")  # pragma: no cover
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        allowed = ", ".join(sorted(fields))
+        raise ConfigError(prefix + unknown[0], f"unknown key; allowed here: {allowed}")
+    kwargs = {name: _convert(prefix + name, value, hints[name]) for name, value in data.items()}
+    return cls(**kwargs)
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare word is a string
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Apply ``key.sub=value`` overrides (TOML values) to a raw scenario dict, in place."""
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(item, "an override must look like section.key=value")
+        parts = key.split(".")
+        node = data
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(key, f"{part!r} is not a table")
+        node[parts[-1]] = _parse_value(text.strip())
+    return data
+
+
+def builtin_scenarios() -> dict[str, Path]:
+    """Names of the built-in scenarios and their files."""
+    root = resources.files("common") / "scenarios"
+    return {p.name[:-5]: Path(str(p)) for p in root.iterdir() if p.name.endswith(".toml")}
+
+
+def resolve_scenario_path(name_or_file: str) -> Path:
+    path = Path(name_or_file)
+    if path.suffix == ".toml" or path.exists():
+        if not path.is_file():
+            raise ConfigError("scenario", f"no such file: {name_or_file}")
+        return path
+    builtins = builtin_scenarios()
+    if name_or_file not in builtins:
+        names = ", ".join(sorted(builtins))
+        raise ConfigError("scenario", f"unknown scenario {name_or_file!r}; built-in: {names}")
+    return builtins[name_or_file]
+
+
+def scenario_from_dict(data: dict[str, Any], base_dir: str = ".") -> Scenario:
+    scenario = _build(Scenario, data)
+    return dataclasses.replace(scenario, base_dir=base_dir)
+
+
+def load_scenario(name_or_file: str, overrides: list[str] | None = None) -> Scenario:
+    """Load a scenario by file path or built-in name, with ``--set`` style overrides."""
+    path = resolve_scenario_path(name_or_file)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"not valid TOML: {exc}") from exc
+    apply_overrides(data, overrides or [])
+    scenario = scenario_from_dict(data, base_dir=str(path.parent.resolve()))
+    if scenario.path.kind == "csv" and not Path(scenario.path.file).is_absolute():
+        absolute = str((path.parent / scenario.path.file).resolve())
+        scenario = scenario.replace(path=dataclasses.replace(scenario.path, file=absolute))
+    return scenario
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
+    """Every key with its resolved value (the inverse of :func:`scenario_from_dict`)."""
+
+    def conv(obj: Any) -> Any:
+        if dataclasses.is_dataclass(obj):
+            return {
+                f.name: conv(getattr(obj, f.name))
+                for f in dataclasses.fields(obj)
+                if not f.metadata.get("internal")
+            }
+        if isinstance(obj, tuple):
+            return [conv(v) for v in obj]
+        return obj
+
+    return conv(scenario)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(value)  # pragma: no cover
+
+
+def scenario_to_toml(scenario: Scenario) -> str:
+    data = scenario_to_dict(scenario)
+    lines: list[str] = []
+    tables = []
+    for key, value in data.items():
+        if isinstance(value, dict):
+            tables.append((key, value))
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    for name, table in tables:
+        lines.append("")
+        lines.append(f"[{name}]")
+        for key, value in table.items():
+            lines.append(f"{key} = {_toml_value(value)}")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,36 @@
+"""The forcetrace exception hierarchy: every error names the bad value and what is allowed."""
+
+from __future__ import annotations
+
+
+class ForcetraceError(Exception):
+    """Base of every error forcetrace raises on purpose."""
+
+
+class ConfigError(ForcetraceError):
+    """A scenario or configuration value is unknown, of the wrong type or out of range."""
+
+    def __init__(self, key: str, message: str) -> None:
+        self.key = key
+        super().__init__(f"{key}: {message}")
+
+
+class MessageError(ForcetraceError):
+    """A message failed to encode or decode; names the message type and the field."""
+
+    def __init__(self, message_type: str, field: str, message: str) -> None:
+        self.message_type = message_type
+        self.field = field
+        super().__init__(f"{message_type}.{field}: {message}")
+
+
+class PathError(ForcetraceError):
+    """A path leaves the workpiece, is out of reach or is degenerate."""
+
+
+class KinematicsError(ForcetraceError):
+    """A kinematic request cannot be met (unreachable pose, IK did not converge)."""
+
+
+class ServiceError(ForcetraceError):
+    """A service failed at run time (lost peer, lockstep timeout)."""

@@ -1,0 +1,161 @@
+"""Analytic workpiece surfaces and rotation helpers (numpy only).
+
+Each surface is described in its workpiece frame W (z up, the surface's top at the origin) by
+``height(x, y)`` and the outward unit normal. The workpiece frame sits at ``position`` with
+roll-pitch-yaw ``rpy`` in the robot base frame. This is the *nominal* model the planner uses;
+the simulator builds its contact geometry from the same parameters.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.config import WorkpieceConfig
+from common.errors import PathError
+
+
+def rpy_to_matrix(rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll), the URDF convention."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def matrix_to_quat_wxyz(rot: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix."""
+    m = rot
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    return q / np.linalg.norm(q)
+
+
+def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between two vectors [deg], robust near 0 and 180."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    return math.degrees(math.atan2(np.linalg.norm(np.cross(a, b)), float(np.dot(a, b))))
+
+
+class Surface:
+    """The nominal surface of a workpiece, in the workpiece frame and in the base frame."""
+
+    def __init__(self, cfg: WorkpieceConfig) -> None:
+        self.cfg = cfg
+        self.kind = cfg.kind
+        self.R_base_wp = rpy_to_matrix(cfg.rpy)
+        self.p_base_wp = np.asarray(cfg.position, dtype=float)
+
+    # --- workpiece frame -------------------------------------------------------------------
+    def contains_xy(self, x: float, y: float) -> bool:
+        """Whether (x, y) of the workpiece frame lies on the top surface."""
+        c = self.cfg
+        if self.kind in ("plane", "sine"):
+            return abs(x) <= c.size[0] / 2 and abs(y) <= c.size[1] / 2
+        if self.kind == "dome":
+            r2 = x * x + y * y
+            return r2 < c.radius**2 and math.sqrt(c.radius**2 - r2) - c.radius >= -c.height
+        # cylinder: top half, along y
+        return abs(x) < c.radius * math.sin(math.radians(80.0)) and abs(y) <= c.length / 2
+
+    def height(self, x: float, y: float) -> float:
+        """Surface z [m] at (x, y), workpiece frame."""
+        c = self.cfg
+        if self.kind == "plane":
+            return 0.0
+        if self.kind == "sine":
+            return c.amplitude * math.sin(2 * math.pi * x / c.wavelength)
+        if self.kind == "dome":
+            return math.sqrt(max(c.radius**2 - x * x - y * y, 0.0)) - c.radius
+        return math.sqrt(max(c.radius**2 - x * x, 0.0)) - c.radius
+
+    def normal_wp(self, x: float, y: float) -> np.ndarray:
+        """Outward unit normal at (x, y, height(x, y)), workpiece frame."""
+        c = self.cfg
+        if self.kind == "plane":
+            return np.array([0.0, 0.0, 1.0])
+        if self.kind == "sine":
+            k = 2 * math.pi / c.wavelength
+            dzdx = c.amplitude * k * math.cos(k * x)
+            n = np.array([-dzdx, 0.0, 1.0])
+        elif self.kind == "dome":
+            n = np.array([x, y, self.height(x, y) + c.radius])
+        else:
+            n = np.array([x, 0.0, self.height(x, y) + c.radius])
+        return n / np.linalg.norm(n)
+
+    def project_wp(self, x: float, y: float) -> np.ndarray:
+        """The surface point above/below (x, y) along the workpiece -z, workpiece frame."""
+        if not self.contains_xy(x, y):
+            raise PathError(
+                f"path point ({x:.4f}, {y:.4f}) m of the workpiece frame is off the "
+                f"{self.kind} surface"
+            )
+        return np.array([x, y, self.height(x, y)])
+
+    # --- base frame ------------------------------------------------------------------------
+    def to_base(self, p_wp: np.ndarray) -> np.ndarray:
+        return self.p_base_wp + self.R_base_wp @ p_wp
+
+    def to_wp(self, p_base: np.ndarray) -> np.ndarray:
+        return self.R_base_wp.T @ (np.asarray(p_base, dtype=float) - self.p_base_wp)
+
+    def normal_base_at(self, p_base: np.ndarray) -> np.ndarray:
+        """Outward unit normal [base frame] at the surface point nearest above/below p_base."""
+        p = self.to_wp(p_base)
+        return self.R_base_wp @ self.normal_wp(p[0], p[1])
+
+    def closest_point_normal_wp(self, p_wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest surface point and its outward normal for a point near the surface (wp frame).
+
+        Exact for plane, dome and cylinder; for the sine surface a few Newton steps on the
+        squared distance along x.
+        """
+        c = self.cfg
+        x, y, z = (float(v) for v in p_wp)
+        if self.kind == "plane":
+            return np.array([x, y, 0.0]), np.array([0.0, 0.0, 1.0])
+        if self.kind == "dome":
+            d = np.array([x, y, z + c.radius])
+            n = d / np.linalg.norm(d)
+            return n * c.radius - np.array([0, 0, c.radius]), n
+        if self.kind == "cylinder":
+            d = np.array([x, 0.0, z + c.radius])
+            n = d / np.linalg.norm(d)
+            pt = n * c.radius - np.array([0, 0, c.radius])
+            pt[1] = y
+            return pt, n
+        k = 2 * math.pi / c.wavelength
+        a = c.amplitude
+        u = x
+        for _ in range(20):
+            f = a * math.sin(k * u)
+            fp = a * k * math.cos(k * u)
+            fpp = -a * k * k * math.sin(k * u)
+            g = (u - x) + (f - z) * fp
+            gp = 1 + fp * fp + (f - z) * fpp
+            step = g / gp
+            u -= step
+            if abs(step) < 1e-13:
+                break
+        pt = np.array([u, y, a * math.sin(k * u)])
+        return pt, self.normal_wp(u, y)

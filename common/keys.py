@@ -1,0 +1,91 @@
+"""Every Zenoh key expression of forcetrace, in one place, under a configurable namespace.
+
+Default namespace: ``forcetrace/<robot name>``. See the README's table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from common.errors import ConfigError
+
+DEFAULT_PREFIX = "forcetrace"
+
+
+def default_namespace(robot_name: str) -> str:
+    return f"{DEFAULT_PREFIX}/{robot_name}"
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions under ``namespace``."""
+
+    namespace: str
+
+    def __post_init__(self) -> None:
+        ns = self.namespace
+        bad = not ns or ns.startswith("/") or ns.endswith("/") or any(c in ns for c in "*$?#")
+        if bad or "//" in ns:
+            raise ConfigError(
+                "namespace", f"must be a plain key expression like 'forcetrace/panda', got {ns!r}"
+            )
+
+    def _k(self, suffix: str) -> str:
+        return f"{self.namespace}/{suffix}"
+
+    # robot interface (robot_sim, or a driver for a real arm)
+    @property
+    def robot_state(self) -> str:
+        return self._k("robot/state")
+
+    @property
+    def robot_command(self) -> str:
+        return self._k("robot/command")
+
+    # evaluation only: never read by estimator or controller
+    @property
+    def sim_truth(self) -> str:
+        return self._k("sim/truth")
+
+    @property
+    def estimate(self) -> str:
+        return self._k("estimator/estimate")
+
+    @property
+    def controller_status(self) -> str:
+        return self._k("controller/status")
+
+    @property
+    def setpoint(self) -> str:
+        return self._k("planner/setpoint")
+
+    @property
+    def path(self) -> str:
+        """Published once and served by a queryable (late joiners ``get`` it)."""
+        return self._k("planner/path")
+
+    @property
+    def run_control(self) -> str:
+        return self._k("run/control")
+
+    def alive(self, service: str) -> str:
+        """Liveliness token of a service."""
+        return self._k(f"alive/{service}")
+
+    @property
+    def alive_all(self) -> str:
+        return self._k("alive/*")
+
+    def table(self) -> list[tuple[str, str, str]]:
+        """(key, message, meaning) rows, for the README and ``--help``."""
+        return [
+            (self.robot_state, "RobotState", "robot_sim -> all: q, dq, F/T wrench, tip pose"),
+            (self.robot_command, "JointVelocityCommand", "controller -> robot_sim"),
+            (self.sim_truth, "GroundTruth", "robot_sim -> recorder/dashboard only"),
+            (self.estimate, "Estimate", "estimator -> controller"),
+            (self.setpoint, "Setpoint", "planner -> controller"),
+            (self.path, "PathMsg", "planner -> all (put once + queryable)"),
+            (self.controller_status, "ControllerStatus", "controller -> estimator, planner"),
+            (self.run_control, "RunControl", "launcher -> all"),
+            (self.alive_all, "liveliness", "one token per running service"),
+        ]

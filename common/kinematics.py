@@ -1,0 +1,156 @@
+"""Pinocchio kinematics of the Franka Panda arm (example-robot-data URDF) with the probe.
+
+The hand and fingers are dropped from the URDF; two frames are added on the flange
+(``panda_link8``): ``ft_sensor`` (the F/T sensor's measuring frame) and ``probe_tip`` (the
+nominal, undeflected ball centre). The probe axis is the flange +z axis.
+
+The simulator builds its MuJoCo model from this same Pinocchio model, so both agree on the
+kinematics by construction (tested to 1e-6 m).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from common.config import ProbeConfig
+from common.errors import ForcetraceError, KinematicsError
+
+ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+FLANGE = "panda_link8"
+_DROPPED_LINKS = ("panda_hand", "panda_hand_tcp", "panda_leftfinger", "panda_rightfinger")
+
+
+@lru_cache(maxsize=1)
+def panda_description_dir() -> Path:
+    """Folder of the Panda description shipped by the example-robot-data wheel."""
+    try:
+        dist = metadata.distribution("example-robot-data")
+    except metadata.PackageNotFoundError as exc:  # pragma: no cover
+        raise ForcetraceError("example-robot-data is not installed") from exc
+    for f in dist.files or []:
+        if str(f).endswith("panda_description/urdf/panda.urdf"):
+            return Path(str(dist.locate_file(f))).parent.parent
+    raise ForcetraceError("example-robot-data has no panda_description/urdf/panda.urdf")
+
+
+@lru_cache(maxsize=1)
+def arm_urdf_xml() -> str:
+    """The Panda URDF without hand and fingers (the probe replaces them)."""
+    tree = ET.parse(panda_description_dir() / "urdf" / "panda.urdf")
+    root = tree.getroot()
+    for link in list(root.findall("link")):
+        if link.get("name") in _DROPPED_LINKS:
+            root.remove(link)
+    for joint in list(root.findall("joint")):
+        if joint.find("child").get("link") in _DROPPED_LINKS:
+            root.remove(joint)
+    return ET.tostring(root, encoding="unicode")
+
+
+@dataclass(frozen=True)
+class ToolGeometry:
+    """Where the sensor and the nominal tip sit on the flange (flange frame, +z outward)."""
+
+    sensor_offset: float
+    tip_offset: float
+    radius: float
+
+    @staticmethod
+    def from_probe(probe: ProbeConfig) -> ToolGeometry:
+        return ToolGeometry(
+            sensor_offset=probe.sensor_offset,
+            tip_offset=probe.sensor_offset + probe.length,
+            radius=probe.radius,
+        )
+
+
+def build_model(probe: ProbeConfig) -> pin.Model:
+    """The 7-DoF arm model with ``ft_sensor`` and ``probe_tip`` frames."""
+    model = pin.buildModelFromXML(arm_urdf_xml())
+    if model.nq != 7:
+        raise ForcetraceError(f"expected a 7-DoF arm model, got nq={model.nq}")
+    geom = ToolGeometry.from_probe(probe)
+    flange_id = model.getFrameId(FLANGE)
+    flange = model.frames[flange_id]
+    for name, offset in (("ft_sensor", geom.sensor_offset), ("probe_tip", geom.tip_offset)):
+        placement = flange.placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, offset]))
+        frame = pin.Frame(name, flange.parentJoint, flange_id, placement, pin.FrameType.OP_FRAME)
+        model.addFrame(frame)
+    return model
+
+
+class ArmKinematics:
+    """Forward kinematics and Jacobians at the probe tip, reusing one ``pin.Data``.
+
+    All outputs are in the robot base (world) frame; Jacobians are LOCAL_WORLD_ALIGNED.
+    """
+
+    def __init__(self, probe: ProbeConfig) -> None:
+        self.model = build_model(probe)
+        self.data = self.model.createData()
+        self.tip_id = self.model.getFrameId("probe_tip")
+        self.sensor_id = self.model.getFrameId("ft_sensor")
+        self.q_min = self.model.lowerPositionLimit.copy()
+        self.q_max = self.model.upperPositionLimit.copy()
+        self.dq_max = self.model.velocityLimit.copy()
+        self._J = np.zeros((6, 7))
+
+    def update(self, q: np.ndarray) -> None:
+        """Compute placements and joint Jacobians for ``q`` (call once per tick)."""
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
+
+    def tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """(p_world_tip [m], R_world_tip) after :meth:`update`."""
+        oMf = self.data.oMf[self.tip_id]
+        return oMf.translation.copy(), oMf.rotation.copy()
+
+    def sensor_rotation(self) -> np.ndarray:
+        return self.data.oMf[self.sensor_id].rotation.copy()
+
+    def tip_jacobian(self) -> np.ndarray:
+        """6x7 [linear; angular] Jacobian of the tip, LOCAL_WORLD_ALIGNED, after update."""
+        return pin.getFrameJacobian(
+            self.model, self.data, self.tip_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )
+
+    def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.tip_pose()
+
+    def solve_ik(
+        self,
+        p_target: np.ndarray,
+        axis_target: np.ndarray,
+        q_init: np.ndarray,
+        iterations: int = 300,
+        tol: float = 1e-9,
+    ) -> np.ndarray:
+        """Joint angles putting the tip at ``p_target`` with the probe axis along ``axis_target``.
+
+        Damped Gauss-Newton on position + axis alignment, staying inside the joint limits.
+        """
+        q = np.array(q_init, dtype=float)
+        axis_target = np.asarray(axis_target, dtype=float)
+        axis_target = axis_target / np.linalg.norm(axis_target)
+        for _ in range(iterations):
+            self.update(q)
+            p, R = self.tip_pose()
+            a = R[:, 2]
+            e = np.concatenate([p_target - p, np.cross(a, axis_target)])
+            if np.linalg.norm(e) < tol:
+                return q
+            J = self.tip_jacobian()
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e)
+            q = np.clip(q + dq, self.q_min, self.q_max)
+        raise KinematicsError(
+            f"IK did not converge to p={np.round(p_target, 4).tolist()} m "
+            f"(residual {np.linalg.norm(e):.2e})"
+        )

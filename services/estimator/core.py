@@ -1,0 +1,137 @@
+"""Pure estimator core: Algorithm 1 (friction-compensated surface normal, moving-average mu).
+
+Inputs each tick k: the robot state of tick k (F/T wrench in the world frame) and the
+controller's status of tick k-1 (its unprojected velocity ``v_des``, phase and normal).
+
+Algorithm 1 as written, steps 1-12:
+    moving = ||v_hat|| > v_eps
+    mu_bar = (1/m) sum_i w_i mu_{k-i}                       (eq. 32)
+    Omega_v = v v^T / v^T v ; f_perp = (I - Omega_v) f_s     (eq. 28, 31)
+    f_tau = -mu_bar ||f_perp|| v_hat / ||v_hat||             (eq. 35)
+    f_n = f_s - f_tau  (moving) | f_s (static)               (eq. 36)
+    n_raw = f_n / ||f_n||                                    (eq. 37)
+    mu_k = ||f_v|| / ||f_perp||  (moving) | mu_{k-1}         (eq. 38)
+
+Choices where the paper is silent or unsafe (README "Estimator choices"; paper-notes 2-4):
+- v_hat is the controller's *unprojected* v_des of the previous tick (path feed-forward plus
+  tangential feedback), not the projected command, which would make the estimate
+  self-referential.
+- mu_k keeps its sign: mu_k = -(f_s . v_hat) / ||f_perp||, clipped to [0, mu_max]; friction
+  opposes the motion, a force along the motion is not friction.
+- weights are normalised so they sum to m (uniform: all 1, eq. 32 is then the plain mean), and
+  while fewer than m samples exist the average runs over those present (mu0 only until the
+  first sample), so the first moving estimates are not pulled toward mu0.
+- The static branch (f_n = f_s) would let any direction inside the friction cone through;
+  the normal is only updated in the trace phase, when ||f_s|| > f_min, and when the new raw
+  normal lies within max_step_deg of the current estimate. Before that the estimate is the
+  controller's reference normal N (held during the initial press).
+- The raw per-tick normal is smoothed by a first-order filter (time constant filter_tau) on
+  the unit sphere: the noise of one F/T sample is ~1 deg at 2 N.
+- mu_k enters the moving-average window only while moving with a valid contact force.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.config import EstimatorConfig, ProbeConfig
+from common.messages import ControllerStatus, Estimate, RobotState, now_ns
+
+GRAVITY_W = np.array([0.0, 0.0, -9.81])
+
+
+def surface_force_w(wrench_w: np.ndarray, tool_mass: float) -> np.ndarray:
+    """Force of the surface on the probe [N, world]: sensor load minus the tool's weight."""
+    return wrench_w[:3] - tool_mass * GRAVITY_W
+
+
+class EstimatorCore:
+    def __init__(self, cfg: EstimatorConfig, probe: ProbeConfig, dt: float) -> None:
+        self.cfg = cfg
+        self.dt = dt
+        self.tool_mass = probe.mass + probe.ball_mass
+        m = cfg.window
+        if cfg.weights == "uniform":
+            w = np.ones(m)
+        else:  # linear: w_1 (newest) = m ... w_m (oldest) = 1
+            w = np.arange(m, 0, -1, dtype=float)
+        self.weights = w * (m / w.sum())  # sum to m, eq. 32 then averages
+        self._mu = np.zeros(m)  # ring buffer, newest at self._head - 1
+        self._count = 0
+        self._head = 0
+        self.mu_bar = cfg.mu0
+        self.mu_k = cfg.mu0
+        self.n_hat = np.array([0.0, 0.0, 1.0])
+        self._alpha = dt / (cfg.filter_tau + dt) if cfg.filter_tau > 0 else 1.0
+        self._cos_max = math.cos(math.radians(cfg.max_step_deg))
+        self._warmup = int(round(cfg.warmup / dt)) if cfg.method == "friction" else 0
+        self.rejected = 0
+
+    def _window_mean(self) -> float:
+        """Weighted mean of the last min(count, m) mu_k, newest weighted by w_1 (eq. 32)."""
+        n = min(self._count, self.cfg.window)
+        if n == 0:
+            return self.cfg.mu0
+        idx = (self._head - 1 - np.arange(n)) % self.cfg.window
+        w = self.weights[:n]
+        return float(np.dot(w, self._mu[idx]) / w.sum())
+
+    def _push(self, mu: float) -> None:
+        self._mu[self._head] = mu
+        self._head = (self._head + 1) % self.cfg.window
+        self._count += 1
+
+    def update(self, state: RobotState, status: ControllerStatus | None) -> Estimate:
+        cfg = self.cfg
+        f_s = surface_force_w(state.wrench_w, self.tool_mass)
+        if status is not None:
+            v_hat = {
+                "contact": status.v_contact, "v_des": status.v_des, "measured": status.v_measured
+            }[cfg.velocity]
+            phase, n_ref = status.phase, status.n_used
+        else:
+            v_hat, phase, n_ref = np.zeros(3), "approach", self.n_hat
+        f_norm = float(np.linalg.norm(f_s))
+        speed = float(np.linalg.norm(v_hat))
+        moving = speed > cfg.v_eps
+        in_trace = phase == "trace"
+        loaded = f_norm > cfg.f_min
+
+        if cfg.method == "raw":
+            f_n_vec = f_s
+        elif moving:
+            self.mu_bar = self._window_mean()
+            u = v_hat / speed
+            f_v = float(np.dot(f_s, u))
+            f_perp = f_s - f_v * u
+            f_perp_norm = float(np.linalg.norm(f_perp))
+            f_tau = -self.mu_bar * f_perp_norm * u
+            f_n_vec = f_s - f_tau
+            if in_trace and loaded and f_perp_norm > 1e-9:
+                self.mu_k = min(max(-f_v / f_perp_norm, 0.0), cfg.mu_max)
+                self._push(self.mu_k)
+        else:
+            f_n_vec = f_s  # step 6; the gate below keeps it from tilting the estimate
+
+        f_n_norm = float(np.linalg.norm(f_n_vec))
+        n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.n_hat.copy()
+        valid = False
+        if not in_trace:
+            self.n_hat = np.asarray(n_ref, dtype=float) / max(np.linalg.norm(n_ref), 1e-12)
+        elif (
+            loaded
+            and min(self._count, cfg.window) >= self._warmup
+            and float(np.dot(n_raw, self.n_hat)) >= self._cos_max
+        ):
+            n = self.n_hat + self._alpha * (n_raw - self.n_hat)
+            self.n_hat = n / np.linalg.norm(n)
+            valid = True
+        elif in_trace:
+            self.rejected += 1
+        return Estimate(
+            tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
+            n_raw=n_raw, f_s_w=f_s, f_n=f_n_norm, mu_bar=float(self.mu_bar),
+            mu_k=float(self.mu_k), valid=valid,
+        )  # fmt: skip

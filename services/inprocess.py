@@ -1,0 +1,53 @@
+"""The same cores in one process without Zenoh (sweeps, and the transport's cost).
+
+The per-tick dataflow is the distributed one (README "Dataflow"):
+    state(k), truth(k) = sim
+    estimate(k)  = estimator(state(k), status(k-1))
+    setpoint(k)  = planner(k, status(k-1).trace_tick)
+    command(k), status(k) = controller(state(k), estimate(k), setpoint(k))
+    sim.step(command(k))
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from common.config import Scenario
+from common.messages import ControllerStatus, PathMsg
+from common.runfolder import Samples
+from services.controller.core import ControllerCore
+from services.estimator.core import EstimatorCore
+from services.planner.core import PlannerCore
+from services.robot_sim.core import SimCore
+
+
+@dataclass
+class RunResult:
+    samples: Samples
+    path: PathMsg
+    wall_s: float
+    late_ticks: int = 0
+
+
+def run_inprocess(scenario: Scenario) -> RunResult:
+    planner = PlannerCore(scenario)
+    path = planner.path.to_msg()
+    sim = SimCore(scenario)
+    est = EstimatorCore(scenario.estimator, scenario.probe, scenario.run.dt)
+    ctl = ControllerCore(scenario, path.points[0], path.start_normal)
+    samples = Samples()
+    status: ControllerStatus | None = None
+    max_ticks = int(round(scenario.run.max_time / scenario.run.dt))
+    t0 = time.perf_counter()
+    for _ in range(max_ticks):
+        state = sim.state()
+        truth = sim.truth()
+        estimate = est.update(state, status)
+        sp = planner.setpoint(state.tick, status.trace_tick if status else -1)
+        cmd, status = ctl.step(state, estimate, sp)
+        samples.add(truth, estimate, status)
+        if status.phase == "done":
+            break
+        sim.step(cmd.dq)
+    return RunResult(samples=samples, path=path, wall_s=time.perf_counter() - t0)

@@ -1,0 +1,210 @@
+"""Pure planner core: paths on the nominal workpiece, resampled by arc length and timed.
+
+The path is given in the workpiece frame's xy (line, polyline, sine) or as surface points in
+the base frame (csv); it is projected onto the nominal surface along the workpiece -z,
+resampled every ``path.resolution`` metres of 3-D arc length, and timed with a trapezoidal
+speed profile (cruise at ``path.speed``, acceleration bounded by ``path.accel`` at both ends).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.config import PathConfig, Scenario
+from common.errors import KinematicsError, PathError
+from common.geometry import Surface
+from common.kinematics import ArmKinematics
+from common.messages import PathMsg, Setpoint, now_ns
+
+MIN_LENGTH = 0.001  # m
+REACH_CHECKS = 9  # IK checks spread along the path
+
+
+def _xy_curve(cfg: PathConfig, surface: Surface) -> np.ndarray:
+    """Dense xy points (workpiece frame) describing the path before projection."""
+    if cfg.kind == "line":
+        corners = np.array([cfg.start, cfg.end], dtype=float)
+    elif cfg.kind == "polyline":
+        corners = np.array(cfg.points, dtype=float)
+    elif cfg.kind == "sine":
+        a, b = np.array(cfg.start, float), np.array(cfg.end, float)
+        length = float(np.linalg.norm(b - a))
+        if length < MIN_LENGTH:
+            raise PathError(f"sine path: start and end are {length * 1e3:.3f} mm apart (< 1 mm)")
+        u = (b - a) / length
+        w = np.array([-u[1], u[0]])
+        n = max(int(length / (cfg.resolution / 4)), 2)
+        tau = np.linspace(0.0, length, n + 1)
+        lateral = cfg.amplitude * np.sin(2 * math.pi * tau / cfg.wavelength)
+        return a + np.outer(tau, u) + np.outer(lateral, w)
+    else:
+        pts = _read_csv(Path(cfg.file))
+        corners = np.array([surface.to_wp(p) for p in pts])
+        for p, pw in zip(pts, corners):
+            if not surface.contains_xy(pw[0], pw[1]):
+                raise PathError(f"csv point {p.tolist()} m is off the {surface.kind} surface")
+            dz = pw[2] - surface.height(pw[0], pw[1])
+            if abs(dz) > 5e-4:
+                raise PathError(
+                    f"csv point {p.tolist()} m is {dz * 1e3:.2f} mm off the surface (max 0.5 mm)"
+                )
+        corners = corners[:, :2]
+    keep = [0]
+    for i in range(1, len(corners)):
+        if np.linalg.norm(corners[i] - corners[keep[-1]]) > 1e-9:
+            keep.append(i)
+    corners = corners[keep]
+    if len(corners) < 2:
+        raise PathError(f"{cfg.kind} path is degenerate: fewer than 2 distinct points")
+    dense = [corners[0]]
+    for p0, p1 in zip(corners[:-1], corners[1:]):
+        n = max(int(np.linalg.norm(p1 - p0) / (cfg.resolution / 4)), 1)
+        t = np.linspace(0, 1, n + 1)[1:, None]
+        dense.extend(p0 + t * (p1 - p0))
+    return np.array(dense)
+
+
+def _read_csv(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise PathError(f"csv path file not found: {path}")
+    rows = []
+    with path.open() as fh:
+        for i, row in enumerate(csv.reader(fh)):
+            if not row or row[0].strip().startswith("#"):
+                continue
+            try:
+                vals = [float(v) for v in row]
+            except ValueError:
+                if i == 0:
+                    continue  # header
+                raise PathError(f"{path}:{i + 1}: not three numbers: {row}") from None
+            if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+                raise PathError(f"{path}:{i + 1}: need x,y,z finite, got {row}")
+            rows.append(vals)
+    if len(rows) < 2:
+        raise PathError(f"{path}: a csv path needs at least 2 points")
+    return np.array(rows)
+
+
+@dataclass(frozen=True)
+class SpeedProfile:
+    """Trapezoidal s(t): accelerate at ``accel``, cruise at ``speed``, decelerate."""
+
+    length: float
+    speed: float
+    accel: float
+
+    @property
+    def _ramp(self) -> tuple[float, float]:
+        v = min(self.speed, math.sqrt(self.accel * self.length))  # triangular if short
+        return v, v / self.accel
+
+    @property
+    def duration(self) -> float:
+        v, t_ramp = self._ramp
+        return 2 * t_ramp + (self.length - v * t_ramp) / v
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(s [m], ds/dt [m/s]) at time t [s] after the trace started."""
+        v, t_r = self._ramp
+        T = self.duration
+        a = self.accel
+        if t <= 0:
+            return 0.0, 0.0
+        if t >= T:
+            return self.length, 0.0
+        if t < t_r:
+            return 0.5 * a * t * t, a * t
+        if t > T - t_r:
+            tau = T - t
+            return self.length - 0.5 * a * tau * tau, a * tau
+        return 0.5 * a * t_r * t_r + v * (t - t_r), v
+
+
+class PlannedPath:
+    """A path resampled by arc length on the nominal surface, base frame."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.surface = Surface(scenario.workpiece)
+        cfg = scenario.path
+        xy = _xy_curve(cfg, self.surface)
+        pts_wp = np.array([self.surface.project_wp(x, y) for x, y in xy])
+        seg = np.linalg.norm(np.diff(pts_wp, axis=0), axis=1)
+        s_dense = np.concatenate([[0.0], np.cumsum(seg)])
+        self.length = float(s_dense[-1])
+        if self.length < MIN_LENGTH:
+            raise PathError(f"path is degenerate: {self.length * 1e3:.3f} mm long (< 1 mm)")
+        n = max(int(math.ceil(self.length / cfg.resolution)), 2)
+        self.s = np.linspace(0.0, self.length, n + 1)
+        xs = np.interp(self.s, s_dense, xy[:, 0])
+        ys = np.interp(self.s, s_dense, xy[:, 1])
+        pts = np.array([self.surface.project_wp(x, y) for x, y in zip(xs, ys)])
+        nrm = np.array([self.surface.normal_wp(x, y) for x, y in zip(xs, ys)])
+        R, p0 = self.surface.R_base_wp, self.surface.p_base_wp
+        self.points = pts @ R.T + p0
+        self.normals = nrm @ R.T
+        tang = np.gradient(self.points, self.s, axis=0)
+        self.tangents = tang / np.linalg.norm(tang, axis=1, keepdims=True)
+        self.profile = SpeedProfile(self.length, cfg.speed, cfg.accel)
+        self.duration = self.profile.duration
+        self.resolution = float(self.s[1] - self.s[0])
+
+    def check_reach(self, scenario: Scenario) -> None:
+        """IK at points along the path with the probe along -normal; PathError if any fails."""
+        kin = ArmKinematics(scenario.probe)
+        q = np.asarray(scenario.robot.q0, dtype=float)
+        r = scenario.probe.radius
+        idx = np.linspace(0, len(self.s) - 1, REACH_CHECKS).astype(int)
+        for i in idx:
+            target = self.points[i] + r * self.normals[i]
+            try:
+                q = kin.solve_ik(target, -self.normals[i], q, iterations=400, tol=1e-7)
+            except KinematicsError:
+                raise PathError(
+                    f"path point {np.round(self.points[i], 4).tolist()} m (s = {self.s[i]:.3f} m) "
+                    "is out of the arm's reach with the probe along the surface normal"
+                ) from None
+
+    def sample(self, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(point, unit tangent, unit nominal normal) at arc length s, linear between samples."""
+        u = min(max(s / self.resolution, 0.0), len(self.s) - 1.0)
+        i = min(int(u), len(self.s) - 2)
+        w = u - i
+        p = (1 - w) * self.points[i] + w * self.points[i + 1]
+        t = (1 - w) * self.tangents[i] + w * self.tangents[i + 1]
+        n = (1 - w) * self.normals[i] + w * self.normals[i + 1]
+        return p, t / np.linalg.norm(t), n / np.linalg.norm(n)
+
+    def to_msg(self) -> PathMsg:
+        return PathMsg(
+            tick=0, stamp=0.0, wall_ns=now_ns(), points=self.points.copy(),
+            normals=self.normals.copy(), s=self.s.copy(), duration=float(self.duration),
+            start_normal=self.normals[0].copy(),
+        )  # fmt: skip
+
+
+class PlannerCore:
+    """Setpoint for each tick from the trace start the controller reports."""
+
+    def __init__(self, scenario: Scenario, check_reach: bool = True) -> None:
+        self.scenario = scenario
+        self.dt = scenario.run.dt
+        self.path = PlannedPath(scenario)
+        if check_reach:
+            self.path.check_reach(scenario)
+
+    def setpoint(self, tick: int, trace_tick: int) -> Setpoint:
+        """Setpoint of ``tick``; ``trace_tick`` is the controller's first trace tick (-1: none)."""
+        t = (tick - trace_tick) * self.dt if trace_tick >= 0 else 0.0
+        s, sdot = self.path.profile.at(t)
+        p, tangent, n = self.path.sample(s)
+        return Setpoint(
+            tick=tick, stamp=tick * self.dt, wall_ns=now_ns(), x_des=p, v_des=sdot * tangent,
+            n_nom=n, s=float(s), length=self.path.length,
+            done=trace_tick >= 0 and t >= self.path.duration,
+        )  # fmt: skip

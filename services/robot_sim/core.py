@@ -1,0 +1,219 @@
+"""Pure simulation core: MuJoCo arm + F/T sensor + compliant probe + workpiece (no I/O).
+
+The command interface is joint velocity, as on a real Panda: each command is clamped to the
+joint velocity limits and, near a joint limit, to what keeps the joint inside it; the clamped
+command is integrated into a joint reference tracked by a stiff joint servo (with payload
+gravity compensation, as the Panda's own controller does for a configured tool).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import mujoco
+import numpy as np
+
+from common.config import Scenario
+from common.kinematics import ArmKinematics
+from common.messages import GroundTruth, RobotState, now_ns
+from services.robot_sim.model import build_mjcf
+
+log = logging.getLogger(__name__)
+
+GRAVITY_W = np.array([0.0, 0.0, -9.81])
+LIMIT_MARGIN = 0.01  # rad kept free inside each joint limit
+MAX_TRACKING_ERROR = 0.05  # rad, the joint reference never runs further ahead than this
+
+
+class SimCore:
+    """One simulated robot cell. ``step(dq_cmd)`` advances one tick of ``run.dt``."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.dt = scenario.run.dt
+        self.mjcf = build_mjcf(scenario.workpiece, scenario.probe, scenario.robot, self.dt)
+        self.model = mujoco.MjModel.from_xml_string(self.mjcf)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self._kin = ArmKinematics(scenario.probe)  # limits come from the same URDF
+        self.q_min = self._kin.q_min + LIMIT_MARGIN
+        self.q_max = self._kin.q_max - LIMIT_MARGIN
+        self.dq_max = self._kin.dq_max.copy()
+        self._probe_body = m.body("probe").id
+        self._ball_geom = m.geom("ball").id
+        self._wp_body = m.body("workpiece").id
+        self._ft_site = m.site("ft_site").id
+        self._tip_site = m.site("tip_nominal").id
+        self._ball_site = m.site("ball_center").id
+        self._slide_qpos = m.jnt_qposadr[m.joint("tip_slide").id]
+        self._ft_force_adr = m.sensor_adr[m.sensor("ft_force").id]
+        self._ft_torque_adr = m.sensor_adr[m.sensor("ft_torque").id]
+        self._tool_mass = float(m.body_subtreemass[self._probe_body])
+        self._kp = scenario.robot.servo_kp
+        self._kd = scenario.robot.servo_kd
+        self._rng = np.random.default_rng(scenario.seed)
+        self._noise = np.array([scenario.sensor.noise] * 3 + [scenario.sensor.torque_noise] * 3)
+        self._bias = np.asarray(scenario.sensor.bias, dtype=float)
+        self._jacp = np.zeros((3, m.nv))
+        self._f6 = np.zeros(6)
+        self.tick = 0
+        self.clamped_count = 0
+        q0 = np.asarray(scenario.robot.q0, dtype=float)
+        if np.any(q0 < self.q_min) or np.any(q0 > self.q_max):
+            from common.errors import ConfigError
+
+            raise ConfigError("robot.q0", f"must lie inside the joint limits, got {q0.tolist()}")
+        self.data.qpos[:7] = q0
+        self.q_ref = q0.copy()
+        self.dq_applied = np.zeros(7)
+        self.last_clamped = False
+        self.last_stale = False
+        mujoco.mj_forward(m, self.data)
+        self._noise_sample = self._draw_noise()
+
+    # ---------------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return self.tick * self.dt
+
+    def clamp_command(self, dq_cmd: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The command clamped to velocity limits and to what keeps q_ref within the limits."""
+        dq = np.clip(dq_cmd, -self.dq_max, self.dq_max)
+        q_next = self.q_ref + dq * self.dt
+        over = q_next > self.q_max
+        under = q_next < self.q_min
+        if over.any() or under.any():
+            dq = np.where(over, (self.q_max - self.q_ref) / self.dt, dq)
+            dq = np.where(under, (self.q_min - self.q_ref) / self.dt, dq)
+            dq = np.clip(dq, -self.dq_max, self.dq_max)
+        clamped = not np.array_equal(dq, dq_cmd)
+        return dq, clamped
+
+    def step(self, dq_cmd: np.ndarray, stale: bool = False) -> None:
+        """Apply ``dq_cmd`` [rad/s] for one tick (``stale``: it is the zero fallback)."""
+        dq_cmd = np.asarray(dq_cmd, dtype=float)
+        if dq_cmd.shape != (7,) or not np.isfinite(dq_cmd).all():
+            dq_cmd = np.zeros(7)
+            stale = True
+        dq, clamped = self.clamp_command(dq_cmd)
+        d = self.data
+        q = d.qpos[:7]
+        self.q_ref = np.clip(self.q_ref + dq * self.dt, q - MAX_TRACKING_ERROR, q + MAX_TRACKING_ERROR)
+        self.dq_applied = dq
+        self.last_clamped = clamped
+        self.last_stale = stale
+        if clamped:
+            self.clamped_count += 1
+        # servo: tau = kp (q_ref - q) + kd (dq - dq_meas) == kp * ctrl - kp q - kd dq_meas
+        d.ctrl[:] = self.q_ref + (self._kd / self._kp) * dq
+        # payload (probe) gravity compensation on the arm joints, like a configured tool load
+        mujoco.mj_jacSubtreeCom(self.model, d, self._jacp, self._probe_body)
+        d.qfrc_applied[:7] = -self._jacp[:, :7].T @ (self._tool_mass * GRAVITY_W)
+        mujoco.mj_step(self.model, d)
+        self.tick += 1
+        self._noise_sample = self._draw_noise()
+
+    def _draw_noise(self) -> np.ndarray:
+        return self._rng.standard_normal(6) * self._noise + self._bias
+
+    # ---------------------------------------------------------------------------------------
+    def true_wrench_s(self) -> np.ndarray:
+        """Noise-free load of the probe on the sensor [N, N m], sensor frame.
+
+        MuJoCo's force/torque sensors give the force of the parent (flange) on the child
+        (probe); the load the probe puts on the sensor is its negative.
+        """
+        sd = self.data.sensordata
+        return -np.concatenate(
+            [sd[self._ft_force_adr : self._ft_force_adr + 3], sd[self._ft_torque_adr : self._ft_torque_adr + 3]]
+        )
+
+    def state(self, late_ticks: int = 0, dropped: int = 0) -> RobotState:
+        d = self.data
+        R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
+        wrench_s = self.true_wrench_s() + self._noise_sample
+        wrench_w = np.concatenate([R_ws @ wrench_s[:3], R_ws @ wrench_s[3:]])
+        return RobotState(
+            tick=self.tick,
+            stamp=self.time,
+            wall_ns=now_ns(),
+            q=d.qpos[:7].copy(),
+            dq=d.qvel[:7].copy(),
+            dq_applied=self.dq_applied.copy(),
+            wrench_s=wrench_s,
+            wrench_w=wrench_w,
+            tip_pos_w=d.site_xpos[self._tip_site].copy(),
+            tip_rot_w=d.site_xmat[self._tip_site].reshape(3, 3).copy(),
+            stale=self.last_stale,
+            clamped=self.last_clamped,
+            late_ticks=late_ticks,
+            dropped=dropped,
+        )
+
+    def contact_forces(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """(position, outward normal, force on the probe) of each probe/workpiece contact."""
+        m, d = self.model, self.data
+        out = []
+        for i in range(d.ncon):
+            c = d.contact[i]
+            g1, g2 = c.geom1, c.geom2
+            if self._ball_geom not in (g1, g2):
+                continue
+            other = g2 if g1 == self._ball_geom else g1
+            if m.geom_bodyid[other] != self._wp_body:
+                continue
+            mujoco.mj_contactForce(m, d, i, self._f6)
+            frame = c.frame.reshape(3, 3)
+            # frame[0] points from geom1 to geom2; the force of geom1 on geom2 is +f along it.
+            f_on_g2 = frame.T @ self._f6[:3]
+            if g2 == self._ball_geom:
+                normal, force = frame[0].copy(), f_on_g2
+            else:
+                normal, force = -frame[0], -f_on_g2
+            out.append((c.pos.copy(), normal, force))
+        return out
+
+    def truth(self) -> GroundTruth:
+        d = self.data
+        contacts = self.contact_forces()
+        ball = d.site_xpos[self._ball_site].copy()
+        deflection = -float(d.qpos[self._slide_qpos])
+        if not contacts:
+            nan3 = np.full(3, np.nan)
+            return GroundTruth(
+                tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=False,
+                contact_pos_w=nan3, normal_w=nan3.copy(), force_w=np.zeros(3), f_n=0.0, f_t=0.0,
+                ball_pos_w=ball, deflection=deflection, n_contacts=0,
+            )  # fmt: skip
+        force = np.sum([c[2] for c in contacts], axis=0)
+        weights = np.array([max(float(np.dot(c[2], c[1])), 0.0) for c in contacts])
+        if weights.sum() <= 0:
+            weights = np.ones(len(contacts))
+        weights = weights / weights.sum()
+        pos = np.sum([w * c[0] for w, c in zip(weights, contacts)], axis=0)
+        normal = np.sum([w * c[1] for w, c in zip(weights, contacts)], axis=0)
+        normal = normal / np.linalg.norm(normal)
+        f_n = float(np.dot(force, normal))
+        f_t = float(np.linalg.norm(force - f_n * normal))
+        return GroundTruth(
+            tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=True,
+            contact_pos_w=pos, normal_w=normal, force_w=force, f_n=f_n, f_t=f_t,
+            ball_pos_w=ball, deflection=deflection, n_contacts=len(contacts),
+        )  # fmt: skip
+
+    @property
+    def tool_mass(self) -> float:
+        """Mass below the sensor [kg] (probe + ball), for gravity compensation checks."""
+        return self._tool_mass
+
+    def surface_force_from_sensor(self, wrench_s: np.ndarray) -> np.ndarray:
+        """Force of the surface on the probe [N, world] from a sensor reading (quasi-static)."""
+        R_ws = self.data.site_xmat[self._ft_site].reshape(3, 3)
+        return R_ws @ wrench_s[:3] - self._tool_mass * GRAVITY_W
+
+    def set_configuration(self, q: np.ndarray) -> None:
+        """Teleport the arm (tests and set-up only): q and q_ref, zero velocity."""
+        self.data.qpos[:7] = q
+        self.data.qvel[:] = 0.0
+        self.q_ref = np.asarray(q, dtype=float).copy()
+        mujoco.mj_forward(self.model, self.data)

@@ -1,0 +1,201 @@
+"""Build the MuJoCo model (MJCF text) of arm + F/T sensor + compliant probe + workpiece.
+
+The arm's bodies, joint placements, axes, limits and inertias are copied from the Pinocchio
+model of :mod:`common.kinematics`, so MuJoCo and Pinocchio share one kinematic description.
+
+Contact model (see ``../shared/paper-notes.md``): elliptic friction cones with a moderate
+``impratio``, a stiff contact, and a compliant probe tip: a light ball on a slide joint along
+the probe axis with a spring and damper, like a real surface-finishing tool.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import ProbeConfig, RobotConfig, WorkpieceConfig
+from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
+from common.kinematics import ARM_JOINTS, FLANGE, build_model
+
+# Contact tuning (measured: |f_t|/|f_n| matches mu to 1e-4 for mu in {0.1, 0.3, 0.5}; a harder
+# solimp (0.99) made the 10 g ball chatter at 100 Hz while sliding).
+IMPRATIO = 0.3
+SOLREF = (0.002, 1.0)
+SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
+TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
+
+
+def _fmt(v: np.ndarray | list[float] | tuple[float, ...]) -> str:
+    return " ".join(f"{float(x):.17g}" for x in v)
+
+
+@dataclass(frozen=True)
+class Facet:
+    """One flat piece of a tessellated surface, in the workpiece frame."""
+
+    center: np.ndarray  # box centre
+    quat: np.ndarray  # w x y z
+    half: np.ndarray  # half sizes
+
+
+def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
+    """Tangent boxes whose top faces are chords of z = A sin(2 pi x / L).
+
+    Breakpoints are placed so that the tangent turns by at most ``cfg.facet_deg`` between two
+    of them; a chord's normal then deviates from the analytic normal by at most that much
+    (half of it at the chord's ends). MuJoCo collides spheres with convex shapes only, and a
+    height field chattered (paper-notes), hence boxes.
+    """
+    a, lam = cfg.amplitude, cfg.wavelength
+    k = 2 * math.pi / lam
+    lx, ly = cfg.size
+    step = math.radians(cfg.facet_deg)
+    xs = [-lx / 2]
+    fine = np.linspace(-lx / 2, lx / 2, 200001)
+    theta = np.arctan(a * k * np.cos(k * fine))
+    last = theta[0]
+    for x, th in zip(fine[1:], theta[1:]):
+        if abs(th - last) >= step:
+            xs.append(float(x))
+            last = th
+    if xs[-1] < lx / 2:
+        xs.append(lx / 2)
+    facets = []
+    ext = 5e-5  # overlap so neighbouring faces leave no seam
+    for x0, x1 in zip(xs[:-1], xs[1:]):
+        z0, z1 = a * math.sin(k * x0), a * math.sin(k * x1)
+        ang = math.atan2(z1 - z0, x1 - x0)
+        length = math.hypot(x1 - x0, z1 - z0)
+        normal = np.array([-math.sin(ang), 0.0, math.cos(ang)])
+        mid = np.array([(x0 + x1) / 2, 0.0, (z0 + z1) / 2])
+        center = mid - normal * thickness / 2
+        rot = rpy_to_matrix((0.0, -ang, 0.0))
+        facets.append(
+            Facet(center, matrix_to_quat_wxyz(rot), np.array([length / 2 + ext, ly / 2, thickness / 2]))
+        )
+    return facets
+
+
+def workpiece_geoms(cfg: WorkpieceConfig) -> list[str]:
+    """MJCF ``<geom>`` elements of the workpiece in its own frame."""
+    common = f'contype="1" conaffinity="2" condim="3" friction="{cfg.friction:.17g} 0 0" rgba="0.75 0.7 0.6 1"'
+    if cfg.kind == "plane":
+        lx, ly = cfg.size
+        return [f'<geom name="wp0" type="box" size="{lx / 2} {ly / 2} 0.01" pos="0 0 -0.01" {common}/>']
+    if cfg.kind == "dome":
+        r = cfg.radius
+        return [f'<geom name="wp0" type="sphere" size="{r}" pos="0 0 {-r}" {common}/>']
+    if cfg.kind == "cylinder":
+        r = cfg.radius
+        # capsule along y: its cylindrical part is exactly the cylinder for |y| <= length/2
+        return [
+            f'<geom name="wp0" type="capsule" size="{r} {cfg.length / 2}" pos="0 0 {-r}" '
+            f'quat="{_fmt(matrix_to_quat_wxyz(rpy_to_matrix((math.pi / 2, 0, 0))))}" {common}/>'
+        ]
+    return [
+        f'<geom name="wp{i}" type="box" size="{_fmt(f.half)}" pos="{_fmt(f.center)}" '
+        f'quat="{_fmt(f.quat)}" {common}/>'
+        for i, f in enumerate(sine_facets(cfg))
+    ]
+
+
+def build_mjcf(
+    workpiece: WorkpieceConfig, probe: ProbeConfig, robot: RobotConfig, dt: float = 0.001
+) -> str:
+    """The whole MJCF document."""
+    model = build_model(probe)
+    lines: list[str] = []
+    indent = 2
+
+    def emit(text: str) -> None:
+        lines.append("  " * indent + text)
+
+    # Arm: a chain, joint i's body placed at jointPlacements[i] in its parent's frame.
+    for i, name in enumerate(ARM_JOINTS, start=1):
+        jid = model.getJointId(name)
+        placement = model.jointPlacements[jid]
+        inertia = model.inertias[jid]
+        body_name = name.replace("joint", "link")
+        emit(
+            f'<body name="{body_name}" pos="{_fmt(placement.translation)}" '
+            f'quat="{_fmt(matrix_to_quat_wxyz(placement.rotation))}" gravcomp="1">'
+        )
+        indent += 1
+        I = inertia.inertia
+        emit(
+            f'<inertial pos="{_fmt(inertia.lever)}" mass="{inertia.mass:.17g}" '
+            f'fullinertia="{_fmt([I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]])}"/>'
+        )
+        lo, hi = model.lowerPositionLimit[jid - 1], model.upperPositionLimit[jid - 1]
+        emit(
+            f'<joint name="{name}" type="hinge" axis="0 0 1" range="{lo:.17g} {hi:.17g}" '
+            f'armature="{robot.armature}" damping="0.5"/>'
+        )
+        emit(f'<geom type="capsule" fromto="0 0 0 0 0 -0.05" size="0.04" contype="0" conaffinity="0" rgba="0.9 0.9 0.9 0.3" group="1" mass="0"/>')
+    # The flange (panda_link8) and the tool on it.
+    flange = model.frames[model.getFrameId(FLANGE)].placement
+    sensor_pos = flange.translation + flange.rotation @ np.array([0, 0, probe.sensor_offset])
+    emit(
+        f'<body name="probe" pos="{_fmt(sensor_pos)}" '
+        f'quat="{_fmt(matrix_to_quat_wxyz(flange.rotation))}">'
+    )
+    indent += 1
+    emit(f'<inertial pos="0 0 {probe.length / 2}" mass="{probe.mass}" diaginertia="1e-4 1e-4 2e-5"/>')
+    emit('<site name="ft_site" pos="0 0 0" size="0.01"/>')
+    emit(f'<site name="tip_nominal" pos="0 0 {probe.length}" size="0.002"/>')
+    emit(
+        f'<geom type="cylinder" fromto="0 0 0 0 0 {probe.length - probe.radius}" size="0.004" '
+        'contype="0" conaffinity="0" mass="0" rgba="0.3 0.3 0.35 1"/>'
+    )
+    emit(f'<body name="ball" pos="0 0 {probe.length}">')
+    indent += 1
+    emit(
+        f'<joint name="tip_slide" type="slide" axis="0 0 1" range="-0.01 0.002" '
+        f'stiffness="{probe.stiffness}" damping="{probe.damping}"/>'
+    )
+    emit(
+        f'<geom name="ball" type="sphere" size="{probe.radius}" mass="{probe.ball_mass}" '
+        'contype="2" conaffinity="1" condim="3" friction="0 0 0" rgba="0.8 0.2 0.2 1"/>'
+    )
+    emit('<site name="ball_center" pos="0 0 0" size="0.001"/>')
+    indent -= 1
+    emit("</body>")
+    indent -= 1
+    emit("</body>")
+    for _ in ARM_JOINTS:
+        indent -= 1
+        emit("</body>")
+    arm = "\n".join(lines)
+
+    wp_rot = rpy_to_matrix(workpiece.rpy)
+    wp = "\n      ".join(workpiece_geoms(workpiece))
+    actuators = "\n    ".join(
+        f'<general name="servo{i}" joint="{name}" biastype="affine" gainprm="{robot.servo_kp}" '
+        f'biasprm="0 {-robot.servo_kp} {-robot.servo_kd}" forcerange="{-tl} {tl}" '
+        f'ctrlrange="-10 10"/>'
+        for i, (name, tl) in enumerate(zip(ARM_JOINTS, TORQUE_LIMITS))
+    )
+    return f"""<mujoco model="forcetrace">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{dt}" integrator="implicitfast" cone="elliptic" impratio="{IMPRATIO}"
+          gravity="0 0 -9.81" solver="Newton" iterations="50" tolerance="1e-10"/>
+  <default>
+    <geom solref="{_fmt(SOLREF)}" solimp="{_fmt(SOLIMP)}"/>
+  </default>
+  <worldbody>
+    <body name="workpiece" pos="{_fmt(workpiece.position)}" quat="{_fmt(matrix_to_quat_wxyz(wp_rot))}">
+      {wp}
+    </body>
+{arm}
+  </worldbody>
+  <actuator>
+    {actuators}
+  </actuator>
+  <sensor>
+    <force name="ft_force" site="ft_site"/>
+    <torque name="ft_torque" site="ft_site"/>
+  </sensor>
+</mujoco>
+"""
