@@ -12,7 +12,11 @@ class ConfigError(ForcetraceError):
 
     def __init__(self, key: str, message: str) -> None:
         self.key = key
+        self.detail = message
         super().__init__(f"{key}: {message}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        return (type(self), (self.key, self.detail))
 
 
 class MessageError(ForcetraceError):
@@ -21,7 +25,11 @@ class MessageError(ForcetraceError):
     def __init__(self, message_type: str, field: str, message: str) -> None:
         self.message_type = message_type
         self.field = field
+        self.detail = message
         super().__init__(f"{message_type}.{field}: {message}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str, str]]:
+        return (type(self), (self.message_type, self.field, self.detail))
 
 
 class PathError(ForcetraceError):

@@ -151,7 +151,7 @@ class SimCore:
         )
 
     def contact_forces(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """(position, outward normal, force on the probe) of each probe/workpiece contact."""
+        """(surface point, outward normal, force on the probe) of each probe/workpiece contact."""
         m, d = self.model, self.data
         out = []
         for i in range(d.ncon):
@@ -170,7 +170,9 @@ class SimCore:
                 normal, force = frame[0].copy(), f_on_g2
             else:
                 normal, force = -frame[0], -f_on_g2
-            out.append((c.pos.copy(), normal, force))
+            # c.pos lies mid-way into the (soft) penetration; the point of the workpiece's
+            # undeformed surface is half the penetration further out along the normal.
+            out.append((c.pos - normal * (0.5 * c.dist), normal, force))
         return out
 
     def truth(self) -> GroundTruth:

@@ -19,10 +19,14 @@ from common.config import ProbeConfig, RobotConfig, WorkpieceConfig
 from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
 from common.kinematics import ARM_JOINTS, FLANGE, build_model
 
-# Contact tuning (measured: |f_t|/|f_n| matches mu to 1e-4 for mu in {0.1, 0.3, 0.5}; a harder
-# solimp (0.99) made the 10 g ball chatter at 100 Hz while sliding).
-IMPRATIO = 0.3
-SOLREF = (0.002, 1.0)
+# Contact tuning, measured (tests/test_robot_sim_core.py):
+# - |f_t|/|f_n| matches mu to 1e-3 for mu in {0.1, 0.3, 0.5} (impratio 0.3 capped mu = 0.5
+#   near 0.34 with this softer time constant);
+# - a harder solimp (0.99) made the 10 g ball chatter at 100 Hz while sliding, and a time
+#   constant of 2 ms let it hop across the sine surface's facets (several contacts at once
+#   stiffen the contact); 4 ms does neither. Penetration is then ~0.1 mm at 2 N.
+IMPRATIO = 1.0
+SOLREF = (0.004, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
 
