@@ -49,11 +49,20 @@ def matrix_to_quat_wxyz(rot: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q)
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors (np.cross costs ~10x more on the 1 kHz path)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def norm3(a: np.ndarray) -> float:
+    return math.sqrt(float(a[0]) ** 2 + float(a[1]) ** 2 + float(a[2]) ** 2)
+
+
 def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle between two vectors [deg], robust near 0 and 180."""
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    return math.degrees(math.atan2(np.linalg.norm(np.cross(a, b)), float(np.dot(a, b))))
+    """Angle between two 3-vectors [deg], robust near 0 and 180."""
+    return math.degrees(math.atan2(norm3(cross3(a, b)), float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])))
 
 
 class Surface:

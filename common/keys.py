@@ -56,6 +56,10 @@ class Keys:
         return self._k("controller/status")
 
     @property
+    def phase(self) -> str:
+        return self._k("controller/phase")
+
+    @property
     def setpoint(self) -> str:
         return self._k("planner/setpoint")
 
@@ -86,6 +90,7 @@ class Keys:
             (self.setpoint, "Setpoint", "planner -> controller"),
             (self.path, "PathMsg", "planner -> all (put once + queryable)"),
             (self.controller_status, "ControllerStatus", "controller -> estimator, planner"),
+            (self.phase, "PhaseChange", "controller -> launcher, dashboard (on change)"),
             (self.run_control, "RunControl", "launcher -> all"),
             (self.alive_all, "liveliness", "one token per running service"),
         ]

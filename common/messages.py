@@ -27,6 +27,7 @@ SCHEMA_VERSION = 1
 PHASES = ("approach", "seek", "press", "trace", "retract", "done")
 
 M = TypeVar("M", bound="Message")
+_F64 = np.dtype(np.float64)
 
 
 def arr(shape: tuple[int, ...]) -> Any:
@@ -72,38 +73,49 @@ class Message:
         self.validate()
 
     def validate(self) -> None:
-        name = type(self).__name__
+        """Check every field; fast path first, the precise error on failure."""
+        d = self.__dict__
         for fname, tp, shape in self._fields_spec():
-            v = getattr(self, fname)
+            v = d[fname]
             if shape is not None:
-                if not isinstance(v, np.ndarray) or v.dtype != np.float64:
-                    raise MessageError(name, fname, f"must be a float64 array, got {type(v).__name__}")
-                if v.ndim != len(shape) or any(s != -1 and s != d for s, d in zip(shape, v.shape)):
-                    raise MessageError(name, fname, f"shape must be {shape}, got {v.shape}")
+                if (
+                    type(v) is not np.ndarray
+                    or v.dtype != _F64
+                    or (v.shape != shape if -1 not in shape else v.ndim != len(shape))
+                ):
+                    self._array_error(fname, v, shape)
                 if fname in self._nan_ok:
                     if np.isinf(v).any():
-                        raise MessageError(name, fname, "must not hold Inf")
-                elif not np.isfinite(v).all():
-                    raise MessageError(name, fname, "must be finite (NaN/Inf found)")
-            elif tp is bool:
-                if not isinstance(v, bool):
-                    raise MessageError(name, fname, f"must be a bool, got {v!r}")
-            elif tp is int:
-                if isinstance(v, bool) or not isinstance(v, int):
-                    raise MessageError(name, fname, f"must be an int, got {v!r}")
-                if fname == "tick" and v < 0:
-                    raise MessageError(name, fname, f"must be >= 0, got {v}")
+                        raise MessageError(type(self).__name__, fname, "must not hold Inf")
+                # one numpy call: v.v is finite iff every element is (overflow: check exactly)
+                elif not math.isfinite(np.vdot(v, v)) and not np.isfinite(v).all():
+                    raise MessageError(type(self).__name__, fname, "must be finite (NaN/Inf found)")
+            elif type(v) is not tp:
+                if tp is float and type(v) is int:
+                    object.__setattr__(self, fname, float(v))
+                    continue
+                raise MessageError(
+                    type(self).__name__, fname, f"must be a {tp.__name__}, got {v!r}"
+                )
             elif tp is float:
-                if isinstance(v, bool) or not isinstance(v, float):
-                    raise MessageError(name, fname, f"must be a float, got {v!r}")
                 if not math.isfinite(v) and not (fname in self._nan_ok and math.isnan(v)):
-                    raise MessageError(name, fname, f"must be finite, got {v!r}")
+                    raise MessageError(type(self).__name__, fname, f"must be finite, got {v!r}")
+            elif tp is int:
+                if fname == "tick" and v < 0:
+                    raise MessageError(type(self).__name__, fname, f"must be >= 0, got {v}")
             elif tp is str:
-                if not isinstance(v, str):
-                    raise MessageError(name, fname, f"must be a str, got {v!r}")
                 choices = self._choices.get(fname)
                 if choices and v not in choices:
-                    raise MessageError(name, fname, f"must be one of {choices}, got {v!r}")
+                    raise MessageError(
+                        type(self).__name__, fname, f"must be one of {choices}, got {v!r}"
+                    )
+
+    def _array_error(self, fname: str, v: Any, shape: tuple[int, ...]) -> None:
+        name = type(self).__name__
+        if not isinstance(v, np.ndarray) or v.dtype != _F64:
+            raise MessageError(name, fname, f"must be a float64 array, got {type(v).__name__}")
+        if v.ndim != len(shape) or any(s != -1 and s != d for s, d in zip(shape, v.shape)):
+            raise MessageError(name, fname, f"shape must be {shape}, got {v.shape}")
 
     def encode(self) -> bytes:
         out: dict[str, Any] = {"_t": type(self).__name__, "_v": SCHEMA_VERSION}
@@ -149,8 +161,12 @@ class Message:
                 ):
                     raise MessageError(name, fname, "must be [shape, float64 bytes]")
                 dims = v[0]
-                if len(dims) != len(shape) or any(
-                    type(d) is not int or d < 0 or (s != -1 and s != d) for s, d in zip(shape, dims)
+                if tuple(dims) != shape and (
+                    len(dims) != len(shape)
+                    or any(
+                        type(d) is not int or d < 0 or (s != -1 and s != d)
+                        for s, d in zip(shape, dims)
+                    )
                 ):
                     raise MessageError(name, fname, f"shape must be {shape}, got {dims}")
                 if len(v[1]) != 8 * math.prod(dims):
@@ -179,7 +195,7 @@ class Message:
             setattr_(obj, fname, v)
         # One buffer for all arrays: a single finiteness check, then views into it.
         flat = np.frombuffer(b"".join(a[2] for a in arrays), dtype="<f8").astype(np.float64)
-        if not np.isfinite(flat).all():
+        if not math.isfinite(np.vdot(flat, flat)):
             offset = 0
             for fname, _dims, data in arrays:
                 part = flat[offset : offset + len(data) // 8]
@@ -337,6 +353,15 @@ class ControllerStatus(Message):
     f_des: float = 0.0  # N
     trace_tick: int = -1  # first tick of the trace phase (-1 before)
     alignment_deg: float = 0.0  # angle between probe axis and -n_used
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class PhaseChange(Message):
+    """Published by the controller when its phase changes (rare; for launcher/dashboards)."""
+
+    _choices: ClassVar[dict[str, tuple[str, ...]]] = {"phase": PHASES}
+
+    phase: str = "approach"
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

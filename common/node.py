@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -70,8 +71,16 @@ def parse_node_config(argv: list[str] | None, prog: str, description: str) -> No
 
 def run_main(main: Callable[[NodeConfig], int], argv: list[str] | None, prog: str, doc: str) -> None:
     cfg = parse_node_config(argv, prog, doc)
+    profile_dir = os.environ.get("FORCETRACE_PROFILE")
     try:
-        code = main(cfg)
+        if profile_dir:  # developer aid: FORCETRACE_PROFILE=DIR writes DIR/<service>.prof
+            import cProfile
+
+            prof = cProfile.Profile()
+            code = prof.runcall(main, cfg)
+            prof.dump_stats(os.path.join(profile_dir, f"{prog}.prof"))
+        else:
+            code = main(cfg)
     except ForcetraceError as exc:
         logging.getLogger(prog).error("%s", exc)
         code = 1

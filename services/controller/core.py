@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import Scenario
-from common.geometry import angle_between_deg
+from common.geometry import angle_between_deg, cross3, norm3
 from common.kinematics import ArmKinematics
 from common.messages import (
     ControllerStatus,
@@ -45,10 +45,6 @@ FORCE_INTEGRAL_MAX = 2.0  # N s
 POSITION_INTEGRAL_MAX = 2e-4  # m s
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 class ControllerCore:
     def __init__(self, scenario: Scenario, start_point: np.ndarray, start_normal: np.ndarray) -> None:
         self.sc = scenario
@@ -62,7 +58,7 @@ class ControllerCore:
         self.normal_update = scenario.task.normal_update
         self.q0 = np.asarray(scenario.robot.q0, dtype=float)
         self.x0 = np.asarray(start_point, dtype=float)
-        self.n0 = np.asarray(start_normal, dtype=float) / np.linalg.norm(start_normal)
+        self.n0 = np.asarray(start_normal, dtype=float) / norm3(start_normal)
         self.phase = "approach"
         self.trace_tick = -1
         self._settled_since = -1
@@ -116,12 +112,12 @@ class ControllerCore:
             target = self.x0 + self.n0 * (self.radius + cfg.approach_offset)  # eq. 8
             e = target - x_ee
             v_des = cfg.k_ee * e
-            speed = np.linalg.norm(v_des)
+            speed = norm3(v_des)
             if speed > cfg.approach_speed:
                 v_des *= cfg.approach_speed / speed
             v_total = v_des
             aligned = angle_between_deg(a, -self.n0) < 0.5
-            if np.linalg.norm(e) < cfg.approach_tolerance and aligned:
+            if norm3(e) < cfg.approach_tolerance and aligned:
                 self.phase = "seek"
         elif self.phase in ("seek", "press", "trace"):
             e_m = Omega_m @ (x_des - x_cnt_hat)
@@ -138,7 +134,7 @@ class ControllerCore:
             else:
                 self._f_int = min(max(self._f_int + f_err * self.dt, -FORCE_INTEGRAL_MAX), FORCE_INTEGRAL_MAX)
                 self._e_int = Omega_m @ (self._e_int + e_m * self.dt)
-                nrm = np.linalg.norm(self._e_int)
+                nrm = norm3(self._e_int)
                 if nrm > POSITION_INTEGRAL_MAX:
                     self._e_int *= POSITION_INTEGRAL_MAX / nrm
             e_f = -cfg.k_adm * self._f_int * n
@@ -161,23 +157,23 @@ class ControllerCore:
             target = self._retract_from + self._retract_normal * cfg.retract_distance
             e = target - x_ee
             v_des = cfg.k_ee * e
-            speed = np.linalg.norm(v_des)
+            speed = norm3(v_des)
             if speed > cfg.approach_speed:
                 v_des *= cfg.approach_speed / speed
             v_total = v_des
-            if np.linalg.norm(e) < 5e-4:
+            if norm3(e) < 5e-4:
                 self.phase = "done"
 
         if self.phase == "done":
             dq = np.zeros(7)
             v_total = np.zeros(3)
         else:
-            speed = np.linalg.norm(v_total)
+            speed = norm3(v_total)
             if speed > MAX_TIP_SPEED:
                 v_total = v_total * (MAX_TIP_SPEED / speed)
             dq_task, Jp = self._pinv_solve(Jv, v_total)
             n_align = self.n0 if self.phase in ("approach", "seek", "press") else n
-            grad_g = -Jw.T @ (_skew(a) @ n_align)  # eq. 49
+            grad_g = -Jw.T @ cross3(a, n_align)  # eq. 49: -J_w^T [n_ee]x n
             alpha = cfg.alpha_free if self.phase == "approach" else cfg.alpha
             # posture: only the self-motion that moves neither the tip nor the probe axis
             posture = cfg.k_posture * (self.q0 - q)
@@ -192,9 +188,9 @@ class ControllerCore:
         # velocity plus the slip that rotating the probe about it causes (paper-notes 5).
         lever = -self.radius * np.asarray(n)
         omega = Jw @ dq
-        v_contact = v_des + np.cross(omega, lever)
+        v_contact = v_des + cross3(omega, lever)
         # Measured velocity of the same point, from the measured joint velocities.
-        v_measured = Jv @ state.dq + np.cross(Jw @ state.dq, lever)
+        v_measured = Jv @ state.dq + cross3(Jw @ state.dq, lever)
         cmd = JointVelocityCommand(tick=tick, stamp=state.stamp, wall_ns=now_ns(), dq=dq)
         status = ControllerStatus(
             tick=tick, stamp=state.stamp, wall_ns=now_ns(), phase=self.phase, v_des=v_des,

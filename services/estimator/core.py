@@ -37,6 +37,7 @@ import math
 import numpy as np
 
 from common.config import EstimatorConfig, ProbeConfig
+from common.geometry import norm3
 from common.messages import ControllerStatus, Estimate, RobotState, now_ns
 
 GRAVITY_W = np.array([0.0, 0.0, -9.81])
@@ -93,8 +94,8 @@ class EstimatorCore:
             phase, n_ref = status.phase, status.n_used
         else:
             v_hat, phase, n_ref = np.zeros(3), "approach", self.n_hat
-        f_norm = float(np.linalg.norm(f_s))
-        speed = float(np.linalg.norm(v_hat))
+        f_norm = float(norm3(f_s))
+        speed = float(norm3(v_hat))
         moving = speed > cfg.v_eps
         in_trace = phase == "trace"
         loaded = f_norm > cfg.f_min
@@ -106,7 +107,7 @@ class EstimatorCore:
             u = v_hat / speed
             f_v = float(np.dot(f_s, u))
             f_perp = f_s - f_v * u
-            f_perp_norm = float(np.linalg.norm(f_perp))
+            f_perp_norm = float(norm3(f_perp))
             f_tau = -self.mu_bar * f_perp_norm * u
             f_n_vec = f_s - f_tau
             if in_trace and loaded and f_perp_norm > 1e-9:
@@ -115,18 +116,18 @@ class EstimatorCore:
         else:
             f_n_vec = f_s  # step 6; the gate below keeps it from tilting the estimate
 
-        f_n_norm = float(np.linalg.norm(f_n_vec))
+        f_n_norm = float(norm3(f_n_vec))
         n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.n_hat.copy()
         valid = False
         if not in_trace:
-            self.n_hat = np.asarray(n_ref, dtype=float) / max(np.linalg.norm(n_ref), 1e-12)
+            self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
         elif (
             loaded
             and min(self._count, cfg.window) >= self._warmup
             and float(np.dot(n_raw, self.n_hat)) >= self._cos_max
         ):
             n = self.n_hat + self._alpha * (n_raw - self.n_hat)
-            self.n_hat = n / np.linalg.norm(n)
+            self.n_hat = n / norm3(n)
             valid = True
         elif in_trace:
             self.rejected += 1

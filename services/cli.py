@@ -1,0 +1,264 @@
+"""The ``forcetrace`` command line: run, compare, demo, report, view.
+
+Exit codes: 0 success, 1 a run failed (a service died, a metric could not be computed),
+2 a bad scenario or argument (before any process starts), 130 interrupted (Ctrl-C; the run
+folder is still written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from common.config import Scenario, load_scenario
+from common.errors import ConfigError, ForcetraceError, PathError
+from common.keys import Keys, default_namespace
+from common.node import setup_logging
+from common.runfolder import Samples, compute_metrics, samples_columns, write_run_folder
+from common.transport import add_zenoh_args, zenoh_args_from
+
+log = logging.getLogger("forcetrace")
+
+
+def _out(text: str) -> None:
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+def default_out(name: str, suffix: str = "") -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    return Path("runs") / f"{name}{suffix}-{stamp}"
+
+
+@dataclasses.dataclass
+class RunOutcome:
+    out: Path
+    metrics: dict[str, Any]
+    samples: Samples
+    interrupted: bool = False
+
+
+def execute_run(
+    scenario: Scenario,
+    out: Path,
+    inprocess: bool = False,
+    namespace: str | None = None,
+    zargs: Any = None,
+    log_level: str = "WARNING",
+) -> RunOutcome:
+    """Run one scenario (distributed unless ``inprocess``) and write its run folder."""
+    from services.planner.core import PlannerCore
+
+    PlannerCore(scenario)  # a bad path is rejected here, before any process starts
+    if inprocess:
+        from services.inprocess import run_inprocess
+
+        res = run_inprocess(scenario)
+        samples, path, wall, late, interrupted = res.samples, res.path, res.wall_s, None, False
+    else:
+        from services.launcher import Launcher
+
+        ns = namespace or default_namespace(scenario.robot.name)
+        launcher = Launcher(scenario, out, ns, zargs, log_level=log_level)
+        previous = {}
+
+        def on_signal(signum: int, _frame: object) -> None:
+            launcher.request_stop()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+        try:
+            res = launcher.run()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        samples, path, wall, interrupted = res.samples, res.path, res.wall_s, res.interrupted
+        late = res.late_ticks if scenario.mode == "realtime" else None
+    metrics = compute_metrics(samples_columns(samples), path, scenario.run.dt, wall, late)
+    metrics["mode"] = scenario.mode
+    metrics["transport"] = "inprocess" if inprocess else "zenoh"
+    metrics["interrupted"] = interrupted
+    write_run_folder(out, scenario, samples, path, metrics)
+    return RunOutcome(out=out, metrics=metrics, samples=samples, interrupted=interrupted)
+
+
+def _summary(m: dict[str, Any]) -> str:
+    def f(key: str, fmt: str) -> str:
+        v = m.get(key)
+        return format(v, fmt) if isinstance(v, int | float) else "n/a"
+
+    return (
+        f"path error RMS {f('path_error_rms_mm', '.4f')} mm (max {f('path_error_max_mm', '.3f')}), "
+        f"force error RMS {f('force_error_rms_n', '.4f')} N, "
+        f"normal error RMS {f('normal_error_rms_deg', '.3f')} deg (max {f('normal_error_max_deg', '.2f')}), "
+        f"no-contact ticks {m.get('no_contact_ticks', 'n/a')}, coverage {f('coverage', '.3f')}, "
+        f"real-time factor {f('realtime_factor', '.2f')}"
+    )
+
+
+# --------------------------------------------------------------------------------------------
+def cmd_run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario, args.set)
+    out = Path(args.out) if args.out else default_out(scenario.name)
+    outcome = execute_run(
+        scenario, out, inprocess=args.inprocess, namespace=args.namespace,
+        zargs=zenoh_args_from(args), log_level=args.service_log_level,
+    )  # fmt: skip
+    _finish_report(out, args)
+    _out(f"{scenario.name}: {_summary(outcome.metrics)}")
+    _out(f"run folder: {out}")
+    return 130 if outcome.interrupted else 0
+
+
+COMPARE_VARIANTS = (
+    ("estimated", ["task.normal_update=true", "estimator.method=friction"]),
+    ("fixed_normal", ["task.normal_update=false"]),
+    ("raw_estimator", ["task.normal_update=true", "estimator.method=raw"]),
+)
+COMPARE_METRICS = (
+    ("path_error_rms_mm", "path err RMS [mm]", ".4f"),
+    ("path_error_max_mm", "path err max [mm]", ".3f"),
+    ("force_error_rms_n", "force err RMS [N]", ".4f"),
+    ("normal_error_rms_deg", "normal err RMS [deg]", ".3f"),
+    ("normal_error_max_deg", "normal err max [deg]", ".2f"),
+    ("no_contact_ticks", "no-contact ticks", "d"),
+    ("coverage", "coverage", ".3f"),
+    ("mu_hat_final", "mu_hat (end)", ".3f"),
+)
+
+
+def compare_table(name: str, results: dict[str, dict[str, Any]]) -> str:
+    lines = [
+        f"# {name}: with and without the normal update",
+        "",
+        "| variant | " + " | ".join(label for _, label, _ in COMPARE_METRICS) + " |",
+        "|---|" + "---|" * len(COMPARE_METRICS),
+    ]
+    for variant, m in results.items():
+        cells = []
+        for key, _label, fmt in COMPARE_METRICS:
+            v = m.get(key)
+            cells.append(format(v, fmt) if isinstance(v, int | float) else "n/a")
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    est = results.get("estimated", {}).get("path_error_rms_mm")
+    fix = results.get("fixed_normal", {}).get("path_error_rms_mm")
+    if isinstance(est, float) and isinstance(fix, float) and est > 0:
+        lines += ["", f"Fixed-normal path error RMS / estimated: **{fix / est:.1f}x**."]
+    return "\n".join(lines) + "\n"
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    base = load_scenario(args.scenario, args.set)
+    out = Path(args.out) if args.out else default_out(base.name, "-compare")
+    results: dict[str, dict[str, Any]] = {}
+    for variant, overrides in COMPARE_VARIANTS:
+        scenario = load_scenario(args.scenario, [*args.set, *overrides])
+        ns = f"{args.namespace or default_namespace(scenario.robot.name)}/{variant}"
+        outcome = execute_run(
+            scenario, out / variant, inprocess=args.inprocess, namespace=ns,
+            zargs=zenoh_args_from(args), log_level=args.service_log_level,
+        )  # fmt: skip
+        results[variant] = outcome.metrics
+        _out(f"{variant}: {_summary(outcome.metrics)}")
+        if outcome.interrupted:
+            return 130
+    (out / "compare.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    (out / "compare.md").write_text(compare_table(base.name, results))
+    _finish_report(out, args, compare=True)
+    _out((out / "compare.md").read_text())
+    _out(f"compare folder: {out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario, ["mode=realtime", *args.set])
+    out = Path(args.out) if args.out else default_out(scenario.name, "-demo")
+    _out(f"demo: {scenario.name} in real-time mode, every service as its own process")
+    outcome = execute_run(
+        scenario, out, namespace=args.namespace, zargs=zenoh_args_from(args),
+        log_level=args.service_log_level,
+    )  # fmt: skip
+    _finish_report(out, args)
+    _out(f"{scenario.name}: {_summary(outcome.metrics)}")
+    _out(f"late ticks: {outcome.metrics.get('late_ticks', 'n/a')}")
+    _out(f"run folder: {out}")
+    return 130 if outcome.interrupted else 0
+
+
+def _finish_report(out: Path, args: argparse.Namespace, compare: bool = False) -> None:
+    """Hook for the run report (plots); a missing report module is not an error."""
+    try:
+        from dashboards.report import write_report
+    except ImportError:
+        return
+    if getattr(args, "no_report", False):
+        return
+    try:
+        write_report(out, compare=compare)
+    except ForcetraceError as exc:
+        log.warning("report not written: %s", exc)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="forcetrace", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp: argparse.ArgumentParser, scenario_default: str | None) -> None:
+        if scenario_default is None:
+            sp.add_argument("scenario", help="scenario file or built-in name")
+        else:
+            sp.add_argument("scenario", nargs="?", default=scenario_default)
+        sp.add_argument("--out", default=None, help="run folder (default runs/<name>-<time>)")
+        sp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+        sp.add_argument("--namespace", default=None, help="zenoh key prefix")
+        sp.add_argument("--log-level", default="INFO")
+        sp.add_argument("--service-log-level", default="INFO")
+        sp.add_argument("--no-report", action="store_true", help="skip the plots and report.md")
+        add_zenoh_args(sp)
+
+    r = sub.add_parser("run", help="run a scenario with every service as its own process")
+    common(r, None)
+    r.add_argument("--inprocess", action="store_true", help="same cores, one process, no Zenoh")
+    r.set_defaults(func=cmd_run)
+    c = sub.add_parser("compare", help="with vs without the normal update, and the raw estimator")
+    common(c, None)
+    c.add_argument("--inprocess", action="store_true")
+    c.set_defaults(func=cmd_compare)
+    d = sub.add_parser("demo", help="the default scenario (dome, mu 0.3) in real-time mode")
+    common(d, "dome_arc")
+    d.set_defaults(func=cmd_demo)
+    k = sub.add_parser("keys", help="list the Zenoh key expressions")
+    k.add_argument("--namespace", default="forcetrace/panda")
+    k.set_defaults(func=lambda a: _print_keys(a.namespace))
+    return p
+
+
+def _print_keys(namespace: str) -> int:
+    for key, msg, meaning in Keys(namespace).table():
+        _out(f"{key:45s} {msg:22s} {meaning}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    setup_logging(getattr(args, "log_level", "INFO"), "forcetrace")
+    try:
+        code = args.func(args)
+    except (ConfigError, PathError) as exc:
+        parser.exit(2, f"forcetrace: error: {exc}\n")
+    except ForcetraceError as exc:
+        log.error("%s", exc)
+        code = 1
+    sys.exit(code)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

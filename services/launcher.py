@@ -1,0 +1,327 @@
+"""Start every service as its own OS process, supervise them, record the run.
+
+The launcher opens its own Zenoh session (listening on a free loopback port), starts the
+services connected to it, records the per-tick messages (callbacks only store the raw bytes;
+they are decoded once at the end), and ends the run when the controller reports ``done``.
+
+Supervision: a service that exits early or with an error, or a lockstep loop that stops
+advancing, ends the run: the launcher stops the others and raises :class:`RunFailed` naming
+the service and its last log lines. Ctrl-C (SIGINT/SIGTERM) stops everything within ~2 s and
+still writes the run folder. Children get PR_SET_PDEATHSIG, so even a killed launcher
+leaves no orphans.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgpack
+import zenoh
+
+from common.config import Scenario, scenario_to_toml
+from common.errors import ForcetraceError, MessageError
+from common.keys import Keys
+from common.messages import (
+    ControllerStatus,
+    Estimate,
+    GroundTruth,
+    PathMsg,
+    PhaseChange,
+    RobotState,
+    RunControl,
+    now_ns,
+)
+from common.runfolder import Samples
+from common.transport import ZenohArgs, open_session
+
+log = logging.getLogger(__name__)
+
+SERVICES = ("planner", "estimator", "controller", "robot_sim")
+STOP_GRACE_S = 1.5
+
+
+class RunFailed(ForcetraceError):
+    def __init__(self, service: str, reason: str, log_tail: str) -> None:
+        self.service = service
+        self.reason = reason
+        self.log_tail = log_tail
+        super().__init__(f"service {service!r} failed: {reason}\n--- last lines of its log ---\n{log_tail}")
+
+
+class Interrupted(ForcetraceError):
+    """The run was stopped by a signal (Ctrl-C); the run folder is still written."""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _pdeathsig() -> None:  # runs in the child before exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:  # pragma: no cover - not Linux
+        pass
+
+
+def tail(path: Path, lines: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+@dataclass
+class Recorder:
+    """Stores raw payloads per topic from Zenoh callbacks (cheap), decodes at the end."""
+
+    truth: list[bytes] = field(default_factory=list)
+    estimate: list[bytes] = field(default_factory=list)
+    status: list[bytes] = field(default_factory=list)
+    states: int = 0
+    last_state: bytes | None = None
+    phases: list[PhaseChange] = field(default_factory=list)
+    done_event: threading.Event = field(default_factory=threading.Event)
+    last_progress: float = field(default_factory=time.monotonic)
+    last_tick: int = -1
+    path: PathMsg | None = None
+
+    def subscribe(self, session: zenoh.Session, keys: Keys) -> list[zenoh.Subscriber]:
+        def store(target: list[bytes]):  # type: ignore[no-untyped-def]
+            def cb(sample: zenoh.Sample) -> None:
+                target.append(sample.payload.to_bytes())
+
+            return cb
+
+        def on_state(sample: zenoh.Sample) -> None:
+            payload = sample.payload.to_bytes()
+            self.states += 1
+            self.last_state = payload
+            try:
+                tick = msgpack.unpackb(payload)["tick"]
+            except Exception:
+                return
+            if tick != self.last_tick:  # a re-sent state is no progress
+                self.last_tick = tick
+                self.last_progress = time.monotonic()
+
+        def on_phase(sample: zenoh.Sample) -> None:
+            try:
+                msg = PhaseChange.decode(sample.payload.to_bytes())
+            except MessageError:
+                return
+            self.phases.append(msg)
+            if msg.phase == "done":
+                self.done_event.set()
+
+        def on_path(sample: zenoh.Sample) -> None:
+            try:
+                self.path = PathMsg.decode(sample.payload.to_bytes())
+            except MessageError:
+                pass
+
+        return [
+            session.declare_subscriber(keys.sim_truth, store(self.truth)),
+            session.declare_subscriber(keys.estimate, store(self.estimate)),
+            session.declare_subscriber(keys.controller_status, store(self.status)),
+            session.declare_subscriber(keys.robot_state, on_state),
+            session.declare_subscriber(keys.phase, on_phase),
+            session.declare_subscriber(keys.path, on_path),
+        ]
+
+    def samples(self) -> Samples:
+        """Rows for ticks present in truth, estimate and status, up to the first ``done``."""
+
+        def by_tick(payloads: list[bytes], cls):  # type: ignore[no-untyped-def]
+            out = {}
+            for p in payloads:
+                try:
+                    m = cls.decode(p)
+                except MessageError:
+                    continue
+                out.setdefault(m.tick, m)
+            return out
+
+        truth = by_tick(self.truth, GroundTruth)
+        est = by_tick(self.estimate, Estimate)
+        status = by_tick(self.status, ControllerStatus)
+        samples = Samples()
+        for k in sorted(set(truth) & set(est) & set(status)):
+            samples.add(truth[k], est[k], status[k])
+            if status[k].phase == "done":
+                break
+        return samples
+
+    def late_ticks(self) -> int:
+        if self.last_state is None:
+            return 0
+        try:
+            return RobotState.decode(self.last_state).late_ticks
+        except MessageError:
+            return 0
+
+
+@dataclass
+class DistributedResult:
+    samples: Samples
+    path: PathMsg
+    wall_s: float
+    late_ticks: int
+    interrupted: bool = False
+
+
+class Launcher:
+    def __init__(
+        self,
+        scenario: Scenario,
+        out: Path,
+        namespace: str,
+        zenoh_args: ZenohArgs | None = None,
+        services: tuple[str, ...] = SERVICES,
+        log_level: str = "INFO",
+    ) -> None:
+        self.scenario = scenario
+        self.out = out
+        self.keys = Keys(namespace)
+        self.services = services
+        self.log_level = log_level
+        port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        base = zenoh_args or ZenohArgs()
+        self.zargs = ZenohArgs(
+            mode=base.mode, connect=base.connect, listen=(self.endpoint,), config=base.config,
+            multicast_scouting=base.multicast_scouting,
+        )  # fmt: skip
+        self.child_zargs = ZenohArgs(
+            mode="peer", connect=(self.endpoint, *base.connect), listen=("tcp/127.0.0.1:0",),
+            config=base.config, multicast_scouting=base.multicast_scouting,
+        )  # fmt: skip
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.logs: dict[str, Path] = {}
+        self._stop = threading.Event()
+
+    # ---------------------------------------------------------------------------------------
+    def _spawn(self, name: str, scenario_file: Path) -> None:
+        log_dir = self.out / "logs"
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.logs[name] = log_dir / f"{name}.log"
+        cmd = [
+            sys.executable, "-m", f"services.{name}", "--scenario", str(scenario_file),
+            "--namespace", self.keys.namespace, "--log-level", self.log_level,
+            *self.child_zargs.to_cli(),
+        ]  # fmt: skip
+        fh = self.logs[name].open("wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.procs[name] = subprocess.Popen(
+            cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            preexec_fn=_pdeathsig, env=env,
+        )  # fmt: skip
+        fh.close()
+
+    def _send_stop(self, session: zenoh.Session) -> None:
+        msg = RunControl(tick=0, stamp=0.0, wall_ns=now_ns(), command="stop").encode()
+        session.put(self.keys.run_control, msg)
+
+    def _shutdown(self, session: zenoh.Session) -> None:
+        """Ask every service to stop, then terminate and kill what is left."""
+        deadline = time.monotonic() + STOP_GRACE_S
+        while time.monotonic() < deadline:
+            if all(p.poll() is not None for p in self.procs.values()):
+                break
+            self._send_stop(session)
+            time.sleep(0.05)
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + 0.5
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.01))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def run(self) -> DistributedResult:
+        sc = self.scenario
+        self.out.mkdir(parents=True, exist_ok=True)
+        scenario_file = self.out / "scenario.toml"
+        scenario_file.write_text(scenario_to_toml(sc))
+        session = open_session(self.zargs)
+        rec = Recorder()
+        subs = rec.subscribe(session, self.keys)
+        failure: RunFailed | None = None
+        interrupted = False
+        t0 = time.monotonic()
+        try:
+            for name in self.services:
+                self._spawn(name, scenario_file)
+            stall = sc.run.lockstep_timeout
+            rec.last_progress = time.monotonic() + 10.0  # start-up grace (imports, model build)
+            while True:
+                if rec.done_event.wait(0.05):
+                    break
+                if self._stop.is_set():
+                    interrupted = True
+                    break
+                for name, p in self.procs.items():
+                    code = p.poll()
+                    if code is not None:
+                        reason = (
+                            f"exited with code {code}" if code != 0 else "exited before the run ended"
+                        )
+                        failure = RunFailed(name, reason, tail(self.logs[name]))
+                        break
+                if failure:
+                    break
+                if time.monotonic() - rec.last_progress > stall:
+                    failure = RunFailed(
+                        self._stalled_service(rec), f"no progress for {stall:.1f} s",
+                        tail(self.logs[self._stalled_service(rec)]),
+                    )  # fmt: skip
+                    break
+            t_end = time.monotonic()
+        finally:
+            self._shutdown(session)
+            for s in subs:
+                s.undeclare()
+            session.close()
+        if failure is not None:
+            raise failure
+        path = rec.path
+        if path is None:
+            raise RunFailed("planner", "no path was received", tail(self.logs.get("planner", Path())))
+        return DistributedResult(
+            samples=rec.samples(), path=path, wall_s=t_end - t0, late_ticks=rec.late_ticks(),
+            interrupted=interrupted,
+        )  # fmt: skip
+
+    def _stalled_service(self, rec: Recorder) -> str:
+        """Which service's message is missing for the newest tick (best effort)."""
+        if rec.states == 0:
+            return "robot_sim"
+        try:
+            k = RobotState.decode(rec.last_state).tick  # type: ignore[arg-type]
+            ticks_est = {Estimate.decode(p).tick for p in rec.estimate[-3:]}
+            ticks_status = {ControllerStatus.decode(p).tick for p in rec.status[-3:]}
+        except MessageError:
+            return "robot_sim"
+        if k not in ticks_est:
+            return "estimator"
+        if k not in ticks_status:
+            return "controller"  # or the planner's setpoint it waits for
+        return "robot_sim"

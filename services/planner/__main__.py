@@ -1,0 +1,7 @@
+"""``python -m services.planner``: paths on the workpiece and per-tick setpoints."""
+
+from common.node import run_main
+from services.planner.node import main
+
+if __name__ == "__main__":
+    run_main(main, None, "planner", __doc__ or "")
