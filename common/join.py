@@ -1,16 +1,20 @@
-"""Joining messages of several topics by tick, for the nodes' loops.
+"""Per-tick input channels for the nodes' loops.
 
-All subscriptions of a node feed one queue (the Zenoh callbacks only enqueue bytes), so the
-loop blocks on a single ``get``. Decoding happens on the node's thread; a payload that fails
-to decode is dropped, counted and logged, never applied.
+Each input is a Zenoh subscriber with a FIFO channel handler: the node's loop blocks in
+``recv`` on the input it needs next (Zenoh's threads never run Python code, and a local
+delivery costs ~1 us instead of ~11 us for a Python callback plus a queue hand-over,
+measured). ``recv`` is interrupted by signals: a node stops by a signal raising
+:class:`NodeStop` (see :mod:`common.node`). A payload that fails to decode is dropped,
+counted and logged, never applied.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 from collections.abc import Callable
+from typing import Generic, TypeVar
 
+import msgpack
 import zenoh
 
 from common.errors import MessageError
@@ -18,57 +22,82 @@ from common.messages import Message
 
 log = logging.getLogger(__name__)
 
-KEEP_TICKS = 64  # how many ticks of history each topic keeps
+M = TypeVar("M", bound=Message)
+CHANNEL_CAPACITY = 4096
 
 
-class TickJoin:
-    """Subscribes to ``topics`` ({name: (key, message class)}) and indexes them by tick."""
+class TickOnly:
+    """What a node that needs only the tick of a message keeps (no full decode)."""
+
+    __slots__ = ("tick",)
+
+    def __init__(self, tick: int) -> None:
+        self.tick = tick
+
+    @staticmethod
+    def decode(payload: bytes) -> TickOnly:
+        try:
+            tick = msgpack.unpackb(payload)["tick"]
+        except Exception:
+            raise MessageError("Message", "tick", "payload has no tick") from None
+        if type(tick) is not int or tick < 0:
+            raise MessageError("Message", "tick", f"must be an int >= 0, got {tick!r}")
+        return TickOnly(tick)
+
+
+class Channel(Generic[M]):
+    """One subscribed topic, decoded into ``cls`` on the node's own thread."""
 
     def __init__(
         self,
         session: zenoh.Session,
-        topics: dict[str, tuple[str, type[Message]]],
+        key: str,
+        cls: type[M] | type[TickOnly],
         track: Callable[[Callable[[], None]], None],
     ) -> None:
-        self._queue: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-        self._types = {name: cls for name, (_key, cls) in topics.items()}
-        self.latest: dict[str, Message | None] = {name: None for name in topics}
-        self._by_tick: dict[str, dict[int, Message]] = {name: {} for name in topics}
+        self.key = key
+        self.cls = cls
+        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+        track(self._sub.undeclare)
         self.dropped = 0
-        for name, (key, _cls) in topics.items():
-            sub = session.declare_subscriber(key, self._callback(name))
-            track(sub.undeclare)
+        self.latest: M | None = None
 
-    def _callback(self, name: str) -> Callable[[zenoh.Sample], None]:
-        put = self._queue.put
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            put((name, sample.payload.to_bytes()))
-
-        return on_sample
-
-    def poll(self, timeout: float) -> tuple[str, Message, bool] | None:
-        """Wait for one message: (topic, message, is_new_tick) or None on timeout/drop."""
+    def _decode(self, sample: zenoh.Sample) -> M | None:
         try:
-            name, payload = self._queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
-        try:
-            msg = self._types[name].decode(payload)
+            msg = self.cls.decode(sample.payload.to_bytes())
         except MessageError as exc:
             self.dropped += 1
-            log.warning("dropped a %s message that failed to decode (#%d): %s", name, self.dropped, exc)
+            log.warning("dropped a message on %s that failed to decode (#%d): %s", self.key, self.dropped, exc)
             return None
-        store = self._by_tick[name]
-        fresh = msg.tick not in store
-        store[msg.tick] = msg
-        if len(store) > KEEP_TICKS:
-            for t in sorted(store)[: len(store) - KEEP_TICKS]:
-                del store[t]
-        latest = self.latest[name]
-        if latest is None or msg.tick >= latest.tick:
-            self.latest[name] = msg
-        return name, msg, fresh
+        if self.latest is None or msg.tick >= self.latest.tick:
+            self.latest = msg
+        return msg
 
-    def at(self, name: str, tick: int) -> Message | None:
-        return self._by_tick[name].get(tick)
+    def recv(self) -> M:
+        """Block until the next valid message."""
+        while True:
+            msg = self._decode(self._sub.recv())
+            if msg is not None:
+                return msg
+
+    def try_recv(self) -> M | None:
+        sample = self._sub.try_recv()
+        return None if sample is None else self._decode(sample)
+
+    def drain(self) -> M | None:
+        """Consume everything queued; return the newest message (or the last one seen)."""
+        while True:
+            sample = self._sub.try_recv()
+            if sample is None:
+                return self.latest
+            self._decode(sample)
+
+    def wait_tick(self, tick: int) -> M:
+        """Block until a message with ``tick`` (or a newer one) arrives; older ones are skipped."""
+        latest = self.latest
+        if latest is not None and latest.tick >= tick:
+            return latest
+        while True:
+            msg = self.recv()
+            if msg.tick >= tick:
+                return msg

@@ -72,6 +72,13 @@ class Keys:
     def run_control(self) -> str:
         return self._k("run/control")
 
+    def heartbeat(self, service: str) -> str:
+        return self._k(f"heartbeat/{service}")
+
+    @property
+    def heartbeat_all(self) -> str:
+        return self._k("heartbeat/*")
+
     def alive(self, service: str) -> str:
         """Liveliness token of a service."""
         return self._k(f"alive/{service}")
@@ -92,5 +99,6 @@ class Keys:
             (self.controller_status, "ControllerStatus", "controller -> estimator, planner"),
             (self.phase, "PhaseChange", "controller -> launcher, dashboard (on change)"),
             (self.run_control, "RunControl", "launcher -> all"),
+            (self.heartbeat_all, "msgpack {service, tick}", "each service, 4 Hz: last tick"),
             (self.alive_all, "liveliness", "one token per running service"),
         ]

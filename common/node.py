@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import signal
@@ -11,6 +12,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import msgpack
 import zenoh
 
 from common.config import Scenario, load_scenario
@@ -29,6 +31,7 @@ class NodeConfig:
     scenario: Scenario
     zenoh: ZenohArgs
     namespace: str
+    record_dir: str | None = None  # write the published per-tick messages here at exit
 
     @property
     def keys(self) -> Keys:
@@ -44,6 +47,7 @@ def build_parser(prog: str, description: str) -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument("--namespace", default=None, help="key prefix (default forcetrace/<robot>)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--record", default=None, metavar="DIR", help="save published messages at exit")
     add_zenoh_args(p)
     return p
 
@@ -66,7 +70,10 @@ def parse_node_config(argv: list[str] | None, prog: str, description: str) -> No
         keys = Keys(args.namespace or default_namespace(scenario.robot.name))
     except ConfigError as exc:
         parser.exit(2, f"{prog}: error: {exc}\n")
-    return NodeConfig(scenario=scenario, zenoh=zenoh_args_from(args), namespace=keys.namespace)
+    return NodeConfig(
+        scenario=scenario, zenoh=zenoh_args_from(args), namespace=keys.namespace,
+        record_dir=args.record,
+    )  # fmt: skip
 
 
 def run_main(main: Callable[[NodeConfig], int], argv: list[str] | None, prog: str, doc: str) -> None:
@@ -87,13 +94,23 @@ def run_main(main: Callable[[NodeConfig], int], argv: list[str] | None, prog: st
     sys.exit(code)
 
 
+class NodeStop(BaseException):  # noqa: N818 - a control-flow signal, like KeyboardInterrupt
+    """Raised in the node's main thread to leave a blocking ``recv`` and stop cleanly."""
+
+
 class NodeBase:
-    """Session, liveliness token, stop flag (SIGINT/SIGTERM or RunControl stop), cleanup."""
+    """Session, liveliness token, stop (SIGINT/SIGTERM or RunControl stop), cleanup.
+
+    The loops block in Zenoh channel ``recv`` calls; a stop request raises :class:`NodeStop`
+    in the main thread (signals interrupt ``recv``). A RunControl ``stop`` arriving on a
+    Zenoh thread signals the own process to get there.
+    """
 
     service = "node"
 
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         self.cfg = cfg
+        self.record: list[bytes] | None = [] if cfg.record_dir else None
         self.keys = cfg.keys
         self._own_session = session is None
         self.session = session if session is not None else open_session(cfg.zenoh)
@@ -110,8 +127,27 @@ class NodeBase:
         except ForcetraceError as exc:
             log.warning("%s: dropped bad run-control message: %s", self.service, exc)
             return
-        if msg.command == "stop":
+        if msg.command == "stop" and not self.stop_event.is_set():
             self.stop_event.set()
+            if self._signals_installed:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+    last_tick = -1  # newest tick this node has handled (heartbeats report it)
+    exit_code = 0  # returned when a stop request ends the node (non-zero: a failure)
+    summary: dict[str, int | float | str] | None = None  # saved beside the record
+
+    def start_heartbeat(self, period_s: float = 0.25) -> None:
+        """Publish ``{ns}/heartbeat/<service>`` = last tick handled, a few times a second."""
+        pub = self.publisher(self.keys.heartbeat(self.service))
+
+        def beat() -> None:
+            while not self.stop_event.wait(period_s):
+                try:
+                    pub.put(msgpack.packb({"service": self.service, "tick": self.last_tick}))
+                except Exception:  # session closing
+                    return
+
+        threading.Thread(target=beat, name=f"{self.service}-heartbeat", daemon=True).start()
 
     def publisher(self, key: str) -> zenoh.Publisher:
         pub = self.session.declare_publisher(key, express=True)
@@ -121,14 +157,31 @@ class NodeBase:
     def track(self, undeclare: Callable[[], None]) -> None:
         self._undeclare.append(undeclare)
 
+    _signals_installed = False
+
     def install_signal_handlers(self) -> None:
         def handler(signum: int, _frame: object) -> None:
             log.info("%s: signal %d, stopping", self.service, signum)
             self.stop_event.set()
+            raise NodeStop
 
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, handler)
             signal.signal(signal.SIGTERM, handler)
+            self._signals_installed = True
+
+    def save_record(self) -> None:
+        """Write what this node published per tick (run folder assembly) to record_dir."""
+        if self.record is None or not self.cfg.record_dir:
+            return
+        path = os.path.join(self.cfg.record_dir, f"{self.service}.msgpack")
+        os.makedirs(self.cfg.record_dir, exist_ok=True)
+        with open(path + ".tmp", "wb") as fh:
+            fh.write(msgpack.packb(self.record, use_bin_type=True))
+        os.replace(path + ".tmp", path)
+        if self.summary is not None:
+            with open(os.path.join(self.cfg.record_dir, f"{self.service}.json"), "w") as fh:
+                json.dump(self.summary, fh)
 
     def close(self) -> None:
         """Undeclare everything (newest first), then close the session if we opened it."""
@@ -140,3 +193,20 @@ class NodeBase:
                 log.debug("undeclare failed: %s", exc)
         if self._own_session:
             self.session.close()
+
+
+def serve(node: NodeBase) -> int:
+    """Run a node until it ends or is stopped; save its record and close it."""
+    node.install_signal_handlers()
+    node.start_heartbeat()
+    try:
+        return node.run()  # type: ignore[attr-defined, no-any-return]
+    except NodeStop:
+        return node.exit_code
+    finally:
+        node.stop_event.set()
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        node.save_record()
+        node.close()

@@ -29,6 +29,7 @@ class ZenohArgs:
     listen: tuple[str, ...] = (DEFAULT_LISTEN,)
     config: str | None = None
     multicast_scouting: bool = False
+    lowlatency: bool = True
     extra: dict[str, str] = field(default_factory=dict)
 
     def to_cli(self) -> list[str]:
@@ -82,6 +83,10 @@ def make_config(args: ZenohArgs) -> zenoh.Config:
     if args.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(args.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(args.multicast_scouting))
+    if args.lowlatency:
+        # One message per network write, no priority queues: lower latency per 1 kHz hop.
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
     return conf
 
 

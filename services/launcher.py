@@ -14,6 +14,7 @@ leaves no orphans.
 from __future__ import annotations
 
 import ctypes
+import json
 import logging
 import os
 import signal
@@ -85,38 +86,21 @@ def tail(path: Path, lines: int = 15) -> str:
 
 @dataclass
 class Recorder:
-    """Stores raw payloads per topic from Zenoh callbacks (cheap), decodes at the end."""
+    """What the launcher watches live (rare messages only) and the records read at the end.
 
-    truth: list[bytes] = field(default_factory=list)
-    estimate: list[bytes] = field(default_factory=list)
-    status: list[bytes] = field(default_factory=list)
-    states: int = 0
-    last_state: bytes | None = None
+    The per-tick streams are not subscribed to here: each service keeps what it published
+    and writes it to ``<run>/records/<service>.msgpack`` when it stops (``--record``), so
+    recording costs the 1 kHz loop no extra Zenoh deliveries.
+    """
+
     phases: list[PhaseChange] = field(default_factory=list)
     done_event: threading.Event = field(default_factory=threading.Event)
+    heartbeats: dict[str, int] = field(default_factory=dict)
+    sim_tick: int = -1
     last_progress: float = field(default_factory=time.monotonic)
-    last_tick: int = -1
     path: PathMsg | None = None
 
     def subscribe(self, session: zenoh.Session, keys: Keys) -> list[zenoh.Subscriber]:
-        def store(target: list[bytes]):  # type: ignore[no-untyped-def]
-            def cb(sample: zenoh.Sample) -> None:
-                target.append(sample.payload.to_bytes())
-
-            return cb
-
-        def on_state(sample: zenoh.Sample) -> None:
-            payload = sample.payload.to_bytes()
-            self.states += 1
-            self.last_state = payload
-            try:
-                tick = msgpack.unpackb(payload)["tick"]
-            except Exception:
-                return
-            if tick != self.last_tick:  # a re-sent state is no progress
-                self.last_tick = tick
-                self.last_progress = time.monotonic()
-
         def on_phase(sample: zenoh.Sample) -> None:
             try:
                 msg = PhaseChange.decode(sample.payload.to_bytes())
@@ -132,45 +116,61 @@ class Recorder:
             except MessageError:
                 pass
 
+        def on_heartbeat(sample: zenoh.Sample) -> None:
+            try:
+                beat = msgpack.unpackb(sample.payload.to_bytes())
+                service, tick = str(beat["service"]), int(beat["tick"])
+            except Exception:
+                return
+            self.heartbeats[service] = tick
+            if service == "robot_sim" and tick != self.sim_tick:
+                self.sim_tick = tick
+                self.last_progress = time.monotonic()
+
         return [
-            session.declare_subscriber(keys.sim_truth, store(self.truth)),
-            session.declare_subscriber(keys.estimate, store(self.estimate)),
-            session.declare_subscriber(keys.controller_status, store(self.status)),
-            session.declare_subscriber(keys.robot_state, on_state),
             session.declare_subscriber(keys.phase, on_phase),
             session.declare_subscriber(keys.path, on_path),
+            session.declare_subscriber(keys.heartbeat_all, on_heartbeat),
         ]
 
-    def samples(self) -> Samples:
-        """Rows for ticks present in truth, estimate and status, up to the first ``done``."""
+    def stalled_service(self, services: tuple[str, ...]) -> str:
+        """The service furthest behind by its heartbeat (the one the loop waits for)."""
+        known = {s: self.heartbeats.get(s, -2) for s in services}
+        return min(known, key=lambda s: known[s])
 
-        def by_tick(payloads: list[bytes], cls):  # type: ignore[no-untyped-def]
-            out = {}
-            for p in payloads:
-                try:
-                    m = cls.decode(p)
-                except MessageError:
-                    continue
-                out.setdefault(m.tick, m)
-            return out
 
-        truth = by_tick(self.truth, GroundTruth)
-        est = by_tick(self.estimate, Estimate)
-        status = by_tick(self.status, ControllerStatus)
-        samples = Samples()
-        for k in sorted(set(truth) & set(est) & set(status)):
-            samples.add(truth[k], est[k], status[k])
-            if status[k].phase == "done":
-                break
-        return samples
+def read_record(path: Path) -> list[bytes]:
+    if not path.is_file():
+        return []
+    try:
+        data = msgpack.unpackb(path.read_bytes())
+    except Exception:
+        return []
+    return [p for p in data if isinstance(p, bytes)]
 
-    def late_ticks(self) -> int:
-        if self.last_state is None:
-            return 0
-        try:
-            return RobotState.decode(self.last_state).late_ticks
-        except MessageError:
-            return 0
+
+def assemble_samples(records: Path) -> Samples:
+    """Rows for ticks present in truth, estimate and status, up to the first ``done``."""
+
+    def by_tick(payloads: list[bytes], cls):  # type: ignore[no-untyped-def]
+        out = {}
+        for p in payloads:
+            try:
+                m = cls.decode(p)
+            except MessageError:
+                continue
+            out.setdefault(m.tick, m)
+        return out
+
+    truth = by_tick(read_record(records / "robot_sim.msgpack"), GroundTruth)
+    est = by_tick(read_record(records / "estimator.msgpack"), Estimate)
+    status = by_tick(read_record(records / "controller.msgpack"), ControllerStatus)
+    samples = Samples()
+    for k in sorted(set(truth) & set(est) & set(status)):
+        samples.add(truth[k], est[k], status[k])
+        if status[k].phase == "done":
+            break
+    return samples
 
 
 @dataclass
@@ -220,7 +220,7 @@ class Launcher:
         cmd = [
             sys.executable, "-m", f"services.{name}", "--scenario", str(scenario_file),
             "--namespace", self.keys.namespace, "--log-level", self.log_level,
-            *self.child_zargs.to_cli(),
+            "--record", str(self.out / "records"), *self.child_zargs.to_cli(),
         ]  # fmt: skip
         fh = self.logs[name].open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -270,7 +270,7 @@ class Launcher:
         try:
             for name in self.services:
                 self._spawn(name, scenario_file)
-            stall = sc.run.lockstep_timeout
+            stall = sc.run.lockstep_timeout if sc.mode == "lockstep" else 2.0
             rec.last_progress = time.monotonic() + 10.0  # start-up grace (imports, model build)
             while True:
                 if rec.done_event.wait(0.05):
@@ -289,9 +289,10 @@ class Launcher:
                 if failure:
                     break
                 if time.monotonic() - rec.last_progress > stall:
+                    culprit = rec.stalled_service(self.services)
                     failure = RunFailed(
-                        self._stalled_service(rec), f"no progress for {stall:.1f} s",
-                        tail(self.logs[self._stalled_service(rec)]),
+                        culprit, f"stopped answering: the loop made no progress for {stall:.1f} s "
+                        f"(heartbeats: {rec.heartbeats})", tail(self.logs[culprit]),
                     )  # fmt: skip
                     break
             t_end = time.monotonic()
@@ -305,23 +306,16 @@ class Launcher:
         path = rec.path
         if path is None:
             raise RunFailed("planner", "no path was received", tail(self.logs.get("planner", Path())))
+        samples = assemble_samples(self.out / "records")
+        late = self._late_ticks()
         return DistributedResult(
-            samples=rec.samples(), path=path, wall_s=t_end - t0, late_ticks=rec.late_ticks(),
+            samples=samples, path=path, wall_s=t_end - t0, late_ticks=late,
             interrupted=interrupted,
         )  # fmt: skip
 
-    def _stalled_service(self, rec: Recorder) -> str:
-        """Which service's message is missing for the newest tick (best effort)."""
-        if rec.states == 0:
-            return "robot_sim"
+    def _late_ticks(self) -> int:
+        """The simulator's late-tick count from its summary (-1: unknown)."""
         try:
-            k = RobotState.decode(rec.last_state).tick  # type: ignore[arg-type]
-            ticks_est = {Estimate.decode(p).tick for p in rec.estimate[-3:]}
-            ticks_status = {ControllerStatus.decode(p).tick for p in rec.status[-3:]}
-        except MessageError:
-            return "robot_sim"
-        if k not in ticks_est:
-            return "estimator"
-        if k not in ticks_status:
-            return "controller"  # or the planner's setpoint it waits for
-        return "robot_sim"
+            return int(json.loads((self.out / "records" / "robot_sim.json").read_text())["late_ticks"])
+        except (OSError, ValueError, KeyError):
+            return -1

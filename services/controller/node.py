@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import OrderedDict
 
 import zenoh
 
 from common.errors import ServiceError
-from common.join import TickJoin
+from common.join import Channel
 from common.messages import Estimate, PathMsg, PhaseChange, RobotState, Setpoint, now_ns
-from common.node import NodeBase, NodeConfig
+from common.node import NodeBase, NodeConfig, serve
 from services.controller.core import ControllerCore
 
 log = logging.getLogger(__name__)
@@ -38,19 +37,13 @@ class ControllerNode(NodeBase):
 
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
-        self.join = TickJoin(
-            self.session,
-            {
-                "state": (self.keys.robot_state, RobotState),
-                "estimate": (self.keys.estimate, Estimate),
-                "setpoint": (self.keys.setpoint, Setpoint),
-            },
-            self.track,
-        )
+        self.lockstep = cfg.scenario.mode == "lockstep"
+        self.states = Channel(self.session, self.keys.robot_state, RobotState, self.track)
+        self.estimates = Channel(self.session, self.keys.estimate, Estimate, self.track)
+        self.setpoints = Channel(self.session, self.keys.setpoint, Setpoint, self.track)
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_cmd = self.publisher(self.keys.robot_command)
         self.pub_phase = self.publisher(self.keys.phase)
-        self._cache: OrderedDict[int, tuple[bytes, bytes]] = OrderedDict()
         self.core: ControllerCore | None = None
 
     def run(self) -> int:
@@ -58,34 +51,29 @@ class ControllerNode(NodeBase):
         path = fetch_path(self.session, self.keys.path, sc.run.lockstep_timeout, self.stop_event)
         self.core = core = ControllerCore(sc, path.points[0], path.start_normal)
         log.info("path received: %d points; approaching", len(path.s))
-        join = self.join
-        last = -1
         phase = core.phase
+        cached = (b"", b"")
         while not self.stop_event.is_set():
-            ev = join.poll(0.05)
-            if ev is None:
+            state = self.states.recv()
+            if state.tick <= self.last_tick:
+                if state.tick == self.last_tick:  # a re-sent state: the same answer
+                    self.pub_status.put(cached[0])
+                    self.pub_cmd.put(cached[1])
                 continue
-            name, msg, fresh = ev
-            if msg.tick in self._cache:
-                if not fresh and msg.tick == last:  # a re-sent input: send the same answer
-                    status_b, cmd_b = self._cache[msg.tick]
-                    self.pub_status.put(status_b)
-                    self.pub_cmd.put(cmd_b)
-                continue
-            k = msg.tick
-            if k <= last:
-                continue
-            state, est, sp = join.at("state", k), join.at("estimate", k), join.at("setpoint", k)
-            if state is None or est is None or sp is None:
-                continue
-            cmd, status = core.step(state, est, sp)  # type: ignore[arg-type]
-            status_b, cmd_b = status.encode(), cmd.encode()
-            self.pub_status.put(status_b)
-            self.pub_cmd.put(cmd_b)
-            self._cache[k] = (status_b, cmd_b)
-            if len(self._cache) > 8:
-                self._cache.popitem(last=False)
-            last = k
+            if not self.lockstep:
+                state = self.states.drain() or state
+            k = state.tick
+            est = self.estimates.wait_tick(k)
+            sp = self.setpoints.wait_tick(k)
+            if est.tick != k or sp.tick != k:
+                continue  # real time: an input is already newer, this tick is skipped
+            cmd, status = core.step(state, est, sp)
+            cached = (status.encode(), cmd.encode())
+            self.pub_status.put(cached[0])
+            self.pub_cmd.put(cached[1])
+            if self.record is not None:
+                self.record.append(cached[0])
+            self.last_tick = k
             if status.phase != phase:
                 phase = status.phase
                 log.info("tick %d: phase %s", k, phase)
@@ -96,9 +84,4 @@ class ControllerNode(NodeBase):
 
 
 def main(cfg: NodeConfig) -> int:
-    node = ControllerNode(cfg)
-    node.install_signal_handlers()
-    try:
-        return node.run()
-    finally:
-        node.close()
+    return serve(ControllerNode(cfg))

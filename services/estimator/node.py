@@ -1,19 +1,18 @@
 """estimator node: Estimate(k) from RobotState(k) and ControllerStatus(k-1).
 
 Lockstep waits for both; real-time uses the newest status. A repeated state tick gets the
-cached estimate again (idempotent), so a re-sent state never updates the filter twice.
+same estimate again (idempotent), so a re-sent state never updates the filter twice.
 """
 
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
 
 import zenoh
 
-from common.join import TickJoin
+from common.join import Channel
 from common.messages import ControllerStatus, RobotState
-from common.node import NodeBase, NodeConfig
+from common.node import NodeBase, NodeConfig, serve
 from services.estimator.core import EstimatorCore
 
 log = logging.getLogger(__name__)
@@ -27,50 +26,38 @@ class EstimatorNode(NodeBase):
         sc = cfg.scenario
         self.core = EstimatorCore(sc.estimator, sc.probe, sc.run.dt)
         self.lockstep = sc.mode == "lockstep"
-        self.join = TickJoin(
-            self.session,
-            {
-                "state": (self.keys.robot_state, RobotState),
-                "status": (self.keys.controller_status, ControllerStatus),
-            },
-            self.track,
+        self.states = Channel(self.session, self.keys.robot_state, RobotState, self.track)
+        self.statuses = Channel(
+            self.session, self.keys.controller_status, ControllerStatus, self.track
         )
         self.pub = self.publisher(self.keys.estimate)
-        self._cache: OrderedDict[int, bytes] = OrderedDict()
 
     def run(self) -> int:
-        join = self.join
-        while not self.stop_event.is_set():
-            ev = join.poll(0.05)
-            if ev is None:
-                continue
-            state = join.latest["state"]
-            if state is None:
-                continue
-            k = state.tick
-            if k in self._cache:
-                if ev[0] == "state" and ev[1].tick == k:
-                    self.pub.put(self._cache[k])  # re-sent state: same answer
-                continue
-            if self.lockstep and k > 0:
-                status = join.at("status", k - 1)
-                if status is None:
+        cached = b""
+        try:
+            while not self.stop_event.is_set():
+                state = self.states.recv()
+                if state.tick <= self.last_tick:
+                    if state.tick == self.last_tick:
+                        self.pub.put(cached)  # a re-sent state: the same answer
                     continue
-            else:
-                status = join.latest["status"]
-            payload = self.core.update(state, status).encode()  # type: ignore[arg-type]
-            self.pub.put(payload)
-            self._cache[k] = payload
-            if len(self._cache) > 8:
-                self._cache.popitem(last=False)
-        log.info("estimator stops: %d updates rejected by the gate", self.core.rejected)
+                if not self.lockstep:
+                    state = self.states.drain() or state
+                k = state.tick
+                if self.lockstep and k > 0:
+                    status = self.statuses.wait_tick(k - 1)
+                else:
+                    status = self.statuses.drain()
+                cached = self.core.update(state, status).encode()
+                self.pub.put(cached)
+                if self.record is not None:
+                    self.record.append(cached)
+                self.last_tick = k
+        finally:
+            log.info("estimator stops at tick %d: %d updates rejected by the gate",
+                     self.last_tick, self.core.rejected)  # fmt: skip
         return 0
 
 
 def main(cfg: NodeConfig) -> int:
-    node = EstimatorNode(cfg)
-    node.install_signal_handlers()
-    try:
-        return node.run()
-    finally:
-        node.close()
+    return serve(EstimatorNode(cfg))

@@ -7,13 +7,12 @@ start); lockstep waits for both, real-time uses the newest status.
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
 
 import zenoh
 
-from common.join import TickJoin
-from common.messages import ControllerStatus, RobotState
-from common.node import NodeBase, NodeConfig
+from common.join import Channel, TickOnly
+from common.messages import ControllerStatus
+from common.node import NodeBase, NodeConfig, serve
 from services.planner.core import PlannerCore
 
 log = logging.getLogger(__name__)
@@ -31,15 +30,10 @@ class PlannerNode(NodeBase):
         self.track(queryable.undeclare)
         self.pub_path = self.publisher(self.keys.path)
         self.pub = self.publisher(self.keys.setpoint)
-        self.join = TickJoin(
-            self.session,
-            {
-                "state": (self.keys.robot_state, RobotState),
-                "status": (self.keys.controller_status, ControllerStatus),
-            },
-            self.track,
+        self.states = Channel(self.session, self.keys.robot_state, TickOnly, self.track)
+        self.statuses = Channel(
+            self.session, self.keys.controller_status, ControllerStatus, self.track
         )
-        self._cache: OrderedDict[int, bytes] = OrderedDict()
         log.info(
             "path: %d points, %.4f m, %.3f s at %.4f m/s",
             len(self.core.path.s), self.core.path.length, self.core.path.duration,
@@ -51,38 +45,26 @@ class PlannerNode(NodeBase):
 
     def run(self) -> int:
         self.pub_path.put(self.path_payload)
-        join = self.join
+        cached = b""
         while not self.stop_event.is_set():
-            ev = join.poll(0.05)
-            if ev is None:
+            state = self.states.recv()
+            if state.tick <= self.last_tick:
+                if state.tick == self.last_tick:
+                    self.pub.put(cached)
                 continue
-            state = join.latest["state"]
-            if state is None:
-                continue
+            if not self.lockstep:
+                state = self.states.drain() or state
             k = state.tick
-            if k in self._cache:
-                if ev[0] == "state" and ev[1].tick == k:
-                    self.pub.put(self._cache[k])
-                continue
             if self.lockstep and k > 0:
-                status = join.at("status", k - 1)
-                if status is None:
-                    continue
+                status = self.statuses.wait_tick(k - 1)
             else:
-                status = join.latest["status"]
-            trace_tick = status.trace_tick if status is not None else -1  # type: ignore[union-attr]
-            payload = self.core.setpoint(k, trace_tick).encode()
-            self.pub.put(payload)
-            self._cache[k] = payload
-            if len(self._cache) > 8:
-                self._cache.popitem(last=False)
+                status = self.statuses.drain()
+            trace_tick = status.trace_tick if status is not None else -1
+            cached = self.core.setpoint(k, trace_tick).encode()
+            self.pub.put(cached)
+            self.last_tick = k
         return 0
 
 
 def main(cfg: NodeConfig) -> int:
-    node = PlannerNode(cfg)
-    node.install_signal_handlers()
-    try:
-        return node.run()
-    finally:
-        node.close()
+    return serve(PlannerNode(cfg))

@@ -187,15 +187,18 @@ class SimCore:
                 contact_pos_w=nan3, normal_w=nan3.copy(), force_w=np.zeros(3), f_n=0.0, f_t=0.0,
                 ball_pos_w=ball, deflection=deflection, n_contacts=0,
             )  # fmt: skip
-        force = np.sum([c[2] for c in contacts], axis=0)
-        weights = np.array([max(float(np.dot(c[2], c[1])), 0.0) for c in contacts])
-        if weights.sum() <= 0:
-            weights = np.ones(len(contacts))
-        weights = weights / weights.sum()
-        pos = np.sum([w * c[0] for w, c in zip(weights, contacts)], axis=0)
-        normal = np.sum([w * c[1] for w, c in zip(weights, contacts)], axis=0)
-        normal = normal / np.linalg.norm(normal)
-        f_n = float(np.dot(force, normal))
+        if len(contacts) == 1:
+            pos, normal, force = contacts[0]
+        else:
+            force = contacts[0][2].copy()
+            for c in contacts[1:]:
+                force += c[2]
+            w = np.array([max(float(c[2] @ c[1]), 0.0) for c in contacts])
+            w = w / w.sum() if w.sum() > 0 else np.full(len(contacts), 1.0 / len(contacts))
+            pos = sum(wi * c[0] for wi, c in zip(w, contacts))
+            normal = sum(wi * c[1] for wi, c in zip(w, contacts))
+            normal = normal / np.linalg.norm(normal)
+        f_n = float(force @ normal)
         f_t = float(np.linalg.norm(force - f_n * normal))
         return GroundTruth(
             tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=True,

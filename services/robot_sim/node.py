@@ -13,14 +13,18 @@ that overrun their period are counted as late.
 from __future__ import annotations
 
 import logging
+import os
+import signal
+import threading
 import time
 
 import numpy as np
 
 from common.errors import MessageError, ServiceError
 from common.messages import JointVelocityCommand
-from common.node import NodeBase, NodeConfig
-from common.transport import Inbox, Latest
+from common.node import NodeBase, NodeConfig, serve
+from common.join import Channel
+from common.transport import Latest
 from services.robot_sim.core import SimCore
 
 log = logging.getLogger(__name__)
@@ -40,11 +44,20 @@ class SimNode(NodeBase):
         self.late_ticks = 0
         self.stale_events = 0
         self.max_ticks = int(round(cfg.scenario.run.max_time / cfg.scenario.run.dt))
+        self._truth = b""
+        self._truth_tick = -1
 
     # ---------------------------------------------------------------------------------------
     def publish(self) -> None:
+        tick = self.core.tick
         self.pub_state.put(self.core.state(self.late_ticks, self.dropped).encode())
-        self.pub_truth.put(self.core.truth().encode())
+        if tick != self._truth_tick:  # ground truth of a tick is computed once
+            self._truth = self.core.truth().encode()
+            self._truth_tick = tick
+            if self.record is not None:
+                self.record.append(self._truth)
+        self.pub_truth.put(self._truth)
+        self.last_tick = tick
 
     def _decode(self, payload: bytes) -> JointVelocityCommand | None:
         try:
@@ -60,6 +73,11 @@ class SimNode(NodeBase):
                 return self.run_lockstep()
             return self.run_realtime()
         finally:
+            self.summary = {
+                "ticks": self.core.tick, "late_ticks": self.late_ticks,
+                "stale_events": self.stale_events, "dropped": self.dropped,
+                "clamped": self.core.clamped_count,
+            }  # fmt: skip
             log.info(
                 "robot_sim stops at tick %d: %d late ticks, %d stale-command events, "
                 "%d dropped commands, %d clamped commands",
@@ -68,31 +86,46 @@ class SimNode(NodeBase):
             )  # fmt: skip
 
     def run_lockstep(self) -> int:
-        inbox = Inbox(self.session, self.keys.robot_command)
-        self.track(inbox.undeclare)
+        """Block on the command channel; a watchdog thread re-sends and times out."""
+        commands = Channel(self.session, self.keys.robot_command, JointVelocityCommand, self.track)
         timeout = self.cfg.scenario.run.lockstep_timeout
+        self._progress = time.monotonic()
+        self._payload_lock = threading.Lock()
+        self._failure: str | None = None
+        watchdog = threading.Thread(target=self._lockstep_watchdog, args=(timeout,), daemon=True)
         self.publish()
-        last_seen = time.monotonic()
-        last_sent = last_seen
+        watchdog.start()
         while not self.stop_event.is_set() and self.core.tick < self.max_ticks:
-            payload = inbox.get(timeout=0.05)
-            now = time.monotonic()
-            if payload is None:
-                if now - last_seen > timeout:
-                    raise ServiceError(
-                        f"lockstep: no command for tick {self.core.tick} within {timeout} s"
-                    )
-                if now - last_sent > RESEND_S:
-                    self.publish()
-                    last_sent = now
-                continue
-            cmd = self._decode(payload)
-            if cmd is None or cmd.tick != self.core.tick:
-                continue  # a duplicate for an older tick, or garbage
-            self.core.step(cmd.dq)
-            self.publish()
-            last_seen = last_sent = time.monotonic()
+            cmd = commands.recv()
+            if self._failure:
+                break
+            if cmd.tick != self.core.tick:
+                continue  # a duplicate for an older tick
+            with self._payload_lock:
+                self.core.step(cmd.dq)
+                self.publish()
+                self._progress = time.monotonic()
+        self.dropped = commands.dropped
+        if self._failure:
+            raise ServiceError(self._failure)
         return 0
+
+    def _lockstep_watchdog(self, timeout: float) -> None:
+        """Re-send the current state every RESEND_S while no command comes (a late joiner
+        still gets it); after ``timeout`` s end the node with an error."""
+        while not self.stop_event.wait(RESEND_S):
+            idle = time.monotonic() - self._progress
+            if idle > timeout:
+                self._failure = f"lockstep: no command for tick {self.core.tick} within {timeout} s"
+                log.error("%s", self._failure)
+                self.exit_code = 1
+                self.stop_event.set()
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            if idle > RESEND_S:
+                with self._payload_lock:
+                    self.pub_state.put(self.core.state(self.late_ticks, self.dropped).encode())
+                    self.pub_truth.put(self._truth)
 
     def run_realtime(self) -> int:
         latest = Latest(self.session, self.keys.robot_command)
@@ -133,9 +166,4 @@ class SimNode(NodeBase):
 
 
 def main(cfg: NodeConfig) -> int:
-    node = SimNode(cfg)
-    node.install_signal_handlers()
-    try:
-        return node.run()
-    finally:
-        node.close()
+    return serve(SimNode(cfg))
