@@ -230,6 +230,7 @@ class EstimatorConfig:
     f_min: float = 0.5  # N, no update below this contact force
     max_step_deg: float = 20.0  # deg, a raw normal further than this from the estimate is dropped
     filter_tau: float = 0.04  # s, first-order low-pass on the normal direction
+    filter: str = "single"  # "single" (first order) | "double" (no lag on a steady turn)
     warmup: float = 0.2  # s of moving mu samples before the normal is first updated
     # v_hat: "contact" (commanded slip of the contact point) | "v_des" | "measured"
     velocity: str = "measured"
@@ -245,6 +246,7 @@ class EstimatorConfig:
         _in_range("estimator.max_step_deg", self.max_step_deg, 0.1, 90.0)
         _in_range("estimator.filter_tau", self.filter_tau, 0.0, 1.0)
         _in_range("estimator.warmup", self.warmup, 0.0, 10.0)
+        _choice("estimator.filter", self.filter, ("double", "single"))
         _choice("estimator.velocity", self.velocity, ("contact", "v_des", "measured"))
 
 

@@ -19,7 +19,14 @@ from common.errors import PathError
 def rpy_to_matrix(rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll), the URDF convention."""
     r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
     return np.array(
         [
             [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
@@ -62,7 +69,9 @@ def norm3(a: np.ndarray) -> float:
 
 def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Angle between two 3-vectors [deg], robust near 0 and 180."""
-    return math.degrees(math.atan2(norm3(cross3(a, b)), float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])))
+    return math.degrees(
+        math.atan2(norm3(cross3(a, b)), float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2]))
+    )
 
 
 class Surface:

@@ -24,6 +24,7 @@ log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=Message)
 CHANNEL_CAPACITY = 4096
+RING_CAPACITY = 64
 
 
 class TickOnly:
@@ -54,10 +55,18 @@ class Channel(Generic[M]):
         key: str,
         cls: type[M] | type[TickOnly],
         track: Callable[[Callable[[], None]], None],
+        ring: bool = False,
     ) -> None:
+        """``ring``: a ring buffer that drops the oldest when full (real time) instead of a
+        FIFO, which applies back-pressure to the whole session's receive path when full."""
         self.key = key
         self.cls = cls
-        self._sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+        handler = (
+            zenoh.handlers.RingChannel(RING_CAPACITY)
+            if ring
+            else zenoh.handlers.FifoChannel(CHANNEL_CAPACITY)
+        )
+        self._sub = session.declare_subscriber(key, handler)
         track(self._sub.undeclare)
         self.dropped = 0
         self.latest: M | None = None
@@ -67,7 +76,12 @@ class Channel(Generic[M]):
             msg = self.cls.decode(sample.payload.to_bytes())
         except MessageError as exc:
             self.dropped += 1
-            log.warning("dropped a message on %s that failed to decode (#%d): %s", self.key, self.dropped, exc)
+            log.warning(
+                "dropped a message on %s that failed to decode (#%d): %s",
+                self.key,
+                self.dropped,
+                exc,
+            )
             return None
         if self.latest is None or msg.tick >= self.latest.tick:
             self.latest = msg

@@ -76,7 +76,9 @@ def parse_node_config(argv: list[str] | None, prog: str, description: str) -> No
     )  # fmt: skip
 
 
-def run_main(main: Callable[[NodeConfig], int], argv: list[str] | None, prog: str, doc: str) -> None:
+def run_main(
+    main: Callable[[NodeConfig], int], argv: list[str] | None, prog: str, doc: str
+) -> None:
     cfg = parse_node_config(argv, prog, doc)
     profile_dir = os.environ.get("FORCETRACE_PROFILE")
     try:

@@ -42,10 +42,25 @@ class Samples:
         nt = truth.normal_w
         self.rows.append(
             [
-                truth.stamp, status.phase, *status.x_des, *c, *nt, *status.n_used, *est.f_s_w,
-                truth.f_n, truth.f_t, est.mu_bar, status.f_des, int(truth.in_contact),
-                truth.tick, *status.x_cnt_hat, truth.deflection, est.f_n, status.alignment_deg,
-                *est.n_raw, int(est.valid),
+                truth.stamp,
+                status.phase,
+                *status.x_des,
+                *c,
+                *nt,
+                *status.n_used,
+                *est.f_s_w,
+                truth.f_n,
+                truth.f_t,
+                est.mu_bar,
+                status.f_des,
+                int(truth.in_contact),
+                truth.tick,
+                *status.x_cnt_hat,
+                truth.deflection,
+                est.f_n,
+                status.alignment_deg,
+                *est.n_raw,
+                int(est.valid),
             ]
         )
 
@@ -72,7 +87,16 @@ class Samples:
         with path.open("w") as fh:
             fh.write(",".join(COLUMNS) + "\n")
             for r in self.rows:
-                fh.write(",".join(v if isinstance(v, str) else repr(float(v)) if isinstance(v, float) else str(v) for v in r))
+                fh.write(
+                    ",".join(
+                        v
+                        if isinstance(v, str)
+                        else repr(float(v))
+                        if isinstance(v, float)
+                        else str(v)
+                        for v in r
+                    )
+                )
                 fh.write("\n")
 
 
@@ -132,9 +156,15 @@ def compute_metrics(
     cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)[trace]
     contact_pts = cnt[in_contact]
     err = _point_to_polyline(contact_pts, path.points) if len(contact_pts) else np.array([np.nan])
-    n_true = np.stack([cols["n_true_x"], cols["n_true_y"], cols["n_true_z"]], axis=1)[trace][in_contact]
+    n_true = np.stack([cols["n_true_x"], cols["n_true_y"], cols["n_true_z"]], axis=1)[trace][
+        in_contact
+    ]
     n_hat = np.stack([cols["n_hat_x"], cols["n_hat_y"], cols["n_hat_z"]], axis=1)[trace][in_contact]
-    ang = np.array([angle_between_deg(a, b) for a, b in zip(n_true, n_hat)]) if len(n_hat) else np.array([np.nan])
+    ang = (
+        np.array([angle_between_deg(a, b) for a, b in zip(n_true, n_hat)])
+        if len(n_hat)
+        else np.array([np.nan])
+    )
     f_err = (cols["f_n_true"] - cols["f_des"])[trace]
     mu = cols["mu_hat"][trace]
     m.update(

@@ -97,7 +97,8 @@ def _summary(m: dict[str, Any]) -> str:
     return (
         f"path error RMS {f('path_error_rms_mm', '.4f')} mm (max {f('path_error_max_mm', '.3f')}), "
         f"force error RMS {f('force_error_rms_n', '.4f')} N, "
-        f"normal error RMS {f('normal_error_rms_deg', '.3f')} deg (max {f('normal_error_max_deg', '.2f')}), "
+        f"normal error RMS {f('normal_error_rms_deg', '.3f')} deg "
+        f"(max {f('normal_error_max_deg', '.2f')}), "
         f"no-contact ticks {m.get('no_contact_ticks', 'n/a')}, coverage {f('coverage', '.3f')}, "
         f"real-time factor {f('realtime_factor', '.2f')}"
     )

@@ -38,7 +38,6 @@ from common.messages import (
     GroundTruth,
     PathMsg,
     PhaseChange,
-    RobotState,
     RunControl,
     now_ns,
 )
@@ -56,7 +55,9 @@ class RunFailed(ForcetraceError):
         self.service = service
         self.reason = reason
         self.log_tail = log_tail
-        super().__init__(f"service {service!r} failed: {reason}\n--- last lines of its log ---\n{log_tail}")
+        super().__init__(
+            f"service {service!r} failed: {reason}\n--- last lines of its log ---\n{log_tail}"
+        )
 
 
 class Interrupted(ForcetraceError):
@@ -282,7 +283,9 @@ class Launcher:
                     code = p.poll()
                     if code is not None:
                         reason = (
-                            f"exited with code {code}" if code != 0 else "exited before the run ended"
+                            f"exited with code {code}"
+                            if code != 0
+                            else "exited before the run ended"
                         )
                         failure = RunFailed(name, reason, tail(self.logs[name]))
                         break
@@ -305,7 +308,9 @@ class Launcher:
             raise failure
         path = rec.path
         if path is None:
-            raise RunFailed("planner", "no path was received", tail(self.logs.get("planner", Path())))
+            raise RunFailed(
+                "planner", "no path was received", tail(self.logs.get("planner", Path()))
+            )
         samples = assemble_samples(self.out / "records")
         late = self._late_ticks()
         return DistributedResult(
@@ -316,6 +321,8 @@ class Launcher:
     def _late_ticks(self) -> int:
         """The simulator's late-tick count from its summary (-1: unknown)."""
         try:
-            return int(json.loads((self.out / "records" / "robot_sim.json").read_text())["late_ticks"])
+            return int(
+                json.loads((self.out / "records" / "robot_sim.json").read_text())["late_ticks"]
+            )
         except (OSError, ValueError, KeyError):
             return -1

@@ -46,7 +46,9 @@ POSITION_INTEGRAL_MAX = 2e-4  # m s
 
 
 class ControllerCore:
-    def __init__(self, scenario: Scenario, start_point: np.ndarray, start_normal: np.ndarray) -> None:
+    def __init__(
+        self, scenario: Scenario, start_point: np.ndarray, start_normal: np.ndarray
+    ) -> None:
         self.sc = scenario
         self.cfg = scenario.controller
         self.dt = scenario.run.dt
@@ -132,7 +134,9 @@ class ControllerCore:
                     self._f_int = 0.0
                     self._settled_since = tick
             else:
-                self._f_int = min(max(self._f_int + f_err * self.dt, -FORCE_INTEGRAL_MAX), FORCE_INTEGRAL_MAX)
+                self._f_int = min(
+                    max(self._f_int + f_err * self.dt, -FORCE_INTEGRAL_MAX), FORCE_INTEGRAL_MAX
+                )
                 self._e_int = Omega_m @ (self._e_int + e_m * self.dt)
                 nrm = norm3(self._e_int)
                 if nrm > POSITION_INTEGRAL_MAX:
@@ -196,7 +200,8 @@ class ControllerCore:
             tick=tick, stamp=state.stamp, wall_ns=now_ns(), phase=self.phase, v_des=v_des,
             v_cmd=v_total, n_used=np.asarray(n, dtype=float).copy(),
             x_des=np.asarray(x_des, dtype=float).copy(), x_cnt_hat=x_cnt_hat,
-            v_contact=v_contact, v_measured=v_measured, f_des=self.f_des, trace_tick=self.trace_tick,
+            v_contact=v_contact, v_measured=v_measured, f_des=self.f_des,
+            trace_tick=self.trace_tick,
             alignment_deg=angle_between_deg(a, -np.asarray(n)),
         )  # fmt: skip
         return cmd, status

@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 def fetch_path(session: zenoh.Session, key: str, timeout_s: float, stop: object) -> PathMsg:
     """Ask the planner's queryable for the path until it answers or ``timeout_s`` passes."""
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not getattr(stop, "is_set")():
+    while time.monotonic() < deadline and not stop.is_set():
         for reply in session.get(key, timeout=0.5):
             if reply.ok is not None:
                 return PathMsg.decode(reply.ok.payload.to_bytes())
@@ -38,9 +38,15 @@ class ControllerNode(NodeBase):
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
         self.lockstep = cfg.scenario.mode == "lockstep"
-        self.states = Channel(self.session, self.keys.robot_state, RobotState, self.track)
-        self.estimates = Channel(self.session, self.keys.estimate, Estimate, self.track)
-        self.setpoints = Channel(self.session, self.keys.setpoint, Setpoint, self.track)
+        self.states = Channel(
+            self.session, self.keys.robot_state, RobotState, self.track, ring=not self.lockstep
+        )
+        self.estimates = Channel(
+            self.session, self.keys.estimate, Estimate, self.track, ring=not self.lockstep
+        )
+        self.setpoints = Channel(
+            self.session, self.keys.setpoint, Setpoint, self.track, ring=not self.lockstep
+        )
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_cmd = self.publisher(self.keys.robot_command)
         self.pub_phase = self.publisher(self.keys.phase)

@@ -25,8 +25,10 @@ Choices where the paper is silent or unsafe (README "Estimator choices"; paper-n
   the normal is only updated in the trace phase, when ||f_s|| > f_min, and when the new raw
   normal lies within max_step_deg of the current estimate. Before that the estimate is the
   controller's reference normal N (held during the initial press).
-- The raw per-tick normal is smoothed by a first-order filter (time constant filter_tau) on
-  the unit sphere: the noise of one F/T sample is ~1 deg at 2 N.
+- The raw per-tick normal is smoothed (time constant filter_tau): the noise of one F/T sample
+  is ~1 deg at 2 N. ``filter = "double"`` (Brown's double exponential smoothing) has no lag
+  while the normal turns at a steady rate (dome, cylinder, sine crests); "single" is a
+  first-order low-pass, which lags by filter_tau times the turn rate.
 - mu_k enters the moving-average window only while moving with a valid contact force.
 """
 
@@ -65,6 +67,8 @@ class EstimatorCore:
         self.mu_bar = cfg.mu0
         self.mu_k = cfg.mu0
         self.n_hat = np.array([0.0, 0.0, 1.0])
+        self._s1 = self.n_hat.copy()
+        self._s2 = self.n_hat.copy()
         self._alpha = dt / (cfg.filter_tau + dt) if cfg.filter_tau > 0 else 1.0
         self._cos_max = math.cos(math.radians(cfg.max_step_deg))
         self._warmup = int(round(cfg.warmup / dt)) if cfg.method == "friction" else 0
@@ -89,7 +93,9 @@ class EstimatorCore:
         f_s = surface_force_w(state.wrench_w, self.tool_mass)
         if status is not None:
             v_hat = {
-                "contact": status.v_contact, "v_des": status.v_des, "measured": status.v_measured
+                "contact": status.v_contact,
+                "v_des": status.v_des,
+                "measured": status.v_measured,
             }[cfg.velocity]
             phase, n_ref = status.phase, status.n_used
         else:
@@ -121,12 +127,20 @@ class EstimatorCore:
         valid = False
         if not in_trace:
             self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+            self._s1 = self.n_hat.copy()
+            self._s2 = self.n_hat.copy()
         elif (
             loaded
             and min(self._count, cfg.window) >= self._warmup
             and float(np.dot(n_raw, self.n_hat)) >= self._cos_max
         ):
-            n = self.n_hat + self._alpha * (n_raw - self.n_hat)
+            a = self._alpha
+            if cfg.filter == "double":  # Brown's double smoothing: no lag on a steady turn
+                self._s1 = self._s1 + a * (n_raw - self._s1)
+                self._s2 = self._s2 + a * (self._s1 - self._s2)
+                n = 2.0 * self._s1 - self._s2
+            else:
+                n = self.n_hat + a * (n_raw - self.n_hat)
             self.n_hat = n / norm3(n)
             valid = True
         elif in_trace:

@@ -26,9 +26,15 @@ class EstimatorNode(NodeBase):
         sc = cfg.scenario
         self.core = EstimatorCore(sc.estimator, sc.probe, sc.run.dt)
         self.lockstep = sc.mode == "lockstep"
-        self.states = Channel(self.session, self.keys.robot_state, RobotState, self.track)
+        self.states = Channel(
+            self.session, self.keys.robot_state, RobotState, self.track, ring=not self.lockstep
+        )
         self.statuses = Channel(
-            self.session, self.keys.controller_status, ControllerStatus, self.track
+            self.session,
+            self.keys.controller_status,
+            ControllerStatus,
+            self.track,
+            ring=not self.lockstep,
         )
         self.pub = self.publisher(self.keys.estimate)
 

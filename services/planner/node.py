@@ -30,9 +30,15 @@ class PlannerNode(NodeBase):
         self.track(queryable.undeclare)
         self.pub_path = self.publisher(self.keys.path)
         self.pub = self.publisher(self.keys.setpoint)
-        self.states = Channel(self.session, self.keys.robot_state, TickOnly, self.track)
+        self.states = Channel(
+            self.session, self.keys.robot_state, TickOnly, self.track, ring=not self.lockstep
+        )
         self.statuses = Channel(
-            self.session, self.keys.controller_status, ControllerStatus, self.track
+            self.session,
+            self.keys.controller_status,
+            ControllerStatus,
+            self.track,
+            ring=not self.lockstep,
         )
         log.info(
             "path: %d points, %.4f m, %.3f s at %.4f m/s",

@@ -98,7 +98,9 @@ class SimCore:
         dq, clamped = self.clamp_command(dq_cmd)
         d = self.data
         q = d.qpos[:7]
-        self.q_ref = np.clip(self.q_ref + dq * self.dt, q - MAX_TRACKING_ERROR, q + MAX_TRACKING_ERROR)
+        self.q_ref = np.clip(
+            self.q_ref + dq * self.dt, q - MAX_TRACKING_ERROR, q + MAX_TRACKING_ERROR
+        )
         self.dq_applied = dq
         self.last_clamped = clamped
         self.last_stale = stale
@@ -125,7 +127,10 @@ class SimCore:
         """
         sd = self.data.sensordata
         return -np.concatenate(
-            [sd[self._ft_force_adr : self._ft_force_adr + 3], sd[self._ft_torque_adr : self._ft_torque_adr + 3]]
+            [
+                sd[self._ft_force_adr : self._ft_force_adr + 3],
+                sd[self._ft_torque_adr : self._ft_torque_adr + 3],
+            ]
         )
 
     def state(self, late_ticks: int = 0, dropped: int = 0) -> RobotState:

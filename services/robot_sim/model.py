@@ -28,6 +28,7 @@ from common.kinematics import ARM_JOINTS, FLANGE, build_model
 IMPRATIO = 1.0
 SOLREF = (0.004, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
+MAX_FACET_LENGTH = 0.0005  # m: corners on both sides of the contact patch average out
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
 
 
@@ -47,9 +48,9 @@ class Facet:
 def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
     """Tangent boxes whose top faces are chords of z = A sin(2 pi x / L).
 
-    Breakpoints are placed so that the tangent turns by at most ``cfg.facet_deg`` between two
-    of them; a chord's normal then deviates from the analytic normal by at most that much
-    (half of it at the chord's ends). MuJoCo collides spheres with convex shapes only, and a
+    Breakpoints are placed so that the tangent's direction varies by at most
+    ``cfg.facet_deg`` within a facet, and facets are at most ``MAX_FACET_LENGTH`` long; a
+    chord's normal then deviates from the analytic normal by at most that much. MuJoCo collides spheres with convex shapes only, and a
     height field chattered (paper-notes), hence boxes.
     """
     a, lam = cfg.amplitude, cfg.wavelength
@@ -59,11 +60,12 @@ def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
     xs = [-lx / 2]
     fine = np.linspace(-lx / 2, lx / 2, 200001)
     theta = np.arctan(a * k * np.cos(k * fine))
-    last = theta[0]
+    lo = hi = theta[0]
     for x, th in zip(fine[1:], theta[1:]):
-        if abs(th - last) >= step:
+        lo, hi = min(lo, th), max(hi, th)
+        if hi - lo >= step or x - xs[-1] >= MAX_FACET_LENGTH:
             xs.append(float(x))
-            last = th
+            lo = hi = th
     if xs[-1] < lx / 2:
         xs.append(lx / 2)
     facets = []
@@ -77,17 +79,26 @@ def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
         center = mid - normal * thickness / 2
         rot = rpy_to_matrix((0.0, -ang, 0.0))
         facets.append(
-            Facet(center, matrix_to_quat_wxyz(rot), np.array([length / 2 + ext, ly / 2, thickness / 2]))
+            Facet(
+                center,
+                matrix_to_quat_wxyz(rot),
+                np.array([length / 2 + ext, ly / 2, thickness / 2]),
+            )
         )
     return facets
 
 
 def workpiece_geoms(cfg: WorkpieceConfig) -> list[str]:
     """MJCF ``<geom>`` elements of the workpiece in its own frame."""
-    common = f'contype="1" conaffinity="2" condim="3" friction="{cfg.friction:.17g} 0 0" rgba="0.75 0.7 0.6 1"'
+    common = (
+        f'contype="1" conaffinity="2" condim="3" friction="{cfg.friction:.17g} 0 0" '
+        'rgba="0.75 0.7 0.6 1"'
+    )
     if cfg.kind == "plane":
         lx, ly = cfg.size
-        return [f'<geom name="wp0" type="box" size="{lx / 2} {ly / 2} 0.01" pos="0 0 -0.01" {common}/>']
+        return [
+            f'<geom name="wp0" type="box" size="{lx / 2} {ly / 2} 0.01" pos="0 0 -0.01" {common}/>'
+        ]
     if cfg.kind == "dome":
         r = cfg.radius
         return [f'<geom name="wp0" type="sphere" size="{r}" pos="0 0 {-r}" {common}/>']
@@ -117,7 +128,7 @@ def build_mjcf(
         lines.append("  " * indent + text)
 
     # Arm: a chain, joint i's body placed at jointPlacements[i] in its parent's frame.
-    for i, name in enumerate(ARM_JOINTS, start=1):
+    for name in ARM_JOINTS:
         jid = model.getJointId(name)
         placement = model.jointPlacements[jid]
         inertia = model.inertias[jid]
@@ -137,7 +148,10 @@ def build_mjcf(
             f'<joint name="{name}" type="hinge" axis="0 0 1" range="{lo:.17g} {hi:.17g}" '
             f'armature="{robot.armature}" damping="0.5"/>'
         )
-        emit(f'<geom type="capsule" fromto="0 0 0 0 0 -0.05" size="0.04" contype="0" conaffinity="0" rgba="0.9 0.9 0.9 0.3" group="1" mass="0"/>')
+        emit(
+            '<geom type="capsule" fromto="0 0 0 0 0 -0.05" size="0.04" contype="0" '
+            'conaffinity="0" rgba="0.9 0.9 0.9 0.3" group="1" mass="0"/>'
+        )
     # The flange (panda_link8) and the tool on it.
     flange = model.frames[model.getFrameId(FLANGE)].placement
     sensor_pos = flange.translation + flange.rotation @ np.array([0, 0, probe.sensor_offset])
@@ -146,7 +160,9 @@ def build_mjcf(
         f'quat="{_fmt(matrix_to_quat_wxyz(flange.rotation))}">'
     )
     indent += 1
-    emit(f'<inertial pos="0 0 {probe.length / 2}" mass="{probe.mass}" diaginertia="1e-4 1e-4 2e-5"/>')
+    emit(
+        f'<inertial pos="0 0 {probe.length / 2}" mass="{probe.mass}" diaginertia="1e-4 1e-4 2e-5"/>'
+    )
     emit('<site name="ft_site" pos="0 0 0" size="0.01"/>')
     emit(f'<site name="tip_nominal" pos="0 0 {probe.length}" size="0.002"/>')
     emit(
@@ -174,6 +190,7 @@ def build_mjcf(
     arm = "\n".join(lines)
 
     wp_rot = rpy_to_matrix(workpiece.rpy)
+    wp_pose = f'pos="{_fmt(workpiece.position)}" quat="{_fmt(matrix_to_quat_wxyz(wp_rot))}"'
     wp = "\n      ".join(workpiece_geoms(workpiece))
     actuators = "\n    ".join(
         f'<general name="servo{i}" joint="{name}" biastype="affine" gainprm="{robot.servo_kp}" '
@@ -189,7 +206,7 @@ def build_mjcf(
     <geom solref="{_fmt(SOLREF)}" solimp="{_fmt(SOLIMP)}"/>
   </default>
   <worldbody>
-    <body name="workpiece" pos="{_fmt(workpiece.position)}" quat="{_fmt(matrix_to_quat_wxyz(wp_rot))}">
+    <body name="workpiece" {wp_pose}>
       {wp}
     </body>
 {arm}

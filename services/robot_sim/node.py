@@ -21,9 +21,9 @@ import time
 import numpy as np
 
 from common.errors import MessageError, ServiceError
+from common.join import Channel
 from common.messages import JointVelocityCommand
 from common.node import NodeBase, NodeConfig, serve
-from common.join import Channel
 from common.transport import Latest
 from services.robot_sim.core import SimCore
 

@@ -1,0 +1,56 @@
+"""Test helpers driving the real simulator core with a small Jacobian controller."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from common.config import Scenario, SensorConfig, WorkpieceConfig
+from common.geometry import Surface
+from common.kinematics import ArmKinematics
+from services.robot_sim.core import SimCore
+
+
+def scenario_for(kind: str, friction: float = 0.3, rpy=(0.0, 0.0, 0.0), noise: float = 0.0) -> Scenario:
+    wp = WorkpieceConfig(kind=kind, friction=friction, rpy=rpy)
+    if kind == "sine":
+        wp = dataclasses.replace(wp, size=(0.16, 0.08))
+    if kind == "cylinder":
+        wp = dataclasses.replace(wp, radius=0.12)
+    return Scenario(workpiece=wp, sensor=SensorConfig(noise=noise, torque_noise=0.0))
+
+
+class Presser:
+    """Places the probe on a surface point (IK) and holds a Cartesian target."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.sc = scenario
+        self.sim = SimCore(scenario)
+        self.kin = ArmKinematics(scenario.probe)
+        self.surface = Surface(scenario.workpiece)
+        self.r = scenario.probe.radius
+
+    def surface_point(self, x: float, y: float) -> tuple[np.ndarray, np.ndarray]:
+        p = self.surface.to_base(self.surface.project_wp(x, y))
+        n = self.surface.R_base_wp @ self.surface.normal_wp(x, y)
+        return p, n
+
+    def place(self, point: np.ndarray, normal: np.ndarray, preload: float = 0.001) -> np.ndarray:
+        """Teleport so the nominal ball centre is ``preload`` inside the surface."""
+        target = point + normal * (self.r - preload)
+        q = self.kin.solve_ik(target, -normal, np.array(self.sc.robot.q0), tol=1e-10)
+        self.sim.set_configuration(q)
+        return target
+
+    def hold(self, target: np.ndarray, axis: np.ndarray, ticks: int, v_ff=None) -> None:
+        v_ff = np.zeros(3) if v_ff is None else v_ff
+        for i in range(ticks):
+            st = self.sim.state()
+            self.kin.update(st.q)
+            p, R = self.kin.tip_pose()
+            J = self.kin.tip_jacobian()
+            tgt = target + v_ff * (i * self.sim.dt)
+            e = np.concatenate([v_ff + 20 * (tgt - p), 5 * np.cross(R[:, 2], -axis)])
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e)
+            self.sim.step(dq)

@@ -1,0 +1,129 @@
+"""robot_sim core on the real Panda model in real MuJoCo: kinematics, F/T, friction, normals."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from common.config import Scenario
+from common.geometry import angle_between_deg
+from common.kinematics import ArmKinematics
+from services.robot_sim.core import SimCore
+from tests.helpers import Presser, scenario_for
+
+KINDS = ["plane", "sine", "dome", "cylinder"]
+# a point of each surface where the normal is tilted (workpiece frame xy)
+TILTED_POINTS = {"plane": (0.02, 0.01), "sine": (0.01, 0.0), "dome": (0.04, 0.02), "cylinder": (0.05, 0.02)}
+
+
+def test_pinocchio_and_mujoco_agree_on_the_tip() -> None:
+    sim = SimCore(Scenario())
+    kin = ArmKinematics(Scenario().probe)
+    rng = np.random.default_rng(0)
+    worst_p, worst_r = 0.0, 0.0
+    for _ in range(50):
+        q = rng.uniform(kin.q_min, kin.q_max)
+        sim.data.qpos[:7] = q
+        sim.data.qpos[7] = 0.0
+        mujoco.mj_kinematics(sim.model, sim.data)
+        p, R = kin.forward(q)
+        worst_p = max(worst_p, float(np.abs(sim.data.site("tip_nominal").xpos - p).max()))
+        worst_r = max(worst_r, float(np.abs(sim.data.site("tip_nominal").xmat.reshape(3, 3) - R).max()))
+    assert worst_p < 1e-6
+    assert worst_r < 1e-6
+
+
+def test_commands_are_clamped_to_velocity_and_position_limits() -> None:
+    sim = SimCore(Scenario())
+    big = np.array([10.0, -10.0, 0.1, 5.0, -0.2, 9.0, 0.0])
+    sim.step(big)
+    st = sim.state()
+    assert np.all(np.abs(st.dq_applied) <= sim.dq_max + 1e-12)
+    assert st.dq_applied[0] == pytest.approx(2.175) and st.dq_applied[1] == pytest.approx(-2.175)
+    assert st.dq_applied[2] == pytest.approx(0.1)  # within limits: untouched
+    assert st.clamped
+    # drive joint 4 (limit -0.0698) upward for a long time: q_ref must stop inside the limit
+    for _ in range(3000):
+        sim.step(np.array([0, 0, 0, 2.0, 0, 0, 0]))
+    assert sim.q_ref[3] <= sim.q_max[3] + 1e-12
+    assert sim.data.qpos[3] < sim._kin.q_max[3]
+    assert sim.state().dq_applied[3] == pytest.approx(0.0, abs=1e-9)
+    # NaN commands are replaced by zero velocity and flagged stale
+    sim.step(np.full(7, np.nan))
+    assert sim.state().stale and not np.any(sim.state().dq_applied)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_static_press_sensor_matches_contact_force(kind: str) -> None:
+    pr = Presser(scenario_for(kind))
+    point, normal = pr.surface_point(*TILTED_POINTS[kind])
+    target = pr.place(point, normal)
+    pr.hold(target, normal, 600)
+    truth = pr.sim.truth()
+    st = pr.sim.state()
+    assert truth.in_contact
+    assert 1.0 < truth.f_n < 4.0
+    f_sensor = pr.sim.surface_force_from_sensor(st.wrench_s)
+    rel = np.linalg.norm(f_sensor - truth.force_w) / np.linalg.norm(truth.force_w)
+    assert rel < 0.02, (f_sensor, truth.force_w)
+    # the world-frame wrench of the state is the same reading turned
+    assert np.allclose(st.wrench_w[:3] + pr.sim.tool_mass * 9.81 * np.array([0, 0, 1.0]), f_sensor)
+
+
+@pytest.mark.parametrize("mu", [0.1, 0.3, 0.5])
+def test_sliding_friction_ratio_matches_mu(mu: float) -> None:
+    pr = Presser(scenario_for("plane", friction=mu))
+    point, normal = pr.surface_point(-0.02, 0.0)
+    target = pr.place(point, normal)
+    pr.hold(target, normal, 300)
+    v = np.array([0.015, 0.0, 0.0])
+    ratios = []
+    for i in range(1500):
+        pr.hold(target + v * (i * pr.sim.dt), normal, 1, v_ff=v)
+        if i > 300:
+            t = pr.sim.truth()
+            ratios.append(t.f_t / t.f_n)
+    assert np.mean(ratios) == pytest.approx(mu, abs=0.02)
+    assert np.max(np.abs(np.array(ratios) - mu)) < 0.05
+
+
+@pytest.mark.parametrize("rpy", [(0.0, 0.0, 0.0), (0.15, -0.1, 0.6)])
+@pytest.mark.parametrize("kind", KINDS)
+def test_true_normal_matches_analytic(kind: str, rpy) -> None:
+    pr = Presser(scenario_for(kind, rpy=rpy))
+    worst = 0.0
+    for xy in [(0.0, 0.0), TILTED_POINTS[kind], (-TILTED_POINTS[kind][0], 0.0)]:
+        point, normal = pr.surface_point(*xy)
+        target = pr.place(point, normal)
+        pr.hold(target, normal, 250)
+        t = pr.sim.truth()
+        assert t.in_contact
+        analytic = pr.surface.normal_base_at(t.contact_pos_w)
+        worst = max(worst, angle_between_deg(t.normal_w, analytic))
+        # the reported point lies on the undeformed surface
+        p_wp = pr.surface.to_wp(t.contact_pos_w)
+        assert abs(p_wp[2] - pr.surface.height(p_wp[0], p_wp[1])) < 2e-5
+    assert worst < 0.5
+
+
+def test_sensor_noise_has_the_configured_spread() -> None:
+    sim = SimCore(scenario_for("plane", noise=0.03))
+    samples = []
+    for _ in range(2000):
+        sim.step(np.zeros(7))
+        samples.append(sim.state().wrench_s[:3] - sim.true_wrench_s()[:3])
+    std = np.std(np.array(samples), axis=0)
+    assert np.all(np.abs(std - 0.03) < 0.004)
+
+
+def test_same_seed_same_noise_other_seed_other_noise() -> None:
+    a, b = SimCore(Scenario(seed=3)), SimCore(Scenario(seed=3))
+    c = SimCore(Scenario(seed=4))
+    for s in (a, b, c):
+        s.step(np.zeros(7))
+    assert np.array_equal(a.state().wrench_s, b.state().wrench_s)
+    assert not np.array_equal(a.state().wrench_s, c.state().wrench_s)
+    assert math.isfinite(a.state().wrench_s.sum())
