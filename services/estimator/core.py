@@ -129,11 +129,9 @@ class EstimatorCore:
             self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
             self._s1 = self.n_hat.copy()
             self._s2 = self.n_hat.copy()
-        elif (
-            loaded
-            and min(self._count, cfg.window) >= self._warmup
-            and float(np.dot(n_raw, self.n_hat)) >= self._cos_max
-        ):
+        elif not loaded or min(self._count, cfg.window) < self._warmup:
+            pass  # too little force, or mu not learned yet: hold the estimate
+        elif float(np.dot(n_raw, self.n_hat)) >= self._cos_max:
             a = self._alpha
             if cfg.filter == "double":  # Brown's double smoothing: no lag on a steady turn
                 self._s1 = self._s1 + a * (n_raw - self._s1)
@@ -143,8 +141,8 @@ class EstimatorCore:
                 n = self.n_hat + a * (n_raw - self.n_hat)
             self.n_hat = n / norm3(n)
             valid = True
-        elif in_trace:
-            self.rejected += 1
+        else:
+            self.rejected += 1  # an outlier (impact, edge): dropped
         return Estimate(
             tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
             n_raw=n_raw, f_s_w=f_s, f_n=f_n_norm, mu_bar=float(self.mu_bar),

@@ -1,0 +1,110 @@
+"""Algorithm 1 on synthetic forces with known normal and friction."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from common.config import EstimatorConfig, ProbeConfig
+from common.geometry import angle_between_deg
+from common.messages import ControllerStatus, RobotState
+from services.estimator.core import GRAVITY_W, EstimatorCore
+
+PROBE = ProbeConfig()
+TOOL = PROBE.mass + PROBE.ball_mass
+
+
+def state_with_force(tick: int, f_surface: np.ndarray) -> RobotState:
+    wrench_w = np.concatenate([f_surface + TOOL * GRAVITY_W, np.zeros(3)])
+    z7 = np.zeros(7)
+    return RobotState(tick=tick, stamp=tick * 1e-3, wall_ns=0, q=z7, dq=z7, dq_applied=z7,
+                      wrench_s=wrench_w.copy(), wrench_w=wrench_w, tip_pos_w=np.zeros(3),
+                      tip_rot_w=np.eye(3))  # fmt: skip
+
+
+def status(tick: int, v: np.ndarray, phase: str = "trace", n_ref=(0.0, 0.0, 1.0)) -> ControllerStatus:
+    v = np.asarray(v, float)
+    z = np.zeros(3)
+    return ControllerStatus(tick=max(tick, 0), stamp=0.0, wall_ns=0, phase=phase, v_des=v, v_cmd=v,
+                            v_contact=v, v_measured=v, n_used=np.array(n_ref, float), x_des=z,
+                            x_cnt_hat=z)  # fmt: skip
+
+
+def run(cfg: EstimatorConfig, n_true: np.ndarray, mu: float, ticks: int, noise: float, seed=0):
+    """Slide along t (tangent to n_true) with Coulomb friction; return the last estimate."""
+    rng = np.random.default_rng(seed)
+    core = EstimatorCore(cfg, PROBE, 1e-3)
+    t = np.cross(n_true, [0.0, 1.0, 0.0])
+    t /= np.linalg.norm(t)
+    v = 0.015 * t
+    est = None
+    errors = []
+    for k in range(ticks):
+        f = 2.0 * n_true - mu * 2.0 * t + rng.standard_normal(3) * noise
+        phase = "press" if k < 10 else "trace"  # as in a run: pressed first, then tracing
+        est = core.update(state_with_force(k, f), status(k - 1, v, phase, n_ref=n_true))
+        if k >= ticks // 2:
+            errors.append(angle_between_deg(est.n_hat, n_true))
+    core.error_rms_deg = float(np.sqrt(np.mean(np.square(errors))))
+    return core, est
+
+
+@pytest.mark.parametrize("mu", [0.1, 0.3, 0.5])
+def test_friction_compensated_normal_and_mu_converge(mu: float) -> None:
+    n_true = np.array([np.sin(0.4), 0.0, np.cos(0.4)])
+    core, est = run(EstimatorConfig(), n_true, mu, 2000, noise=0.03)
+    assert est.mu_bar == pytest.approx(mu, abs=0.01)
+    assert core.error_rms_deg < 0.3  # 0.03 N noise per axis on 2 N
+    assert est.valid
+
+
+def test_raw_method_is_biased_by_the_friction_angle() -> None:
+    n_true = np.array([0.0, 0.0, 1.0])
+    _, est = run(EstimatorConfig(method="raw"), n_true, 0.3, 1500, noise=0.0)
+    assert angle_between_deg(est.n_hat, n_true) == pytest.approx(np.degrees(np.arctan(0.3)), abs=0.2)
+
+
+def test_no_update_outside_trace_or_when_static_or_unloaded() -> None:
+    core = EstimatorCore(EstimatorConfig(), PROBE, 1e-3)
+    tilted = np.array([0.5, 0.0, 1.0])
+    # approach: the estimate is the controller's reference normal, whatever the force says
+    est = core.update(state_with_force(1, 2 * tilted), status(0, [0.01, 0, 0], "approach", (0, 0, 1)))
+    assert np.allclose(est.n_hat, [0, 0, 1]) and not est.valid
+    # trace but static: no mu samples, the normal stays (warm-up not reached)
+    for k in range(2, 400):
+        est = core.update(state_with_force(k, 2 * tilted), status(k - 1, [0, 0, 0]))
+    assert np.allclose(est.n_hat, [0, 0, 1]) and not est.valid
+    # trace, moving, but no contact force: nothing learned
+    for k in range(400, 800):
+        est = core.update(state_with_force(k, np.array([0, 0, 0.1])), status(k - 1, [0.01, 0, 0]))
+    assert est.mu_bar == 0.0 and not est.valid
+
+
+def test_jump_gate_rejects_outliers() -> None:
+    n_true = np.array([0.0, 0.0, 1.0])
+    core, est = run(EstimatorConfig(), n_true, 0.3, 800, noise=0.0)
+    before = est.n_hat.copy()
+    sideways = np.array([2.0, 0.0, 0.2])  # 84 deg away: an impact, not a surface
+    est = core.update(state_with_force(800, sideways), status(799, [0.015, 0, 0]))
+    assert np.allclose(est.n_hat, before) and not est.valid and core.rejected == 1
+
+
+def test_mu_sign_kept_and_clipped() -> None:
+    core = EstimatorCore(dataclasses.replace(EstimatorConfig(), warmup=0.0), PROBE, 1e-3)
+    # a force along the motion is not friction: mu_k clipped at 0
+    for k in range(50):
+        est = core.update(state_with_force(k, np.array([0.5, 0, 2.0])), status(k - 1, [0.015, 0, 0]))
+    assert est.mu_k == 0.0
+
+
+def test_linear_weights_favour_recent_samples() -> None:
+    cfg = EstimatorConfig(window=100, weights="linear", warmup=0.0)
+    core = EstimatorCore(cfg, PROBE, 1e-3)
+    n = np.array([0.0, 0.0, 1.0])
+    for k in range(100):
+        mu = 0.1 if k < 50 else 0.5
+        core.update(state_with_force(k, 2 * n - mu * 2 * np.array([1.0, 0, 0])),
+                    status(k - 1, [0.015, 0, 0]))  # fmt: skip
+    assert core._window_mean() > 0.3  # the uniform mean would be 0.3

@@ -1,0 +1,96 @@
+"""Planner core: projection, arc-length resampling, timing and rejections."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import PathConfig, Scenario, WorkpieceConfig, load_scenario
+from common.errors import PathError
+from services.planner.core import PlannerCore, SpeedProfile
+
+BUILTINS = ["plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross"]
+
+
+@pytest.mark.parametrize("name", BUILTINS)
+def test_paths_lie_on_the_surface_resampled_by_arc_length(name: str) -> None:
+    sc = load_scenario(name)
+    p = PlannerCore(sc).path
+    seg = np.linalg.norm(np.diff(p.points, axis=0), axis=1)
+    assert np.allclose(seg, p.resolution, rtol=0.02)
+    assert p.resolution <= sc.path.resolution
+    for pt, n in zip(p.points[::25], p.normals[::25]):
+        w = p.surface.to_wp(pt)
+        assert abs(w[2] - p.surface.height(w[0], w[1])) < 1e-9
+        assert abs(np.linalg.norm(n) - 1) < 1e-12
+    assert np.all(np.abs(np.einsum("ij,ij->i", p.tangents, p.normals)) < 0.02)
+
+
+def test_dome_arc_length_is_the_arc() -> None:
+    p = PlannerCore(load_scenario("dome_arc")).path
+    expected = 2 * 0.15 * math.asin(0.06 / 0.15)
+    assert p.length == pytest.approx(expected, rel=1e-5)
+
+
+def test_speed_profile_bounded_acceleration_and_duration() -> None:
+    prof = SpeedProfile(length=0.12, speed=0.015, accel=0.1)
+    ts = np.arange(0, prof.duration + 0.01, 1e-3)
+    s = np.array([prof.at(t)[0] for t in ts])
+    v = np.array([prof.at(t)[1] for t in ts])
+    assert s[0] == 0.0 and s[-1] == pytest.approx(0.12)
+    assert v.max() == pytest.approx(0.015)
+    assert np.abs(np.diff(v) / 1e-3).max() <= 0.1 + 1e-9
+    assert prof.duration == pytest.approx(0.12 / 0.015 + 0.015 / 0.1)
+    short = SpeedProfile(length=1e-3, speed=0.015, accel=0.1)  # triangular
+    assert short.at(short.duration / 2)[1] < 0.015
+
+
+def test_setpoint_timing_follows_the_trace_start() -> None:
+    planner = PlannerCore(load_scenario("plate_line"))
+    before = planner.setpoint(100, -1)
+    assert np.allclose(before.x_des, planner.path.points[0]) and not before.done
+    sp = planner.setpoint(1000 + 2000, 1000)  # 2 s into the trace
+    s_expected = planner.path.profile.at(2.0)[0]
+    assert sp.s == pytest.approx(s_expected)
+    assert np.linalg.norm(sp.v_des) == pytest.approx(0.015)
+    end = planner.setpoint(1000 + int(planner.path.duration * 1000) + 5, 1000)
+    assert end.done and end.s == pytest.approx(planner.path.length)
+
+
+def _with_path(**path) -> Scenario:
+    sc = load_scenario("plate_line")
+    return dataclasses.replace(sc, path=dataclasses.replace(sc.path, **path))
+
+
+def test_rejections() -> None:
+    with pytest.raises(PathError, match="off the plane surface"):
+        PlannerCore(_with_path(end=(0.3, 0.0)))
+    with pytest.raises(PathError, match="degenerate"):
+        PlannerCore(_with_path(end=(-0.06, 0.0)))
+    far = load_scenario("plate_line")
+    far = dataclasses.replace(
+        far, workpiece=dataclasses.replace(far.workpiece, position=(1.2, 0.0, 0.1))
+    )
+    with pytest.raises(PathError, match="out of the arm's reach"):
+        PlannerCore(far)
+    dome = Scenario(workpiece=WorkpieceConfig(kind="dome"), path=PathConfig(start=(-0.2, 0.0)))
+    with pytest.raises(PathError, match="off the dome surface"):
+        PlannerCore(dome)
+
+
+def test_polyline_and_csv_paths(tmp_path: Path) -> None:
+    poly = PlannerCore(_with_path(kind="polyline", points=((-0.04, 0.0), (0.0, 0.02), (0.03, 0.02))))
+    assert poly.path.length == pytest.approx(math.hypot(0.04, 0.02) + 0.03, rel=1e-4)
+    pts = [(0.55 + x, 0.01, 0.10) for x in np.linspace(-0.05, 0.05, 5)]
+    f = tmp_path / "p.csv"
+    f.write_text("x,y,z\n" + "\n".join(f"{x},{y},{z}" for x, y, z in pts) + "\n")
+    csvp = PlannerCore(_with_path(kind="csv", file=str(f)))
+    assert csvp.path.length == pytest.approx(0.1, rel=1e-6)
+    assert np.allclose(csvp.path.points[0], pts[0])
+    f.write_text("0.55,0.0,0.2\n0.56,0.0,0.1\n")
+    with pytest.raises(PathError, match="off the surface"):
+        PlannerCore(_with_path(kind="csv", file=str(f)))
