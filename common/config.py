@@ -258,7 +258,7 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         _in_range("run.dt", self.dt, 1e-4, 0.01)
-        _in_range("run.max_time", self.max_time, 0.1, 3600.0)
+        _in_range("run.max_time", self.max_time, 0.001, 3600.0)
         _in_range("run.lockstep_timeout", self.lockstep_timeout, 0.1, 600.0)
 
 

@@ -42,3 +42,7 @@ class KinematicsError(ForcetraceError):
 
 class ServiceError(ForcetraceError):
     """A service failed at run time (lost peer, lockstep timeout)."""
+
+
+class NodeStop(BaseException):  # noqa: N818 - a control-flow signal, like KeyboardInterrupt
+    """Raised in a node's loop to leave a blocking ``recv`` and stop cleanly."""

@@ -17,7 +17,7 @@ from typing import Generic, TypeVar
 import msgpack
 import zenoh
 
-from common.errors import MessageError
+from common.errors import MessageError, NodeStop
 from common.messages import Message
 
 log = logging.getLogger(__name__)
@@ -90,7 +90,11 @@ class Channel(Generic[M]):
     def recv(self) -> M:
         """Block until the next valid message."""
         while True:
-            msg = self._decode(self._sub.recv())
+            try:
+                sample = self._sub.recv()
+            except zenoh.ZError:  # the subscriber was undeclared: the node is closing
+                raise NodeStop from None
+            msg = self._decode(sample)
             if msg is not None:
                 return msg
 

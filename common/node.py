@@ -16,7 +16,7 @@ import msgpack
 import zenoh
 
 from common.config import Scenario, load_scenario
-from common.errors import ConfigError, ForcetraceError
+from common.errors import ConfigError, ForcetraceError, NodeStop
 from common.keys import Keys, default_namespace
 from common.messages import RunControl
 from common.transport import ZenohArgs, add_zenoh_args, open_session, zenoh_args_from
@@ -94,10 +94,6 @@ def run_main(
         logging.getLogger(prog).error("%s", exc)
         code = 1
     sys.exit(code)
-
-
-class NodeStop(BaseException):  # noqa: N818 - a control-flow signal, like KeyboardInterrupt
-    """Raised in the node's main thread to leave a blocking ``recv`` and stop cleanly."""
 
 
 class NodeBase:

@@ -165,11 +165,15 @@ def compute_metrics(
         if len(n_hat)
         else np.array([np.nan])
     )
+    des = np.stack([cols["x_des"], cols["y_des"], cols["z_des"]], axis=1)[trace][in_contact]
+    track = np.linalg.norm(contact_pts - des, axis=1) if len(contact_pts) else np.array([np.nan])
     f_err = (cols["f_n_true"] - cols["f_des"])[trace]
     mu = cols["mu_hat"][trace]
     m.update(
         path_error_rms_mm=float(np.sqrt(np.mean(err**2)) * 1e3),
         path_error_max_mm=float(np.max(err) * 1e3),
+        tracking_error_rms_mm=float(np.sqrt(np.mean(track**2)) * 1e3),
+        tracking_error_max_mm=float(np.max(track) * 1e3),
         force_error_rms_n=float(np.sqrt(np.mean(f_err**2))),
         force_error_max_n=float(np.max(np.abs(f_err))),
         normal_error_rms_deg=float(np.sqrt(np.mean(ang**2))),

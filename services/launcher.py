@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 
 SERVICES = ("planner", "estimator", "controller", "robot_sim")
 STOP_GRACE_S = 1.5
+LAUNCHER_MODE = "router"  # see Launcher.__init__
 
 
 class RunFailed(ForcetraceError):
@@ -202,13 +203,26 @@ class Launcher:
         self.endpoint = f"tcp/127.0.0.1:{port}"
         base = zenoh_args or ZenohArgs()
         self.zargs = ZenohArgs(
-            mode=base.mode, connect=base.connect, listen=(self.endpoint,), config=base.config,
+            mode=LAUNCHER_MODE, connect=base.connect, listen=(self.endpoint,), config=base.config,
             multicast_scouting=base.multicast_scouting,
         )  # fmt: skip
-        self.child_zargs = ZenohArgs(
-            mode="peer", connect=(self.endpoint, *base.connect), listen=("tcp/127.0.0.1:0",),
-            config=base.config, multicast_scouting=base.multicast_scouting,
-        )  # fmt: skip
+        # An explicit full mesh on loopback: every service listens on a port of its own and
+        # connects to all the others, so no pair depends on discovery (gossip) timing.
+        self.service_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in services}
+        self.child_zargs = {
+            name: ZenohArgs(
+                mode="peer",
+                connect=(
+                    self.endpoint,
+                    *[e for n, e in self.service_endpoints.items() if n != name],
+                    *base.connect,
+                ),
+                listen=(self.service_endpoints[name],),
+                config=base.config,
+                multicast_scouting=base.multicast_scouting,
+            )  # fmt: skip
+            for name in services
+        }
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.logs: dict[str, Path] = {}
         self._stop = threading.Event()
@@ -221,7 +235,7 @@ class Launcher:
         cmd = [
             sys.executable, "-m", f"services.{name}", "--scenario", str(scenario_file),
             "--namespace", self.keys.namespace, "--log-level", self.log_level,
-            "--record", str(self.out / "records"), *self.child_zargs.to_cli(),
+            "--record", str(self.out / "records"), *self.child_zargs[name].to_cli(),
         ]  # fmt: skip
         fh = self.logs[name].open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")

@@ -12,7 +12,9 @@ from common.kinematics import ArmKinematics
 from services.robot_sim.core import SimCore
 
 
-def scenario_for(kind: str, friction: float = 0.3, rpy=(0.0, 0.0, 0.0), noise: float = 0.0) -> Scenario:
+def scenario_for(
+    kind: str, friction: float = 0.3, rpy=(0.0, 0.0, 0.0), noise: float = 0.0
+) -> Scenario:
     wp = WorkpieceConfig(kind=kind, friction=friction, rpy=rpy)
     if kind == "sine":
         wp = dataclasses.replace(wp, size=(0.16, 0.08))

@@ -24,7 +24,9 @@ def state_with_force(tick: int, f_surface: np.ndarray) -> RobotState:
                       tip_rot_w=np.eye(3))  # fmt: skip
 
 
-def status(tick: int, v: np.ndarray, phase: str = "trace", n_ref=(0.0, 0.0, 1.0)) -> ControllerStatus:
+def status(
+    tick: int, v: np.ndarray, phase: str = "trace", n_ref=(0.0, 0.0, 1.0)
+) -> ControllerStatus:
     v = np.asarray(v, float)
     z = np.zeros(3)
     return ControllerStatus(tick=max(tick, 0), stamp=0.0, wall_ns=0, phase=phase, v_des=v, v_cmd=v,
@@ -63,14 +65,18 @@ def test_friction_compensated_normal_and_mu_converge(mu: float) -> None:
 def test_raw_method_is_biased_by_the_friction_angle() -> None:
     n_true = np.array([0.0, 0.0, 1.0])
     _, est = run(EstimatorConfig(method="raw"), n_true, 0.3, 1500, noise=0.0)
-    assert angle_between_deg(est.n_hat, n_true) == pytest.approx(np.degrees(np.arctan(0.3)), abs=0.2)
+    assert angle_between_deg(est.n_hat, n_true) == pytest.approx(
+        np.degrees(np.arctan(0.3)), abs=0.2
+    )
 
 
 def test_no_update_outside_trace_or_when_static_or_unloaded() -> None:
     core = EstimatorCore(EstimatorConfig(), PROBE, 1e-3)
     tilted = np.array([0.5, 0.0, 1.0])
     # approach: the estimate is the controller's reference normal, whatever the force says
-    est = core.update(state_with_force(1, 2 * tilted), status(0, [0.01, 0, 0], "approach", (0, 0, 1)))
+    est = core.update(
+        state_with_force(1, 2 * tilted), status(0, [0.01, 0, 0], "approach", (0, 0, 1))
+    )
     assert np.allclose(est.n_hat, [0, 0, 1]) and not est.valid
     # trace but static: no mu samples, the normal stays (warm-up not reached)
     for k in range(2, 400):
@@ -95,7 +101,9 @@ def test_mu_sign_kept_and_clipped() -> None:
     core = EstimatorCore(dataclasses.replace(EstimatorConfig(), warmup=0.0), PROBE, 1e-3)
     # a force along the motion is not friction: mu_k clipped at 0
     for k in range(50):
-        est = core.update(state_with_force(k, np.array([0.5, 0, 2.0])), status(k - 1, [0.015, 0, 0]))
+        est = core.update(
+            state_with_force(k, np.array([0.5, 0, 2.0])), status(k - 1, [0.015, 0, 0])
+        )
     assert est.mu_k == 0.0
 
 

@@ -83,7 +83,9 @@ def test_rejections() -> None:
 
 
 def test_polyline_and_csv_paths(tmp_path: Path) -> None:
-    poly = PlannerCore(_with_path(kind="polyline", points=((-0.04, 0.0), (0.0, 0.02), (0.03, 0.02))))
+    poly = PlannerCore(
+        _with_path(kind="polyline", points=((-0.04, 0.0), (0.0, 0.02), (0.03, 0.02)))
+    )
     assert poly.path.length == pytest.approx(math.hypot(0.04, 0.02) + 0.03, rel=1e-4)
     pts = [(0.55 + x, 0.01, 0.10) for x in np.linspace(-0.05, 0.05, 5)]
     f = tmp_path / "p.csv"

@@ -16,7 +16,12 @@ from tests.helpers import Presser, scenario_for
 
 KINDS = ["plane", "sine", "dome", "cylinder"]
 # a point of each surface where the normal is tilted (workpiece frame xy)
-TILTED_POINTS = {"plane": (0.02, 0.01), "sine": (0.01, 0.0), "dome": (0.04, 0.02), "cylinder": (0.05, 0.02)}
+TILTED_POINTS = {
+    "plane": (0.02, 0.01),
+    "sine": (0.01, 0.0),
+    "dome": (0.04, 0.02),
+    "cylinder": (0.05, 0.02),
+}
 
 
 def test_pinocchio_and_mujoco_agree_on_the_tip() -> None:
@@ -31,7 +36,9 @@ def test_pinocchio_and_mujoco_agree_on_the_tip() -> None:
         mujoco.mj_kinematics(sim.model, sim.data)
         p, R = kin.forward(q)
         worst_p = max(worst_p, float(np.abs(sim.data.site("tip_nominal").xpos - p).max()))
-        worst_r = max(worst_r, float(np.abs(sim.data.site("tip_nominal").xmat.reshape(3, 3) - R).max()))
+        worst_r = max(
+            worst_r, float(np.abs(sim.data.site("tip_nominal").xmat.reshape(3, 3) - R).max())
+        )
     assert worst_p < 1e-6
     assert worst_r < 1e-6
 

@@ -46,6 +46,13 @@ class SimNode(NodeBase):
         self.max_ticks = int(round(cfg.scenario.run.max_time / cfg.scenario.run.dt))
         self._truth = b""
         self._truth_tick = -1
+        if cfg.scenario.mode == "lockstep":
+            self.commands = Channel(
+                self.session, self.keys.robot_command, JointVelocityCommand, self.track
+            )
+        else:
+            self.latest = Latest(self.session, self.keys.robot_command)
+            self.track(self.latest.undeclare)
 
     # ---------------------------------------------------------------------------------------
     def publish(self) -> None:
@@ -87,7 +94,7 @@ class SimNode(NodeBase):
 
     def run_lockstep(self) -> int:
         """Block on the command channel; a watchdog thread re-sends and times out."""
-        commands = Channel(self.session, self.keys.robot_command, JointVelocityCommand, self.track)
+        commands = self.commands
         timeout = self.cfg.scenario.run.lockstep_timeout
         self._progress = time.monotonic()
         self._payload_lock = threading.Lock()
@@ -97,6 +104,7 @@ class SimNode(NodeBase):
         watchdog.start()
         while not self.stop_event.is_set() and self.core.tick < self.max_ticks:
             cmd = commands.recv()
+            self.dropped = commands.dropped
             if self._failure:
                 break
             if cmd.tick != self.core.tick:
@@ -128,8 +136,7 @@ class SimNode(NodeBase):
                     self.pub_truth.put(self._truth)
 
     def run_realtime(self) -> int:
-        latest = Latest(self.session, self.keys.robot_command)
-        self.track(latest.undeclare)
+        latest = self.latest
         dt = self.cfg.scenario.run.dt
         timeout = self.cfg.scenario.robot.command_timeout
         cmd_dq = np.zeros(7)

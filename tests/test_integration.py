@@ -1,0 +1,199 @@
+"""Integration: every service as its own OS process, real traces, measured results."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.runfolder import CONTRACT_COLUMNS, read_samples_csv
+
+pytestmark = pytest.mark.integration
+ROOT = Path(__file__).resolve().parent.parent
+RUNS = (
+    Path(os.environ.get("FORCETRACE_TEST_RUNS", "/tmp/forcetrace-test-runs")) / uuid.uuid4().hex[:8]
+)
+BUILTINS = ["plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross"]
+
+
+def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, env=env, capture_output=True,
+        text=True, timeout=timeout,
+    )  # fmt: skip
+
+
+@cache
+def run_scenario(name: str, *overrides: str, inprocess: bool = False) -> Path:
+    tag = "-".join([name, *[o.replace("=", "_").replace(".", "_") for o in overrides]])
+    out = RUNS / (tag + ("-inprocess" if inprocess else ""))
+    args = [
+        "run",
+        name,
+        "--out",
+        str(out),
+        "--no-report",
+        "--namespace",
+        f"ft-it/{uuid.uuid4().hex}",
+    ]
+    for o in overrides:
+        args += ["--set", o]
+    if inprocess:
+        args.append("--inprocess")
+    res = cli(*args)
+    assert res.returncode == 0, res.stdout + res.stderr
+    return out
+
+
+def metrics(out: Path) -> dict:
+    return json.loads((out / "metrics.json").read_text())
+
+
+@pytest.mark.parametrize("name", BUILTINS)
+def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
+    out = run_scenario(name)
+    m = metrics(out)
+    path_limit = 0.15 if name.startswith("plate") else 0.5
+    assert m["path_error_rms_mm"] <= path_limit, m
+    assert m["force_error_rms_n"] <= 0.15, m
+    assert m["normal_error_rms_deg"] <= 3.0, m
+    assert m["no_contact_ticks"] == 0, m
+    assert m["coverage"] >= 0.95, m
+    assert m["transport"] == "zenoh"
+    cols = read_samples_csv(out / "samples.csv")
+    assert list(cols)[: len(CONTRACT_COLUMNS)] == CONTRACT_COLUMNS
+    assert set(cols["phase"]) >= {"approach", "seek", "press", "trace", "retract", "done"}
+    assert (out / "scenario.toml").is_file() and "[workpiece]" in (
+        out / "scenario.toml"
+    ).read_text()
+
+
+@pytest.mark.parametrize("name", ["dome_arc", "cylinder_cross"])
+def test_fixed_normal_baseline_is_at_least_3x_worse(name: str) -> None:
+    """The fixed normal puts the contact point r * |n - N| away from where the controller
+    believes it is. Over the apex that offset lies along the path, so the distance to the
+    path *curve* cannot see it (README); the distance to the desired point of the same tick
+    (tracking error) does, and so do the normal and force errors."""
+    est = metrics(run_scenario(name))
+    fixed = metrics(run_scenario(name, "task.normal_update=false"))
+    assert fixed["tracking_error_rms_mm"] >= 3 * est["tracking_error_rms_mm"], (fixed, est)
+    assert fixed["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
+    assert fixed["force_error_rms_n"] >= 3 * est["force_error_rms_n"]
+
+
+def test_inprocess_and_distributed_give_identical_samples() -> None:
+    a = read_samples_csv(run_scenario("dome_arc") / "samples.csv")
+    b = read_samples_csv(run_scenario("dome_arc", inprocess=True) / "samples.csv")
+    assert len(a["t"]) == len(b["t"]) > 5000
+    assert (a["phase"] == b["phase"]).all()
+    for key in a:
+        if key == "phase":
+            continue
+        assert np.array_equal(np.isnan(a[key]), np.isnan(b[key])), key
+        diff = np.nanmax(np.abs(a[key] - b[key])) if len(a[key]) else 0.0
+        assert diff <= 1e-9, (key, diff)
+
+
+def test_bad_scenario_exits_2_naming_the_key(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[workpiece]\nkind = "plane"\nfriction = 7.0\n')
+    res = cli("run", str(bad), "--out", str(tmp_path / "out"))
+    assert res.returncode == 2
+    assert "workpiece.friction" in res.stderr and "must be in [0.0, 2.0]" in res.stderr
+    assert not (tmp_path / "out").exists()  # nothing started
+    res = cli("run", "plate_line", "--set", "path.spede=0.01", "--out", str(tmp_path / "o2"))
+    assert res.returncode == 2 and "path.spede" in res.stderr
+    res = cli("run", "plate_line", "--set", "path.end=[0.5, 0.0]", "--out", str(tmp_path / "o3"))
+    assert res.returncode == 2 and "off the plane surface" in res.stderr
+
+
+def _procs_with(marker: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if marker in cmd and "services." in cmd:
+            pids.append(int(entry.name))
+    return pids
+
+
+def _start(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen[str], str, Path]:
+    ns = f"ft-sup/{uuid.uuid4().hex}"
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "run", "dome_arc", "--out", str(out), "--no-report",
+         "--namespace", ns, *extra],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, RERUN_ANALYTICS="0"),
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(_procs_with(ns)) < 4:
+        time.sleep(0.1)
+    assert len(_procs_with(ns)) == 4, "the four services did not start"
+    return proc, ns, out
+
+
+def _wait_gone(ns: str, seconds: float) -> list[int]:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and _procs_with(ns):
+        time.sleep(0.05)
+    return _procs_with(ns)
+
+
+def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
+    proc, ns, out = _start(tmp_path)
+    time.sleep(3.0)  # well into the run
+    victim = next(p for p in _procs_with(ns)
+                  if b"services.estimator" in Path(f"/proc/{p}/cmdline").read_bytes())  # fmt: skip
+    os.kill(victim, signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 1
+    assert "service 'estimator' failed" in stderr
+    assert "last lines of its log" in stderr
+    assert _wait_gone(ns, 5) == []  # no orphans
+
+
+def test_ctrl_c_stops_everything_quickly_with_a_complete_run_folder(tmp_path: Path) -> None:
+    proc, ns, out = _start(tmp_path)
+    time.sleep(3.0)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=30)
+    assert proc.returncode == 130
+    assert _wait_gone(ns, 2.0) == []
+    assert time.monotonic() - t0 < 2.0 + 3.0  # services down in 2 s; folder written after
+    m = metrics(out)
+    assert m["interrupted"] is True
+    cols = read_samples_csv(out / "samples.csv")
+    assert len(cols["t"]) > 500
+
+
+def test_a_killed_launcher_leaves_no_orphans(tmp_path: Path) -> None:
+    proc, ns, _ = _start(tmp_path)
+    proc.kill()
+    proc.communicate(timeout=10)
+    assert _wait_gone(ns, 5.0) == []
+
+
+def test_realtime_run_keeps_the_clock() -> None:
+    out = run_scenario("plate_line", "mode=realtime", "path.end=[-0.03, 0.0]")
+    m = metrics(out)
+    assert m["mode"] == "realtime"
+    assert 0.8 < m["realtime_factor"] <= 1.05, m
+    assert m["late_ticks"] >= 0
+    assert m["path_error_rms_mm"] <= 0.5
+    assert m["no_contact_ticks"] == 0

@@ -1,0 +1,140 @@
+"""In-process Zenoh tests: real sessions on explicit loopback endpoints, multicast off."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from common.config import RunConfig, load_scenario
+from common.keys import Keys
+from common.messages import JointVelocityCommand, RobotState, now_ns
+from common.node import NodeConfig
+from common.transport import ZenohArgs, open_session
+from services.launcher import free_port
+from services.robot_sim.node import SimNode
+
+
+def sessions() -> tuple[zenoh.Session, zenoh.Session]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = open_session(ZenohArgs(listen=(endpoint,)))
+    client = open_session(ZenohArgs(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)))
+    return server, client
+
+
+def node_config(namespace: str, mode: str, max_time: float) -> NodeConfig:
+    sc = load_scenario("plate_line", [f"mode={mode}"])
+    sc = dataclasses.replace(sc, run=RunConfig(max_time=max_time, lockstep_timeout=5.0))
+    return NodeConfig(scenario=sc, zenoh=ZenohArgs(), namespace=namespace)
+
+
+def command(tick: int, dq: np.ndarray) -> bytes:
+    return JointVelocityCommand(tick=tick, stamp=tick * 1e-3, wall_ns=now_ns(), dq=dq).encode()
+
+
+def start(node: SimNode) -> threading.Thread:
+    t = threading.Thread(target=node.run, daemon=True)
+    t.start()
+    return t
+
+
+def test_lockstep_1000_ticks_in_order(namespace: str) -> None:
+    server, client = sessions()
+    keys = Keys(namespace)
+    node = SimNode(node_config(namespace, "lockstep", 1.0), server)
+    states = client.declare_subscriber(keys.robot_state, zenoh.handlers.FifoChannel(4096))
+    time.sleep(0.3)  # let the subscription reach the node's session
+    pub = client.declare_publisher(keys.robot_command)
+    thread = start(node)
+    received: list[int] = []
+    dq = np.array([0.05, 0, 0, 0, 0, 0, 0])
+    try:
+        deadline = time.monotonic() + 60
+        while len(received) < 1001 and time.monotonic() < deadline:
+            st = RobotState.decode(states.recv().payload.to_bytes())
+            if received and st.tick == received[-1]:
+                continue  # a re-send while we were slow
+            received.append(st.tick)
+            if st.tick < 1000:
+                pub.put(command(st.tick, dq))
+        thread.join(timeout=10)
+        assert received == list(range(1001))
+        assert node.core.tick == 1000
+        assert node.core.data.qvel[0] == pytest.approx(0.05, rel=0.05)  # it really moved
+    finally:
+        node.stop_event.set()
+        states.undeclare()
+        pub.undeclare()
+        node.close()
+        client.close()
+        server.close()
+
+
+def test_bad_command_dropped_and_counted_not_applied(namespace: str) -> None:
+    server, client = sessions()
+    keys = Keys(namespace)
+    node = SimNode(node_config(namespace, "lockstep", 0.002), server)
+    pub = client.declare_publisher(keys.robot_command)
+    states = client.declare_subscriber(keys.robot_state, zenoh.handlers.FifoChannel(64))
+    time.sleep(0.3)
+    thread = start(node)
+    try:
+        pub.put(b"\x00garbage")
+        raw = msgpack.unpackb(command(0, np.ones(7)))
+        raw["_v"] = 7  # unknown schema version
+        pub.put(msgpack.packb(raw))
+        time.sleep(0.3)
+        assert node.core.tick == 0  # nothing applied
+        pub.put(command(0, np.zeros(7)))
+        pub.put(command(1, np.zeros(7)))
+        thread.join(timeout=10)
+        assert not thread.is_alive()
+        assert node.core.tick == 2
+        assert node.dropped == 2
+    finally:
+        node.stop_event.set()
+        states.undeclare()
+        pub.undeclare()
+        node.close()
+        client.close()
+        server.close()
+
+
+def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
+    server, client = sessions()
+    keys = Keys(namespace)
+    node = SimNode(node_config(namespace, "realtime", 1.5), server)
+    pub = client.declare_publisher(keys.robot_command)
+    states = client.declare_subscriber(keys.robot_state, zenoh.handlers.RingChannel(8))
+    time.sleep(0.3)
+    thread = start(node)
+    try:
+        dq = np.array([0.3, 0, 0, 0, 0, 0, 0])
+        t_end = time.monotonic() + 0.4
+        moving = None
+        while time.monotonic() < t_end:
+            pub.put(command(node.core.tick, dq))
+            time.sleep(0.002)
+            moving = node.core.state()
+        assert moving is not None and moving.dq[0] > 0.2 and not moving.stale
+        time.sleep(0.25)  # >> 20 ms without commands
+        st1 = node.core.state()
+        time.sleep(0.1)
+        st2 = node.core.state()
+        assert st1.stale and st2.stale
+        assert abs(st2.dq[0]) < 1e-3
+        assert abs(st2.q[0] - st1.q[0]) < 1e-4  # it does not creep
+        assert node.stale_events == 1
+        thread.join(timeout=5)
+    finally:
+        node.stop_event.set()
+        states.undeclare()
+        pub.undeclare()
+        node.close()
+        client.close()
+        server.close()
