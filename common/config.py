@@ -205,6 +205,7 @@ class ControllerConfig:
     settle_time: float = 0.3  # s, press before tracing starts
     retract_distance: float = 0.02  # m
     compensate_deflection: bool = True  # use the probe's calibrated stiffness
+    task_point: str = "contact"  # in contact: "contact" (no slip on alignment) | "ball"
 
     def __post_init__(self) -> None:
         for name in ("k_ee", "k_adm", "approach_speed", "seek_speed", "contact_force"):
@@ -215,6 +216,7 @@ class ControllerConfig:
         _in_range("controller.approach_offset", self.approach_offset, 0.0, 0.05)
         _in_range("controller.approach_tolerance", self.approach_tolerance, 1e-5, 0.01)
         _in_range("controller.retract_distance", self.retract_distance, 0.0, 0.2)
+        _choice("controller.task_point", self.task_point, ("contact", "ball"))
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from common.errors import ConfigError
 
 DEFAULT_PREFIX = "forcetrace"
+TELEMETRY_EVERY = 20  # ticks: 50 Hz telemetry for dashboards, so they never load the loop
 
 
 def default_namespace(robot_name: str) -> str:
@@ -72,6 +73,14 @@ class Keys:
     def run_control(self) -> str:
         return self._k("run/control")
 
+    def telemetry(self, topic: str) -> str:
+        """Decimated copies (every TELEMETRY_EVERY ticks) of a per-tick topic, for dashboards."""
+        return self._k(f"telemetry/{topic}")
+
+    @property
+    def telemetry_all(self) -> str:
+        return self._k("telemetry/*")
+
     def heartbeat(self, service: str) -> str:
         return self._k(f"heartbeat/{service}")
 
@@ -99,6 +108,7 @@ class Keys:
             (self.controller_status, "ControllerStatus", "controller -> estimator, planner"),
             (self.phase, "PhaseChange", "controller -> launcher, dashboard (on change)"),
             (self.run_control, "RunControl", "launcher -> all"),
+            (self.telemetry_all, "(as the source)", "state/truth/estimate/status every 20 ticks"),
             (self.heartbeat_all, "msgpack {service, tick}", "each service, 4 Hz: last tick"),
             (self.alive_all, "liveliness", "one token per running service"),
         ]

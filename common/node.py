@@ -17,7 +17,7 @@ import zenoh
 
 from common.config import Scenario, load_scenario
 from common.errors import ConfigError, ForcetraceError, NodeStop
-from common.keys import Keys, default_namespace
+from common.keys import TELEMETRY_EVERY, Keys, default_namespace
 from common.messages import RunControl
 from common.transport import ZenohArgs, add_zenoh_args, open_session, zenoh_args_from
 
@@ -146,6 +146,16 @@ class NodeBase:
                     return
 
         threading.Thread(target=beat, name=f"{self.service}-heartbeat", daemon=True).start()
+
+    def telemetry_publisher(self, topic: str):  # type: ignore[no-untyped-def]
+        """A function(tick, payload) that republishes every TELEMETRY_EVERY-th tick."""
+        pub = self.publisher(self.keys.telemetry(topic))
+
+        def put(tick: int, payload: bytes) -> None:
+            if tick % TELEMETRY_EVERY == 0:
+                pub.put(payload)
+
+        return put
 
     def publisher(self, key: str) -> zenoh.Publisher:
         pub = self.session.declare_publisher(key, express=True)

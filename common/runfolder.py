@@ -178,6 +178,8 @@ def compute_metrics(
         force_error_max_n=float(np.max(np.abs(f_err))),
         normal_error_rms_deg=float(np.sqrt(np.mean(ang**2))),
         normal_error_max_deg=float(np.max(ang)),
+        alignment_rms_deg=float(np.sqrt(np.mean(cols["alignment_deg"][trace] ** 2))),
+        alignment_max_deg=float(np.max(cols["alignment_deg"][trace])),
         no_contact_fraction=float(1.0 - in_contact.mean()),
         no_contact_ticks=int((~in_contact).sum()),
         coverage=_coverage(contact_pts, path, coverage_tol),

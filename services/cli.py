@@ -203,7 +203,7 @@ def _finish_report(out: Path, args: argparse.Namespace, compare: bool = False) -
         return
     try:
         write_report(out, compare=compare)
-    except ForcetraceError as exc:
+    except (ForcetraceError, OSError, ValueError) as exc:  # the run folder stands without it
         log.warning("report not written: %s", exc)
 
 
@@ -235,10 +235,21 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the default scenario (dome, mu 0.3) in real-time mode")
     common(d, "dome_arc")
     d.set_defaults(func=cmd_demo)
+    rp = sub.add_parser("report", help="plots and report.md for a run or compare folder")
+    rp.add_argument("run_dir")
+    rp.set_defaults(func=cmd_report)
     k = sub.add_parser("keys", help="list the Zenoh key expressions")
     k.add_argument("--namespace", default="forcetrace/panda")
     k.set_defaults(func=lambda a: _print_keys(a.namespace))
     return p
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from dashboards.report import write_report
+
+    path = write_report(Path(args.run_dir), compare=(Path(args.run_dir) / "compare.json").exists())
+    _out(f"report: {path}")
+    return 0
 
 
 def _print_keys(namespace: str) -> int:

@@ -327,8 +327,10 @@ class Launcher:
             )
         samples = assemble_samples(self.out / "records")
         late = self._late_ticks()
+        # the simulator's loop time (from its first tick), not the processes' start-up
+        loop_s = float(self._sim_summary().get("loop_wall_s", t_end - t0))
         return DistributedResult(
-            samples=samples, path=path, wall_s=t_end - t0, late_ticks=late,
+            samples=samples, path=path, wall_s=loop_s, late_ticks=late,
             interrupted=interrupted,
         )  # fmt: skip
 

@@ -126,7 +126,7 @@ def _procs_with(marker: str) -> list[int]:
             cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
-        if marker in cmd and "services." in cmd:
+        if marker in cmd and "-m services." in cmd and "services.cli" not in cmd:
             pids.append(int(entry.name))
     return pids
 

@@ -91,8 +91,9 @@ def test_nan_and_inf_rejected_naming_the_field() -> None:
 
 
 def test_nan_allowed_only_where_declared_but_never_inf() -> None:
-    g = GroundTruth(tick=0, stamp=0.0, wall_ns=0, contact_pos_w=np.full(3, np.nan),
-                    normal_w=np.full(3, np.nan), force_w=np.zeros(3), ball_pos_w=np.zeros(3))  # fmt: skip
+    nan3 = np.full(3, np.nan)
+    g = GroundTruth(tick=0, stamp=0.0, wall_ns=0, contact_pos_w=nan3, normal_w=nan3.copy(),
+                    force_w=np.zeros(3), ball_pos_w=np.zeros(3))  # fmt: skip
     assert np.isnan(GroundTruth.decode(g.encode()).contact_pos_w).all()
     with pytest.raises(MessageError, match="contact_pos_w: must not hold Inf"):
         GroundTruth(tick=0, stamp=0.0, wall_ns=0, contact_pos_w=np.full(3, np.inf),

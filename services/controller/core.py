@@ -175,7 +175,17 @@ class ControllerCore:
             speed = norm3(v_total)
             if speed > MAX_TIP_SPEED:
                 v_total = v_total * (MAX_TIP_SPEED / speed)
-            dq_task, Jp = self._pinv_solve(Jv, v_total)
+            # Task point: the probe's material point at the contact (x_ee - r n) when in
+            # contact, the ball centre before. Rotating about the contact point does not make
+            # the ball slide, so the null-space alignment cannot slip the contact.
+            if cfg.task_point == "contact" and self.phase in ("press", "trace"):
+                l = -self.radius * np.asarray(n)
+                Jt = (
+                    Jv - np.array([[0.0, -l[2], l[1]], [l[2], 0.0, -l[0]], [-l[1], l[0], 0.0]]) @ Jw
+                )
+            else:
+                Jt = Jv
+            dq_task, Jp = self._pinv_solve(Jt, v_total)
             n_align = self.n0 if self.phase in ("approach", "seek", "press") else n
             grad_g = -Jw.T @ cross3(a, n_align)  # eq. 49: -J_w^T [n_ee]x n
             alpha = cfg.alpha_free if self.phase == "approach" else cfg.alpha
@@ -184,7 +194,7 @@ class ControllerCore:
             J6J6t = J6 @ J6.T + self._lambda2 * np.eye(6)
             posture = posture - J6.T @ np.linalg.solve(J6J6t, J6 @ posture)
             rho = alpha * grad_g + posture
-            dq = dq_task + rho - Jp @ (Jv @ rho)  # eq. 25
+            dq = dq_task + rho - Jp @ (Jt @ rho)  # eq. 25
             scale = np.max(np.abs(dq) / self.kin.dq_max)
             if scale > 1.0:
                 dq = dq / scale

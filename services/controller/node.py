@@ -50,6 +50,7 @@ class ControllerNode(NodeBase):
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_cmd = self.publisher(self.keys.robot_command)
         self.pub_phase = self.publisher(self.keys.phase)
+        self.telemetry = self.telemetry_publisher("status")
         self.core: ControllerCore | None = None
 
     def run(self) -> int:
@@ -77,6 +78,7 @@ class ControllerNode(NodeBase):
             cached = (status.encode(), cmd.encode())
             self.pub_status.put(cached[0])
             self.pub_cmd.put(cached[1])
+            self.telemetry(k, cached[0])
             if self.record is not None:
                 self.record.append(cached[0])
             self.last_tick = k

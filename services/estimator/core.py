@@ -22,8 +22,9 @@ Choices where the paper is silent or unsafe (README "Estimator choices"; paper-n
   while fewer than m samples exist the average runs over those present (mu0 only until the
   first sample), so the first moving estimates are not pulled toward mu0.
 - The static branch (f_n = f_s) would let any direction inside the friction cone through;
-  the normal is only updated in the trace phase, when ||f_s|| > f_min, and when the new raw
-  normal lies within max_step_deg of the current estimate. Before that the estimate is the
+  the normal is only updated in the trace phase, while moving (||v_hat|| > v_eps; at rest it
+  is held), when ||f_s|| > f_min, and when the new raw normal lies within max_step_deg of the
+  current estimate. Before that the estimate is the
   controller's reference normal N (held during the initial press).
 - The raw per-tick normal is smoothed (time constant filter_tau): the noise of one F/T sample
   is ~1 deg at 2 N. ``filter = "double"`` (Brown's double exponential smoothing) has no lag
@@ -131,6 +132,8 @@ class EstimatorCore:
             self._s2 = self.n_hat.copy()
         elif not loaded or min(self._count, cfg.window) < self._warmup:
             pass  # too little force, or mu not learned yet: hold the estimate
+        elif cfg.method == "friction" and not moving:
+            pass  # static branch (step 6): any direction in the friction cone fits; hold
         elif float(np.dot(n_raw, self.n_hat)) >= self._cos_max:
             a = self._alpha
             if cfg.filter == "double":  # Brown's double smoothing: no lag on a steady turn

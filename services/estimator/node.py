@@ -37,6 +37,7 @@ class EstimatorNode(NodeBase):
             ring=not self.lockstep,
         )
         self.pub = self.publisher(self.keys.estimate)
+        self.telemetry = self.telemetry_publisher("estimate")
 
     def run(self) -> int:
         cached = b""
@@ -56,6 +57,7 @@ class EstimatorNode(NodeBase):
                     status = self.statuses.drain()
                 cached = self.core.update(state, status).encode()
                 self.pub.put(cached)
+                self.telemetry(k, cached)
                 if self.record is not None:
                     self.record.append(cached)
                 self.last_tick = k

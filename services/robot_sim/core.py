@@ -95,9 +95,11 @@ class SimCore:
         if dq_cmd.shape != (7,) or not np.isfinite(dq_cmd).all():
             dq_cmd = np.zeros(7)
             stale = True
-        dq, clamped = self.clamp_command(dq_cmd)
         d = self.data
         q = d.qpos[:7]
+        if stale and not self.last_stale:
+            self.q_ref = q.copy()  # stop where the arm is, not where the last command led
+        dq, clamped = self.clamp_command(dq_cmd)
         self.q_ref = np.clip(
             self.q_ref + dq * self.dt, q - MAX_TRACKING_ERROR, q + MAX_TRACKING_ERROR
         )

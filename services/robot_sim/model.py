@@ -50,7 +50,8 @@ def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
 
     Breakpoints are placed so that the tangent's direction varies by at most
     ``cfg.facet_deg`` within a facet, and facets are at most ``MAX_FACET_LENGTH`` long; a
-    chord's normal then deviates from the analytic normal by at most that much. MuJoCo collides spheres with convex shapes only, and a
+    chord's normal then deviates from the analytic normal by at most that much. MuJoCo
+    collides spheres with convex shapes only, and a
     height field chattered (paper-notes), hence boxes.
     """
     a, lam = cfg.amplitude, cfg.wavelength

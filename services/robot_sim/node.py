@@ -40,6 +40,8 @@ class SimNode(NodeBase):
         self.core = SimCore(cfg.scenario)
         self.pub_state = self.publisher(self.keys.robot_state)
         self.pub_truth = self.publisher(self.keys.sim_truth)
+        self.tele_state = self.telemetry_publisher("state")
+        self.tele_truth = self.telemetry_publisher("truth")
         self.dropped = 0
         self.late_ticks = 0
         self.stale_events = 0
@@ -57,12 +59,15 @@ class SimNode(NodeBase):
     # ---------------------------------------------------------------------------------------
     def publish(self) -> None:
         tick = self.core.tick
-        self.pub_state.put(self.core.state(self.late_ticks, self.dropped).encode())
+        state = self.core.state(self.late_ticks, self.dropped).encode()
+        self.pub_state.put(state)
         if tick != self._truth_tick:  # ground truth of a tick is computed once
             self._truth = self.core.truth().encode()
             self._truth_tick = tick
             if self.record is not None:
                 self.record.append(self._truth)
+            self.tele_state(tick, state)
+            self.tele_truth(tick, self._truth)
         self.pub_truth.put(self._truth)
         self.last_tick = tick
 
@@ -75,13 +80,15 @@ class SimNode(NodeBase):
             return None
 
     def run(self) -> int:
+        self._loop_t0 = time.monotonic()
         try:
             if self.cfg.scenario.mode == "lockstep":
                 return self.run_lockstep()
             return self.run_realtime()
         finally:
             self.summary = {
-                "ticks": self.core.tick, "late_ticks": self.late_ticks,
+                "ticks": self.core.tick, "loop_wall_s": time.monotonic() - self._loop_t0,
+                "late_ticks": self.late_ticks,
                 "stale_events": self.stale_events, "dropped": self.dropped,
                 "clamped": self.core.clamped_count,
             }  # fmt: skip
@@ -109,6 +116,8 @@ class SimNode(NodeBase):
                 break
             if cmd.tick != self.core.tick:
                 continue  # a duplicate for an older tick
+            if self.core.tick == 0:
+                self._loop_t0 = time.monotonic()  # lockstep time runs from the first command
             with self._payload_lock:
                 self.core.step(cmd.dq)
                 self.publish()

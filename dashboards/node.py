@@ -1,0 +1,135 @@
+"""The dashboard node: Zenoh telemetry in, Rerun out (spawn / connect / serve / save).
+
+    python -m dashboards --namespace forcetrace/panda --scenario dome_arc [--spawn]
+        [--connect rerun+http://127.0.0.1:9876/proxy] [--serve] [--save recording.rrd]
+
+Without a mode flag it spawns a native viewer where a display exists, else serves the web
+viewer and logs its URL. Rerun's usage analytics are off (RERUN_ANALYTICS=0) unless the
+environment says otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import time
+
+import rerun as rr
+import zenoh
+
+from common.config import load_scenario
+from common.errors import MessageError
+from common.keys import Keys, default_namespace
+from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
+from common.node import NodeBase, NodeConfig, build_parser, serve, setup_logging
+from common.transport import zenoh_args_from
+from dashboards.live import DashboardCore
+
+log = logging.getLogger(__name__)
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+TYPES = {
+    "state": RobotState,
+    "truth": GroundTruth,
+    "estimate": Estimate,
+    "status": ControllerStatus,
+}
+
+
+class DashboardNode(NodeBase):
+    service = "dashboard"
+
+    def __init__(self, cfg: NodeConfig, args: argparse.Namespace) -> None:
+        super().__init__(cfg)
+        self.rec = rr.RecordingStream("forcetrace", recording_id=cfg.namespace)
+        sinks: list = []
+        if args.save:
+            sinks.append(rr.FileSink(args.save))
+        url = None
+        if args.serve:
+            self.grpc_url = self.rec.serve_grpc(grpc_port=args.grpc_port or None)
+            rr.serve_web_viewer(
+                web_port=args.web_port or None, open_browser=False, connect_to=self.grpc_url
+            )
+            log.info(
+                "web viewer: http://127.0.0.1:%s/?url=%s", args.web_port or 9090, self.grpc_url
+            )
+        if args.spawn:
+            rr.spawn(connect=False, port=args.grpc_port or 9876)
+            url = f"rerun+http://127.0.0.1:{args.grpc_port or 9876}/proxy"
+        if args.connect:
+            url = args.connect
+        if url:
+            sinks.append(rr.GrpcSink(url))
+        if sinks:
+            self.rec.set_sinks(*sinks)
+        self.core = DashboardCore(cfg.scenario, self.rec)
+        self._sub = self.session.declare_subscriber(
+            self.keys.telemetry_all, zenoh.handlers.RingChannel(256)
+        )
+        self.track(self._sub.undeclare)
+        path_sub = self.session.declare_subscriber(self.keys.path, zenoh.handlers.RingChannel(4))
+        self.track(path_sub.undeclare)
+        self._path_sub = path_sub
+        self.prefix = self.keys.telemetry("")
+
+    def _try_path(self) -> None:
+        sample = self._path_sub.try_recv()
+        payload = sample.payload.to_bytes() if sample is not None else None
+        if payload is None:
+            for reply in self.session.get(self.keys.path, timeout=0.2):
+                if reply.ok is not None:
+                    payload = reply.ok.payload.to_bytes()
+                    break
+        if payload is not None:
+            try:
+                self.core.on_path(PathMsg.decode(payload))
+            except MessageError as exc:
+                log.warning("bad path message: %s", exc)
+
+    def run(self) -> int:
+        last_path_try = 0.0
+        try:
+            while not self.stop_event.is_set():
+                if self.core.path is None and time.monotonic() - last_path_try > 0.5:
+                    last_path_try = time.monotonic()
+                    self._try_path()
+                sample = self._sub.try_recv()
+                if sample is None:
+                    time.sleep(0.005)
+                    continue
+                topic = str(sample.key_expr)[len(self.prefix) :]
+                cls = TYPES.get(topic)
+                if cls is None:
+                    continue
+                try:
+                    msg = cls.decode(sample.payload.to_bytes())
+                except MessageError as exc:
+                    log.warning("dropped bad %s telemetry: %s", topic, exc)
+                    continue
+                getattr(self.core, f"on_{topic}")(msg)
+                self.last_tick = msg.tick
+        finally:
+            self.rec.flush()
+            log.info("dashboard stops: logged %s", self.core.counts)
+        return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser("dashboard", __doc__ or "")
+    parser.add_argument("--spawn", action="store_true", help="spawn a native viewer")
+    parser.add_argument("--connect", default=None, help="gRPC URL of a running viewer")
+    parser.add_argument("--serve", action="store_true", help="serve the web viewer")
+    parser.add_argument("--save", default=None, metavar="FILE.rrd")
+    parser.add_argument("--grpc-port", type=int, default=0)
+    parser.add_argument("--web-port", type=int, default=0)
+    args = parser.parse_args(argv)
+    setup_logging(args.log_level, "dashboard")
+    if not (args.spawn or args.connect or args.serve or args.save):
+        args.spawn = bool(os.environ.get("DISPLAY"))
+        args.serve = not args.spawn
+    scenario = load_scenario(args.scenario, args.set)
+    ns = args.namespace or default_namespace(scenario.robot.name)
+    cfg = NodeConfig(scenario=scenario, zenoh=zenoh_args_from(args), namespace=Keys(ns).namespace)
+    return serve(DashboardNode(cfg, args))

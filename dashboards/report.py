@@ -1,0 +1,205 @@
+"""The run report: PNG plots (matplotlib) and report.md, from a run or compare folder.
+
+``forcetrace report RUN_DIR`` (also run at the end of ``run`` and ``compare``):
+- ``plots/path_normals.png``: the 3-D trace with estimated vs true normals (cf. Fig. 7),
+- ``plots/errors.png``: path error and normal force against time (cf. Fig. 8; a compare
+  folder overlays the variants),
+- ``plots/normal_error.png``: the normal angle error,
+- ``plots/mu.png``: mu_hat against the true friction coefficient,
+- ``report.md``: the metrics table and the plots.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common.errors import ForcetraceError  # noqa: E402
+from common.runfolder import _point_to_polyline, read_samples_csv  # noqa: E402
+
+METRIC_ROWS = [
+    ("path_error_rms_mm", "path error RMS [mm]", ".4f"),
+    ("path_error_max_mm", "path error max [mm]", ".3f"),
+    ("tracking_error_rms_mm", "tracking error RMS [mm]", ".3f"),
+    ("force_error_rms_n", "normal force error RMS [N]", ".4f"),
+    ("normal_error_rms_deg", "normal error RMS [deg]", ".3f"),
+    ("normal_error_max_deg", "normal error max [deg]", ".2f"),
+    ("no_contact_ticks", "trace ticks without contact", "d"),
+    ("coverage", "path coverage", ".3f"),
+    ("mu_hat_final", "mu_hat at the end", ".3f"),
+    ("realtime_factor", "real-time factor", ".2f"),
+]
+
+
+class Run:
+    """One run folder's data, trace phase selected."""
+
+    def __init__(self, folder: Path) -> None:
+        if not (folder / "samples.csv").is_file():
+            raise ForcetraceError(f"{folder} is not a run folder (no samples.csv)")
+        self.folder = folder
+        self.cols = read_samples_csv(folder / "samples.csv")
+        self.metrics: dict[str, Any] = json.loads((folder / "metrics.json").read_text())
+        self.scenario = tomllib.loads((folder / "scenario.toml").read_text())
+        z = np.load(folder / "path.npz")
+        self.path_points = z["points"]
+        c = self.cols
+        self.trace = c["phase"] == "trace"
+        self.t = c["t"][self.trace] - (c["t"][self.trace][0] if self.trace.any() else 0.0)
+        self.cnt = np.stack([c["x_cnt"], c["y_cnt"], c["z_cnt"]], axis=1)[self.trace]
+        self.n_true = np.stack([c["n_true_x"], c["n_true_y"], c["n_true_z"]], axis=1)[self.trace]
+        self.n_hat = np.stack([c["n_hat_x"], c["n_hat_y"], c["n_hat_z"]], axis=1)[self.trace]
+        ok = ~np.isnan(self.cnt[:, 0])
+        self.path_err_mm = np.full(len(self.cnt), np.nan)
+        if ok.any():
+            self.path_err_mm[ok] = _point_to_polyline(self.cnt[ok], self.path_points) * 1e3
+        dots = np.clip(np.einsum("ij,ij->i", self.n_true, self.n_hat), -1.0, 1.0)
+        self.normal_err_deg = np.degrees(np.arccos(dots))
+
+    @property
+    def label(self) -> str:
+        return self.folder.name
+
+
+def _fig_path_normals(run: Run, out: Path) -> None:
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(projection="3d")
+    p = run.path_points * 1e3
+    ax.plot(p[:, 0], p[:, 1], p[:, 2], "k--", lw=1, label="desired path")
+    ok = ~np.isnan(run.cnt[:, 0])
+    c = run.cnt[ok] * 1e3
+    ax.plot(c[:, 0], c[:, 1], c[:, 2], color="tab:green", lw=1.5, label="true contact trace")
+    idx = np.flatnonzero(ok)[:: max(len(c) // 25, 1)]
+    scale = 8.0  # mm per unit normal
+    for name, normals, colour in (("true normal", run.n_true, "tab:blue"),
+                                  ("estimated normal", run.n_hat, "tab:red")):  # fmt: skip
+        q = run.cnt[idx] * 1e3
+        n = normals[idx] * scale
+        ax.quiver(q[:, 0], q[:, 1], q[:, 2], n[:, 0], n[:, 1], n[:, 2], color=colour, lw=1,
+                  label=name, arrow_length_ratio=0.15)  # fmt: skip
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("y [mm]")
+    ax.set_zlabel("z [mm]")
+    ax.set_title(f"{run.scenario.get('name', '')}: trace with estimated vs true normals")
+    ax.legend(loc="upper left", fontsize=8)
+    try:
+        ax.set_box_aspect(np.ptp(np.vstack([p, c]), axis=0) + 1e-3)
+    except ValueError:
+        pass
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def _fig_errors(runs: list[Run], out: Path) -> None:
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for run in runs:
+        a1.plot(run.t, run.path_err_mm, lw=1, label=run.label)
+        a2.plot(run.t, run.cols["f_n_true"][run.trace], lw=1, label=run.label)
+    f_des = runs[0].cols["f_des"][runs[0].trace]
+    if len(f_des):
+        a2.axhline(float(f_des[0]), color="k", ls="--", lw=1, label="desired force")
+    a1.set_ylabel("path error [mm]")
+    a1.set_title("distance from the true contact point to the desired path")
+    a2.set_ylabel("normal force [N]")
+    a2.set_xlabel("trace time [s]")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def _fig_normal_error(runs: list[Run], out: Path) -> None:
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    for run in runs:
+        ax.plot(run.t, run.normal_err_deg, lw=1, label=run.label)
+    ax.set_ylabel("normal angle error [deg]")
+    ax.set_xlabel("trace time [s]")
+    ax.set_title("angle between the normal in use and the true normal")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def _fig_mu(run: Run, out: Path) -> None:
+    fig, ax = plt.subplots(figsize=(9, 3.5))
+    ax.plot(run.t, run.cols["mu_hat"][run.trace], lw=1.2, label="mu_hat (moving average)")
+    mu = float(run.scenario.get("workpiece", {}).get("friction", np.nan))
+    ax.axhline(mu, color="k", ls="--", lw=1, label=f"true friction {mu}")
+    ax.set_ylabel("Coulomb mu")
+    ax.set_xlabel("trace time [s]")
+    ax.set_title("friction estimate")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def _metrics_table(runs: list[Run]) -> str:
+    head = "| metric | " + " | ".join(r.label for r in runs) + " |"
+    lines = [head, "|---|" + "---|" * len(runs)]
+    for key, label, fmt in METRIC_ROWS:
+        cells = []
+        for r in runs:
+            v = r.metrics.get(key)
+            cells.append(format(v, fmt) if isinstance(v, int | float) else "n/a")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_report(folder: Path, compare: bool = False) -> Path:
+    """Write plots/ and report.md into ``folder`` (a run or a compare folder)."""
+    folder = Path(folder)
+    if (folder / "samples.csv").is_file():
+        runs = [Run(folder)]
+    else:
+        subs = sorted(p for p in folder.iterdir() if (p / "samples.csv").is_file())
+        if not subs:
+            raise ForcetraceError(f"{folder} holds no run folder")
+        runs = [Run(p) for p in subs]
+        order = {"estimated": 0, "fixed_normal": 1, "raw_estimator": 2}
+        runs.sort(key=lambda r: order.get(r.label, 9))
+    plots = folder / "plots"
+    plots.mkdir(exist_ok=True)
+    main = runs[0]
+    _fig_path_normals(main, plots / "path_normals.png")
+    _fig_errors(runs, plots / "errors.png")
+    _fig_normal_error(runs, plots / "normal_error.png")
+    _fig_mu(main, plots / "mu.png")
+    name = main.scenario.get("name", folder.name)
+    md = [
+        f"# forcetrace report: {name}",
+        "",
+        f"Runs: {', '.join(r.label for r in runs)}. Trace phase only; SI units, base frame.",
+        "",
+        _metrics_table(runs),
+        "",
+        "## Trace and normals",
+        "![path and normals](plots/path_normals.png)",
+        "",
+        "## Path error and normal force"
+        + (" with and without the normal update" if compare else ""),
+        "![errors](plots/errors.png)",
+        "",
+        "## Normal angle error",
+        "![normal error](plots/normal_error.png)",
+        "",
+        "## Friction estimate",
+        "![mu](plots/mu.png)",
+        "",
+    ]
+    (folder / "report.md").write_text("\n".join(md))
+    return folder / "report.md"
