@@ -10,6 +10,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
+	-$(VENV)/bin/rerun analytics disable >/dev/null 2>&1
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -1,7 +1,7 @@
 """The dashboard node: Zenoh telemetry in, Rerun out (spawn / connect / serve / save).
 
     python -m dashboards --namespace forcetrace/panda --scenario dome_arc [--spawn]
-        [--connect rerun+http://127.0.0.1:9876/proxy] [--serve] [--save recording.rrd]
+        [--viewer-url rerun+http://127.0.0.1:9876/proxy] [--serve] [--save recording.rrd]
 
 Without a mode flag it spawns a native viewer where a display exists, else serves the web
 viewer and logs its URL. Rerun's usage analytics are off (RERUN_ANALYTICS=0) unless the
@@ -58,8 +58,8 @@ class DashboardNode(NodeBase):
         if args.spawn:
             rr.spawn(connect=False, port=args.grpc_port or 9876)
             url = f"rerun+http://127.0.0.1:{args.grpc_port or 9876}/proxy"
-        if args.connect:
-            url = args.connect
+        if args.viewer_url:
+            url = args.viewer_url
         if url:
             sinks.append(rr.GrpcSink(url))
         if sinks:
@@ -119,14 +119,14 @@ class DashboardNode(NodeBase):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser("dashboard", __doc__ or "")
     parser.add_argument("--spawn", action="store_true", help="spawn a native viewer")
-    parser.add_argument("--connect", default=None, help="gRPC URL of a running viewer")
+    parser.add_argument("--viewer-url", default=None, help="gRPC URL of a running viewer")
     parser.add_argument("--serve", action="store_true", help="serve the web viewer")
     parser.add_argument("--save", default=None, metavar="FILE.rrd")
     parser.add_argument("--grpc-port", type=int, default=0)
     parser.add_argument("--web-port", type=int, default=0)
     args = parser.parse_args(argv)
     setup_logging(args.log_level, "dashboard")
-    if not (args.spawn or args.connect or args.serve or args.save):
+    if not (args.spawn or args.viewer_url or args.serve or args.save):
         args.spawn = bool(os.environ.get("DISPLAY"))
         args.serve = not args.spawn
     scenario = load_scenario(args.scenario, args.set)

@@ -99,7 +99,8 @@ def _fig_path_normals(run: Run, out: Path) -> None:
     plt.close(fig)
 
 
-def _fig_errors(runs: list[Run], out: Path) -> None:
+def errors_figure(runs: list[Run]) -> plt.Figure:
+    """Path error and normal force against time (one line per run)."""
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for run in runs:
         a1.plot(run.t, run.path_err_mm, lw=1, label=run.label)
@@ -115,6 +116,11 @@ def _fig_errors(runs: list[Run], out: Path) -> None:
         a.grid(alpha=0.3)
         a.legend(fontsize=8)
     fig.tight_layout()
+    return fig
+
+
+def _fig_errors(runs: list[Run], out: Path) -> None:
+    fig = errors_figure(runs)
     fig.savefig(out, dpi=110)
     plt.close(fig)
 

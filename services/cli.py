@@ -12,7 +12,9 @@ import dataclasses
 import datetime as _dt
 import json
 import logging
+import os
 import signal
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -52,6 +54,7 @@ def execute_run(
     namespace: str | None = None,
     zargs: Any = None,
     log_level: str = "WARNING",
+    dashboard: list[str] | None = None,
 ) -> RunOutcome:
     """Run one scenario (distributed unless ``inprocess``) and write its run folder."""
     from services.planner.core import PlannerCore
@@ -66,7 +69,7 @@ def execute_run(
         from services.launcher import Launcher
 
         ns = namespace or default_namespace(scenario.robot.name)
-        launcher = Launcher(scenario, out, ns, zargs, log_level=log_level)
+        launcher = Launcher(scenario, out, ns, zargs, log_level=log_level, dashboard=dashboard)
         previous = {}
 
         def on_signal(signum: int, _frame: object) -> None:
@@ -111,6 +114,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     outcome = execute_run(
         scenario, out, inprocess=args.inprocess, namespace=args.namespace,
         zargs=zenoh_args_from(args), log_level=args.service_log_level,
+        dashboard=_dashboard_flags(args, out),
     )  # fmt: skip
     _finish_report(out, args)
     _out(f"{scenario.name}: {_summary(outcome.metrics)}")
@@ -182,15 +186,35 @@ def cmd_demo(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, ["mode=realtime", *args.set])
     out = Path(args.out) if args.out else default_out(scenario.name, "-demo")
     _out(f"demo: {scenario.name} in real-time mode, every service as its own process")
+    live = ["--spawn"] if os.environ.get("DISPLAY") else ["--serve", "--web-port", "9090"]
+    if not args.no_dashboard:
+        where = "a native viewer" if live == ["--spawn"] else "http://127.0.0.1:9090 (web viewer)"
+        _out(f"live dashboard: {where}")
     outcome = execute_run(
         scenario, out, namespace=args.namespace, zargs=zenoh_args_from(args),
-        log_level=args.service_log_level,
+        log_level=args.service_log_level, dashboard=_dashboard_flags(args, out, live),
     )  # fmt: skip
     _finish_report(out, args)
     _out(f"{scenario.name}: {_summary(outcome.metrics)}")
     _out(f"late ticks: {outcome.metrics.get('late_ticks', 'n/a')}")
     _out(f"run folder: {out}")
     return 130 if outcome.interrupted else 0
+
+
+def _dashboard_flags(
+    args: argparse.Namespace, out: Path, live: list[str] | None = None
+) -> list[str] | None:
+    """The dashboard process always saves recording.rrd (unless --no-dashboard)."""
+    if getattr(args, "no_dashboard", False) or getattr(args, "inprocess", False):
+        return None
+    return ["--save", str(out / "recording.rrd"), *(live or [])]
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    rrd = Path(args.run_dir) / "recording.rrd"
+    if not rrd.is_file():
+        raise ForcetraceError(f"no recording.rrd in {args.run_dir}")
+    return subprocess.call([str(Path(sys.executable).parent / "rerun"), str(rrd)])
 
 
 def _finish_report(out: Path, args: argparse.Namespace, compare: bool = False) -> None:
@@ -222,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--log-level", default="INFO")
         sp.add_argument("--service-log-level", default="INFO")
         sp.add_argument("--no-report", action="store_true", help="skip the plots and report.md")
+        sp.add_argument("--no-dashboard", action="store_true", help="no recording.rrd")
         add_zenoh_args(sp)
 
     r = sub.add_parser("run", help="run a scenario with every service as its own process")
@@ -235,6 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="the default scenario (dome, mu 0.3) in real-time mode")
     common(d, "dome_arc")
     d.set_defaults(func=cmd_demo)
+    v = sub.add_parser("view", help="open a finished run's recording.rrd in the Rerun viewer")
+    v.add_argument("run_dir")
+    v.set_defaults(func=cmd_view)
     rp = sub.add_parser("report", help="plots and report.md for a run or compare folder")
     rp.add_argument("run_dir")
     rp.set_defaults(func=cmd_report)

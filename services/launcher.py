@@ -42,7 +42,7 @@ from common.messages import (
     now_ns,
 )
 from common.runfolder import Samples
-from common.transport import ZenohArgs, open_session
+from common.transport import DEFAULT_LISTEN, ZenohArgs, open_session
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +193,10 @@ class Launcher:
         zenoh_args: ZenohArgs | None = None,
         services: tuple[str, ...] = SERVICES,
         log_level: str = "INFO",
+        dashboard: list[str] | None = None,
     ) -> None:
+        """``dashboard``: extra flags for a dashboard process (None: no dashboard). It is
+        optional: its death is logged, never a failure of the run."""
         self.scenario = scenario
         self.out = out
         self.keys = Keys(namespace)
@@ -202,8 +205,10 @@ class Launcher:
         port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
         base = zenoh_args or ZenohArgs()
+        extra_listen = tuple(e for e in base.listen if e != DEFAULT_LISTEN)  # e.g. for a dashboard
         self.zargs = ZenohArgs(
-            mode=LAUNCHER_MODE, connect=base.connect, listen=(self.endpoint,), config=base.config,
+            mode=LAUNCHER_MODE, connect=base.connect, listen=(self.endpoint, *extra_listen),
+            config=base.config,
             multicast_scouting=base.multicast_scouting,
         )  # fmt: skip
         # An explicit full mesh on loopback: every service listens on a port of its own and
@@ -223,7 +228,9 @@ class Launcher:
             )  # fmt: skip
             for name in services
         }
+        self.dashboard = dashboard
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.optional: set[str] = set()
         self.logs: dict[str, Path] = {}
         self._stop = threading.Event()
 
@@ -232,11 +239,19 @@ class Launcher:
         log_dir = self.out / "logs"
         log_dir.mkdir(parents=True, exist_ok=True)
         self.logs[name] = log_dir / f"{name}.log"
-        cmd = [
-            sys.executable, "-m", f"services.{name}", "--scenario", str(scenario_file),
-            "--namespace", self.keys.namespace, "--log-level", self.log_level,
-            "--record", str(self.out / "records"), *self.child_zargs[name].to_cli(),
-        ]  # fmt: skip
+        if name == "dashboard":
+            zargs = ZenohArgs(mode="peer", connect=(self.endpoint,), listen=("tcp/127.0.0.1:0",))
+            cmd = [
+                sys.executable, "-m", "dashboards", "--scenario", str(scenario_file),
+                "--namespace", self.keys.namespace, "--log-level", self.log_level,
+                *zargs.to_cli(), *(self.dashboard or []),
+            ]  # fmt: skip
+        else:
+            cmd = [
+                sys.executable, "-m", f"services.{name}", "--scenario", str(scenario_file),
+                "--namespace", self.keys.namespace, "--log-level", self.log_level,
+                "--record", str(self.out / "records"), *self.child_zargs[name].to_cli(),
+            ]  # fmt: skip
         fh = self.logs[name].open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.procs[name] = subprocess.Popen(
@@ -283,6 +298,9 @@ class Launcher:
         interrupted = False
         t0 = time.monotonic()
         try:
+            if self.dashboard is not None:
+                self._spawn("dashboard", scenario_file)
+                self.optional.add("dashboard")
             for name in self.services:
                 self._spawn(name, scenario_file)
             stall = sc.run.lockstep_timeout if sc.mode == "lockstep" else 2.0
@@ -293,8 +311,12 @@ class Launcher:
                 if self._stop.is_set():
                     interrupted = True
                     break
-                for name, p in self.procs.items():
+                for name, p in list(self.procs.items()):
                     code = p.poll()
+                    if code is not None and name in self.optional:
+                        log.warning("%s exited (code %s); the run goes on", name, code)
+                        del self.procs[name]
+                        continue
                     if code is not None:
                         reason = (
                             f"exited with code {code}"
@@ -334,11 +356,13 @@ class Launcher:
             interrupted=interrupted,
         )  # fmt: skip
 
+    def _sim_summary(self) -> dict:
+        """What robot_sim wrote at exit (ticks, loop time, late ticks, ...)."""
+        try:
+            return dict(json.loads((self.out / "records" / "robot_sim.json").read_text()))
+        except (OSError, ValueError):
+            return {}
+
     def _late_ticks(self) -> int:
         """The simulator's late-tick count from its summary (-1: unknown)."""
-        try:
-            return int(
-                json.loads((self.out / "records" / "robot_sim.json").read_text())["late_ticks"]
-            )
-        except (OSError, ValueError, KeyError):
-            return -1
+        return int(self._sim_summary().get("late_ticks", -1))

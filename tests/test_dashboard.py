@@ -1,0 +1,150 @@
+"""Dashboard and report: the recording read back with Rerun's own tools, late start and death
+of the dashboard, and the report's plots against the samples."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.runfolder import _point_to_polyline, read_samples_csv
+from services.launcher import free_port
+from tests.test_integration import ROOT, _procs_with, cli
+
+pytestmark = pytest.mark.integration
+RERUN = Path(sys.executable).parent / "rerun"
+SHORT = ["--set", "path.end=[-0.035, 0.0]"]
+ENTITIES = [
+    "/world/robot/link1", "/world/robot/link7", "/world/path", "/world/trace",
+    "/world/normal/true", "/world/normal/estimated", "/world/force", "/world/workpiece",
+    "/plots/path_error_mm", "/plots/force/f_n", "/plots/force/f_des",
+    "/plots/normal_error_deg", "/plots/mu_hat", "/plots/latency_ms",
+]  # fmt: skip
+
+
+def rrd_rows(path: Path) -> Counter[str]:
+    """Rows per entity path, from `rerun rrd print`."""
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    out = subprocess.run([str(RERUN), "rrd", "print", str(path)], capture_output=True, text=True,
+                         env=env, timeout=120, check=True).stdout  # fmt: skip
+    rows: Counter[str] = Counter()
+    for m in re.finditer(r"with (\d+) rows .*? - (/\S+) - data columns", out):
+        rows[m.group(2)] += int(m.group(1))
+    return rows
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("dash") / "run"
+    res = cli(
+        "run", "plate_line", "--out", str(out), "--namespace", f"ft-d/{uuid.uuid4().hex}", *SHORT
+    )
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+def test_recording_holds_every_entity_with_consistent_counts(short_run: Path) -> None:
+    rows = rrd_rows(short_run / "recording.rrd")
+    for entity in ENTITIES:
+        assert rows[entity] > 0, (entity, sorted(rows))
+    m = json.loads((short_run / "metrics.json").read_text())
+    ticks = m["total_ticks"]
+    # robot transforms every 20th tick of the whole run (the dashboard joins a little late)
+    assert 0.8 * ticks / 20 <= rows["/world/robot/link1"] <= ticks / 20 + 2
+    cols = read_samples_csv(short_run / "samples.csv")
+    contact = int(cols["in_contact"].sum())
+    assert 0.8 * contact / 20 <= rows["/plots/path_error_mm"] <= contact / 20 + 2
+
+
+def test_report_pngs_show_the_samples(short_run: Path) -> None:
+    from dashboards.report import Run, errors_figure
+
+    plots = short_run / "plots"
+    for name in ("path_normals.png", "errors.png", "normal_error.png", "mu.png"):
+        assert (plots / name).stat().st_size > 10_000
+    assert "![errors](plots/errors.png)" in (short_run / "report.md").read_text()
+    run = Run(short_run)
+    fig = errors_figure([run])
+    plotted = fig.axes[0].lines[0].get_ydata()
+    cols = read_samples_csv(short_run / "samples.csv")
+    trace = cols["phase"] == "trace"
+    pts = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)[trace]
+    expected = _point_to_polyline(pts, np.load(short_run / "path.npz")["points"]) * 1e3
+    assert np.allclose(plotted, expected, equal_nan=True)
+    force = fig.axes[1].lines[0].get_ydata()
+    assert np.array_equal(force, cols["f_n_true"][trace])
+
+
+def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
+    ns = f"ft-dk/{uuid.uuid4().hex}"
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(out),
+         "--namespace", ns, "--no-report", *SHORT],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    dash = []
+    while time.monotonic() < deadline and not dash:
+        dash = [
+            p for p in _all_with(ns) if b"-m\0dashboards" in Path(f"/proc/{p}/cmdline").read_bytes()
+        ]
+        time.sleep(0.1)
+    assert dash
+    time.sleep(4.0)
+    os.kill(dash[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["no_contact_ticks"] == 0 and m["path_error_rms_mm"] < 0.15
+    assert _procs_with(ns) == []
+
+
+def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
+    ns = f"ft-dl/{uuid.uuid4().hex}"
+    port = free_port()
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(out),
+         "--namespace", ns, "--no-report", "--no-dashboard", "--listen",
+         f"tcp/127.0.0.1:{port}", *SHORT],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    time.sleep(6.0)  # the run is under way
+    rrd = tmp_path / "late.rrd"
+    dash = subprocess.Popen(
+        [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "plate_line",
+         "--save", str(rrd), "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"],
+        cwd=ROOT,
+    )  # fmt: skip
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    dash.send_signal(signal.SIGTERM)
+    dash.wait(timeout=20)
+    rows = rrd_rows(rrd)
+    assert rows["/world/path"] == 1  # from the planner's queryable
+    assert rows["/world/robot/link1"] > 10
+    total = json.loads((out / "metrics.json").read_text())["total_ticks"]
+    assert rows["/world/robot/link1"] < total / 20  # it missed the beginning
+
+
+def _all_with(marker: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if marker.encode() in (entry / "cmdline").read_bytes():
+                    pids.append(int(entry.name))
+            except OSError:
+                pass
+    return pids
