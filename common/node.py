@@ -11,6 +11,7 @@ import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import msgpack
 import zenoh
@@ -146,6 +147,33 @@ class NodeBase:
                     return
 
         threading.Thread(target=beat, name=f"{self.service}-heartbeat", daemon=True).start()
+
+    def follow_states(
+        self,
+        states: Any,
+        statuses: Any,
+        compute: Callable[[Any, Any], bytes],
+        publish: Callable[[int, bytes, bool], None],
+    ) -> None:
+        """The estimator's and planner's loop: for each new state tick k, ``compute(state(k),
+        status(k-1))`` (lockstep waits for that status; real time takes the newest) and
+        ``publish(k, payload, repeat)``; a re-sent state gets the same payload again
+        (``repeat`` True), so a re-send never updates a filter twice."""
+        lockstep = self.cfg.scenario.mode == "lockstep"
+        cached = b""
+        while not self.stop_event.is_set():
+            state = states.recv()
+            if state.tick <= self.last_tick:
+                if state.tick == self.last_tick:
+                    publish(state.tick, cached, True)
+                continue
+            if not lockstep:
+                state = states.drain() or state
+            k = state.tick
+            status = statuses.wait_tick(k - 1) if lockstep and k > 0 else statuses.drain()
+            cached = compute(state, status)
+            publish(k, cached, False)
+            self.last_tick = k
 
     def telemetry_publisher(self, topic: str):  # type: ignore[no-untyped-def]
         """A function(tick, payload) that republishes every TELEMETRY_EVERY-th tick."""

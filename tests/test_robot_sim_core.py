@@ -60,7 +60,7 @@ def test_commands_are_clamped_to_velocity_and_position_limits() -> None:
     assert sim.state().dq_applied[3] == pytest.approx(0.0, abs=1e-9)
     # NaN commands are replaced by zero velocity and flagged stale
     sim.step(np.full(7, np.nan))
-    assert sim.state().stale and not np.any(sim.state().dq_applied)
+    assert sim.state().stale and np.allclose(sim.state().dq_applied, 0.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("kind", KINDS)

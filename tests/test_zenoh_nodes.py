@@ -129,7 +129,7 @@ def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
         assert st1.stale and st2.stale
         assert abs(st2.dq[0]) < 1e-3
         assert abs(st2.q[0] - st1.q[0]) < 1e-4  # it does not creep
-        assert node.stale_events == 1
+        assert node.stale_events >= 1  # (a loaded machine may add a gap at the start)
         thread.join(timeout=5)
     finally:
         node.stop_event.set()

@@ -40,27 +40,18 @@ class EstimatorNode(NodeBase):
         self.telemetry = self.telemetry_publisher("estimate")
 
     def run(self) -> int:
-        cached = b""
-        try:
-            while not self.stop_event.is_set():
-                state = self.states.recv()
-                if state.tick <= self.last_tick:
-                    if state.tick == self.last_tick:
-                        self.pub.put(cached)  # a re-sent state: the same answer
-                    continue
-                if not self.lockstep:
-                    state = self.states.drain() or state
-                k = state.tick
-                if self.lockstep and k > 0:
-                    status = self.statuses.wait_tick(k - 1)
-                else:
-                    status = self.statuses.drain()
-                cached = self.core.update(state, status).encode()
-                self.pub.put(cached)
-                self.telemetry(k, cached)
+        def compute(state: RobotState, status: ControllerStatus | None) -> bytes:
+            return self.core.update(state, status).encode()
+
+        def publish(tick: int, payload: bytes, repeat: bool) -> None:
+            self.pub.put(payload)
+            if not repeat:
+                self.telemetry(tick, payload)
                 if self.record is not None:
-                    self.record.append(cached)
-                self.last_tick = k
+                    self.record.append(payload)
+
+        try:
+            self.follow_states(self.states, self.statuses, compute, publish)
         finally:
             log.info("estimator stops at tick %d: %d updates rejected by the gate",
                      self.last_tick, self.core.rejected)  # fmt: skip

@@ -51,24 +51,12 @@ class PlannerNode(NodeBase):
 
     def run(self) -> int:
         self.pub_path.put(self.path_payload)
-        cached = b""
-        while not self.stop_event.is_set():
-            state = self.states.recv()
-            if state.tick <= self.last_tick:
-                if state.tick == self.last_tick:
-                    self.pub.put(cached)
-                continue
-            if not self.lockstep:
-                state = self.states.drain() or state
-            k = state.tick
-            if self.lockstep and k > 0:
-                status = self.statuses.wait_tick(k - 1)
-            else:
-                status = self.statuses.drain()
+
+        def compute(state: TickOnly, status: ControllerStatus | None) -> bytes:
             trace_tick = status.trace_tick if status is not None else -1
-            cached = self.core.setpoint(k, trace_tick).encode()
-            self.pub.put(cached)
-            self.last_tick = k
+            return self.core.setpoint(state.tick, trace_tick).encode()
+
+        self.follow_states(self.states, self.statuses, compute, lambda k, p, r: self.pub.put(p))
         return 0
 
 
