@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format bench clean
+.PHONY: demo test lint format bench clean browser-deps
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,7 +16,17 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/forcetrace demo
 
-test: $(STAMP)
+# Debian's chromium and playwright-core for the real-browser test (best effort: without them
+# that one test is skipped, saying why).
+browser-deps:
+	@test -x /usr/bin/chromium || { command -v apt-get >/dev/null && \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) \
+	  >/dev/null 2>&1; } || echo "chromium not installed: the browser test will be skipped"
+	@test -d tests/browser/node_modules/playwright-core || \
+	  (cd tests/browser && npm install --silent --no-audit --no-fund) || \
+	  echo "playwright-core not installed: the browser test will be skipped"
+
+test: $(STAMP) browser-deps
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q

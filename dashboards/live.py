@@ -36,10 +36,14 @@ log = logging.getLogger(__name__)
 TRACE_EVERY = 5  # telemetry samples between re-logs of the growing trace
 
 
-def blueprint() -> rrb.Blueprint:
+def blueprint(look_at: tuple[float, float, float] = (0.55, 0.0, 0.1)) -> rrb.Blueprint:
+    x, y, z = look_at
+    eye = rrb.EyeControls3D(
+        position=[x + 0.35, y - 0.55, z + 0.35], look_target=[x, y, z], eye_up=[0.0, 0.0, 1.0]
+    )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="cell", origin="world"),
+            rrb.Spatial3DView(name="cell", origin="world", eye_controls=eye),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="path error [mm]", origin="plots/path_error_mm"),
                 rrb.TimeSeriesView(name="normal force [N]", origin="plots/force"),
@@ -105,7 +109,7 @@ class DashboardCore:
 
     def _log_static(self) -> None:
         rec = self.rec
-        rec.send_blueprint(blueprint())
+        rec.send_blueprint(blueprint(tuple(self.sc.workpiece.position)))
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         verts, tris = workpiece_mesh(self.surface)
         rec.log(
