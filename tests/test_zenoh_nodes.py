@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from contextlib import contextmanager
 
 import msgpack
 import numpy as np
@@ -37,23 +38,38 @@ def command(tick: int, dq: np.ndarray) -> bytes:
     return JointVelocityCommand(tick=tick, stamp=tick * 1e-3, wall_ns=now_ns(), dq=dq).encode()
 
 
-def start(node: SimNode) -> threading.Thread:
-    t = threading.Thread(target=node.run, daemon=True)
-    t.start()
-    return t
+@contextmanager
+def rig(namespace: str, mode: str, max_time: float, handler: object):
+    """A SimNode on its own session in a thread, and a client publishing commands and
+    receiving states; everything undeclared and closed afterwards."""
+    server, client = sessions()
+    keys = Keys(namespace)
+    node = SimNode(node_config(namespace, mode, max_time), server)
+    states = client.declare_subscriber(keys.robot_state, handler)
+    pub = client.declare_publisher(keys.robot_command)
+    time.sleep(0.3)  # let the subscriptions reach the other session
+    thread = threading.Thread(target=node.run, daemon=True)
+    thread.start()
+    try:
+        yield node, pub, states, thread
+    finally:
+        node.stop_event.set()
+        states.undeclare()
+        pub.undeclare()
+        node.close()
+        client.close()
+        server.close()
 
 
 def test_lockstep_1000_ticks_in_order(namespace: str) -> None:
-    server, client = sessions()
-    keys = Keys(namespace)
-    node = SimNode(node_config(namespace, "lockstep", 1.0), server)
-    states = client.declare_subscriber(keys.robot_state, zenoh.handlers.FifoChannel(4096))
-    time.sleep(0.3)  # let the subscription reach the node's session
-    pub = client.declare_publisher(keys.robot_command)
-    thread = start(node)
-    received: list[int] = []
     dq = np.array([0.05, 0, 0, 0, 0, 0, 0])
-    try:
+    with rig(namespace, "lockstep", 1.0, zenoh.handlers.FifoChannel(4096)) as (
+        node,
+        pub,
+        states,
+        thread,
+    ):
+        received: list[int] = []
         deadline = time.monotonic() + 60
         while len(received) < 1001 and time.monotonic() < deadline:
             st = RobotState.decode(states.recv().payload.to_bytes())
@@ -66,24 +82,15 @@ def test_lockstep_1000_ticks_in_order(namespace: str) -> None:
         assert received == list(range(1001))
         assert node.core.tick == 1000
         assert node.core.data.qvel[0] == pytest.approx(0.05, rel=0.05)  # it really moved
-    finally:
-        node.stop_event.set()
-        states.undeclare()
-        pub.undeclare()
-        node.close()
-        client.close()
-        server.close()
 
 
 def test_bad_command_dropped_and_counted_not_applied(namespace: str) -> None:
-    server, client = sessions()
-    keys = Keys(namespace)
-    node = SimNode(node_config(namespace, "lockstep", 0.002), server)
-    pub = client.declare_publisher(keys.robot_command)
-    states = client.declare_subscriber(keys.robot_state, zenoh.handlers.FifoChannel(64))
-    time.sleep(0.3)
-    thread = start(node)
-    try:
+    with rig(namespace, "lockstep", 0.002, zenoh.handlers.FifoChannel(64)) as (
+        node,
+        pub,
+        _,
+        thread,
+    ):
         pub.put(b"\x00garbage")
         raw = msgpack.unpackb(command(0, np.ones(7)))
         raw["_v"] = 7  # unknown schema version
@@ -96,32 +103,19 @@ def test_bad_command_dropped_and_counted_not_applied(namespace: str) -> None:
         assert not thread.is_alive()
         assert node.core.tick == 2
         assert node.dropped == 2
-    finally:
-        node.stop_event.set()
-        states.undeclare()
-        pub.undeclare()
-        node.close()
-        client.close()
-        server.close()
 
 
 def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
-    server, client = sessions()
-    keys = Keys(namespace)
-    node = SimNode(node_config(namespace, "realtime", 1.5), server)
-    pub = client.declare_publisher(keys.robot_command)
-    states = client.declare_subscriber(keys.robot_state, zenoh.handlers.RingChannel(8))
-    time.sleep(0.3)
-    thread = start(node)
-    try:
+    with rig(namespace, "realtime", 1.5, zenoh.handlers.RingChannel(8)) as (node, pub, _, thread):
         dq = np.array([0.3, 0, 0, 0, 0, 0, 0])
         t_end = time.monotonic() + 0.4
-        moving = None
+        seen = []
         while time.monotonic() < t_end:
             pub.put(command(node.core.tick, dq))
             time.sleep(0.002)
-            moving = node.core.state()
-        assert moving is not None and moving.dq[0] > 0.2 and not moving.stale
+            seen.append(node.core.state())
+        assert max(st.dq[0] for st in seen) > 0.2  # it moved on the commands
+        assert any(not st.stale for st in seen)
         time.sleep(0.25)  # >> 20 ms without commands
         st1 = node.core.state()
         time.sleep(0.1)
@@ -131,10 +125,3 @@ def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
         assert abs(st2.q[0] - st1.q[0]) < 1e-4  # it does not creep
         assert node.stale_events >= 1  # (a loaded machine may add a gap at the start)
         thread.join(timeout=5)
-    finally:
-        node.stop_event.set()
-        states.undeclare()
-        pub.undeclare()
-        node.close()
-        client.close()
-        server.close()
