@@ -201,3 +201,21 @@ def test_realtime_run_keeps_the_clock() -> None:
         assert m["late_ticks"] > 0, m
     assert m["path_error_rms_mm"] <= 0.5
     assert m["no_contact_ticks"] == 0
+
+
+def test_compare_writes_the_side_by_side_table(tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    res = cli(
+        "compare", "dome_arc", "--inprocess", "--out", str(out), "--set", "path.end=[-0.02, 0.0]"
+    )
+    assert res.returncode == 0, res.stderr
+    data = json.loads((out / "compare.json").read_text())
+    assert set(data) == {"estimated", "fixed_normal", "raw_estimator"}
+    table = (out / "compare.md").read_text()
+    for variant in data:
+        assert f"| {variant} |" in table
+    # the estimated normal beats the fixed one and the uncompensated (raw) estimate
+    est, fixed, raw = (data[k] for k in ("estimated", "fixed_normal", "raw_estimator"))
+    assert fixed["tracking_error_rms_mm"] > 3 * est["tracking_error_rms_mm"]
+    assert raw["normal_error_rms_deg"] > 3 * est["normal_error_rms_deg"]
+    assert (out / "report.md").is_file() and (out / "plots" / "errors.png").stat().st_size > 10_000
