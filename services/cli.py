@@ -130,6 +130,7 @@ COMPARE_VARIANTS = (
 COMPARE_METRICS = (
     ("path_error_rms_mm", "path err RMS [mm]", ".4f"),
     ("path_error_max_mm", "path err max [mm]", ".3f"),
+    ("tracking_error_rms_mm", "tracking err RMS [mm]", ".3f"),
     ("force_error_rms_n", "force err RMS [N]", ".4f"),
     ("normal_error_rms_deg", "normal err RMS [deg]", ".3f"),
     ("normal_error_max_deg", "normal err max [deg]", ".2f"),
@@ -150,12 +151,18 @@ def compare_table(name: str, results: dict[str, dict[str, Any]]) -> str:
         cells = []
         for key, _label, fmt in COMPARE_METRICS:
             v = m.get(key)
+            if key == "mu_hat_final" and variant == "raw_estimator":
+                v = None  # the raw estimator does not estimate mu
             cells.append(format(v, fmt) if isinstance(v, int | float) else "n/a")
         lines.append(f"| {variant} | " + " | ".join(cells) + " |")
-    est = results.get("estimated", {}).get("path_error_rms_mm")
-    fix = results.get("fixed_normal", {}).get("path_error_rms_mm")
+    est = results.get("estimated", {}).get("tracking_error_rms_mm")
+    fix = results.get("fixed_normal", {}).get("tracking_error_rms_mm")
     if isinstance(est, float) and isinstance(fix, float) and est > 0:
-        lines += ["", f"Fixed-normal path error RMS / estimated: **{fix / est:.1f}x**."]
+        lines += [
+            "",
+            f"Fixed-normal tracking error RMS / estimated: **{fix / est:.1f}x**. (The path error "
+            "is the distance to the path curve: an offset along the path does not count there.)",
+        ]
     return "\n".join(lines) + "\n"
 
 
