@@ -18,6 +18,7 @@ import zenoh
 
 from common.config import Scenario, load_scenario
 from common.errors import ConfigError, ForcetraceError, NodeStop
+from common.join import Channel
 from common.keys import TELEMETRY_EVERY, Keys, default_namespace
 from common.messages import RunControl
 from common.transport import ZenohArgs, add_zenoh_args, open_session, zenoh_args_from
@@ -147,6 +148,12 @@ class NodeBase:
                     return
 
         threading.Thread(target=beat, name=f"{self.service}-heartbeat", daemon=True).start()
+
+    def channel(self, key: str, cls: Any) -> Any:
+        """An input channel: FIFO in lockstep, a ring (newest wins) in real time."""
+        return Channel(
+            self.session, key, cls, self.track, ring=self.cfg.scenario.mode != "lockstep"
+        )
 
     def follow_states(
         self,

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -93,36 +92,6 @@ def make_config(args: ZenohArgs) -> zenoh.Config:
 def open_session(args: ZenohArgs) -> zenoh.Session:
     log.debug("opening zenoh session: %s", args)
     return zenoh.open(make_config(args))
-
-
-class Inbox:
-    """A subscriber whose callback only enqueues the payload bytes for the node's loop.
-
-    Zenoh callbacks run on Zenoh's threads: keep them short (pitfall), hand work over.
-    """
-
-    def __init__(self, session: zenoh.Session, key: str, maxsize: int = 0) -> None:
-        self.key = key
-        self.queue: queue.Queue[bytes] = queue.Queue(maxsize=maxsize)
-        self._sub = session.declare_subscriber(key, self._on_sample)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        self.queue.put(sample.payload.to_bytes())
-
-    def get(self, timeout: float | None = None) -> bytes | None:
-        try:
-            return self.queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
-
-    def get_nowait(self) -> bytes | None:
-        try:
-            return self.queue.get_nowait()
-        except queue.Empty:
-            return None
-
-    def undeclare(self) -> None:
-        self._sub.undeclare()
 
 
 class Latest:

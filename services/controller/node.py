@@ -13,7 +13,6 @@ import time
 import zenoh
 
 from common.errors import ServiceError
-from common.join import Channel
 from common.messages import Estimate, PathMsg, PhaseChange, RobotState, Setpoint, now_ns
 from common.node import NodeBase, NodeConfig, serve
 from services.controller.core import ControllerCore
@@ -38,15 +37,9 @@ class ControllerNode(NodeBase):
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
         self.lockstep = cfg.scenario.mode == "lockstep"
-        self.states = Channel(
-            self.session, self.keys.robot_state, RobotState, self.track, ring=not self.lockstep
-        )
-        self.estimates = Channel(
-            self.session, self.keys.estimate, Estimate, self.track, ring=not self.lockstep
-        )
-        self.setpoints = Channel(
-            self.session, self.keys.setpoint, Setpoint, self.track, ring=not self.lockstep
-        )
+        self.states = self.channel(self.keys.robot_state, RobotState)
+        self.estimates = self.channel(self.keys.estimate, Estimate)
+        self.setpoints = self.channel(self.keys.setpoint, Setpoint)
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_cmd = self.publisher(self.keys.robot_command)
         self.pub_phase = self.publisher(self.keys.phase)

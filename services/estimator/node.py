@@ -10,7 +10,6 @@ import logging
 
 import zenoh
 
-from common.join import Channel
 from common.messages import ControllerStatus, RobotState
 from common.node import NodeBase, NodeConfig, serve
 from services.estimator.core import EstimatorCore
@@ -25,17 +24,8 @@ class EstimatorNode(NodeBase):
         super().__init__(cfg, session)
         sc = cfg.scenario
         self.core = EstimatorCore(sc.estimator, sc.probe, sc.run.dt)
-        self.lockstep = sc.mode == "lockstep"
-        self.states = Channel(
-            self.session, self.keys.robot_state, RobotState, self.track, ring=not self.lockstep
-        )
-        self.statuses = Channel(
-            self.session,
-            self.keys.controller_status,
-            ControllerStatus,
-            self.track,
-            ring=not self.lockstep,
-        )
+        self.states = self.channel(self.keys.robot_state, RobotState)
+        self.statuses = self.channel(self.keys.controller_status, ControllerStatus)
         self.pub = self.publisher(self.keys.estimate)
         self.telemetry = self.telemetry_publisher("estimate")
 

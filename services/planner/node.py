@@ -10,7 +10,7 @@ import logging
 
 import zenoh
 
-from common.join import Channel, TickOnly
+from common.join import TickOnly
 from common.messages import ControllerStatus
 from common.node import NodeBase, NodeConfig, serve
 from services.planner.core import PlannerCore
@@ -24,22 +24,13 @@ class PlannerNode(NodeBase):
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
         self.core = PlannerCore(cfg.scenario)
-        self.lockstep = cfg.scenario.mode == "lockstep"
         self.path_payload = self.core.path.to_msg().encode()
         queryable = self.session.declare_queryable(self.keys.path, self._on_query)
         self.track(queryable.undeclare)
         self.pub_path = self.publisher(self.keys.path)
         self.pub = self.publisher(self.keys.setpoint)
-        self.states = Channel(
-            self.session, self.keys.robot_state, TickOnly, self.track, ring=not self.lockstep
-        )
-        self.statuses = Channel(
-            self.session,
-            self.keys.controller_status,
-            ControllerStatus,
-            self.track,
-            ring=not self.lockstep,
-        )
+        self.states = self.channel(self.keys.robot_state, TickOnly)
+        self.statuses = self.channel(self.keys.controller_status, ControllerStatus)
         log.info(
             "path: %d points, %.4f m, %.3f s at %.4f m/s",
             len(self.core.path.s), self.core.path.length, self.core.path.duration,
