@@ -117,7 +117,7 @@ def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(out),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen",
-         f"tcp/127.0.0.1:{port}", *SHORT],
+         f"tcp/127.0.0.1:{port}"],  # the whole path: still running when the dashboard joins
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     time.sleep(6.0)  # the run is under way
