@@ -159,9 +159,6 @@ class ProbeConfig:
         _in_range("probe.damping", self.damping, 0.0, 1e4)
 
 
-PANDA_READY = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
-
-
 @dataclass(frozen=True)
 class RobotConfig:
     name: str = "panda"

@@ -112,7 +112,7 @@ def read_samples_csv(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _point_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+def point_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Distance of each point to a polyline [same units], vectorised in chunks."""
     a = poly[:-1]
     ab = poly[1:] - a
@@ -155,7 +155,7 @@ def compute_metrics(
     in_contact = cols["in_contact"][trace] > 0.5
     cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)[trace]
     contact_pts = cnt[in_contact]
-    err = _point_to_polyline(contact_pts, path.points) if len(contact_pts) else np.array([np.nan])
+    err = point_to_polyline(contact_pts, path.points) if len(contact_pts) else np.array([np.nan])
     n_true = np.stack([cols["n_true_x"], cols["n_true_y"], cols["n_true_z"]], axis=1)[trace][
         in_contact
     ]

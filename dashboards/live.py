@@ -30,6 +30,7 @@ from common.config import Scenario
 from common.geometry import Surface, angle_between_deg
 from common.kinematics import ArmKinematics, panda_description_dir
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
+from common.runfolder import point_to_polyline
 
 log = logging.getLogger(__name__)
 
@@ -192,7 +193,7 @@ class DashboardCore:
         self.rec.log("plots/force/f_n", rr.Scalars(msg.f_n))
         self.trace.append(p)
         if self.path is not None:
-            d = _distance_to_polyline(p, self.path)
+            d = float(point_to_polyline(p[None, :], self.path)[0])
             self.rec.log("plots/path_error_mm", rr.Scalars(d * 1e3))
         if len(self.trace) % TRACE_EVERY == 1:
             self.rec.log(
@@ -231,14 +232,6 @@ class DashboardCore:
             for k in [k for k in store if k < msg.tick - 200]:
                 del store[k]
         self._count("status")
-
-
-def _distance_to_polyline(p: np.ndarray, poly: np.ndarray) -> float:
-    a = poly[:-1]
-    ab = poly[1:] - a
-    t = np.clip(((p - a) * ab).sum(axis=1) / np.maximum((ab * ab).sum(axis=1), 1e-30), 0.0, 1.0)
-    d = p - (a + t[:, None] * ab)
-    return float(np.sqrt((d * d).sum(axis=1)).min())
 
 
 def load_run_scenario(run_dir: Path) -> Scenario:

@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common.errors import ForcetraceError  # noqa: E402
-from common.runfolder import _point_to_polyline, read_samples_csv  # noqa: E402
+from common.runfolder import point_to_polyline, read_samples_csv  # noqa: E402
 
 METRIC_ROWS = [
     ("path_error_rms_mm", "path error RMS [mm]", ".4f"),
@@ -60,7 +60,7 @@ class Run:
         ok = ~np.isnan(self.cnt[:, 0])
         self.path_err_mm = np.full(len(self.cnt), np.nan)
         if ok.any():
-            self.path_err_mm[ok] = _point_to_polyline(self.cnt[ok], self.path_points) * 1e3
+            self.path_err_mm[ok] = point_to_polyline(self.cnt[ok], self.path_points) * 1e3
         dots = np.clip(np.einsum("ij,ij->i", self.n_true, self.n_hat), -1.0, 1.0)
         self.normal_err_deg = np.degrees(np.arccos(dots))
 
@@ -125,33 +125,36 @@ def _fig_errors(runs: list[Run], out: Path) -> None:
     plt.close(fig)
 
 
-def _fig_normal_error(runs: list[Run], out: Path) -> None:
+def _series_figure(out: Path, ylabel: str, title: str, draw) -> None:  # type: ignore[no-untyped-def]
+    """A one-axis time-series PNG; ``draw(ax)`` adds the lines."""
     fig, ax = plt.subplots(figsize=(9, 3.5))
-    for run in runs:
-        ax.plot(run.t, run.normal_err_deg, lw=1, label=run.label)
-    ax.set_ylabel("normal angle error [deg]")
+    draw(ax)
+    ax.set_ylabel(ylabel)
     ax.set_xlabel("trace time [s]")
-    ax.set_title("angle between the normal in use and the true normal")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+def _fig_normal_error(runs: list[Run], out: Path) -> None:
+    def draw(ax) -> None:  # type: ignore[no-untyped-def]
+        for run in runs:
+            ax.plot(run.t, run.normal_err_deg, lw=1, label=run.label)
+
+    _series_figure(out, "normal angle error [deg]",
+                   "angle between the normal in use and the true normal", draw)  # fmt: skip
 
 
 def _fig_mu(run: Run, out: Path) -> None:
-    fig, ax = plt.subplots(figsize=(9, 3.5))
-    ax.plot(run.t, run.cols["mu_hat"][run.trace], lw=1.2, label="mu_hat (moving average)")
-    mu = float(run.scenario.get("workpiece", {}).get("friction", np.nan))
-    ax.axhline(mu, color="k", ls="--", lw=1, label=f"true friction {mu}")
-    ax.set_ylabel("Coulomb mu")
-    ax.set_xlabel("trace time [s]")
-    ax.set_title("friction estimate")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    def draw(ax) -> None:  # type: ignore[no-untyped-def]
+        ax.plot(run.t, run.cols["mu_hat"][run.trace], lw=1.2, label="mu_hat (moving average)")
+        mu = float(run.scenario.get("workpiece", {}).get("friction", np.nan))
+        ax.axhline(mu, color="k", ls="--", lw=1, label=f"true friction {mu}")
+
+    _series_figure(out, "Coulomb mu", "friction estimate", draw)
 
 
 def _metrics_table(runs: list[Run]) -> str:

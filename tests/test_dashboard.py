@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.runfolder import _point_to_polyline, read_samples_csv
+from common.runfolder import point_to_polyline, read_samples_csv
 from services.launcher import free_port
 from tests.test_integration import ROOT, _procs_with, cli
 
@@ -79,7 +79,7 @@ def test_report_pngs_show_the_samples(short_run: Path) -> None:
     cols = read_samples_csv(short_run / "samples.csv")
     trace = cols["phase"] == "trace"
     pts = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)[trace]
-    expected = _point_to_polyline(pts, np.load(short_run / "path.npz")["points"]) * 1e3
+    expected = point_to_polyline(pts, np.load(short_run / "path.npz")["points"]) * 1e3
     assert np.allclose(plotted, expected, equal_nan=True)
     force = fig.axes[1].lines[0].get_ydata()
     assert np.array_equal(force, cols["f_n_true"][trace])
