@@ -40,7 +40,7 @@ class NodeConfig:
         return Keys(self.namespace)
 
 
-def build_parser(prog: str, description: str) -> argparse.ArgumentParser:
+def build_parser(prog: str, description: str, auto_mode: bool = False) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument("--scenario", default="dome_arc", help="scenario file or built-in name")
     p.add_argument(
@@ -50,7 +50,7 @@ def build_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--namespace", default=None, help="key prefix (default forcetrace/<robot>)")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.add_argument("--record", default=None, metavar="DIR", help="save published messages at exit")
-    add_zenoh_args(p)
+    add_zenoh_args(p, auto_mode=auto_mode)
     return p
 
 
@@ -120,6 +120,14 @@ class NodeBase:
         self._undeclare.append(token.undeclare)
         sub = self.session.declare_subscriber(self.keys.run_control, self._on_run_control)
         self._undeclare.append(sub.undeclare)
+        log.info(
+            "%s: zenoh session open (%s, listen %s, connect %s)", self.service,
+            cfg.zenoh.mode, list(cfg.zenoh.listen), list(cfg.zenoh.connect),
+        )  # fmt: skip
+        # Beat from here on, so a supervisor tells "alive but still starting" (building its
+        # model) from "never connected"; serve() switches the stage to "running".
+        self.stage = "starting"
+        self.start_heartbeat()
 
     def _on_run_control(self, sample: zenoh.Sample) -> None:
         try:
@@ -143,7 +151,11 @@ class NodeBase:
         def beat() -> None:
             while not self.stop_event.wait(period_s):
                 try:
-                    pub.put(msgpack.packb({"service": self.service, "tick": self.last_tick}))
+                    pub.put(
+                        msgpack.packb(
+                            {"service": self.service, "tick": self.last_tick, "stage": self.stage}
+                        )
+                    )
                 except Exception:  # session closing
                     return
 
@@ -228,6 +240,7 @@ class NodeBase:
 
     def close(self) -> None:
         """Undeclare everything (newest first), then close the session if we opened it."""
+        self.stop_event.set()  # ends the heartbeat thread
         while self._undeclare:
             fn = self._undeclare.pop()
             try:
@@ -241,7 +254,8 @@ class NodeBase:
 def serve(node: NodeBase) -> int:
     """Run a node until it ends or is stopped; save its record and close it."""
     node.install_signal_handlers()
-    node.start_heartbeat()
+    node.stage = "running"
+    log.info("%s: running", node.service)
     try:
         return node.run()  # type: ignore[attr-defined, no-any-return]
     except NodeStop:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import random
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,6 +21,41 @@ import zenoh
 log = logging.getLogger(__name__)
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:0"
+_EPHEMERAL_RANGE_FILE = "/proc/sys/net/ipv4/ip_local_port_range"
+_FIXED_PORTS = (10000, 32767)  # below Linux's default ephemeral range (32768-60999)
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        with open(_EPHEMERAL_RANGE_FILE) as fh:
+            lo, hi = (int(v) for v in fh.read().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free now and that the kernel will not hand out by itself.
+
+    A port chosen for a process that binds it seconds later (a service listening on the
+    endpoint the launcher gave it) must lie outside the ephemeral range: otherwise the kernel
+    may give the same number meanwhile to any ``bind(port 0)`` (another process listening on
+    ``tcp/127.0.0.1:0``) or to the source port of an outgoing connection, and the service's
+    listen fails or its peers reach the wrong process. Ports are drawn at random from
+    10000-32767 minus the ephemeral range and checked by binding them.
+    """
+    e_lo, e_hi = _ephemeral_range()
+    candidates = [p for p in range(_FIXED_PORTS[0], _FIXED_PORTS[1] + 1) if not e_lo <= p <= e_hi]
+    rng = random.SystemRandom()
+    for _ in range(200):
+        port = rng.choice(candidates) if candidates else 0
+        with socket.socket() as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return int(s.getsockname()[1])
+    raise OSError(f"no free TCP port on {host} in {_FIXED_PORTS} outside {e_lo}-{e_hi}")
 
 
 @dataclass(frozen=True)
@@ -45,9 +82,15 @@ class ZenohArgs:
         return out
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+def add_zenoh_args(parser: argparse.ArgumentParser, auto_mode: bool = False) -> None:
+    """``auto_mode``: without ``--mode``, a process given ``--connect`` is a client of that
+    router (the dashboard: it joins through a router, never becomes part of the loop's peer
+    mesh), else a peer."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=["peer", "client", "router"], default="peer")
+    g.add_argument(
+        "--mode", choices=["peer", "client", "router"], default=None if auto_mode else "peer",
+        help="zenoh mode" + (" (default: client with --connect, else peer)" if auto_mode else ""),
+    )  # fmt: skip
     g.add_argument(
         "-e", "--connect", action="append", default=[], metavar="ENDPOINT",
         help="endpoint to connect to, e.g. tcp/192.168.1.2:7447 (repeatable)",
@@ -64,9 +107,13 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
 
 
 def zenoh_args_from(ns: argparse.Namespace) -> ZenohArgs:
-    listen = tuple(ns.listen) if ns.listen is not None else (DEFAULT_LISTEN,)
+    mode = ns.mode or ("client" if ns.connect else "peer")
+    if mode == "client":
+        listen = tuple(ns.listen or ())  # a client listens only where asked to
+    else:
+        listen = tuple(ns.listen) if ns.listen is not None else (DEFAULT_LISTEN,)
     return ZenohArgs(
-        mode=ns.mode,
+        mode=mode,
         connect=tuple(ns.connect),
         listen=listen,
         config=ns.config,

@@ -117,7 +117,7 @@ class DashboardNode(NodeBase):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser("dashboard", __doc__ or "")
+    parser = build_parser("dashboard", __doc__ or "", auto_mode=True)
     parser.add_argument("--spawn", action="store_true", help="spawn a native viewer")
     parser.add_argument("--viewer-url", default=None, help="gRPC URL of a running viewer")
     parser.add_argument("--serve", action="store_true", help="serve the web viewer")

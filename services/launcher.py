@@ -18,7 +18,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -42,12 +41,13 @@ from common.messages import (
     now_ns,
 )
 from common.runfolder import Samples
-from common.transport import DEFAULT_LISTEN, ZenohArgs, open_session
+from common.transport import DEFAULT_LISTEN, ZenohArgs, free_port, open_session
 
 log = logging.getLogger(__name__)
 
 SERVICES = ("planner", "estimator", "controller", "robot_sim")
 STOP_GRACE_S = 1.5
+START_TIMEOUT_S = 60.0  # imports and model builds on a loaded machine
 LAUNCHER_MODE = "router"  # see Launcher.__init__
 
 
@@ -63,12 +63,6 @@ class RunFailed(ForcetraceError):
 
 class Interrupted(ForcetraceError):
     """The run was stopped by a signal (Ctrl-C); the run folder is still written."""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _pdeathsig() -> None:  # runs in the child before exec
@@ -98,6 +92,7 @@ class Recorder:
     phases: list[PhaseChange] = field(default_factory=list)
     done_event: threading.Event = field(default_factory=threading.Event)
     heartbeats: dict[str, int] = field(default_factory=dict)
+    stages: dict[str, str] = field(default_factory=dict)
     sim_tick: int = -1
     last_progress: float = field(default_factory=time.monotonic)
     path: PathMsg | None = None
@@ -122,9 +117,11 @@ class Recorder:
             try:
                 beat = msgpack.unpackb(sample.payload.to_bytes())
                 service, tick = str(beat["service"]), int(beat["tick"])
+                stage = str(beat.get("stage", "running"))
             except Exception:
                 return
             self.heartbeats[service] = tick
+            self.stages[service] = stage
             if service == "robot_sim" and tick != self.sim_tick:
                 self.sim_tick = tick
                 self.last_progress = time.monotonic()
@@ -139,6 +136,16 @@ class Recorder:
         """The service furthest behind by its heartbeat (the one the loop waits for)."""
         known = {s: self.heartbeats.get(s, -2) for s in services}
         return min(known, key=lambda s: known[s])
+
+    def describe(self, services: tuple[str, ...]) -> str:
+        """Each service's last heartbeat: its tick and stage, or that none arrived."""
+        parts = []
+        for s in services:
+            if s not in self.heartbeats:
+                parts.append(f"{s}: no heartbeat (not connected, or stuck before its session)")
+            else:
+                parts.append(f"{s}: tick {self.heartbeats[s]} ({self.stages.get(s, '?')})")
+        return "; ".join(parts)
 
 
 def read_record(path: Path) -> list[bytes]:
@@ -240,7 +247,10 @@ class Launcher:
         log_dir.mkdir(parents=True, exist_ok=True)
         self.logs[name] = log_dir / f"{name}.log"
         if name == "dashboard":
-            zargs = ZenohArgs(mode="peer", connect=(self.endpoint,), listen=("tcp/127.0.0.1:0",))
+            # A client of the launcher's router, not a peer of the loop's mesh: the router
+            # forwards it what it subscribes to, and its death or late start touches no link
+            # of the loop (as a gossiping peer it had the services connect to it).
+            zargs = ZenohArgs(mode="client", connect=(self.endpoint,), listen=())
             cmd = [
                 sys.executable, "-m", "dashboards", "--scenario", str(scenario_file),
                 "--namespace", self.keys.namespace, "--log-level", self.log_level,
@@ -303,8 +313,11 @@ class Launcher:
                 self.optional.add("dashboard")
             for name in self.services:
                 self._spawn(name, scenario_file)
-            stall = sc.run.lockstep_timeout if sc.mode == "lockstep" else 2.0
-            rec.last_progress = time.monotonic() + 10.0  # start-up grace (imports, model build)
+            # before the simulator's own lockstep timeout fires, so the service the loop
+            # waits for is named, not the simulator that gave up waiting
+            stall = 0.8 * sc.run.lockstep_timeout if sc.mode == "lockstep" else 2.0
+            t_spawn = time.monotonic()
+            started = False  # every service reported "running" (imports, model build done)
             while True:
                 if rec.done_event.wait(0.05):
                     break
@@ -327,11 +340,29 @@ class Launcher:
                         break
                 if failure:
                     break
+                if not started:
+                    if all(rec.stages.get(n) == "running" for n in self.services):
+                        started = True
+                        rec.last_progress = max(rec.last_progress, time.monotonic())
+                    elif time.monotonic() - t_spawn > START_TIMEOUT_S:
+                        culprit = next(n for n in self.services if rec.stages.get(n) != "running")
+                        failure = RunFailed(
+                            culprit, f"did not start within {START_TIMEOUT_S:.0f} s "
+                            f"(heartbeats: {rec.describe(self.services)})",
+                            tail(self.logs[culprit]),
+                        )  # fmt: skip
+                        break
+                    continue
                 if time.monotonic() - rec.last_progress > stall:
                     culprit = rec.stalled_service(self.services)
+                    others = "".join(
+                        f"\n--- last lines of {n}'s log ---\n{tail(self.logs[n], 5)}"
+                        for n in self.services if n != culprit
+                    )  # fmt: skip
                     failure = RunFailed(
                         culprit, f"stopped answering: the loop made no progress for {stall:.1f} s "
-                        f"(heartbeats: {rec.heartbeats})", tail(self.logs[culprit]),
+                        f"(heartbeats: {rec.describe(self.services)})",
+                        tail(self.logs[culprit]) + others,
                     )  # fmt: skip
                     break
             t_end = time.monotonic()

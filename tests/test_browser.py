@@ -17,7 +17,7 @@ from urllib.parse import quote
 import numpy as np
 import pytest
 
-from services.launcher import free_port
+from common.transport import free_port
 from tests.test_integration import ROOT
 
 pytestmark = pytest.mark.integration

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from common.runfolder import point_to_polyline, read_samples_csv
-from services.launcher import free_port
+from common.transport import free_port
 from tests.test_integration import ROOT, _procs_with, cli
 
 pytestmark = pytest.mark.integration
@@ -110,11 +110,6 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
     assert _procs_with(ns) == []
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="flaky under load: a dashboard joining through the launcher's extra endpoint got "
-    "the path (queryable) but sometimes no telemetry; open, see the closing note",
-)
 def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
     ns = f"ft-dl/{uuid.uuid4().hex}"
     port = free_port()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -167,13 +168,32 @@ def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     assert _wait_gone(ns, 5) == []  # no orphans
 
 
+def test_a_frozen_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
+    """A service that stops answering (SIGSTOP: alive, silent) ends the run, named."""
+    proc, ns, out = _start(tmp_path, "--set", "run.lockstep_timeout=3.0")
+    time.sleep(3.0)
+    victim = next(p for p in _procs_with(ns)
+                  if b"services.controller" in Path(f"/proc/{p}/cmdline").read_bytes())  # fmt: skip
+    os.kill(victim, signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(victim, signal.SIGCONT)  # were it left stopped, nothing could end it
+    assert proc.returncode == 1
+    assert "service 'controller' failed: stopped answering" in stderr, stderr
+    assert time.monotonic() - t0 < 2.4 + 10.0  # 0.8 * 3 s of silence, then the shutdown
+    assert _wait_gone(ns, 5) == []
+
+
 def test_ctrl_c_stops_everything_quickly_with_a_complete_run_folder(tmp_path: Path) -> None:
     proc, ns, out = _start(tmp_path)
     time.sleep(3.0)
     t0 = time.monotonic()
     proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=30)
-    assert proc.returncode == 130
+    _, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 130, stderr
     assert _wait_gone(ns, 2.0) == []
     assert time.monotonic() - t0 < 2.0 + 3.0  # services down in 2 s; folder written after
     m = metrics(out)

@@ -16,8 +16,7 @@ from common.config import RunConfig, load_scenario
 from common.keys import Keys
 from common.messages import JointVelocityCommand, RobotState, now_ns
 from common.node import NodeConfig
-from common.transport import ZenohArgs, open_session
-from services.launcher import free_port
+from common.transport import ZenohArgs, free_port, open_session
 from services.robot_sim.node import SimNode
 
 
