@@ -19,7 +19,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
 
 from common.config import load_scenario  # noqa: E402
 from services.cli import execute_run  # noqa: E402
@@ -72,29 +71,6 @@ def transport(name: str = "dome_arc") -> str:
     )
 
 
-def dashboard_cost(name: str = "plate_line", repeats: int = 2) -> str:
-    """Distributed lockstep real-time factor with and without the dashboard, interleaved."""
-    sc = load_scenario(name)
-    with_d, without = [], []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(repeats):
-            for flags, store in ((None, without), (["--save", f"{tmp}/r{i}.rrd"], with_d)):
-                m = execute_run(
-                    sc,
-                    Path(tmp) / f"run{i}{bool(flags)}",
-                    log_level="WARNING",
-                    namespace=f"bench/{uuid.uuid4().hex[:8]}",
-                    dashboard=flags,
-                ).metrics
-                store.append(m["realtime_factor"])
-    a, b = float(np.mean(with_d)), float(np.mean(without))
-    return (
-        f"{name} distributed lockstep real-time factor: with dashboard {a:.3f} "
-        f"(runs {', '.join(f'{v:.3f}' for v in with_d)}), without {b:.3f} "
-        f"(runs {', '.join(f'{v:.3f}' for v in without)}): {100 * (a / b - 1):+.1f} %"
-    )
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -107,7 +83,6 @@ def main() -> None:
         rows = pool.map(one, jobs)
     sys.stdout.write(table(rows) + "\n\n")
     sys.stdout.write(transport() + "\n")
-    sys.stdout.write(dashboard_cost() + "\n")
     if args.json:
         Path(args.json).write_text(
             json.dumps(

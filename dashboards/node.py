@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import time
 
@@ -29,6 +30,7 @@ from dashboards.live import DashboardCore
 log = logging.getLogger(__name__)
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
+IDLE_FLUSH_S = 0.3  # s without telemetry after which the buffered rows are sent
 TYPES = {
     "state": RobotState,
     "truth": GroundTruth,
@@ -90,6 +92,7 @@ class DashboardNode(NodeBase):
 
     def run(self) -> int:
         last_path_try = 0.0
+        last_sample = math.inf
         try:
             while not self.stop_event.is_set():
                 if self.core.path is None and time.monotonic() - last_path_try > 0.5:
@@ -97,8 +100,12 @@ class DashboardNode(NodeBase):
                     self._try_path()
                 sample = self._sub.try_recv()
                 if sample is None:
+                    if time.monotonic() - last_sample > IDLE_FLUSH_S:
+                        self.core.flush()  # the stream paused (run ended): show what is held
+                        last_sample = math.inf
                     time.sleep(0.005)
                     continue
+                last_sample = time.monotonic()
                 topic = str(sample.key_expr)[len(self.prefix) :]
                 cls = TYPES.get(topic)
                 if cls is None:
@@ -111,6 +118,7 @@ class DashboardNode(NodeBase):
                 getattr(self.core, f"on_{topic}")(msg)
                 self.last_tick = msg.tick
         finally:
+            self.core.flush()
             self.rec.flush()
             log.info("dashboard stops: logged %s", self.core.counts)
         return 0
