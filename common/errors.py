@@ -46,3 +46,7 @@ class ServiceError(ForcetraceError):
 
 class NodeStop(BaseException):  # noqa: N818 - a control-flow signal, like KeyboardInterrupt
     """Raised in a node's loop to leave a blocking ``recv`` and stop cleanly."""
+
+
+class Interrupted(ForcetraceError):
+    """A run stopped by a signal (Ctrl-C) before it had anything to record (exit 130)."""

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import Scenario, load_scenario
-from common.errors import ConfigError, ForcetraceError, PathError
+from common.errors import ConfigError, ForcetraceError, Interrupted, PathError
 from common.keys import Keys, default_namespace
 from common.node import setup_logging
 from common.runfolder import Samples, compute_metrics, samples_columns, write_run_folder
@@ -301,6 +301,9 @@ def main(argv: list[str] | None = None) -> None:
         code = args.func(args)
     except (ConfigError, PathError) as exc:
         parser.exit(2, f"forcetrace: error: {exc}\n")
+    except Interrupted as exc:
+        log.warning("%s", exc)
+        code = 130
     except ForcetraceError as exc:
         log.error("%s", exc)
         code = 1

@@ -29,7 +29,7 @@ import msgpack
 import zenoh
 
 from common.config import Scenario, scenario_to_toml
-from common.errors import ForcetraceError, MessageError
+from common.errors import ForcetraceError, Interrupted, MessageError
 from common.keys import Keys
 from common.messages import (
     ControllerStatus,
@@ -59,10 +59,6 @@ class RunFailed(ForcetraceError):
         super().__init__(
             f"service {service!r} failed: {reason}\n--- last lines of its log ---\n{log_tail}"
         )
-
-
-class Interrupted(ForcetraceError):
-    """The run was stopped by a signal (Ctrl-C); the run folder is still written."""
 
 
 def _pdeathsig() -> None:  # runs in the child before exec
@@ -374,6 +370,11 @@ class Launcher:
         if failure is not None:
             raise failure
         path = rec.path
+        if path is None and interrupted:
+            raise Interrupted(
+                f"interrupted before the planner published the path: nothing ran; "
+                f"scenario and service logs are in {self.out}"
+            )
         if path is None:
             raise RunFailed(
                 "planner", "no path was received", tail(self.logs.get("planner", Path()))

@@ -148,6 +148,17 @@ def _start(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen[str], str, Pat
     return proc, ns, out
 
 
+def _wait_under_way(out: Path, seconds: float = 60.0) -> None:
+    """Until the loop runs (the controller got the path), however slow the start-up."""
+    log = out / "logs" / "controller.log"
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if log.is_file() and "path received" in log.read_text(errors="replace"):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"the loop did not start within {seconds} s")
+
+
 def _wait_gone(ns: str, seconds: float) -> list[int]:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline and _procs_with(ns):
@@ -157,7 +168,8 @@ def _wait_gone(ns: str, seconds: float) -> list[int]:
 
 def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     proc, ns, out = _start(tmp_path)
-    time.sleep(3.0)  # well into the run
+    _wait_under_way(out)
+    time.sleep(1.5)  # well into the run
     victim = next(p for p in _procs_with(ns)
                   if b"services.estimator" in Path(f"/proc/{p}/cmdline").read_bytes())  # fmt: skip
     os.kill(victim, signal.SIGKILL)
@@ -171,7 +183,8 @@ def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
 def test_a_frozen_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     """A service that stops answering (SIGSTOP: alive, silent) ends the run, named."""
     proc, ns, out = _start(tmp_path, "--set", "run.lockstep_timeout=3.0")
-    time.sleep(3.0)
+    _wait_under_way(out)
+    time.sleep(1.5)
     victim = next(p for p in _procs_with(ns)
                   if b"services.controller" in Path(f"/proc/{p}/cmdline").read_bytes())  # fmt: skip
     os.kill(victim, signal.SIGSTOP)
@@ -189,7 +202,8 @@ def test_a_frozen_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
 
 def test_ctrl_c_stops_everything_quickly_with_a_complete_run_folder(tmp_path: Path) -> None:
     proc, ns, out = _start(tmp_path)
-    time.sleep(3.0)
+    _wait_under_way(out)
+    time.sleep(1.5)
     t0 = time.monotonic()
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=30)
