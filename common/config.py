@@ -254,11 +254,15 @@ class RunConfig:
     dt: float = 0.001  # s, control and simulation period
     max_time: float = 60.0  # s of simulated time before the run is cut
     lockstep_timeout: float = 10.0  # s of wall time a lockstep peer may stay silent
+    # s a node polls its next input (yielding the CPU) before it blocks; 0: block at once.
+    # Faster ticks for more CPU: waiting nodes keep their core busy (they yield to others).
+    spin_wait: float = 0.002
 
     def __post_init__(self) -> None:
         _in_range("run.dt", self.dt, 1e-4, 0.01)
         _in_range("run.max_time", self.max_time, 0.001, 3600.0)
         _in_range("run.lockstep_timeout", self.lockstep_timeout, 0.1, 600.0)
+        _in_range("run.spin_wait", self.spin_wait, 0.0, 0.1)
 
 
 @dataclass(frozen=True)

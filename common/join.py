@@ -11,6 +11,8 @@ counted and logged, never applied.
 from __future__ import annotations
 
 import logging
+import os
+import time
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
@@ -56,11 +58,16 @@ class Channel(Generic[M]):
         cls: type[M] | type[TickOnly],
         track: Callable[[Callable[[], None]], None],
         ring: bool = False,
+        spin_s: float = 0.0,
     ) -> None:
         """``ring``: a ring buffer that drops the oldest when full (real time) instead of a
-        FIFO, which applies back-pressure to the whole session's receive path when full."""
+        FIFO, which applies back-pressure to the whole session's receive path when full.
+        ``spin_s``: ``recv`` polls for up to this long (yielding the CPU between polls)
+        before it blocks: a blocked thread's wake-up costs ~0.1-0.4 ms per hop on a loaded
+        2-core machine, a poll a few microseconds."""
         self.key = key
         self.cls = cls
+        self.spin_s = spin_s
         handler = (
             zenoh.handlers.RingChannel(RING_CAPACITY)
             if ring
@@ -90,8 +97,20 @@ class Channel(Generic[M]):
     def recv(self) -> M:
         """Block until the next valid message."""
         while True:
+            sample = None
+            if self.spin_s > 0.0:
+                t_end = time.perf_counter() + self.spin_s
+                while True:
+                    try:
+                        sample = self._sub.try_recv()
+                    except zenoh.ZError:
+                        raise NodeStop from None
+                    if sample is not None or time.perf_counter() > t_end:
+                        break
+                    os.sched_yield()
             try:
-                sample = self._sub.recv()
+                if sample is None:
+                    sample = self._sub.recv()
             except zenoh.ZError:  # the subscriber was undeclared: the node is closing
                 raise NodeStop from None
             msg = self._decode(sample)

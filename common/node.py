@@ -163,8 +163,9 @@ class NodeBase:
 
     def channel(self, key: str, cls: Any) -> Any:
         """An input channel: FIFO in lockstep, a ring (newest wins) in real time."""
+        sc = self.cfg.scenario
         return Channel(
-            self.session, key, cls, self.track, ring=self.cfg.scenario.mode != "lockstep"
+            self.session, key, cls, self.track, ring=sc.mode != "lockstep", spin_s=sc.run.spin_wait
         )
 
     def follow_states(

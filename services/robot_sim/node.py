@@ -50,8 +50,9 @@ class SimNode(NodeBase):
         self._truth_tick = -1
         if cfg.scenario.mode == "lockstep":
             self.commands = Channel(
-                self.session, self.keys.robot_command, JointVelocityCommand, self.track
-            )
+                self.session, self.keys.robot_command, JointVelocityCommand, self.track,
+                spin_s=cfg.scenario.run.spin_wait,
+            )  # fmt: skip
         else:
             self.latest = Latest(self.session, self.keys.robot_command)
             self.track(self.latest.undeclare)
