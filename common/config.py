@@ -255,8 +255,9 @@ class RunConfig:
     max_time: float = 60.0  # s of simulated time before the run is cut
     lockstep_timeout: float = 10.0  # s of wall time a lockstep peer may stay silent
     # s a node polls its next input (yielding the CPU) before it blocks; 0: block at once.
-    # Faster ticks for more CPU: waiting nodes keep their core busy (they yield to others).
-    spin_wait: float = 0.002
+    # 0.002 measured +15 % lockstep speed on dome_arc, but keeps the cores busy, so the
+    # dashboard then costs the loop 6.6 % instead of ~1 % (README "Results"): off by default.
+    spin_wait: float = 0.0
 
     def __post_init__(self) -> None:
         _in_range("run.dt", self.dt, 1e-4, 0.01)

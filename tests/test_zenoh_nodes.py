@@ -27,9 +27,10 @@ def sessions() -> tuple[zenoh.Session, zenoh.Session]:
     return server, client
 
 
-def node_config(namespace: str, mode: str, max_time: float) -> NodeConfig:
+def node_config(namespace: str, mode: str, max_time: float, spin: float = 0.0) -> NodeConfig:
     sc = load_scenario("plate_line", [f"mode={mode}"])
-    sc = dataclasses.replace(sc, run=RunConfig(max_time=max_time, lockstep_timeout=5.0))
+    run = RunConfig(max_time=max_time, lockstep_timeout=5.0, spin_wait=spin)
+    sc = dataclasses.replace(sc, run=run)
     return NodeConfig(scenario=sc, zenoh=ZenohArgs(), namespace=namespace)
 
 
@@ -38,12 +39,12 @@ def command(tick: int, dq: np.ndarray) -> bytes:
 
 
 @contextmanager
-def rig(namespace: str, mode: str, max_time: float, handler: object):
+def rig(namespace: str, mode: str, max_time: float, handler: object, spin: float = 0.0):
     """A SimNode on its own session in a thread, and a client publishing commands and
     receiving states; everything undeclared and closed afterwards."""
     server, client = sessions()
     keys = Keys(namespace)
-    node = SimNode(node_config(namespace, mode, max_time), server)
+    node = SimNode(node_config(namespace, mode, max_time, spin), server)
     states = client.declare_subscriber(keys.robot_state, handler)
     pub = client.declare_publisher(keys.robot_command)
     time.sleep(0.3)  # let the subscriptions reach the other session
@@ -60,9 +61,10 @@ def rig(namespace: str, mode: str, max_time: float, handler: object):
         server.close()
 
 
-def test_lockstep_1000_ticks_in_order(namespace: str) -> None:
+@pytest.mark.parametrize("spin", [0.0, 0.002], ids=["block", "spin-then-block"])
+def test_lockstep_1000_ticks_in_order(namespace: str, spin: float) -> None:
     dq = np.array([0.05, 0, 0, 0, 0, 0, 0])
-    with rig(namespace, "lockstep", 1.0, zenoh.handlers.FifoChannel(4096)) as (
+    with rig(namespace, "lockstep", 1.0, zenoh.handlers.FifoChannel(4096), spin) as (
         node,
         pub,
         states,
