@@ -21,20 +21,10 @@ sys.path.insert(0, str(ROOT))
 
 
 from common.config import load_scenario  # noqa: E402
+from common.runfolder import SUMMARY_METRICS, format_metric  # noqa: E402
 from services.cli import execute_run  # noqa: E402
 
 BUILTINS = ["plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross"]
-KEYS = [
-    ("path_error_rms_mm", "path RMS mm", ".4f"),
-    ("path_error_max_mm", "path max mm", ".3f"),
-    ("tracking_error_rms_mm", "track RMS mm", ".3f"),
-    ("force_error_rms_n", "force RMS N", ".4f"),
-    ("normal_error_rms_deg", "normal RMS deg", ".3f"),
-    ("normal_error_max_deg", "normal max deg", ".2f"),
-    ("no_contact_ticks", "no-contact", "d"),
-    ("coverage", "coverage", ".3f"),
-    ("mu_hat_final", "mu_hat", ".3f"),
-]
 
 
 def one(job: tuple[str, float, str]) -> tuple[str, float, str, dict]:
@@ -49,10 +39,10 @@ def one(job: tuple[str, float, str]) -> tuple[str, float, str, dict]:
 
 
 def table(rows: list[tuple[str, float, str, dict]]) -> str:
-    head = "| scenario | mu | normal | " + " | ".join(k[1] for k in KEYS) + " |"
-    out = [head, "|" + "---|" * (3 + len(KEYS))]
+    head = "| scenario | mu | normal | " + " | ".join(k[1] for k in SUMMARY_METRICS) + " |"
+    out = [head, "|" + "---|" * (3 + len(SUMMARY_METRICS))]
     for name, mu, variant, m in rows:
-        cells = [format(m[k], f) for k, _, f in KEYS]
+        cells = [format_metric(m, k, f) for k, _, f in SUMMARY_METRICS]
         out.append(f"| {name} | {mu} | {variant} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 

@@ -100,6 +100,26 @@ class Samples:
                 fh.write("\n")
 
 
+# The headline metrics every table shows (report, compare, benchmarks): key, label, format.
+SUMMARY_METRICS: tuple[tuple[str, str, str], ...] = (
+    ("path_error_rms_mm", "path error RMS [mm]", ".4f"),
+    ("path_error_max_mm", "path error max [mm]", ".3f"),
+    ("tracking_error_rms_mm", "tracking error RMS [mm]", ".3f"),
+    ("force_error_rms_n", "normal force error RMS [N]", ".4f"),
+    ("normal_error_rms_deg", "normal error RMS [deg]", ".3f"),
+    ("normal_error_max_deg", "normal error max [deg]", ".2f"),
+    ("no_contact_ticks", "trace ticks without contact", "d"),
+    ("coverage", "path coverage", ".3f"),
+    ("mu_hat_final", "mu_hat at the end", ".3f"),
+)
+
+
+def format_metric(metrics: dict, key: str, fmt: str) -> str:
+    """One metric formatted, or ``n/a`` where it is missing (or null in metrics.json)."""
+    v = metrics.get(key)
+    return format(v, fmt) if isinstance(v, int | float) else "n/a"
+
+
 def read_samples_csv(path: Path) -> dict[str, np.ndarray]:
     """samples.csv as a dict of columns (``phase`` as strings, the rest float)."""
     with path.open() as fh:

@@ -23,20 +23,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common.errors import ForcetraceError  # noqa: E402
-from common.runfolder import point_to_polyline, read_samples_csv  # noqa: E402
+from common.runfolder import (  # noqa: E402
+    SUMMARY_METRICS,
+    format_metric,
+    point_to_polyline,
+    read_samples_csv,
+)
 
-METRIC_ROWS = [
-    ("path_error_rms_mm", "path error RMS [mm]", ".4f"),
-    ("path_error_max_mm", "path error max [mm]", ".3f"),
-    ("tracking_error_rms_mm", "tracking error RMS [mm]", ".3f"),
-    ("force_error_rms_n", "normal force error RMS [N]", ".4f"),
-    ("normal_error_rms_deg", "normal error RMS [deg]", ".3f"),
-    ("normal_error_max_deg", "normal error max [deg]", ".2f"),
-    ("no_contact_ticks", "trace ticks without contact", "d"),
-    ("coverage", "path coverage", ".3f"),
-    ("mu_hat_final", "mu_hat at the end", ".3f"),
-    ("realtime_factor", "real-time factor", ".2f"),
-]
+METRIC_ROWS = (*SUMMARY_METRICS, ("realtime_factor", "real-time factor", ".2f"))
 
 
 class Run:
@@ -161,10 +155,7 @@ def _metrics_table(runs: list[Run]) -> str:
     head = "| metric | " + " | ".join(r.label for r in runs) + " |"
     lines = [head, "|---|" + "---|" * len(runs)]
     for key, label, fmt in METRIC_ROWS:
-        cells = []
-        for r in runs:
-            v = r.metrics.get(key)
-            cells.append(format(v, fmt) if isinstance(v, int | float) else "n/a")
+        cells = [format_metric(r.metrics, key, fmt) for r in runs]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -23,7 +23,14 @@ from common.config import Scenario, load_scenario
 from common.errors import ConfigError, ForcetraceError, Interrupted, PathError
 from common.keys import Keys, default_namespace
 from common.node import setup_logging
-from common.runfolder import Samples, compute_metrics, samples_columns, write_run_folder
+from common.runfolder import (
+    SUMMARY_METRICS,
+    Samples,
+    compute_metrics,
+    format_metric,
+    samples_columns,
+    write_run_folder,
+)
 from common.transport import add_zenoh_args, zenoh_args_from
 
 log = logging.getLogger("forcetrace")
@@ -94,8 +101,7 @@ def execute_run(
 
 def _summary(m: dict[str, Any]) -> str:
     def f(key: str, fmt: str) -> str:
-        v = m.get(key)
-        return format(v, fmt) if isinstance(v, int | float) else "n/a"
+        return format_metric(m, key, fmt)
 
     return (
         f"path error RMS {f('path_error_rms_mm', '.4f')} mm (max {f('path_error_max_mm', '.3f')}), "
@@ -127,33 +133,22 @@ COMPARE_VARIANTS = (
     ("fixed_normal", ["task.normal_update=false"]),
     ("raw_estimator", ["task.normal_update=true", "estimator.method=raw"]),
 )
-COMPARE_METRICS = (
-    ("path_error_rms_mm", "path err RMS [mm]", ".4f"),
-    ("path_error_max_mm", "path err max [mm]", ".3f"),
-    ("tracking_error_rms_mm", "tracking err RMS [mm]", ".3f"),
-    ("force_error_rms_n", "force err RMS [N]", ".4f"),
-    ("normal_error_rms_deg", "normal err RMS [deg]", ".3f"),
-    ("normal_error_max_deg", "normal err max [deg]", ".2f"),
-    ("no_contact_ticks", "no-contact ticks", "d"),
-    ("coverage", "coverage", ".3f"),
-    ("mu_hat_final", "mu_hat (end)", ".3f"),
-)
 
 
 def compare_table(name: str, results: dict[str, dict[str, Any]]) -> str:
     lines = [
         f"# {name}: with and without the normal update",
         "",
-        "| variant | " + " | ".join(label for _, label, _ in COMPARE_METRICS) + " |",
-        "|---|" + "---|" * len(COMPARE_METRICS),
+        "| variant | " + " | ".join(label for _, label, _ in SUMMARY_METRICS) + " |",
+        "|---|" + "---|" * len(SUMMARY_METRICS),
     ]
     for variant, m in results.items():
         cells = []
-        for key, _label, fmt in COMPARE_METRICS:
-            v = m.get(key)
+        for key, _label, fmt in SUMMARY_METRICS:
             if key == "mu_hat_final" and variant == "raw_estimator":
-                v = None  # the raw estimator does not estimate mu
-            cells.append(format(v, fmt) if isinstance(v, int | float) else "n/a")
+                cells.append("n/a")  # the raw estimator does not estimate mu
+            else:
+                cells.append(format_metric(m, key, fmt))
         lines.append(f"| {variant} | " + " | ".join(cells) + " |")
     est = results.get("estimated", {}).get("tracking_error_rms_mm")
     fix = results.get("fixed_normal", {}).get("tracking_error_rms_mm")

@@ -113,35 +113,31 @@ def test_wrong_shape_rejected() -> None:
         RobotState.decode(msgpack.packb(raw))
 
 
-def test_wrong_types_versions_and_fields_rejected() -> None:
-    raw = _raw(robot_state())
-    raw["tick"] = "5"
-    with pytest.raises(MessageError, match=r"RobotState\.tick"):
-        RobotState.decode(msgpack.packb(raw))
-    raw = _raw(robot_state())
-    raw["stale"] = 1
-    with pytest.raises(MessageError, match=r"RobotState\.stale"):
-        RobotState.decode(msgpack.packb(raw))
-    raw = _raw(robot_state())
-    raw["_v"] = 99
-    with pytest.raises(MessageError, match="schema version must be 1, got 99"):
-        RobotState.decode(msgpack.packb(raw))
-    raw = _raw(robot_state())
-    raw["_t"] = "JointVelocityCommand"
-    with pytest.raises(MessageError, match="message type must be 'RobotState'"):
-        RobotState.decode(msgpack.packb(raw))
-    raw = _raw(robot_state())
+def _drop_dq(raw: dict) -> None:
     del raw["dq"]
-    with pytest.raises(MessageError, match=r"RobotState\.dq: missing"):
-        RobotState.decode(msgpack.packb(raw))
+
+
+@pytest.mark.parametrize(
+    ("mutate", "match"),
+    [
+        (lambda r: r.update(tick="5"), r"RobotState\.tick"),
+        (lambda r: r.update(stale=1), r"RobotState\.stale"),
+        (lambda r: r.update(_v=99), "schema version must be 1, got 99"),
+        (lambda r: r.update(_t="JointVelocityCommand"), "message type must be 'RobotState'"),
+        (_drop_dq, r"RobotState\.dq: missing"),
+        (lambda r: r.update(extra=1), r"RobotState\.extra: unknown field"),
+        (lambda r: r.update(tick=-1), r"RobotState\.tick"),
+    ],
+    ids=["tick-type", "bool-type", "version", "type", "missing", "unknown", "negative-tick"],
+)
+def test_wrong_types_versions_and_fields_rejected(mutate, match: str) -> None:  # type: ignore[no-untyped-def]
     raw = _raw(robot_state())
-    raw["extra"] = 1
-    with pytest.raises(MessageError, match=r"RobotState\.extra: unknown field"):
+    mutate(raw)
+    with pytest.raises(MessageError, match=match):
         RobotState.decode(msgpack.packb(raw))
-    raw = _raw(robot_state())
-    raw["tick"] = -1
-    with pytest.raises(MessageError, match=r"RobotState\.tick"):
-        RobotState.decode(msgpack.packb(raw))
+
+
+def test_unknown_phase_rejected() -> None:
     with pytest.raises(MessageError, match="phase: must be one of"):
         ControllerStatus.decode(
             msgpack.packb({**_raw(ControllerStatus(
