@@ -12,8 +12,6 @@ import json
 import logging
 import random
 import socket
-import threading
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
@@ -139,32 +137,3 @@ def make_config(args: ZenohArgs) -> zenoh.Config:
 def open_session(args: ZenohArgs) -> zenoh.Session:
     log.debug("opening zenoh session: %s", args)
     return zenoh.open(make_config(args))
-
-
-class Latest:
-    """A subscriber keeping only the newest payload (real-time mode: latest command wins)."""
-
-    def __init__(
-        self, session: zenoh.Session, key: str, on_new: Callable[[], None] | None = None
-    ) -> None:
-        self._lock = threading.Lock()
-        self._payload: bytes | None = None
-        self._count = 0
-        self._on_new = on_new
-        self._sub = session.declare_subscriber(key, self._on_sample)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        data = sample.payload.to_bytes()
-        with self._lock:
-            self._payload = data
-            self._count += 1
-        if self._on_new:
-            self._on_new()
-
-    def take(self) -> tuple[bytes | None, int]:
-        with self._lock:
-            data, self._payload = self._payload, None
-            return data, self._count
-
-    def undeclare(self) -> None:
-        self._sub.undeclare()

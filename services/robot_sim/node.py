@@ -20,11 +20,10 @@ import time
 
 import numpy as np
 
-from common.errors import MessageError, ServiceError
+from common.errors import ServiceError
 from common.join import Channel
 from common.messages import JointVelocityCommand
 from common.node import NodeBase, NodeConfig, serve
-from common.transport import Latest
 from services.robot_sim.core import SimCore
 
 log = logging.getLogger(__name__)
@@ -47,38 +46,24 @@ class SimNode(NodeBase):
         self.stale_events = 0
         self.max_ticks = int(round(cfg.scenario.run.max_time / cfg.scenario.run.dt))
         self._truth = b""
-        self._truth_tick = -1
-        if cfg.scenario.mode == "lockstep":
-            self.commands = Channel(
-                self.session, self.keys.robot_command, JointVelocityCommand, self.track,
-                spin_s=cfg.scenario.run.spin_wait,
-            )  # fmt: skip
-        else:
-            self.latest = Latest(self.session, self.keys.robot_command)
-            self.track(self.latest.undeclare)
+        # lockstep: a FIFO, every command in order; real time: a ring, the newest wins
+        self.commands = Channel(
+            self.session, self.keys.robot_command, JointVelocityCommand, self.track,
+            ring=cfg.scenario.mode != "lockstep", spin_s=cfg.scenario.run.spin_wait,
+        )  # fmt: skip
 
     # ---------------------------------------------------------------------------------------
     def publish(self) -> None:
         tick = self.core.tick
         state = self.core.state(self.late_ticks, self.dropped).encode()
         self.pub_state.put(state)
-        if tick != self._truth_tick:  # ground truth of a tick is computed once
-            self._truth = self.core.truth().encode()
-            self._truth_tick = tick
-            if self.record is not None:
-                self.record.append(self._truth)
-            self.tele_state(tick, state)
-            self.tele_truth(tick, self._truth)
+        self._truth = self.core.truth().encode()  # kept for the watchdog's re-sends
+        if self.record is not None:
+            self.record.append(self._truth)
+        self.tele_state(tick, state)
+        self.tele_truth(tick, self._truth)
         self.pub_truth.put(self._truth)
         self.last_tick = tick
-
-    def _decode(self, payload: bytes) -> JointVelocityCommand | None:
-        try:
-            return JointVelocityCommand.decode(payload)
-        except MessageError as exc:
-            self.dropped += 1
-            log.warning("dropped command #%d that failed to decode: %s", self.dropped, exc)
-            return None
 
     def run(self) -> int:
         self._loop_t0 = time.monotonic()
@@ -146,7 +131,8 @@ class SimNode(NodeBase):
                     self.pub_truth.put(self._truth)
 
     def run_realtime(self) -> int:
-        latest = self.latest
+        commands = self.commands
+        last: JointVelocityCommand | None = None
         dt = self.cfg.scenario.run.dt
         timeout = self.cfg.scenario.robot.command_timeout
         cmd_dq = np.zeros(7)
@@ -158,12 +144,12 @@ class SimNode(NodeBase):
             delay = next_t - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-            payload, _ = latest.take()
+            cmd = commands.drain()  # the newest valid command (undecodable ones are counted)
+            self.dropped = commands.dropped
             now = time.monotonic()
-            if payload is not None:
-                cmd = self._decode(payload)
-                if cmd is not None:
-                    cmd_dq, cmd_wall = cmd.dq, now
+            if cmd is not None and cmd is not last:
+                last = cmd
+                cmd_dq, cmd_wall = cmd.dq, now
             stale = now - cmd_wall > timeout
             if stale and not stale_logged and np.isfinite(cmd_wall):
                 self.stale_events += 1
