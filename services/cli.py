@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
+import functools
 import json
 import logging
 import os
@@ -100,9 +101,7 @@ def execute_run(
 
 
 def _summary(m: dict[str, Any]) -> str:
-    def f(key: str, fmt: str) -> str:
-        return format_metric(m, key, fmt)
-
+    f = functools.partial(format_metric, m)
     return (
         f"path error RMS {f('path_error_rms_mm', '.4f')} mm (max {f('path_error_max_mm', '.3f')}), "
         f"force error RMS {f('force_error_rms_n', '.4f')} N, "
