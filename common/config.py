@@ -28,7 +28,8 @@ Vec3 = tuple[float, float, float]
 WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder")
 PATH_KINDS = ("line", "polyline", "sine", "csv")
 MODES = ("lockstep", "realtime")
-ESTIMATOR_METHODS = ("friction", "raw")
+ESTIMATOR_METHODS = ("model", "friction", "tangent", "raw")
+NORMAL_SOURCES = ("estimate", "nominal", "fixed")
 
 
 def _check(key: str, ok: bool, message: str) -> None:
@@ -46,6 +47,21 @@ def _non_negative(key: str, value: float) -> None:
 
 def _in_range(key: str, value: float, lo: float, hi: float) -> None:
     _check(key, lo <= value <= hi, f"must be in [{lo}, {hi}], got {value!r}")
+
+
+# The Panda's joint position limits [rad] (example-robot-data URDF; checked against the
+# Pinocchio model in tests/test_config.py), so robot.q0 is refused when the scenario loads.
+PANDA_Q_MIN = (-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973)
+PANDA_Q_MAX = (2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973)
+
+
+def _check_joint_limits(q0: tuple[float, ...]) -> None:
+    for i, (v, lo, hi) in enumerate(zip(q0, PANDA_Q_MIN, PANDA_Q_MAX)):
+        _check(
+            f"robot.q0[{i}]",
+            lo + 0.01 <= v <= hi - 0.01,
+            f"must lie 0.01 rad inside the joint limits [{lo}, {hi}], got {v!r}",
+        )
 
 
 def _choice(key: str, value: str, choices: tuple[str, ...]) -> None:
@@ -90,6 +106,40 @@ class WorkpieceConfig:
 
 
 @dataclass(frozen=True)
+class WorldConfig:
+    """The part as it really is (robot_sim only): any ``[workpiece]`` key, overriding it.
+
+    Absent keys equal the nominal ones. The planner and the controller never see this; the
+    simulator builds its contact geometry and the ground truth from the merged part.
+    """
+
+    kind: str | None = None
+    position: Vec3 | None = None
+    rpy: Vec3 | None = None
+    friction: float | None = None
+    size: Vec2 | None = None
+    amplitude: float | None = None
+    wavelength: float | None = None
+    radius: float | None = None
+    height: float | None = None
+    length: float | None = None
+    facet_deg: float | None = None
+
+    def overrides(self) -> dict[str, Any]:
+        return {
+            f.name: v for f in dataclasses.fields(self) if (v := getattr(self, f.name)) is not None
+        }
+
+    def apply(self, nominal: WorkpieceConfig) -> WorkpieceConfig:
+        """The simulated part: the nominal one with these keys replaced (errors: ``world.X``)."""
+        try:
+            return dataclasses.replace(nominal, **self.overrides())
+        except ConfigError as exc:
+            key = exc.key.replace("workpiece.", "world.", 1)
+            raise ConfigError(key, exc.detail) from None
+
+
+@dataclass(frozen=True)
 class PathConfig:
     """The path in the workpiece frame's xy, projected onto the surface along -z."""
 
@@ -120,21 +170,45 @@ class PathConfig:
 @dataclass(frozen=True)
 class TaskConfig:
     force: float = 2.0  # N, desired normal force pressing into the surface
-    normal_update: bool = True  # false: nominal normal of the first path point held fixed
+    # The normal the controller uses in the trace: "estimate" (online, default), "nominal"
+    # (the nominal part's normal at the desired point: the CAD baseline), "fixed" (the first
+    # path point's nominal normal held: the paper's baseline).
+    normal_source: str = "estimate"
+    normal_update: bool = True  # alias kept from earlier files: false means "fixed"
 
     def __post_init__(self) -> None:
         _in_range("task.force", self.force, 0.1, 50.0)
+        _choice("task.normal_source", self.normal_source, NORMAL_SOURCES)
+        if not self.normal_update:
+            _check(
+                "task.normal_update",
+                self.normal_source in ("estimate", "fixed"),
+                f"false means normal_source = 'fixed'; it contradicts normal_source = "
+                f"{self.normal_source!r}",
+            )
+            object.__setattr__(self, "normal_source", "fixed")
+        elif self.normal_source == "fixed":
+            object.__setattr__(self, "normal_update", False)
 
 
 @dataclass(frozen=True)
 class SensorConfig:
+    """The F/T sensor as robot_sim simulates it (seeded by ``seed``); unknown to the others."""
+
     noise: float = 0.03  # N, std of white noise on each force axis
     torque_noise: float = 0.001  # N m, std on each torque axis
-    bias: tuple[float, float, float, float, float, float] = (0.0,) * 6  # N, N m; sensor frame
+    # N, N m, sensor frame: constant offset, unknown to the estimator and controller (tared)
+    bias: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    drift: float = 0.0  # N/sqrt(s), random walk on each force axis (torques: x DRIFT_LEVER)
+    rate: float = 1000.0  # Hz, sample rate; between samples the last sample is held
 
     def __post_init__(self) -> None:
         _in_range("sensor.noise", self.noise, 0.0, 5.0)
         _in_range("sensor.torque_noise", self.torque_noise, 0.0, 1.0)
+        for i, v in enumerate(self.bias):
+            _in_range(f"sensor.bias[{i}]", v, -50.0, 50.0)
+        _in_range("sensor.drift", self.drift, 0.0, 1.0)
+        _in_range("sensor.rate", self.rate, 10.0, 100000.0)
 
 
 @dataclass(frozen=True)
@@ -168,6 +242,8 @@ class RobotConfig:
     servo_kp: float = 3000.0  # N m/rad, joint servo tracking the integrated velocity command
     servo_kd: float = 120.0  # N m s/rad
     armature: float = 0.1  # kg m^2, reflected rotor inertia per joint
+    delay: float = 0.0  # s, a command takes effect this long after it was sent
+    packet_loss: float = 0.0  # fraction of commands lost (the robot holds the last one)
 
     def __post_init__(self) -> None:
         _check(
@@ -180,6 +256,9 @@ class RobotConfig:
         _positive("robot.servo_kp", self.servo_kp)
         _positive("robot.servo_kd", self.servo_kd)
         _non_negative("robot.armature", self.armature)
+        _in_range("robot.delay", self.delay, 0.0, 0.1)
+        _in_range("robot.packet_loss", self.packet_loss, 0.0, 0.5)
+        _check_joint_limits(self.q0)
 
 
 @dataclass(frozen=True)
@@ -194,12 +273,23 @@ class ControllerConfig:
     alpha_free: float = 10.0  # the same before contact (approach), where slip cannot occur
     k_posture: float = 0.5  # 1/s, null-space pull toward q0 (secondary to alignment)
     damping: float = 1e-3  # damped least squares for J^+
-    approach_offset: float = 0.003  # m, d of eqs. (5)-(8): stand-off before contact seeking
+    # m, d of eqs. (5)-(8): stand-off before contact seeking; larger than the part's
+    # expected pose error, so the sensor is tared in the air
+    approach_offset: float = 0.01
     approach_speed: float = 0.05  # m/s, cap during approach and retract
     approach_tolerance: float = 0.0002  # m
     seek_speed: float = 0.01  # m/s, cap on the normal speed while seeking contact
     contact_force: float = 0.5  # N, contact declared above this normal force
     settle_time: float = 0.3  # s, press before tracing starts
+    settle_tau: float = 0.05  # s, low-pass on the normal force for the settle test
+    settle_tolerance: float = 0.1  # fraction of task.force the filtered force must stay within
+    tare: bool = True  # measure the sensor offset at the stand-off point (probe in the air)
+    tare_time: float = 0.3  # s held still at the stand-off point: half settling, half averaging
+    seek_distance: float = 0.03  # m beyond the stand-off point searched before giving up
+    approach_time_max: float = 30.0  # s
+    press_time_max: float = 5.0  # s for the filtered force to settle
+    retract_time_max: float = 5.0  # s
+    trace_time_margin: float = 2.0  # s beyond the planned trace duration (x 1.2)
     retract_distance: float = 0.02  # m
     compensate_deflection: bool = True  # use the probe's calibrated stiffness
     task_point: str = "contact"  # in contact: "contact" (no slip on alignment) | "ball"
@@ -214,13 +304,25 @@ class ControllerConfig:
         _in_range("controller.approach_tolerance", self.approach_tolerance, 1e-5, 0.01)
         _in_range("controller.retract_distance", self.retract_distance, 0.0, 0.2)
         _choice("controller.task_point", self.task_point, ("contact", "ball"))
+        _in_range("controller.settle_tau", self.settle_tau, 0.0, 1.0)
+        _in_range("controller.settle_tolerance", self.settle_tolerance, 0.01, 0.5)
+        _in_range("controller.tare_time", self.tare_time, 0.01, 5.0)
+        _in_range("controller.seek_distance", self.seek_distance, 0.001, 0.2)
+        for name in ("approach_time_max", "press_time_max", "retract_time_max"):
+            _in_range(f"controller.{name}", getattr(self, name), 0.1, 600.0)
+        _in_range("controller.trace_time_margin", self.trace_time_margin, 0.0, 600.0)
 
 
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Algorithm 1 and the safety gates where the paper is silent (see README)."""
 
-    method: str = "friction"  # "friction" (Algorithm 1) | "raw" (f_s / ||f_s||)
+    # "model": Algorithm 1's normal taken as a deviation from the nominal part's normal at
+    # the desired point, the deviation (a slowly varying rotation: the part's pose and shape
+    # error) low-passed over residual_tau | "friction": Algorithm 1 | "tangent": the force
+    # with its component along the measured slip removed (no mu) | "raw": f_s / ||f_s||
+    method: str = "model"
+    residual_tau: float = 0.3  # s, "model": low-pass of the deviation from the nominal normal
     window: int = 500  # m, number of past mu_k in the moving average
     weights: str = "uniform"  # "uniform" | "linear" (newest weighs most)
     v_eps: float = 0.002  # m/s, velocity threshold of Algorithm 1
@@ -245,6 +347,7 @@ class EstimatorConfig:
         _in_range("estimator.max_step_deg", self.max_step_deg, 0.1, 90.0)
         _in_range("estimator.filter_tau", self.filter_tau, 0.0, 1.0)
         _in_range("estimator.warmup", self.warmup, 0.0, 10.0)
+        _in_range("estimator.residual_tau", self.residual_tau, 0.0, 10.0)
         _choice("estimator.filter", self.filter, ("double", "single"))
         _choice("estimator.velocity", self.velocity, ("contact", "v_des", "measured"))
 
@@ -272,6 +375,7 @@ class Scenario:
     mode: str = "lockstep"
     seed: int = 0
     workpiece: WorkpieceConfig = field(default_factory=WorkpieceConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
     path: PathConfig = field(default_factory=PathConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
@@ -286,6 +390,12 @@ class Scenario:
         _check("name", bool(self.name), "must not be empty")
         _choice("mode", self.mode, MODES)
         _in_range("seed", self.seed, 0, 2**32 - 1)
+        self.world.apply(self.workpiece)  # a bad merged part is refused when loading
+
+    @property
+    def world_workpiece(self) -> WorkpieceConfig:
+        """The part robot_sim simulates: ``[workpiece]`` with ``[world]``'s keys replaced."""
+        return self.world.apply(self.workpiece)
 
     def replace(self, **changes: Any) -> Scenario:
         return dataclasses.replace(self, **changes)
@@ -329,6 +439,9 @@ def _convert(key: str, value: Any, tp: Any) -> Any:
             raise ConfigError(key, f"must have {len(args)} elements, got {len(value)}")
         return tuple(_convert(f"{key}[{i}]", v, a) for i, (v, a) in enumerate(zip(value, args)))
     if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:  # Optional[T]: None is "absent"
+            return _convert(key, value, args[0])
         raise ConfigError(key, "union types are not supported")  # pragma: no cover
     raise ConfigError(key, f"unsupported type {tp!r}")  # pragma: no cover
 
@@ -415,7 +528,7 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
             return {
                 f.name: conv(getattr(obj, f.name))
                 for f in dataclasses.fields(obj)
-                if not f.metadata.get("internal")
+                if not f.metadata.get("internal") and getattr(obj, f.name) is not None
             }
         if isinstance(obj, tuple):
             return [conv(v) for v in obj]

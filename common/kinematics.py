@@ -10,6 +10,7 @@ kinematics by construction (tested to 1e-6 m).
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from functools import lru_cache
@@ -132,25 +133,81 @@ class ArmKinematics:
         q_init: np.ndarray,
         iterations: int = 300,
         tol: float = 1e-9,
+        starts: int = 8,
+        seed: int = 0,
     ) -> np.ndarray:
         """Joint angles putting the tip at ``p_target`` with the probe axis along ``axis_target``.
 
-        Damped Gauss-Newton on position + axis alignment, staying inside the joint limits.
+        A 5-D task (position and the two tilts of the axis; the rotation about the probe's
+        own axis is free, as it is for a ball probe), solved by damped least squares with a
+        null-space term that keeps the joints away from their limits and near ``q_init``.
+        Tried from ``q_init`` first, then from the middle of the joint ranges and from
+        ``starts`` seeded random configurations; the first solution found wins.
         """
-        q = np.array(q_init, dtype=float)
+        q_init = np.asarray(q_init, dtype=float)
+        candidates = [q_init, 0.5 * (self.q_min + self.q_max)]
+        rng = np.random.default_rng(seed)
+        lo, hi = self.q_min + IK_LIMIT_MARGIN, self.q_max - IK_LIMIT_MARGIN
+        candidates += [rng.uniform(lo, hi) for _ in range(starts)]
+        best = math.inf
+        for q_start in candidates:
+            q, residual = self._ik_from(p_target, axis_target, q_start, q_init, iterations, tol)
+            if q is not None:
+                return q
+            best = min(best, residual)
+        raise KinematicsError(
+            f"IK did not converge to p={np.round(p_target, 4).tolist()} m with the probe along "
+            f"{np.round(axis_target, 3).tolist()} from {len(candidates)} starts (best residual "
+            f"{best:.2e})"
+        )
+
+    def _ik_from(
+        self,
+        p_target: np.ndarray,
+        axis_target: np.ndarray,
+        q_start: np.ndarray,
+        q_posture: np.ndarray,
+        iterations: int,
+        tol: float,
+    ) -> tuple[np.ndarray | None, float]:
         axis_target = np.asarray(axis_target, dtype=float)
         axis_target = axis_target / np.linalg.norm(axis_target)
+        lo, hi = self.q_min + IK_LIMIT_MARGIN, self.q_max - IK_LIMIT_MARGIN
+        mid, span = 0.5 * (lo + hi), hi - lo
+        q = np.clip(np.array(q_start, dtype=float), lo, hi)
+        residual = math.inf
         for _ in range(iterations):
             self.update(q)
             p, R = self.tip_pose()
             a = R[:, 2]
             e = np.concatenate([p_target - p, np.cross(a, axis_target)])
-            if np.linalg.norm(e) < tol:
-                return q
+            residual = float(np.linalg.norm(e))
+            if residual < tol and float(a @ axis_target) > 0.0:
+                return q, residual
+            if float(a @ axis_target) <= 0.0:  # pointing away: turn about any perpendicular
+                e[3:] = np.cross(a, _perpendicular(a)) * 1.0
             J = self.tip_jacobian()
-            dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e)
-            q = np.clip(q + dq, self.q_min, self.q_max)
-        raise KinematicsError(
-            f"IK did not converge to p={np.round(p_target, 4).tolist()} m "
-            f"(residual {np.linalg.norm(e):.2e})"
-        )
+            J5 = np.vstack([J[:3], J[3:]])  # the axis error is already normal to a
+            JJt = J5 @ J5.T + (1e-6 if residual > 1e-4 else 1e-10) * np.eye(6)
+            Jp = J5.T @ np.linalg.inv(JJt)
+            dq = Jp @ e
+            # null space: away from the limits (quadratic in the normalised joint range) and
+            # toward the posture reference
+            grad = -4.0 * (q - mid) / span**2 * 0.05 + 0.02 * (q_posture - q)
+            if residual > 1e-5:  # then converge on the task alone
+                dq = dq + grad - Jp @ (J5 @ grad)
+            step = float(np.max(np.abs(dq)))
+            if step > 0.3:
+                dq *= 0.3 / step
+            q = np.clip(q + dq, lo, hi)
+        return None, residual
+
+
+IK_LIMIT_MARGIN = 0.02  # rad kept free inside each limit (the simulator keeps 0.01)
+
+
+def _perpendicular(a: np.ndarray) -> np.ndarray:
+    """Some unit vector perpendicular to ``a``."""
+    b = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    v = np.cross(a, b)
+    return v / np.linalg.norm(v)

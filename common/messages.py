@@ -24,7 +24,9 @@ import numpy as np
 from common.errors import MessageError
 
 SCHEMA_VERSION = 1
-PHASES = ("approach", "seek", "press", "trace", "retract", "done")
+# "failed": terminal, like "done", after a phase could not complete (the reason goes with it)
+PHASES = ("approach", "tare", "seek", "press", "trace", "retract", "done", "failed")
+TERMINAL_PHASES = ("done", "failed")
 
 M = TypeVar("M", bound="Message")
 _F64 = np.dtype(np.float64)
@@ -353,6 +355,9 @@ class ControllerStatus(Message):
     f_des: float = 0.0  # N
     trace_tick: int = -1  # first tick of the trace phase (-1 before)
     alignment_deg: float = 0.0  # angle between probe axis and -n_used
+    wrench_offset_s: np.ndarray = arr((6,))  # N, N m: the tared sensor offset (0 before)
+    n_nom: np.ndarray = arr((3,))  # the nominal part's normal at x_des (the model's view)
+    fault: str = ""  # why the run failed ("" while it has not); set with phase retract/failed
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -362,6 +367,7 @@ class PhaseChange(Message):
     _choices: ClassVar[dict[str, tuple[str, ...]]] = {"phase": PHASES}
 
     phase: str = "approach"
+    reason: str = ""  # with "failed" (and a retract after a fault): what went wrong
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

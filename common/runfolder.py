@@ -16,7 +16,7 @@ import numpy as np
 
 from common.config import Scenario, scenario_to_toml
 from common.geometry import angle_between_deg
-from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg
+from common.messages import PHASES, ControllerStatus, Estimate, GroundTruth, PathMsg
 
 CONTRACT_COLUMNS = [
     "t", "phase", "x_des", "y_des", "z_des", "x_cnt", "y_cnt", "z_cnt",
@@ -28,7 +28,7 @@ EXTRA_COLUMNS = [
     "n_raw_x", "n_raw_y", "n_raw_z", "estimate_valid",
 ]  # fmt: skip
 COLUMNS = CONTRACT_COLUMNS + EXTRA_COLUMNS
-PHASE_CODES = ("approach", "seek", "press", "trace", "retract", "done")
+PHASE_CODES = PHASES
 
 
 @dataclass
@@ -104,6 +104,7 @@ class Samples:
 SUMMARY_METRICS: tuple[tuple[str, str, str], ...] = (
     ("path_error_rms_mm", "path error RMS [mm]", ".4f"),
     ("path_error_max_mm", "path error max [mm]", ".3f"),
+    ("lateral_error_rms_mm", "lateral error RMS [mm]", ".4f"),
     ("tracking_error_rms_mm", "tracking error RMS [mm]", ".3f"),
     ("force_error_rms_n", "normal force error RMS [N]", ".4f"),
     ("normal_error_rms_deg", "normal error RMS [deg]", ".3f"),
@@ -146,6 +147,38 @@ def point_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return out
 
 
+def lateral_error(points: np.ndarray, normals: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance of each point to the polyline measured in the point's tangent plane [m].
+
+    The polyline is projected onto the plane through the point normal to its (true) normal,
+    and the distance is taken there: a part sitting higher or lower than the nominal one
+    moves the trace along the normal, which force control absorbs; what is left is the error
+    a user sees on the part. Only segments within 20 mm (3-D) of the nearest are looked at.
+    """
+    a = poly[:-1]
+    ab = poly[1:] - a
+    out = np.empty(len(points))
+    chunk = max(1, 1_000_000 // max(len(a), 1))
+    for start in range(0, len(points), chunk):
+        p = points[start : start + chunk, None, :]
+        nrm = normals[start : start + chunk, None, :]
+        d_a = a[None] - p  # point -> segment start
+        # project segment starts and directions into the tangent plane
+        d_a = d_a - (d_a * nrm).sum(axis=2, keepdims=True) * nrm
+        ab_t = ab[None] - (ab[None] * nrm).sum(axis=2, keepdims=True) * nrm
+        ab2 = np.maximum((ab_t * ab_t).sum(axis=2), 1e-30)
+        t = np.clip(-(d_a * ab_t).sum(axis=2) / ab2, 0.0, 1.0)
+        d = d_a + t[..., None] * ab_t
+        dist_t = np.sqrt((d * d).sum(axis=2))
+        # 3-D distances, to keep far parts of the path (which may project close) out
+        t3 = np.clip(((p - a) * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=1), 1e-30), 0, 1)
+        d3 = p - (a + t3[..., None] * ab)
+        dist3 = np.sqrt((d3 * d3).sum(axis=2))
+        near = dist3 <= dist3.min(axis=1, keepdims=True) + 0.02
+        out[start : start + chunk] = np.where(near, dist_t, np.inf).min(axis=1)
+    return out
+
+
 def _coverage(points: np.ndarray, path: PathMsg, tol: float) -> float:
     """Fraction of the path's arc length within ``tol`` of a contact point."""
     if len(points) == 0:
@@ -170,7 +203,9 @@ def compute_metrics(
     n = int(trace.sum())
     m: dict[str, Any] = {"trace_ticks": n, "total_ticks": len(cols["t"])}
     if n == 0:
-        m.update(path_error_rms_mm=math.nan, path_error_max_mm=math.nan, coverage=0.0)
+        m.update(coverage=0.0)
+        for key, _label, _fmt in SUMMARY_METRICS:
+            m.setdefault(key, None)  # not measured: null in metrics.json, never NaN
         return m
     in_contact = cols["in_contact"][trace] > 0.5
     cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)[trace]
@@ -185,6 +220,9 @@ def compute_metrics(
         if len(n_hat)
         else np.array([np.nan])
     )
+    lateral = (
+        lateral_error(contact_pts, n_true, path.points) if len(contact_pts) else np.array([np.nan])
+    )
     des = np.stack([cols["x_des"], cols["y_des"], cols["z_des"]], axis=1)[trace][in_contact]
     track = np.linalg.norm(contact_pts - des, axis=1) if len(contact_pts) else np.array([np.nan])
     f_err = (cols["f_n_true"] - cols["f_des"])[trace]
@@ -192,6 +230,8 @@ def compute_metrics(
     m.update(
         path_error_rms_mm=float(np.sqrt(np.mean(err**2)) * 1e3),
         path_error_max_mm=float(np.max(err) * 1e3),
+        lateral_error_rms_mm=float(np.sqrt(np.mean(lateral**2)) * 1e3),
+        lateral_error_max_mm=float(np.max(lateral) * 1e3),
         tracking_error_rms_mm=float(np.sqrt(np.mean(track**2)) * 1e3),
         tracking_error_max_mm=float(np.max(track) * 1e3),
         force_error_rms_n=float(np.sqrt(np.mean(f_err**2))),
@@ -222,7 +262,19 @@ def write_run_folder(
     (out / "scenario.toml").write_text(scenario_to_toml(scenario))
     samples.write_csv(out / "samples.csv")
     np.savez(out / "path.npz", points=path.points, normals=path.normals, s=path.s)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    text = json.dumps(json_safe(metrics), indent=2, sort_keys=True, allow_nan=False)
+    (out / "metrics.json").write_text(text + "\n")
+
+
+def json_safe(obj: Any) -> Any:
+    """NaN and Inf become null (metrics.json is strict JSON: no NaN literals)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
 def samples_columns(samples: Samples) -> dict[str, np.ndarray]:

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 
 from common.config import Scenario
-from common.messages import ControllerStatus, PathMsg
+from common.messages import TERMINAL_PHASES, ControllerStatus, PathMsg
 from common.runfolder import Samples
 from services.controller.core import ControllerCore
 from services.estimator.core import EstimatorCore
@@ -28,6 +28,21 @@ class RunResult:
     path: PathMsg
     wall_s: float
     late_ticks: int = 0
+    failure: str | None = None  # why the trace did not complete (None: it did)
+
+
+def run_failure(status: ControllerStatus | None, max_time: float) -> str | None:
+    """Why a run that ended with this last status failed (None: it completed)."""
+    if status is None:
+        return "the controller never answered"
+    if status.phase == "failed":
+        return f"controller: {status.fault}"
+    if status.phase != "done":
+        return (
+            f"run.max_time ({max_time:g} s) reached in phase {status.phase!r} before the "
+            "trace was done"
+        )
+    return None
 
 
 def run_inprocess(scenario: Scenario) -> RunResult:
@@ -35,7 +50,7 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     path = planner.path.to_msg()
     sim = SimCore(scenario)
     est = EstimatorCore(scenario.estimator, scenario.probe, scenario.run.dt)
-    ctl = ControllerCore(scenario, path.points[0], path.start_normal)
+    ctl = ControllerCore(scenario, path.points[0], path.start_normal, path.duration)
     samples = Samples()
     status: ControllerStatus | None = None
     max_ticks = int(round(scenario.run.max_time / scenario.run.dt))
@@ -47,7 +62,10 @@ def run_inprocess(scenario: Scenario) -> RunResult:
         sp = planner.setpoint(state.tick, status.trace_tick if status else -1)
         cmd, status = ctl.step(state, estimate, sp)
         samples.add(truth, estimate, status)
-        if status.phase == "done":
+        if status.phase in TERMINAL_PHASES:
             break
         sim.step(cmd.dq)
-    return RunResult(samples=samples, path=path, wall_s=time.perf_counter() - t0)
+    return RunResult(
+        samples=samples, path=path, wall_s=time.perf_counter() - t0,
+        failure=run_failure(status, scenario.run.max_time),
+    )  # fmt: skip

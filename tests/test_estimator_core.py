@@ -10,7 +10,8 @@ import pytest
 from common.config import EstimatorConfig, ProbeConfig
 from common.geometry import angle_between_deg
 from common.messages import ControllerStatus, RobotState
-from services.estimator.core import GRAVITY_W, EstimatorCore
+from common.tool import GRAVITY_W
+from services.estimator.core import EstimatorCore
 
 PROBE = ProbeConfig()
 TOOL = PROBE.mass + PROBE.ball_mass

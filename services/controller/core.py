@@ -1,13 +1,25 @@
 """Pure controller core: hybrid force-motion control (eqs. 1-27) with null-space probe
 alignment (eqs. 39-49), on Pinocchio kinematics of the same Panda.
 
-Phases: ``approach`` (resolved rate to the first contact point plus the stand-off d along the
-nominal normal, eqs. 5-8) -> ``seek`` (admittance along -N until contact) -> ``press`` (hold
-the point, settle the force) -> ``trace`` (hybrid force-motion along the path) -> ``retract``
-(along the normal) -> ``done`` (zero velocity).
+Phases, each with a limit, so none can hang (a phase that cannot complete sets ``fault``,
+retracts if the probe may touch the part, and ends in ``failed``):
 
-The control law each tick, with n the normal in use (estimated, or the nominal normal of the
-first path point when ``task.normal_update = false``):
+- ``approach``: a joint-space move to the stand-off configuration (limit-aware IK of the
+  first path point plus the stand-off d along the nominal normal, eqs. 5-8; via a clearance
+  point when the straight joint path would pass near the part), then a short Cartesian
+  fine approach. Joint space is a box, so the move stays inside the joint limits.
+- ``tare``: held still in the air; the sensor offset is measured with the tool's weight
+  removed for the current orientation (:class:`common.tool.Tare`) and subtracted from then on;
+  the readings' spread gives the sensor noise used by the thresholds below.
+- ``seek``: admittance along -N until the (lightly filtered) normal force exceeds the contact
+  threshold, within ``seek_distance`` beyond the nominal surface.
+- ``press``: hold the point until the low-passed normal force stays within the tolerance for
+  ``settle_time``.
+- ``trace``: hybrid force-motion along the path, until the planner says done.
+- ``retract``: along the normal, then ``done`` (or ``failed`` after a fault).
+
+The control law in contact, with n the normal in use (``task.normal_source``: the estimate,
+the nominal part's normal at the desired point, or the first point's nominal normal held):
     Omega_f = n n^T, Omega_m = I - Omega_f                              (eqs. 9, 10)
     x_cnt_hat = x_ee - r n            x_ee: ball centre with the tip deflection   (eq. 6)
     e_m = Omega_m (x_cnt_des - x_cnt_hat)                              (eqs. 7, 8, 23)
@@ -17,7 +29,7 @@ first path point when ``task.normal_update = false``):
     xi_m = K_i Omega_m int(e_m)       precision term, integral reading of eq. 17
     xi_f = K_f Omega_f e_f,  e_f = -K_adm int(f_des - f_n) n           (eqs. 19, 22)
     dq = J^+ (v_cmd + xi_m + xi_f) + (I - J^+ J) rho                   (eq. 25)
-    rho = alpha grad g + k_posture (q0 - q),  grad g = -J_w^T [n_ee]x n      (eqs. 39, 49)
+    rho = alpha grad g + posture,  grad g = -J_w^T [n_ee]x n                 (eqs. 39, 49)
 Readings of the ambiguous parts (paper-notes 1, 6, 7): the position error is fed back once,
 inside v_des; e_f is the admittance's integrated position offset (integral force action);
 K_adm = 0.01 (m/s)/N; J_w and n_ee in the world frame (LOCAL_WORLD_ALIGNED).
@@ -25,10 +37,14 @@ K_adm = 0.01 (m/s)/N; J_w and n_ee in the world frame (LOCAL_WORLD_ALIGNED).
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 
 from common.config import Scenario
-from common.geometry import angle_between_deg, cross3, norm3
+from common.errors import KinematicsError
+from common.geometry import Surface, angle_between_deg, cross3, norm3
 from common.kinematics import ArmKinematics
 from common.messages import (
     ControllerStatus,
@@ -38,46 +54,185 @@ from common.messages import (
     Setpoint,
     now_ns,
 )
-from services.estimator.core import surface_force_w
+from common.tool import Tare, ToolModel
 
 MAX_TIP_SPEED = 0.1  # m/s, cap on the Cartesian command
 FORCE_INTEGRAL_MAX = 2.0  # N s
 POSITION_INTEGRAL_MAX = 2e-4  # m s
+JOINT_TRACK_GAIN = 10.0  # 1/s, joint-space approach: feedback on the reference
+JOINT_SPEED_SHARE = 0.5  # of each joint's velocity limit, at the approach's peak
+CLEARANCE_VIA = 0.05  # m above the stand-off point: via point of a joint move near the part
+CONTACT_FILTER_TAU = 0.01  # s, low-pass of the normal force for the contact test
+LIMIT_ZONE = 0.15  # rad from a joint limit where the null-space term pushes away from it
+LIMIT_GAIN = 2.0  # 1/s
+RETRACT_TOLERANCE = 5e-4  # m
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _min_jerk(tau: float) -> tuple[float, float]:
+    """(s, ds/dtau) of the minimum-jerk profile on [0, 1]."""
+    tau = min(max(tau, 0.0), 1.0)
+    return (
+        tau**3 * (10 - 15 * tau + 6 * tau * tau),
+        30 * tau * tau * (1 - tau) ** 2,
+    )
+
+
+@dataclass
+class JointMove:
+    """Minimum-jerk joint-space moves through waypoints, timed to the velocity caps."""
+
+    waypoints: list[np.ndarray]
+    durations: list[float]
+
+    @property
+    def duration(self) -> float:
+        return float(sum(self.durations))
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(q_ref [rad], dq_ref [rad/s]) at ``t`` s after the start."""
+        for q_a, q_b, T in zip(self.waypoints[:-1], self.waypoints[1:], self.durations):
+            if t <= T:
+                s, ds = _min_jerk(t / T)
+                return q_a + s * (q_b - q_a), (ds / T) * (q_b - q_a)
+            t -= T
+        return self.waypoints[-1].copy(), np.zeros_like(self.waypoints[-1])
+
+
+class LowPass:
+    """First-order low-pass of a scalar (time constant ``tau`` [s], step ``dt``)."""
+
+    def __init__(self, tau: float, dt: float) -> None:
+        self.a = dt / (tau + dt) if tau > 0 else 1.0
+        self.value: float | None = None
+
+    def __call__(self, x: float) -> float:
+        self.value = x if self.value is None else self.value + self.a * (x - self.value)
+        return self.value
+
+    def reset(self, x: float | None = None) -> None:
+        self.value = x
 
 
 class ControllerCore:
     def __init__(
-        self, scenario: Scenario, start_point: np.ndarray, start_normal: np.ndarray
+        self,
+        scenario: Scenario,
+        start_point: np.ndarray,
+        start_normal: np.ndarray,
+        trace_duration: float | None = None,
     ) -> None:
         self.sc = scenario
-        self.cfg = scenario.controller
+        self.cfg = cfg = scenario.controller
         self.dt = scenario.run.dt
         self.kin = ArmKinematics(scenario.probe)
+        self.tool = ToolModel(scenario.probe)
+        self.surface = Surface(scenario.workpiece)  # the nominal part: all the controller knows
         self.radius = scenario.probe.radius
         self.k_probe = scenario.probe.stiffness
-        self.tool_mass = scenario.probe.mass + scenario.probe.ball_mass
         self.f_des = scenario.task.force
-        self.normal_update = scenario.task.normal_update
+        self.normal_source = scenario.task.normal_source
         self.q0 = np.asarray(scenario.robot.q0, dtype=float)
+        self.q_posture = self.q0.copy()
         self.x0 = np.asarray(start_point, dtype=float)
         self.n0 = np.asarray(start_normal, dtype=float) / norm3(start_normal)
+        self.x_standoff = self.x0 + self.n0 * (self.radius + cfg.approach_offset)  # eq. 8
+        self.trace_limit = (
+            1.2 * trace_duration + cfg.trace_time_margin if trace_duration is not None else None
+        )
         self.phase = "approach"
+        self.fault = ""
         self.trace_tick = -1
+        self._phase_tick = 0
+        self._move: JointMove | None = None
+        self._hold_q: np.ndarray | None = None
+        self._tare = Tare(self.tool)
+        self.offset_s = np.zeros(6)
+        self.force_noise = 0.0  # N, per-axis sensor noise measured at the tare
+        self._f_contact = LowPass(CONTACT_FILTER_TAU, self.dt)
+        self._f_settle = LowPass(cfg.settle_tau, self.dt)
         self._settled_since = -1
         self._f_int = 0.0
         self._e_int = np.zeros(3)
         self._retract_from: np.ndarray | None = None
         self._retract_normal = self.n0
+        self._seek_from: np.ndarray | None = None
         self._eye = np.eye(3)
-        self._lambda2 = self.cfg.damping**2
+        self._lambda2 = cfg.damping**2
 
-    # ---------------------------------------------------------------------------------------
-    def _pinv_solve(self, J: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(J^+ v, J^+) with damped least squares, J 3x7."""
-        JJt = J @ J.T + self._lambda2 * self._eye
-        Jp = J.T @ np.linalg.inv(JJt)
-        return Jp @ v, Jp
+    # --- phase machine ---------------------------------------------------------------------
+    def _enter(self, phase: str, tick: int) -> None:
+        self.phase = phase
+        self._phase_tick = tick
 
+    def _elapsed(self, tick: int) -> float:
+        return (tick - self._phase_tick) * self.dt
+
+    def _fail(self, tick: int, reason: str, x_ee: np.ndarray, n: np.ndarray) -> None:
+        """Record the fault; retract if the probe may touch the part, else stop."""
+        if self.fault:
+            return
+        self.fault = reason
+        if self.phase in ("seek", "press", "trace"):
+            self._retract_from = x_ee.copy()
+            self._retract_normal = np.asarray(n, dtype=float).copy()
+            self._enter("retract", tick)
+        else:
+            self._enter("failed", tick)
+
+    def _joint_at_limit(self, q: np.ndarray) -> str:
+        margin = np.minimum(q - self.kin.q_min, self.kin.q_max - q)
+        j = int(np.argmin(margin))
+        return f"joint {j + 1} is {math.degrees(margin[j]):.1f} deg from its limit"
+
+    # --- approach --------------------------------------------------------------------------
+    def _plan_approach(self, q: np.ndarray) -> JointMove:
+        """Joint-space move from ``q`` to the stand-off configuration (KinematicsError if the
+        stand-off pose has no IK solution within the joint limits)."""
+        q_goal = self.kin.solve_ik(self.x_standoff, -self.n0, q, iterations=400, tol=1e-9)
+        waypoints = [q.copy(), q_goal]
+        if self._too_close(q, q_goal):
+            via = self.kin.solve_ik(
+                self.x_standoff + CLEARANCE_VIA * self.n0, -self.n0, q_goal, tol=1e-7
+            )
+            waypoints = [q.copy(), via, q_goal]
+        self.q_posture = q_goal.copy()  # the posture the trace starts from
+        durations = [self._move_time(a, b) for a, b in zip(waypoints[:-1], waypoints[1:])]
+        return JointMove(waypoints, durations)
+
+    def _tip_positions(self, q_a: np.ndarray, q_b: np.ndarray, n: int = 30) -> np.ndarray:
+        pts = []
+        for s in np.linspace(0.0, 1.0, n):
+            p, _ = self.kin.forward(q_a + s * (q_b - q_a))
+            pts.append(p)
+        return np.array(pts)
+
+    def _too_close(self, q_a: np.ndarray, q_b: np.ndarray) -> bool:
+        """Whether the straight joint path brings the ball nearer the nominal surface than
+        half the stand-off (before its last tenth, which is the arrival)."""
+        pts = self._tip_positions(q_a, q_b)
+        limit = self.radius + 0.5 * self.cfg.approach_offset
+        for p in pts[: int(0.9 * len(pts))]:
+            w = self.surface.to_wp(p)
+            if self.surface.contains_xy(w[0], w[1]):
+                if w[2] - self.surface.height(w[0], w[1]) < limit:
+                    return True
+        return False
+
+    def _move_time(self, q_a: np.ndarray, q_b: np.ndarray) -> float:
+        """Duration so that the peak joint speed stays under JOINT_SPEED_SHARE of the limit
+        and the tip's mean speed x 1.875 (min-jerk peak) under the approach speed."""
+        dq = np.abs(q_b - q_a)
+        t_joint = 1.875 * float(np.max(dq / (JOINT_SPEED_SHARE * self.kin.dq_max)))
+        pts = self._tip_positions(q_a, q_b)
+        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+        t_tip = 1.875 * length / self.cfg.approach_speed
+        return max(t_joint, t_tip, 0.2)
+
+    # --- one tick --------------------------------------------------------------------------
     def step(
         self, state: RobotState, est: Estimate | None, sp: Setpoint | None
     ) -> tuple[JointVelocityCommand, ControllerStatus]:
@@ -89,118 +244,46 @@ class ControllerCore:
         J6 = self.kin.tip_jacobian()
         Jv, Jw = J6[:3], J6[3:]
         a = R_tip[:, 2]  # probe axis n_ee, flange -> tip (world)
-        f_s = surface_force_w(state.wrench_w, self.tool_mass)
-        deflection = -float(np.dot(f_s, a)) / self.k_probe if cfg.compensate_deflection else 0.0
+        tared = self.phase not in ("approach", "tare")
+        f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, self.offset_s)
+        # before the tare the reading holds the unknown offset: no deflection estimate
+        deflection = (
+            -float(np.dot(f_s, a)) / self.k_probe if (cfg.compensate_deflection and tared) else 0.0
+        )
         x_ee = p_tip - deflection * a  # ball centre estimate
 
-        # The normal in use (eq. 13: N = n_d).
-        if self.phase == "trace" and self.normal_update and est is not None:
-            n = est.n_hat
-        elif self.phase in ("retract", "done"):
-            n = self._retract_normal
-        else:
-            n = self.n0
-        x_cnt_hat = x_ee - self.radius * n  # eq. 6 with d = -r
+        n = self._normal_in_use(est, sp)
+        x_cnt_hat = x_ee + ToolModel.lever(n, self.radius)  # eq. 6 with d = -r
         f_n = float(np.dot(f_s, n))
+        in_trace = self.phase == "trace" and sp is not None
+        x_des = sp.x_des if in_trace else self.x0
+        v_path = sp.v_des if in_trace else np.zeros(3)
 
-        x_des = sp.x_des if (sp is not None and self.phase == "trace") else self.x0
-        v_path = sp.v_des if (sp is not None and self.phase == "trace") else np.zeros(3)
+        dq_joint: np.ndarray | None = None  # a joint-space command (approach, tare)
         v_des = np.zeros(3)
         v_total = np.zeros(3)
-        Omega_f = np.outer(n, n)
-        Omega_m = self._eye - Omega_f
-
         if self.phase == "approach":
-            target = self.x0 + self.n0 * (self.radius + cfg.approach_offset)  # eq. 8
-            e = target - x_ee
-            v_des = cfg.k_ee * e
-            speed = norm3(v_des)
-            if speed > cfg.approach_speed:
-                v_des *= cfg.approach_speed / speed
+            dq_joint, v_des = self._approach(tick, q, x_ee, a)
             v_total = v_des
-            aligned = angle_between_deg(a, -self.n0) < 0.5
-            if norm3(e) < cfg.approach_tolerance and aligned:
-                self.phase = "seek"
+        elif self.phase == "tare":
+            dq_joint = self._tare_step(tick, q, state)
         elif self.phase in ("seek", "press", "trace"):
-            e_m = Omega_m @ (x_des - x_cnt_hat)
-            v_des = v_path + cfg.k_ee * e_m
-            f_err = self.f_des - f_n
-            v_adm = -cfg.k_adm * f_err * n
-            if self.phase == "seek":
-                v_adm_n = max(min(cfg.k_adm * f_err, cfg.seek_speed), -cfg.seek_speed)
-                v_adm = -v_adm_n * n
-                if f_n > cfg.contact_force:
-                    self.phase = "press"
-                    self._f_int = 0.0
-                    self._settled_since = tick
-            else:
-                self._f_int = min(
-                    max(self._f_int + f_err * self.dt, -FORCE_INTEGRAL_MAX), FORCE_INTEGRAL_MAX
-                )
-                self._e_int = Omega_m @ (self._e_int + e_m * self.dt)
-                nrm = norm3(self._e_int)
-                if nrm > POSITION_INTEGRAL_MAX:
-                    self._e_int *= POSITION_INTEGRAL_MAX / nrm
-            e_f = -cfg.k_adm * self._f_int * n
-            xi_f = cfg.k_f * (Omega_f @ e_f)
-            xi_m = cfg.k_i * self._e_int
-            v_cmd = Omega_m @ v_des + Omega_f @ v_adm  # eq. 24
-            v_total = v_cmd + xi_m + xi_f  # eq. 25's v_cmd + xi_h
-            if self.phase == "press":
-                if abs(f_err) > 0.1 * self.f_des:
-                    self._settled_since = tick
-                elif (tick - self._settled_since) * self.dt >= cfg.settle_time:
-                    self.phase = "trace"
-                    self.trace_tick = tick
-            elif self.phase == "trace" and sp is not None and sp.done:
-                self.phase = "retract"
-                self._retract_from = x_ee.copy()
-                self._retract_normal = n.copy()
+            v_des, v_total = self._contact_law(tick, n, x_des, x_cnt_hat, v_path, f_n, x_ee, sp)
         elif self.phase == "retract":
-            assert self._retract_from is not None
-            target = self._retract_from + self._retract_normal * cfg.retract_distance
-            e = target - x_ee
-            v_des = cfg.k_ee * e
-            speed = norm3(v_des)
-            if speed > cfg.approach_speed:
-                v_des *= cfg.approach_speed / speed
+            v_des = self._retract_velocity(tick, x_ee, n)
             v_total = v_des
-            if norm3(e) < 5e-4:
-                self.phase = "done"
 
-        if self.phase == "done":
+        if self.phase in ("done", "failed"):
             dq = np.zeros(7)
             v_total = np.zeros(3)
+            v_des = np.zeros(3)
+        elif dq_joint is not None:
+            dq = dq_joint
         else:
-            speed = norm3(v_total)
-            if speed > MAX_TIP_SPEED:
-                v_total = v_total * (MAX_TIP_SPEED / speed)
-            # Task point: the probe's material point at the contact (x_ee - r n) when in
-            # contact, the ball centre before. Rotating about the contact point does not make
-            # the ball slide, so the null-space alignment cannot slip the contact.
-            if cfg.task_point == "contact" and self.phase in ("press", "trace"):
-                l = -self.radius * np.asarray(n)
-                Jt = (
-                    Jv - np.array([[0.0, -l[2], l[1]], [l[2], 0.0, -l[0]], [-l[1], l[0], 0.0]]) @ Jw
-                )
-            else:
-                Jt = Jv
-            dq_task, Jp = self._pinv_solve(Jt, v_total)
-            n_align = self.n0 if self.phase in ("approach", "seek", "press") else n
-            grad_g = -Jw.T @ cross3(a, n_align)  # eq. 49: -J_w^T [n_ee]x n
-            alpha = cfg.alpha_free if self.phase == "approach" else cfg.alpha
-            # posture: only the self-motion that moves neither the tip nor the probe axis
-            posture = cfg.k_posture * (self.q0 - q)
-            J6J6t = J6 @ J6.T + self._lambda2 * np.eye(6)
-            posture = posture - J6.T @ np.linalg.solve(J6J6t, J6 @ posture)
-            rho = alpha * grad_g + posture
-            dq = dq_task + rho - Jp @ (Jt @ rho)  # eq. 25
-            scale = np.max(np.abs(dq) / self.kin.dq_max)
-            if scale > 1.0:
-                dq = dq / scale
+            dq = self._solve(q, J6, Jv, Jw, a, n, v_total)
         # Commanded velocity of the probe's material point at the contact: the ball centre's
         # velocity plus the slip that rotating the probe about it causes (paper-notes 5).
-        lever = -self.radius * np.asarray(n)
+        lever = ToolModel.lever(n, self.radius)
         omega = Jw @ dq
         v_contact = v_des + cross3(omega, lever)
         # Measured velocity of the same point, from the measured joint velocities.
@@ -213,5 +296,200 @@ class ControllerCore:
             v_contact=v_contact, v_measured=v_measured, f_des=self.f_des,
             trace_tick=self.trace_tick,
             alignment_deg=angle_between_deg(a, -np.asarray(n)),
+            wrench_offset_s=self.offset_s.copy(), fault=self.fault,
+            n_nom=np.asarray(sp.n_nom if in_trace else self.n0, dtype=float).copy(),
         )  # fmt: skip
         return cmd, status
+
+    def _normal_in_use(self, est: Estimate | None, sp: Setpoint | None) -> np.ndarray:
+        """The normal N of eq. 13 for this tick."""
+        if self.phase == "trace":
+            if self.normal_source == "estimate" and est is not None:
+                return est.n_hat
+            if self.normal_source == "nominal" and sp is not None:
+                return sp.n_nom
+            return self.n0
+        if self.phase in ("retract", "done", "failed"):
+            return self._retract_normal
+        return self.n0
+
+    def _approach(
+        self, tick: int, q: np.ndarray, x_ee: np.ndarray, a: np.ndarray
+    ) -> tuple[np.ndarray | None, np.ndarray]:
+        """Joint-space move, then the Cartesian fine approach (returns dq or None, v_des)."""
+        cfg = self.cfg
+        if self._move is None:
+            try:
+                self._move = self._plan_approach(q)
+            except KinematicsError as exc:
+                self._fail(tick, f"approach: the stand-off pose is unreachable ({exc})", x_ee, a)
+                return np.zeros(7), np.zeros(3)
+        t = self._elapsed(tick)
+        e = self.x_standoff - x_ee
+        if t < self._move.duration:
+            q_ref, dq_ref = self._move.at(t + self.dt)
+            return dq_ref + JOINT_TRACK_GAIN * (q_ref - q), np.zeros(3)
+        v_des = cfg.k_ee * e
+        speed = norm3(v_des)
+        if speed > cfg.approach_speed:
+            v_des *= cfg.approach_speed / speed
+        aligned = angle_between_deg(a, -self.n0) < 0.5
+        if norm3(e) < cfg.approach_tolerance and aligned:
+            self._hold_q = q.copy()
+            self._enter("tare" if cfg.tare else "seek", tick)
+            self._seek_from = x_ee.copy()
+        elif t > max(cfg.approach_time_max, self._move.duration + 5.0):
+            self._fail(
+                tick, f"approach: stopped {norm3(e) * 1e3:.1f} mm from the stand-off point "
+                f"after {t:.1f} s ({self._joint_at_limit(q)})", x_ee, self.n0,
+            )  # fmt: skip
+        return None, v_des
+
+    def _tare_step(self, tick: int, q: np.ndarray, state: RobotState) -> np.ndarray:
+        """Hold still; average the readings of the second half of ``tare_time``."""
+        cfg = self.cfg
+        t = self._elapsed(tick)
+        if t >= 0.5 * cfg.tare_time:
+            self._tare.add(state.wrench_s, state.tip_rot_w)
+        if t >= cfg.tare_time and self._tare.count > 0:
+            self.offset_s = self._tare.offset_s
+            self.force_noise = self._tare.force_noise
+            self._enter("seek", tick)
+        assert self._hold_q is not None
+        return JOINT_TRACK_GAIN * (self._hold_q - q)
+
+    def _filtered_threshold(self, tau: float) -> float:
+        """Noise of the normal force after a low-pass of ``tau`` [N] (white noise)."""
+        if tau <= 0:
+            return self.force_noise
+        return self.force_noise * math.sqrt(self.dt / (2.0 * tau))
+
+    def _contact_law(
+        self, tick: int, n: np.ndarray, x_des: np.ndarray, x_cnt_hat: np.ndarray,
+        v_path: np.ndarray, f_n: float, x_ee: np.ndarray, sp: Setpoint | None,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Seek, press and trace: the hybrid law; returns (v_des, v_total)."""
+        cfg = self.cfg
+        Omega_f = np.outer(n, n)
+        Omega_m = self._eye - Omega_f
+        e_m = Omega_m @ (x_des - x_cnt_hat)
+        v_des = v_path + cfg.k_ee * e_m
+        f_err = self.f_des - f_n
+        v_adm = -cfg.k_adm * f_err * n
+        f_contact = self._f_contact(f_n)
+        f_settle = self._f_settle(f_n)
+        if self.phase == "seek":
+            v_adm_n = max(min(cfg.k_adm * f_err, cfg.seek_speed), -cfg.seek_speed)
+            v_adm = -v_adm_n * n
+            threshold = max(cfg.contact_force, 5.0 * self._filtered_threshold(CONTACT_FILTER_TAU))
+            start = self._seek_from if self._seek_from is not None else x_ee
+            travel = float(np.dot(start - x_ee, self.n0))
+            seek_time_max = 2.0 * (cfg.approach_offset + cfg.seek_distance) / cfg.seek_speed + 2.0
+            if f_contact > min(threshold, 0.5 * self.f_des + 0.25):
+                self._enter("press", tick)
+                self._f_int = 0.0
+                self._settled_since = tick
+            elif travel > cfg.approach_offset + cfg.seek_distance:
+                self._fail(
+                    tick, f"seek: no contact within {cfg.seek_distance * 1e3:.0f} mm beyond "
+                    f"the nominal surface (travelled {travel * 1e3:.1f} mm)", x_ee, n,
+                )  # fmt: skip
+            elif self._elapsed(tick) > seek_time_max:
+                self._fail(tick, f"seek: no contact after {self._elapsed(tick):.1f} s", x_ee, n)
+        else:
+            self._f_int = min(
+                max(self._f_int + f_err * self.dt, -FORCE_INTEGRAL_MAX), FORCE_INTEGRAL_MAX
+            )
+            self._e_int = Omega_m @ (self._e_int + e_m * self.dt)
+            nrm = norm3(self._e_int)
+            if nrm > POSITION_INTEGRAL_MAX:
+                self._e_int *= POSITION_INTEGRAL_MAX / nrm
+        e_f = -cfg.k_adm * self._f_int * n
+        xi_f = cfg.k_f * (Omega_f @ e_f)
+        xi_m = cfg.k_i * self._e_int
+        v_cmd = Omega_m @ v_des + Omega_f @ v_adm  # eq. 24
+        v_total = v_cmd + xi_m + xi_f  # eq. 25's v_cmd + xi_h
+        if self.phase == "press":
+            tol = max(
+                cfg.settle_tolerance * self.f_des, 4.0 * self._filtered_threshold(cfg.settle_tau)
+            )
+            if abs(self.f_des - f_settle) > tol:
+                self._settled_since = tick
+            elif (tick - self._settled_since) * self.dt >= cfg.settle_time:
+                self._enter("trace", tick)
+                self.trace_tick = tick
+            if self.phase == "press" and self._elapsed(tick) > cfg.press_time_max:
+                self._fail(
+                    tick, f"press: the normal force did not settle within "
+                    f"{cfg.press_time_max:.1f} s (low-passed {f_settle:.3f} N, wanted "
+                    f"{self.f_des:.3f} +- {tol:.3f} N)", x_ee, n,
+                )  # fmt: skip
+        elif self.phase == "trace":
+            if sp is not None and sp.done:
+                self._retract_from = x_ee.copy()
+                self._retract_normal = np.asarray(n, dtype=float).copy()
+                self._enter("retract", tick)
+            elif self.trace_limit is not None and self._elapsed(tick) > self.trace_limit:
+                self._fail(
+                    tick, f"trace: not done after {self._elapsed(tick):.1f} s (planned "
+                    f"{(self.trace_limit - cfg.trace_time_margin) / 1.2:.1f} s)", x_ee, n,
+                )  # fmt: skip
+        return v_des, v_total
+
+    def _retract_velocity(self, tick: int, x_ee: np.ndarray, n: np.ndarray) -> np.ndarray:
+        cfg = self.cfg
+        assert self._retract_from is not None
+        target = self._retract_from + self._retract_normal * cfg.retract_distance
+        e = target - x_ee
+        v_des = cfg.k_ee * e
+        speed = norm3(v_des)
+        if speed > cfg.approach_speed:
+            v_des *= cfg.approach_speed / speed
+        if norm3(e) < RETRACT_TOLERANCE:
+            self._enter("failed" if self.fault else "done", tick)
+        elif self._elapsed(tick) > cfg.retract_time_max:
+            self.fault = (self.fault + "; " if self.fault else "") + (
+                f"retract: {norm3(e) * 1e3:.1f} mm short after {cfg.retract_time_max:.1f} s"
+            )
+            self._enter("failed", tick)
+        return v_des
+
+    def _solve(
+        self, q: np.ndarray, J6: np.ndarray, Jv: np.ndarray, Jw: np.ndarray, a: np.ndarray,
+        n: np.ndarray, v_total: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        """Joint velocities: the 3-D task by damped least squares, alignment and posture in
+        its null space (eq. 25), scaled into the joint velocity limits."""
+        cfg = self.cfg
+        speed = norm3(v_total)
+        if speed > MAX_TIP_SPEED:
+            v_total = v_total * (MAX_TIP_SPEED / speed)
+        # Task point: the probe's material point at the contact (x_ee - r n) when in
+        # contact, the ball centre before. Rotating about the contact point does not make
+        # the ball slide, so the null-space alignment cannot slip the contact.
+        if cfg.task_point == "contact" and self.phase in ("press", "trace"):
+            Jt = Jv - _skew(ToolModel.lever(n, self.radius)) @ Jw
+        else:
+            Jt = Jv
+        JJt = Jt @ Jt.T + self._lambda2 * self._eye
+        Jp = Jt.T @ np.linalg.inv(JJt)
+        dq_task = Jp @ v_total
+        n_align = self.n0 if self.phase in ("approach", "seek", "press") else n
+        grad_g = -Jw.T @ cross3(a, n_align)  # eq. 49: -J_w^T [n_ee]x n
+        alpha = cfg.alpha_free if self.phase == "approach" else cfg.alpha
+        # posture: toward the stand-off configuration and away from the joint limits, only
+        # in the self-motion that moves neither the tip nor the probe axis
+        posture = cfg.k_posture * (self.q_posture - q)
+        lo = q - self.kin.q_min
+        hi = self.kin.q_max - q
+        posture += LIMIT_GAIN * (
+            np.maximum(LIMIT_ZONE - lo, 0.0) - np.maximum(LIMIT_ZONE - hi, 0.0)
+        )
+        J6J6t = J6 @ J6.T + self._lambda2 * np.eye(6)
+        posture = posture - J6.T @ np.linalg.solve(J6J6t, J6 @ posture)
+        rho = alpha * grad_g + posture
+        dq = dq_task + rho - Jp @ (Jt @ rho)  # eq. 25
+        scale = np.max(np.abs(dq) / self.kin.dq_max)
+        if scale > 1.0:
+            dq = dq / scale
+        return dq

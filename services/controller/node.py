@@ -49,7 +49,7 @@ class ControllerNode(NodeBase):
     def run(self) -> int:
         sc = self.cfg.scenario
         path = fetch_path(self.session, self.keys.path, sc.run.lockstep_timeout, self.stop_event)
-        self.core = core = ControllerCore(sc, path.points[0], path.start_normal)
+        self.core = core = ControllerCore(sc, path.points[0], path.start_normal, path.duration)
         log.info("path received: %d points; approaching", len(path.s))
         phase = core.phase
         cached = (b"", b"")
@@ -77,10 +77,14 @@ class ControllerNode(NodeBase):
             self.last_tick = k
             if status.phase != phase:
                 phase = status.phase
-                log.info("tick %d: phase %s", k, phase)
-                self.pub_phase.put(
-                    PhaseChange(tick=k, stamp=status.stamp, wall_ns=now_ns(), phase=phase).encode()
+                if status.fault:
+                    log.error("tick %d: phase %s: %s", k, phase, status.fault)
+                else:
+                    log.info("tick %d: phase %s", k, phase)
+                change = PhaseChange(
+                    tick=k, stamp=status.stamp, wall_ns=now_ns(), phase=phase, reason=status.fault
                 )
+                self.pub_phase.put(change.encode())
         return 0
 
 

@@ -42,20 +42,14 @@ import numpy as np
 from common.config import EstimatorConfig, ProbeConfig
 from common.geometry import norm3
 from common.messages import ControllerStatus, Estimate, RobotState, now_ns
-
-GRAVITY_W = np.array([0.0, 0.0, -9.81])
-
-
-def surface_force_w(wrench_w: np.ndarray, tool_mass: float) -> np.ndarray:
-    """Force of the surface on the probe [N, world]: sensor load minus the tool's weight."""
-    return wrench_w[:3] - tool_mass * GRAVITY_W
+from common.tool import ToolModel
 
 
 class EstimatorCore:
     def __init__(self, cfg: EstimatorConfig, probe: ProbeConfig, dt: float) -> None:
         self.cfg = cfg
         self.dt = dt
-        self.tool_mass = probe.mass + probe.ball_mass
+        self.tool = ToolModel(probe)
         m = cfg.window
         if cfg.weights == "uniform":
             w = np.ones(m)
@@ -72,7 +66,12 @@ class EstimatorCore:
         self._s2 = self.n_hat.copy()
         self._alpha = dt / (cfg.filter_tau + dt) if cfg.filter_tau > 0 else 1.0
         self._cos_max = math.cos(math.radians(cfg.max_step_deg))
-        self._warmup = int(round(cfg.warmup / dt)) if cfg.method == "friction" else 0
+        # only Algorithm 1 (and the model method built on it) needs mu first
+        self._warmup = int(round(cfg.warmup / dt)) if cfg.method in ("friction", "model") else 0
+        # "model": the deviation of the measured normal from the nominal one, as a rotation
+        # vector [rad] (world), low-passed over residual_tau; learned from the press on
+        self.deviation = np.zeros(3)
+        self._alpha_dev = dt / (cfg.residual_tau + dt) if cfg.residual_tau > 0 else 1.0
         self.rejected = 0
 
     def _window_mean(self) -> float:
@@ -91,7 +90,8 @@ class EstimatorCore:
 
     def update(self, state: RobotState, status: ControllerStatus | None) -> Estimate:
         cfg = self.cfg
-        f_s = surface_force_w(state.wrench_w, self.tool_mass)
+        offset = status.wrench_offset_s if status is not None else None  # the controller's tare
+        f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, offset)
         if status is not None:
             v_hat = {
                 "contact": status.v_contact,
@@ -109,6 +109,18 @@ class EstimatorCore:
 
         if cfg.method == "raw":
             f_n_vec = f_s
+        elif cfg.method == "tangent" and moving:
+            # The contact point's velocity lies in the tangent plane and Coulomb friction acts
+            # along it: the force with its component along the slip removed is normal to
+            # the surface whatever mu is (and whatever bias is left along the slip).
+            u = v_hat / speed
+            f_v = float(np.dot(f_s, u))
+            f_n_vec = f_s - f_v * u
+            f_perp_norm = float(norm3(f_n_vec))
+            if in_trace and loaded and f_perp_norm > 1e-9:
+                self.mu_k = min(max(-f_v / f_perp_norm, 0.0), cfg.mu_max)
+                self._push(self.mu_k)
+                self.mu_bar = self._window_mean()
         elif moving:
             self.mu_bar = self._window_mean()
             u = v_hat / speed
@@ -125,6 +137,8 @@ class EstimatorCore:
 
         f_n_norm = float(norm3(f_n_vec))
         n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.n_hat.copy()
+        if cfg.method == "model":
+            return self._model_update(state, status, f_s, n_raw, f_n_norm, moving, loaded)
         valid = False
         if not in_trace:
             self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
@@ -132,7 +146,7 @@ class EstimatorCore:
             self._s2 = self.n_hat.copy()
         elif not loaded or min(self._count, cfg.window) < self._warmup:
             pass  # too little force, or mu not learned yet: hold the estimate
-        elif cfg.method == "friction" and not moving:
+        elif cfg.method != "raw" and not moving:
             pass  # static branch (step 6): any direction in the friction cone fits; hold
         elif float(np.dot(n_raw, self.n_hat)) >= self._cos_max:
             a = self._alpha
@@ -146,8 +160,64 @@ class EstimatorCore:
             valid = True
         else:
             self.rejected += 1  # an outlier (impact, edge): dropped
+        return self._estimate(state, n_raw, f_s, f_n_norm, valid)
+
+    def _estimate(
+        self, state: RobotState, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
+    ) -> Estimate:
         return Estimate(
             tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
-            n_raw=n_raw, f_s_w=f_s, f_n=f_n_norm, mu_bar=float(self.mu_bar),
+            n_raw=n_raw, f_s_w=f_s, f_n=f_n, mu_bar=float(self.mu_bar),
             mu_k=float(self.mu_k), valid=valid,
         )  # fmt: skip
+
+    def _model_update(
+        self, state: RobotState, status: ControllerStatus | None, f_s: np.ndarray,
+        n_raw: np.ndarray, f_n: float, moving: bool, loaded: bool,
+    ) -> Estimate:  # fmt: skip
+        """The nominal normal at the desired point, turned by the learned deviation.
+
+        The part's pose and shape errors turn the true normal away from the nominal one by
+        a rotation that changes slowly along the path, while the nominal geometry supplies
+        the fast turning (dome, cylinder, sine crests). So the deviation is averaged over
+        ``residual_tau`` (~10x Algorithm 1's filter: ~3x less noise) without lag on turns.
+        During the press (static: no friction is commanded) the raw force direction
+        already gives the deviation at the first point, so the trace starts with it.
+        """
+        cfg = self.cfg
+        phase = status.phase if status is not None else "approach"
+        n_nom = status.n_nom if status is not None else self.n_hat
+        valid = False
+        if phase == "press" and loaded:
+            n_static = f_s / max(norm3(f_s), 1e-12)
+            self.deviation += self._alpha_dev * (np.cross(n_nom, n_static) - self.deviation)
+        elif phase == "trace":
+            n_pred = _rotate(n_nom, self.deviation)
+            if (
+                loaded
+                and moving
+                and min(self._count, cfg.window) >= self._warmup
+                and float(np.dot(n_raw, n_pred)) >= self._cos_max
+            ):
+                self.deviation += self._alpha_dev * (np.cross(n_nom, n_raw) - self.deviation)
+                valid = True
+            elif loaded and moving and min(self._count, cfg.window) >= self._warmup:
+                self.rejected += 1
+        elif phase not in ("trace", "retract", "done", "failed"):
+            self.deviation = np.zeros(3)
+        if phase in ("trace", "retract"):
+            self.n_hat = _rotate(n_nom, self.deviation)
+        else:
+            n_ref = status.n_used if status is not None else self.n_hat
+            self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+        return self._estimate(state, n_raw, f_s, f_n, valid)
+
+
+def _rotate(v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``v`` turned by the rotation vector ``w`` [rad] (Rodrigues)."""
+    theta = norm3(w)
+    if theta < 1e-12:
+        return np.asarray(v, dtype=float).copy()
+    k = w / theta
+    c, s = math.cos(theta), math.sin(theta)
+    return v * c + np.cross(k, v) * s + k * float(np.dot(k, v)) * (1.0 - c)

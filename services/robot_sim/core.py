@@ -14,13 +14,16 @@ import mujoco
 import numpy as np
 
 from common.config import Scenario
+from common.errors import ConfigError
+from common.geometry import Surface
 from common.kinematics import ArmKinematics
 from common.messages import GroundTruth, RobotState, now_ns
+from common.tool import GRAVITY_W
+from services.robot_sim.devices import CommandPath, FTSensorModel
 from services.robot_sim.model import build_mjcf
 
 log = logging.getLogger(__name__)
 
-GRAVITY_W = np.array([0.0, 0.0, -9.81])
 LIMIT_MARGIN = 0.01  # rad kept free inside each joint limit
 MAX_TRACKING_ERROR = 0.05  # rad, the joint reference never runs further ahead than this
 
@@ -31,7 +34,10 @@ class SimCore:
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self.dt = scenario.run.dt
-        self.mjcf = build_mjcf(scenario.workpiece, scenario.probe, scenario.robot, self.dt)
+        # the part as it really is ([world] over [workpiece]): only the simulator sees it
+        self.world = scenario.world_workpiece
+        self.world_surface = Surface(self.world)
+        self.mjcf = build_mjcf(self.world, scenario.probe, scenario.robot, self.dt)
         self.model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.data = mujoco.MjData(self.model)
         m = self.model
@@ -51,17 +57,14 @@ class SimCore:
         self._tool_mass = float(m.body_subtreemass[self._probe_body])
         self._kp = scenario.robot.servo_kp
         self._kd = scenario.robot.servo_kd
-        self._rng = np.random.default_rng(scenario.seed)
-        self._noise = np.array([scenario.sensor.noise] * 3 + [scenario.sensor.torque_noise] * 3)
-        self._bias = np.asarray(scenario.sensor.bias, dtype=float)
+        self.sensor = FTSensorModel(scenario.sensor, self.dt, scenario.seed)
+        self.command_path = CommandPath(scenario.robot, self.dt, scenario.seed)
         self._jacp = np.zeros((3, m.nv))
         self._f6 = np.zeros(6)
         self.tick = 0
         self.clamped_count = 0
         q0 = np.asarray(scenario.robot.q0, dtype=float)
         if np.any(q0 < self.q_min) or np.any(q0 > self.q_max):
-            from common.errors import ConfigError
-
             raise ConfigError("robot.q0", f"must lie inside the joint limits, got {q0.tolist()}")
         self.data.qpos[:7] = q0
         self.q_ref = q0.copy()
@@ -69,7 +72,6 @@ class SimCore:
         self.last_clamped = False
         self.last_stale = False
         mujoco.mj_forward(m, self.data)
-        self._noise_sample = self._draw_noise()
 
     # ---------------------------------------------------------------------------------------
     @property
@@ -89,14 +91,25 @@ class SimCore:
         clamped = not np.array_equal(dq, dq_cmd)
         return dq, clamped
 
-    def step(self, dq_cmd: np.ndarray, stale: bool = False) -> None:
-        """Apply ``dq_cmd`` [rad/s] for one tick (``stale``: it is the zero fallback)."""
-        dq_cmd = np.asarray(dq_cmd, dtype=float)
-        if dq_cmd.shape != (7,) or not np.isfinite(dq_cmd).all():
-            dq_cmd = np.zeros(7)
-            stale = True
+    def step(self, dq_cmd: np.ndarray | None, stale: bool = False) -> None:
+        """Apply ``dq_cmd`` [rad/s] for one tick (``stale``: it is the zero fallback).
+
+        The command goes through the robot's command path first (``robot.delay``, lost
+        commands held: ``robot.packet_loss``); None means no command arrived for this tick.
+        A stale (watchdog) stop bypasses it: zero velocity at once, nothing queued replayed.
+        """
+        if dq_cmd is not None:
+            dq_cmd = np.asarray(dq_cmd, dtype=float)
+            if dq_cmd.shape != (7,) or not np.isfinite(dq_cmd).all():
+                dq_cmd = np.zeros(7)
+                stale = True
         d = self.data
         q = d.qpos[:7]
+        if stale:
+            self.command_path.reset()
+            dq_cmd = np.zeros(7)
+        else:
+            dq_cmd = self.command_path.push(dq_cmd)
         if stale and not self.last_stale:
             self.q_ref = q.copy()  # stop where the arm is, not where the last command led
         dq, clamped = self.clamp_command(dq_cmd)
@@ -115,10 +128,7 @@ class SimCore:
         d.qfrc_applied[:7] = -self._jacp[:, :7].T @ (self._tool_mass * GRAVITY_W)
         mujoco.mj_step(self.model, d)
         self.tick += 1
-        self._noise_sample = self._draw_noise()
-
-    def _draw_noise(self) -> np.ndarray:
-        return self._rng.standard_normal(6) * self._noise + self._bias
+        self.sensor.advance()
 
     # ---------------------------------------------------------------------------------------
     def true_wrench_s(self) -> np.ndarray:
@@ -138,7 +148,7 @@ class SimCore:
     def state(self, late_ticks: int = 0, dropped: int = 0) -> RobotState:
         d = self.data
         R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
-        wrench_s = self.true_wrench_s() + self._noise_sample
+        wrench_s = self.sensor.read(self.true_wrench_s(), self.time)
         wrench_w = np.concatenate([R_ws @ wrench_s[:3], R_ws @ wrench_s[3:]])
         return RobotState(
             tick=self.tick,
@@ -194,17 +204,16 @@ class SimCore:
                 contact_pos_w=nan3, normal_w=nan3.copy(), force_w=np.zeros(3), f_n=0.0, f_t=0.0,
                 ball_pos_w=ball, deflection=deflection, n_contacts=0,
             )  # fmt: skip
-        if len(contacts) == 1:
-            pos, normal, force = contacts[0]
-        else:
-            force = contacts[0][2].copy()
-            for c in contacts[1:]:
-                force += c[2]
-            w = np.array([max(float(c[2] @ c[1]), 0.0) for c in contacts])
-            w = w / w.sum() if w.sum() > 0 else np.full(len(contacts), 1.0 / len(contacts))
-            pos = sum(wi * c[0] for wi, c in zip(w, contacts))
-            normal = sum(wi * c[1] for wi, c in zip(w, contacts))
-            normal = normal / np.linalg.norm(normal)
+        force = contacts[0][2].copy()
+        for c in contacts[1:]:
+            force += c[2]
+        # The contact point and normal of the simulated part's analytic surface: the surface
+        # point closest to the ball centre (a sphere touches where its centre is nearest), so
+        # the truth does not carry the facets of the sine model (up to 1.6 deg off).
+        srf = self.world_surface
+        pos_wp, n_wp = srf.closest_point_normal_wp(srf.to_wp(ball))
+        pos = srf.to_base(pos_wp)
+        normal = srf.R_base_wp @ n_wp
         f_n = float(force @ normal)
         f_t = float(np.linalg.norm(force - f_n * normal))
         return GroundTruth(
@@ -217,6 +226,15 @@ class SimCore:
     def tool_mass(self) -> float:
         """Mass below the sensor [kg] (probe + ball), for gravity compensation checks."""
         return self._tool_mass
+
+    def mujoco_contact_normal(self) -> np.ndarray | None:
+        """The force-weighted MuJoCo contact normal (tests: compares with the analytic one)."""
+        contacts = self.contact_forces()
+        if not contacts:
+            return None
+        w = np.array([max(float(c[2] @ c[1]), 0.0) for c in contacts]) + 1e-12
+        n = sum(wi * c[1] for wi, c in zip(w, contacts))
+        return n / np.linalg.norm(n)
 
     def surface_force_from_sensor(self, wrench_s: np.ndarray) -> np.ndarray:
         """Force of the surface on the probe [N, world] from a sensor reading (quasi-static)."""

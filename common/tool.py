@@ -1,0 +1,96 @@
+"""The tool on the flange, as the controller and estimator know it: one place for its physics.
+
+The F/T sensor measures the load the probe puts on it, in the sensor frame S (the flange's
+orientation, so ``R_world_sensor`` is the state's ``tip_rot_w``). In equilibrium
+
+    load_s = R_ws^T (f_surface_w + m g_w) + offset_s
+
+where ``offset_s`` is the sensor's unknown bias (plus slow drift). :class:`Tare` estimates
+``offset_s`` from readings taken while the probe hangs in the air and still, removing the
+tool's weight with the known tool mass for the orientation of each reading; every later
+reading is corrected with it for whatever orientation the probe has then.
+
+The contact lever (``-r n``: from the ball centre to the contact point) is also here, so the
+controller's task Jacobian and the velocities of the contact point use one definition.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.config import ProbeConfig
+from common.geometry import cross3
+
+GRAVITY_W = np.array([0.0, 0.0, -9.81])  # m/s^2, world (robot base) frame
+
+
+class ToolModel:
+    """Mass and centre of mass of what hangs below the sensor (probe shaft + ball)."""
+
+    def __init__(self, probe: ProbeConfig) -> None:
+        self.mass = probe.mass + probe.ball_mass  # kg
+        # centre of mass on the probe axis [m from the sensor]: shaft at half length, ball at
+        # the tip (as robot_sim's model places them)
+        self.com_s = np.array(
+            [0.0, 0.0, (probe.mass * probe.length / 2 + probe.ball_mass * probe.length) / self.mass]
+        )
+        self.radius = probe.radius
+
+    def weight_load_s(self, R_ws: np.ndarray) -> np.ndarray:
+        """The 6-D load [N, N m] the tool's weight alone puts on the sensor, sensor frame."""
+        f_s = R_ws.T @ (self.mass * GRAVITY_W)
+        return np.concatenate([f_s, cross3(self.com_s, f_s)])
+
+    def surface_force_w(
+        self, wrench_w: np.ndarray, R_ws: np.ndarray, offset_s: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Force of the surface on the probe [N, world] from a reading (quasi-static).
+
+        ``wrench_w``: the reading turned into the world frame (``RobotState.wrench_w``);
+        ``offset_s``: the tared sensor offset (sensor frame; None: no correction).
+        """
+        f = wrench_w[:3] - self.mass * GRAVITY_W
+        if offset_s is not None:
+            f = f - R_ws @ offset_s[:3]
+        return f
+
+    @staticmethod
+    def lever(normal_w: np.ndarray, radius: float) -> np.ndarray:
+        """Ball centre -> contact point [m, world] for the outward surface normal ``normal_w``."""
+        return -radius * np.asarray(normal_w, dtype=float)
+
+
+class Tare:
+    """Running estimate of the sensor offset from readings in free air at rest.
+
+    ``add(wrench_s, R_ws)`` takes one reading; ``offset_s`` is the mean of (reading - weight
+    load), ``force_noise`` the standard deviation of the force readings about it [N] (the
+    sensor's noise as seen at this sample rate; used for noise-aware thresholds).
+    """
+
+    def __init__(self, tool: ToolModel) -> None:
+        self.tool = tool
+        self._sum = np.zeros(6)
+        self._sum2 = np.zeros(3)
+        self.count = 0
+
+    def add(self, wrench_s: np.ndarray, R_ws: np.ndarray) -> None:
+        r = np.asarray(wrench_s, dtype=float) - self.tool.weight_load_s(R_ws)
+        self._sum += r
+        self._sum2 += r[:3] * r[:3]
+        self.count += 1
+
+    @property
+    def offset_s(self) -> np.ndarray:
+        return self._sum / self.count if self.count else np.zeros(6)
+
+    @property
+    def force_noise(self) -> float:
+        """Per-axis std of the force readings [N] (RMS over the three axes)."""
+        if self.count < 2:
+            return 0.0
+        mean = self._sum[:3] / self.count
+        var = np.maximum(self._sum2 / self.count - mean * mean, 0.0)
+        return math.sqrt(float(var.mean()) * self.count / (self.count - 1))

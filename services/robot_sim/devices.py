@@ -1,0 +1,96 @@
+"""What makes the simulated robot a real one: the F/T sensor and the command path.
+
+:class:`FTSensorModel`: white noise, a constant bias, a random-walk drift and a sample rate
+below the loop's (the last sample is held between samples), as real F/T sensors on an arm
+(``../shared/realism-notes.md``). :class:`CommandPath`: a transport + filter delay and lost
+commands (the robot holds the last command it got, as the Franka controller extrapolates).
+
+Both are seeded from the scenario's ``seed``, each with its own stream, so switching one on
+does not change the random numbers of the other.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from common.config import RobotConfig, SensorConfig
+
+DRIFT_LEVER = 0.05  # m: torque drift [N m/sqrt(s)] = force drift x this (typical 0.1 N / 5 mN m)
+
+
+def _streams(seed: int, n: int) -> list[np.random.Generator]:
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
+
+
+class FTSensorModel:
+    """Turns the true load on the sensor into what the sensor reports (sensor frame)."""
+
+    def __init__(self, cfg: SensorConfig, dt: float, seed: int) -> None:
+        self.dt = dt
+        self._noise_rng, self._drift_rng = _streams(seed, 2)
+        self._noise = np.array([cfg.noise] * 3 + [cfg.torque_noise] * 3)
+        self._bias = np.asarray(cfg.bias, dtype=float)
+        step = cfg.drift * math.sqrt(dt)
+        self._drift_step = np.array([step] * 3 + [step * DRIFT_LEVER] * 3)
+        self._drift = np.zeros(6)
+        self.period = 1.0 / cfg.rate
+        self._last_sample_index = -1
+        self._held = np.zeros(6)
+
+    @property
+    def drift(self) -> np.ndarray:
+        """The drift accumulated so far [N, N m] (evaluation only)."""
+        return self._drift.copy()
+
+    def advance(self) -> None:
+        """One loop tick of ``dt`` passes (the drift walks)."""
+        if self._drift_step[0] > 0.0:
+            self._drift += self._drift_rng.standard_normal(6) * self._drift_step
+
+    def read(self, true_load_s: np.ndarray, time_s: float) -> np.ndarray:
+        """The reading at ``time_s``: a new sample if one is due, else the held one."""
+        index = int(math.floor(time_s / self.period + 1e-9))
+        if index != self._last_sample_index:
+            self._last_sample_index = index
+            noise = self._noise_rng.standard_normal(6) * self._noise
+            self._held = np.asarray(true_load_s, dtype=float) + noise + self._bias + self._drift
+        return self._held.copy()
+
+
+class CommandPath:
+    """Delay and loss between the controller's command and the joint servo.
+
+    ``push(dq)`` is called once per tick with the command that arrived for it (or None when
+    none did); ``applied()`` is what the robot executes this tick: the command sent
+    ``delay`` earlier, and where that one was lost, the last one that got through.
+    """
+
+    def __init__(self, cfg: RobotConfig, dt: float, seed: int) -> None:
+        (self._rng,) = _streams(seed + 7919, 1)
+        self.loss = cfg.packet_loss
+        self.delay_ticks = int(round(cfg.delay / dt))
+        self._queue: deque[np.ndarray | None] = deque()
+        self._held = np.zeros(7)
+        self.lost = 0
+
+    def push(self, dq: np.ndarray | None) -> np.ndarray:
+        """Send one tick's command through; returns the command applied this tick."""
+        if dq is not None and self.loss > 0.0 and self._rng.random() < self.loss:
+            self.lost += 1
+            dq = None
+        self._queue.append(dq)
+        if len(self._queue) <= self.delay_ticks:
+            out: np.ndarray | None = None
+        else:
+            out = self._queue.popleft()
+        if out is not None:
+            self._held = out
+        return self._held
+
+    def reset(self) -> None:
+        """Forget queued and held commands (after a stop: nothing old is replayed)."""
+        self._queue.clear()
+        self._held = np.zeros(7)
