@@ -276,7 +276,7 @@ class ControllerConfig:
     # m, d of eqs. (5)-(8): stand-off before contact seeking; larger than the part's
     # expected pose error, so the sensor is tared in the air
     approach_offset: float = 0.01
-    approach_speed: float = 0.05  # m/s, cap during approach and retract
+    approach_speed: float = 0.1  # m/s, peak tip speed of the approach; cap of the retract
     approach_tolerance: float = 0.0002  # m
     seek_speed: float = 0.01  # m/s, cap on the normal speed while seeking contact
     contact_force: float = 0.5  # N, contact declared above this normal force

@@ -177,3 +177,11 @@ class Surface:
                 break
         pt = np.array([u, y, a * math.sin(k * u)])
         return pt, self.normal_wp(u, y)
+
+
+def matrix_to_rpy(rot: np.ndarray) -> tuple[float, float, float]:
+    """Roll-pitch-yaw [rad] of R = Rz(yaw) Ry(pitch) Rx(roll) (inverse of rpy_to_matrix)."""
+    pitch = math.asin(max(min(-float(rot[2, 0]), 1.0), -1.0))
+    roll = math.atan2(float(rot[2, 1]), float(rot[2, 2]))
+    yaw = math.atan2(float(rot[1, 0]), float(rot[0, 0]))
+    return roll, pitch, yaw

@@ -179,16 +179,23 @@ def lateral_error(points: np.ndarray, normals: np.ndarray, poly: np.ndarray) -> 
     return out
 
 
-def _coverage(points: np.ndarray, path: PathMsg, tol: float) -> float:
-    """Fraction of the path's arc length within ``tol`` of a contact point."""
+def _coverage(points: np.ndarray, normals: np.ndarray, path: PathMsg, tol: float) -> float:
+    """Fraction of the path's arc length within ``tol`` of a contact point, measured in the
+    tangent plane of that contact (the nearest one): a part higher or lower than the nominal
+    one is still covered where the probe passed over the path."""
     if len(points) == 0:
         return 0.0
     s = path.s
     covered = np.zeros(len(s), dtype=bool)
-    for start in range(0, len(s), 128):
-        q = path.points[start : start + 128, None, :]
-        d = np.sqrt(((q - points[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
-        covered[start : start + 128] = d <= tol
+    chunk = max(1, 1_000_000 // len(points))
+    for start in range(0, len(s), chunk):
+        q = path.points[start : start + chunk, None, :]
+        d = q - points[None, :, :]
+        nearest = np.argmin((d * d).sum(axis=2), axis=1)
+        dn = d[np.arange(len(nearest)), nearest]
+        nn = normals[nearest]
+        lat = dn - (dn * nn).sum(axis=1, keepdims=True) * nn
+        covered[start : start + chunk] = np.sqrt((lat * lat).sum(axis=1)) <= tol
     seg = np.diff(s)
     both = covered[:-1] & covered[1:]
     return float(seg[both].sum() / max(s[-1], 1e-12))
@@ -242,7 +249,7 @@ def compute_metrics(
         alignment_max_deg=float(np.max(cols["alignment_deg"][trace])),
         no_contact_fraction=float(1.0 - in_contact.mean()),
         no_contact_ticks=int((~in_contact).sum()),
-        coverage=_coverage(contact_pts, path, coverage_tol),
+        coverage=_coverage(contact_pts, n_true, path, coverage_tol),
         mu_hat_final=float(mu[-1]),
         trace_time_s=float(n * dt),
         sim_time_s=float(len(cols["t"]) * dt),

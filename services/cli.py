@@ -53,6 +53,7 @@ class RunOutcome:
     metrics: dict[str, Any]
     samples: Samples
     interrupted: bool = False
+    failure: str | None = None  # why the trace did not complete (the folder is written)
 
 
 def execute_run(
@@ -67,12 +68,15 @@ def execute_run(
     """Run one scenario (distributed unless ``inprocess``) and write its run folder."""
     from services.planner.core import PlannerCore
 
-    PlannerCore(scenario)  # a bad path is rejected here, before any process starts
+    # a bad path is rejected here, before any process starts
+    planned = PlannerCore(scenario).path.to_msg()
+    failure: str | None = None
     if inprocess:
         from services.inprocess import run_inprocess
 
         res = run_inprocess(scenario)
         samples, path, wall, late, interrupted = res.samples, res.path, res.wall_s, None, False
+        failure = res.failure
     else:
         from services.launcher import Launcher
 
@@ -86,24 +90,40 @@ def execute_run(
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
         try:
-            res = launcher.run()
+            res = launcher.run(planned)
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
         samples, path, wall, interrupted = res.samples, res.path, res.wall_s, res.interrupted
         late = res.late_ticks if scenario.mode == "realtime" else None
+        failure = str(res.failure) if res.failure is not None else None
     metrics = compute_metrics(samples_columns(samples), path, scenario.run.dt, wall, late)
     metrics["mode"] = scenario.mode
     metrics["transport"] = "inprocess" if inprocess else "zenoh"
     metrics["interrupted"] = interrupted
+    metrics["status"] = "interrupted" if interrupted else ("failed" if failure else "ok")
+    metrics["failure"] = failure.split("\n", 1)[0] if failure else None
     write_run_folder(out, scenario, samples, path, metrics)
-    return RunOutcome(out=out, metrics=metrics, samples=samples, interrupted=interrupted)
+    return RunOutcome(
+        out=out, metrics=metrics, samples=samples, interrupted=interrupted, failure=failure
+    )
+
+
+def _exit_code(outcome: RunOutcome) -> int:
+    """0 only when the trace completed; 1 a failed run (named), 130 interrupted."""
+    if outcome.interrupted:
+        return 130
+    if outcome.failure:
+        log.error("run failed: %s (run folder: %s)", outcome.failure, outcome.out)
+        return 1
+    return 0
 
 
 def _summary(m: dict[str, Any]) -> str:
     f = functools.partial(format_metric, m)
     return (
-        f"path error RMS {f('path_error_rms_mm', '.4f')} mm (max {f('path_error_max_mm', '.3f')}), "
+        f"lateral error RMS {f('lateral_error_rms_mm', '.4f')} mm "
+        f"(max {f('lateral_error_max_mm', '.3f')}), "
         f"force error RMS {f('force_error_rms_n', '.4f')} N, "
         f"normal error RMS {f('normal_error_rms_deg', '.3f')} deg "
         f"(max {f('normal_error_max_deg', '.2f')}), "
@@ -124,19 +144,23 @@ def cmd_run(args: argparse.Namespace) -> int:
     _finish_report(out, args)
     _out(f"{scenario.name}: {_summary(outcome.metrics)}")
     _out(f"run folder: {out}")
-    return 130 if outcome.interrupted else 0
+    return _exit_code(outcome)
 
 
+# Every normal the controller can use, and the uncompensated estimate; the scenario's own
+# estimator method stays in "estimated" (the default: "model").
 COMPARE_VARIANTS = (
-    ("estimated", ["task.normal_update=true", "estimator.method=friction"]),
-    ("fixed_normal", ["task.normal_update=false"]),
-    ("raw_estimator", ["task.normal_update=true", "estimator.method=raw"]),
+    ("estimated", ["task.normal_source=estimate"]),
+    ("algorithm1", ["task.normal_source=estimate", "estimator.method=friction"]),
+    ("nominal_normal", ["task.normal_source=nominal"]),
+    ("fixed_normal", ["task.normal_source=fixed"]),
+    ("raw_estimator", ["task.normal_source=estimate", "estimator.method=raw"]),
 )
 
 
 def compare_table(name: str, results: dict[str, dict[str, Any]]) -> str:
     lines = [
-        f"# {name}: with and without the normal update",
+        f"# {name}: the estimated normal against the nominal (CAD) and the fixed normal",
         "",
         "| variant | " + " | ".join(label for _, label, _ in SUMMARY_METRICS) + " |",
         "|---|" + "---|" * len(SUMMARY_METRICS),
@@ -149,14 +173,19 @@ def compare_table(name: str, results: dict[str, dict[str, Any]]) -> str:
             else:
                 cells.append(format_metric(m, key, fmt))
         lines.append(f"| {variant} | " + " | ".join(cells) + " |")
-    est = results.get("estimated", {}).get("tracking_error_rms_mm")
-    fix = results.get("fixed_normal", {}).get("tracking_error_rms_mm")
-    if isinstance(est, float) and isinstance(fix, float) and est > 0:
-        lines += [
-            "",
-            f"Fixed-normal tracking error RMS / estimated: **{fix / est:.1f}x**. (The path error "
-            "is the distance to the path curve: an offset along the path does not count there.)",
-        ]
+    est = results.get("estimated", {})
+    for other, label in (("nominal_normal", "Nominal"), ("fixed_normal", "Fixed")):
+        ratios = []
+        for key, what in (
+            ("lateral_error_rms_mm", "lateral error"),
+            ("tracking_error_rms_mm", "tracking error"),
+            ("normal_error_rms_deg", "normal error"),
+        ):
+            e, o = est.get(key), results.get(other, {}).get(key)
+            if isinstance(e, float) and isinstance(o, float) and e > 0:
+                ratios.append(f"{what} **{o / e:.1f}x**")
+        if ratios:
+            lines += ["", f"{label} normal / estimated: " + ", ".join(ratios) + "."]
     return "\n".join(lines) + "\n"
 
 
@@ -164,6 +193,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     base = load_scenario(args.scenario, args.set)
     out = Path(args.out) if args.out else default_out(base.name, "-compare")
     results: dict[str, dict[str, Any]] = {}
+    failed: list[str] = []
     for variant, overrides in COMPARE_VARIANTS:
         scenario = load_scenario(args.scenario, [*args.set, *overrides])
         ns = f"{args.namespace or default_namespace(scenario.robot.name)}/{variant}"
@@ -175,12 +205,16 @@ def cmd_compare(args: argparse.Namespace) -> int:
         _out(f"{variant}: {_summary(outcome.metrics)}")
         if outcome.interrupted:
             return 130
+        if outcome.failure:
+            failed.append(f"{variant}: {outcome.failure}")
     (out / "compare.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
     (out / "compare.md").write_text(compare_table(base.name, results))
     _finish_report(out, args, compare=True)
     _out((out / "compare.md").read_text())
     _out(f"compare folder: {out}")
-    return 0
+    for line in failed:
+        log.error("run failed: %s", line)
+    return 1 if failed else 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -199,7 +233,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _out(f"{scenario.name}: {_summary(outcome.metrics)}")
     _out(f"late ticks: {outcome.metrics.get('late_ticks', 'n/a')}")
     _out(f"run folder: {out}")
-    return 130 if outcome.interrupted else 0
+    return _exit_code(outcome)
 
 
 def _dashboard_flags(
@@ -258,8 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     common(c, None)
     c.add_argument("--inprocess", action="store_true")
     c.set_defaults(func=cmd_compare)
-    d = sub.add_parser("demo", help="the default scenario (dome, mu 0.3) in real-time mode")
-    common(d, "dome_arc")
+    d = sub.add_parser("demo", help="dome_real (a realistic cell) in real-time mode")
+    common(d, "dome_real")
     d.set_defaults(func=cmd_demo)
     v = sub.add_parser("view", help="open a finished run's recording.rrd in the Rerun viewer")
     v.add_argument("run_dir")

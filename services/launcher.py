@@ -32,6 +32,7 @@ from common.config import Scenario, scenario_to_toml
 from common.errors import ForcetraceError, Interrupted, MessageError
 from common.keys import Keys
 from common.messages import (
+    TERMINAL_PHASES,
     ControllerStatus,
     Estimate,
     GroundTruth,
@@ -100,7 +101,7 @@ class Recorder:
             except MessageError:
                 return
             self.phases.append(msg)
-            if msg.phase == "done":
+            if msg.phase in TERMINAL_PHASES:
                 self.done_event.set()
 
         def on_path(sample: zenoh.Sample) -> None:
@@ -127,6 +128,14 @@ class Recorder:
             session.declare_subscriber(keys.path, on_path),
             session.declare_subscriber(keys.heartbeat_all, on_heartbeat),
         ]
+
+    @property
+    def controller_failure(self) -> str | None:
+        """The controller's reason when it ended in ``failed``."""
+        for msg in reversed(self.phases):
+            if msg.phase == "failed":
+                return msg.reason or "the controller reported a failure"
+        return None
 
     def stalled_service(self, services: tuple[str, ...]) -> str:
         """The service furthest behind by its heartbeat (the one the loop waits for)."""
@@ -173,7 +182,7 @@ def assemble_samples(records: Path) -> Samples:
     samples = Samples()
     for k in sorted(set(truth) & set(est) & set(status)):
         samples.add(truth[k], est[k], status[k])
-        if status[k].phase == "done":
+        if status[k].phase in TERMINAL_PHASES:
             break
     return samples
 
@@ -185,6 +194,7 @@ class DistributedResult:
     wall_s: float
     late_ticks: int
     interrupted: bool = False
+    failure: RunFailed | None = None  # why the run did not complete (None: it did)
 
 
 class Launcher:
@@ -292,7 +302,10 @@ class Launcher:
     def request_stop(self) -> None:
         self._stop.set()
 
-    def run(self) -> DistributedResult:
+    def run(self, planned_path: PathMsg | None = None) -> DistributedResult:
+        """Run to the end; a failure is returned with whatever was recorded, not raised,
+        so the run folder is always written. ``planned_path``: used when the planner's own
+        never arrived (it is the same deterministic path)."""
         sc = self.scenario
         self.out.mkdir(parents=True, exist_ok=True)
         scenario_file = self.out / "scenario.toml"
@@ -332,6 +345,9 @@ class Launcher:
                             if code != 0
                             else "exited before the run ended"
                         )
+                        own = self._summary(name).get("failure")
+                        if own:
+                            reason = f"{reason}: {own}"
                         failure = RunFailed(name, reason, tail(self.logs[name]))
                         break
                 if failure:
@@ -367,33 +383,41 @@ class Launcher:
             for s in subs:
                 s.undeclare()
             session.close()
-        if failure is not None:
-            raise failure
-        path = rec.path
-        if path is None and interrupted:
-            raise Interrupted(
-                f"interrupted before the planner published the path: nothing ran; "
-                f"scenario and service logs are in {self.out}"
+        if failure is None and not interrupted and rec.controller_failure:
+            failure = RunFailed(
+                "controller", rec.controller_failure, tail(self.logs.get("controller", Path()))
             )
-        if path is None:
-            raise RunFailed(
+        path = rec.path
+        if path is None and not interrupted and failure is None:
+            failure = RunFailed(
                 "planner", "no path was received", tail(self.logs.get("planner", Path()))
             )
+        if path is None:
+            if planned_path is None:
+                raise failure or Interrupted(
+                    f"interrupted before the planner published the path: nothing ran; "
+                    f"scenario and service logs are in {self.out}"
+                )
+            path = planned_path
         samples = assemble_samples(self.out / "records")
         late = self._late_ticks()
         # the simulator's loop time (from its first tick), not the processes' start-up
         loop_s = float(self._sim_summary().get("loop_wall_s", t_end - t0))
         return DistributedResult(
             samples=samples, path=path, wall_s=loop_s, late_ticks=late,
-            interrupted=interrupted,
+            interrupted=interrupted, failure=failure,
         )  # fmt: skip
 
-    def _sim_summary(self) -> dict:
-        """What robot_sim wrote at exit (ticks, loop time, late ticks, ...)."""
+    def _summary(self, service: str) -> dict:
+        """What a service wrote at exit beside its record (robot_sim: ticks, loop time, late
+        ticks, and ``failure`` when it stopped the run)."""
         try:
-            return dict(json.loads((self.out / "records" / "robot_sim.json").read_text()))
+            return dict(json.loads((self.out / "records" / f"{service}.json").read_text()))
         except (OSError, ValueError):
             return {}
+
+    def _sim_summary(self) -> dict:
+        return self._summary("robot_sim")
 
     def _late_ticks(self) -> int:
         """The simulator's late-tick count from its summary (-1: unknown)."""

@@ -37,16 +37,44 @@ def test_dome_arc_length_is_the_arc() -> None:
 
 
 def test_speed_profile_bounded_acceleration_and_duration() -> None:
-    prof = SpeedProfile(length=0.12, speed=0.015, accel=0.1)
+    s_grid = np.linspace(0.0, 0.12, 601)
+    prof = SpeedProfile(s_grid, np.zeros_like(s_grid), speed=0.015, accel=0.1)
     ts = np.arange(0, prof.duration + 0.01, 1e-3)
     s = np.array([prof.at(t)[0] for t in ts])
     v = np.array([prof.at(t)[1] for t in ts])
     assert s[0] == 0.0 and s[-1] == pytest.approx(0.12)
     assert v.max() == pytest.approx(0.015)
     assert np.abs(np.diff(v) / 1e-3).max() <= 0.1 + 1e-9
-    assert prof.duration == pytest.approx(0.12 / 0.015 + 0.015 / 0.1)
-    short = SpeedProfile(length=1e-3, speed=0.015, accel=0.1)  # triangular
+    assert prof.duration == pytest.approx(0.12 / 0.015 + 0.015 / 0.1, rel=1e-4)
+    short_s = np.linspace(0.0, 1e-3, 6)
+    short = SpeedProfile(short_s, np.zeros_like(short_s), speed=0.015, accel=0.1)  # triangular
     assert short.at(short.duration / 2)[1] < 0.015
+
+
+def test_speed_profile_slows_where_the_path_curves() -> None:
+    """On a sine surface the crests bound the speed to sqrt(accel / kappa); a polyline corner
+    is passed far slower than the cruise; every acceleration stays within path.accel."""
+    sc = load_scenario("sine_surface", ["path.speed=0.1"])
+    path = PlannerCore(sc, check_reach=False).path
+    kappa_max = sc.workpiece.amplitude * (2 * math.pi / sc.workpiece.wavelength) ** 2
+    v = path.profile.v
+    assert path.profile.curvature_limited
+    assert v.max() <= 0.1 + 1e-12
+    assert v.max() > 0.08  # between the crests it speeds up again
+    crest = int(np.argmax(path.curvature))
+    assert path.curvature[crest] == pytest.approx(kappa_max, rel=0.05)
+    assert v[crest] <= math.sqrt(sc.path.accel / kappa_max) * 1.02
+    poly = PlannerCore(
+        _with_path(kind="polyline", points=((-0.04, 0.0), (0.0, 0.02), (0.03, 0.02))),
+        check_reach=False,
+    ).path
+    corner = int(np.argmax(poly.curvature))
+    assert poly.s[corner] == pytest.approx(math.hypot(0.04, 0.02), abs=5e-4)
+    v_corner = poly.profile.v[corner]
+    assert v_corner <= math.sqrt(sc.path.accel / poly.curvature[corner]) * (1 + 1e-9)
+    assert v_corner < 0.3 * sc.path.speed  # slowed well below the cruise speed
+    dv = np.diff(poly.profile.v**2) / (2 * np.diff(poly.s))
+    assert np.abs(dv).max() <= sc.path.accel * (1 + 1e-9)
 
 
 def test_setpoint_timing_follows_the_trace_start() -> None:

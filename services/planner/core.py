@@ -3,14 +3,14 @@
 The path is given in the workpiece frame's xy (line, polyline, sine) or as surface points in
 the base frame (csv); it is projected onto the nominal surface along the workpiece -z,
 resampled every ``path.resolution`` metres of 3-D arc length, and timed with a trapezoidal
-speed profile (cruise at ``path.speed``, acceleration bounded by ``path.accel`` at both ends).
+speed profile: at most ``path.speed``, slower where the path curves (every acceleration, along
+and normal to the path, within ``path.accel``), at rest at both ends.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -91,39 +91,47 @@ def _read_csv(path: Path) -> np.ndarray:
     return np.array(rows)
 
 
-@dataclass(frozen=True)
 class SpeedProfile:
-    """Trapezoidal s(t): accelerate at ``accel``, cruise at ``speed``, decelerate."""
+    """s(t) along a resampled path: at most ``speed``, every acceleration within ``accel``.
 
-    length: float
-    speed: float
-    accel: float
+    The speed at each sample is bounded by ``speed`` and by sqrt(accel / kappa), kappa the
+    3-D path curvature there (the normal curvature of the surface along the path and the
+    turning of the path within it): crests, troughs and corners are passed slower, so the
+    force loop never has to follow more than ``accel`` normal to the path, and a polyline
+    corner is passed at a near stop. A forward and a backward pass bound the along-path
+    acceleration by ``accel`` too; the path starts and ends at rest. On a straight line this
+    is the trapezoid (cruise at ``speed``).
+    """
 
-    @property
-    def _ramp(self) -> tuple[float, float]:
-        v = min(self.speed, math.sqrt(self.accel * self.length))  # triangular if short
-        return v, v / self.accel
-
-    @property
-    def duration(self) -> float:
-        v, t_ramp = self._ramp
-        return 2 * t_ramp + (self.length - v * t_ramp) / v
+    def __init__(self, s: np.ndarray, curvature: np.ndarray, speed: float, accel: float) -> None:
+        ds = np.diff(s)
+        v_max = np.minimum(speed, np.sqrt(accel / np.maximum(curvature, 1e-12)))
+        v = v_max.copy()
+        v[0] = v[-1] = 0.0
+        for i in range(len(ds)):  # forward: accelerate at most at accel
+            v[i + 1] = min(v[i + 1], math.sqrt(v[i] ** 2 + 2 * accel * ds[i]))
+        for i in range(len(ds) - 1, -1, -1):  # backward: brake at most at accel
+            v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * accel * ds[i]))
+        dt = 2 * ds / np.maximum(v[:-1] + v[1:], 1e-12)
+        self.s = s
+        self.v = v
+        self.t = np.concatenate([[0.0], np.cumsum(dt)])
+        self.length = float(s[-1])
+        self.duration = float(self.t[-1])
+        self.curvature_limited = bool(np.any(v_max < speed))
 
     def at(self, t: float) -> tuple[float, float]:
         """(s [m], ds/dt [m/s]) at time t [s] after the trace started."""
-        v, t_r = self._ramp
-        T = self.duration
-        a = self.accel
         if t <= 0:
             return 0.0, 0.0
-        if t >= T:
+        if t >= self.duration:
             return self.length, 0.0
-        if t < t_r:
-            return 0.5 * a * t * t, a * t
-        if t > T - t_r:
-            tau = T - t
-            return self.length - 0.5 * a * tau * tau, a * tau
-        return 0.5 * a * t_r * t_r + v * (t - t_r), v
+        i = int(np.searchsorted(self.t, t, side="right")) - 1
+        h = self.t[i + 1] - self.t[i]
+        tau = t - self.t[i]
+        v0, v1 = self.v[i], self.v[i + 1]
+        acc = (v1 - v0) / h  # constant acceleration between samples
+        return float(self.s[i] + v0 * tau + 0.5 * acc * tau * tau), float(v0 + acc * tau)
 
 
 class PlannedPath:
@@ -150,16 +158,27 @@ class PlannedPath:
         self.normals = nrm @ R.T
         tang = np.gradient(self.points, self.s, axis=0)
         self.tangents = tang / np.linalg.norm(tang, axis=1, keepdims=True)
-        self.profile = SpeedProfile(self.length, cfg.speed, cfg.accel)
+        dtan = np.gradient(self.tangents, self.s, axis=0)
+        self.curvature = np.linalg.norm(dtan, axis=1)  # 1/m
+        self.profile = SpeedProfile(self.s, self.curvature, cfg.speed, cfg.accel)
         self.duration = self.profile.duration
         self.resolution = float(self.s[1] - self.s[0])
 
     def check_reach(self, scenario: Scenario) -> None:
-        """IK at points along the path with the probe along -normal; PathError if any fails."""
+        """Limit-aware IK (several starts) at the stand-off pose and at points along the
+        path, the probe along -normal; PathError naming the first point that fails."""
         kin = ArmKinematics(scenario.probe)
         q = np.asarray(scenario.robot.q0, dtype=float)
         r = scenario.probe.radius
-        idx = np.linspace(0, len(self.s) - 1, REACH_CHECKS).astype(int)
+        standoff = self.points[0] + self.normals[0] * (r + scenario.controller.approach_offset)
+        try:
+            q = kin.solve_ik(standoff, -self.normals[0], q, iterations=400, tol=1e-7)
+        except KinematicsError:
+            raise PathError(
+                f"the stand-off point {np.round(standoff, 4).tolist()} m above the path's first "
+                "point is out of the arm's reach with the probe along the surface normal"
+            ) from None
+        idx = np.unique(np.linspace(0, len(self.s) - 1, REACH_CHECKS).astype(int))
         for i in idx:
             target = self.points[i] + r * self.normals[i]
             try:

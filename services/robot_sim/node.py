@@ -46,6 +46,7 @@ class SimNode(NodeBase):
         self.stale_events = 0
         self.max_ticks = int(round(cfg.scenario.run.max_time / cfg.scenario.run.dt))
         self._truth = b""
+        self.failure = ""  # why robot_sim ended the run (saved in its summary)
         # lockstep: a FIFO, every command in order; real time: a ring, the newest wins
         self.commands = Channel(
             self.session, self.keys.robot_command, JointVelocityCommand, self.track,
@@ -76,7 +77,8 @@ class SimNode(NodeBase):
                 "ticks": self.core.tick, "loop_wall_s": time.monotonic() - self._loop_t0,
                 "late_ticks": self.late_ticks,
                 "stale_events": self.stale_events, "dropped": self.dropped,
-                "clamped": self.core.clamped_count,
+                "clamped": self.core.clamped_count, "failure": self.failure,
+                "lost_commands": self.core.command_path.lost,
             }  # fmt: skip
             log.info(
                 "robot_sim stops at tick %d: %d late ticks, %d stale-command events, "
@@ -110,7 +112,18 @@ class SimNode(NodeBase):
                 self._progress = time.monotonic()
         self.dropped = commands.dropped
         if self._failure:
+            self.failure = self._failure
             raise ServiceError(self._failure)
+        return self._end_of_time()
+
+    def _end_of_time(self) -> int:
+        """The loop left: if run.max_time was reached, that is a failure of the run."""
+        if self.core.tick >= self.max_ticks and not self.stop_event.is_set():
+            self.failure = (
+                f"run.max_time ({self.cfg.scenario.run.max_time:g} s) reached before the trace "
+                "was done"
+            )
+            raise ServiceError(self.failure)
         return 0
 
     def _lockstep_watchdog(self, timeout: float) -> None:
@@ -165,7 +178,7 @@ class SimNode(NodeBase):
                 self.late_ticks += 1
                 if time.monotonic() > next_t + 10 * dt:  # far behind: resynchronise
                     next_t = time.monotonic() + dt
-        return 0
+        return self._end_of_time()
 
 
 def main(cfg: NodeConfig) -> int:

@@ -1,0 +1,147 @@
+"""Seeded random scenarios: tasks nobody tuned forcetrace for.
+
+``random_scenario(seed)`` draws a part (kind, size, pose in the arm's workspace), a path on
+it (line, polyline or sinusoid, 40-150 mm), speed, force, friction, and a realistic cell
+(``../shared/realism-notes.md``): F/T noise, unknown bias, drift and sample rate, command
+delay and loss, and the real part moved and turned from its nominal pose. It returns the
+raw scenario table (TOML-ready), validated by the same loader as any scenario file; a drawn
+path the arm cannot reach is not filtered out here: the planner refuses it (exit 2), which
+is part of what the generator tests.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from common.config import Scenario, scenario_from_dict
+from common.geometry import matrix_to_rpy, rpy_to_matrix
+
+KINDS = ("plane", "sine", "dome", "cylinder")
+PATH_KINDS = ("line", "polyline", "sine")
+
+
+def _rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def _unit(rng: np.random.Generator) -> np.ndarray:
+    v = rng.standard_normal(3)
+    return v / np.linalg.norm(v)
+
+
+def _part(rng: np.random.Generator) -> tuple[dict[str, Any], float, float]:
+    """(workpiece table, half extent in x, half extent in y) of the usable region."""
+    kind = str(rng.choice(KINDS))
+    wp: dict[str, Any] = {"kind": kind}
+    if kind in ("plane", "sine"):
+        lx, ly = rng.uniform(0.12, 0.3), rng.uniform(0.08, 0.3)
+        wp["size"] = [round(lx, 4), round(ly, 4)]
+        hx, hy = lx / 2 - 0.01, ly / 2 - 0.01
+        if kind == "sine":
+            wavelength = rng.uniform(0.06, 0.15)
+            slope = rng.uniform(0.1, 0.35)  # max dz/dx: the normal swings by up to ~20 deg
+            wp["wavelength"] = round(wavelength, 4)
+            wp["amplitude"] = round(slope * wavelength / (2 * math.pi), 5)
+    elif kind == "dome":
+        radius = rng.uniform(0.08, 0.3)
+        height = rng.uniform(0.2, 0.6) * radius
+        wp["radius"], wp["height"] = round(radius, 4), round(height, 4)
+        footprint = math.sqrt(radius**2 - (radius - height) ** 2)
+        hx = hy = min(radius * math.sin(math.radians(30)), footprint - 0.005) / math.sqrt(2)
+    else:
+        radius = rng.uniform(0.05, 0.2)
+        length = rng.uniform(0.1, 0.3)
+        wp["radius"], wp["length"] = round(radius, 4), round(length, 4)
+        hx, hy = radius * math.sin(math.radians(35)), length / 2 - 0.01
+    rpy = (rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-math.pi, math.pi))
+    wp["rpy"] = [round(v, 4) for v in rpy]
+    wp["position"] = [
+        round(rng.uniform(0.38, 0.65), 4),
+        round(rng.uniform(-0.25, 0.25), 4),
+        round(rng.uniform(0.0, 0.2), 4),
+    ]
+    wp["friction"] = 0.3  # nominal: the controller never uses it
+    return wp, hx, hy
+
+
+def _path(rng: np.random.Generator, hx: float, hy: float) -> dict[str, Any]:
+    kind = str(rng.choice(PATH_KINDS))
+    for _ in range(200):
+        length = rng.uniform(0.04, 0.15)
+        start = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
+        ang = rng.uniform(-math.pi, math.pi)
+        end = start + length * np.array([math.cos(ang), math.sin(ang)])
+        margin = 0.012 if kind == "sine" else 0.0
+        if abs(end[0]) <= hx - margin and abs(end[1]) <= hy - margin:
+            if kind != "sine" or (abs(start[0]) <= hx - margin and abs(start[1]) <= hy - margin):
+                break
+    else:  # a small part: a short line through its middle
+        start, end = np.array([-hx / 2, 0.0]), np.array([hx / 2, 0.0])
+        kind = "line"
+    path: dict[str, Any] = {"kind": kind}
+    if kind == "polyline":
+        mid = 0.5 * (start + end)
+        d = end - start
+        w = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-9)
+        bend = mid + w * rng.uniform(-0.3, 0.3) * np.linalg.norm(d)
+        bend = np.clip(bend, [-hx, -hy], [hx, hy])
+        path["points"] = [[round(v, 5) for v in p] for p in (start, bend, end)]
+    else:
+        path["start"] = [round(v, 5) for v in start]
+        path["end"] = [round(v, 5) for v in end]
+        if kind == "sine":
+            path["amplitude"] = round(rng.uniform(0.003, 0.01), 4)
+            path["wavelength"] = round(rng.uniform(0.03, 0.08), 4)
+    path["speed"] = round(rng.uniform(0.005, 0.04), 4)
+    return path
+
+
+def realistic_cell(rng: np.random.Generator, workpiece: dict[str, Any]) -> dict[str, Any]:
+    """[world], [sensor] and [robot] tables of a realistic cell for this nominal part."""
+    offset = _unit(rng) * rng.uniform(0.0, 0.003)  # m
+    turn = _rotation_about(_unit(rng), math.radians(rng.uniform(0.0, 2.0)))
+    R_world = turn @ rpy_to_matrix(workpiece["rpy"])
+    world = {
+        "position": [round(p + o, 6) for p, o in zip(workpiece["position"], offset)],
+        "rpy": [round(v, 6) for v in matrix_to_rpy(R_world)],
+        "friction": round(rng.uniform(0.1, 0.6), 3),
+    }
+    bias_f = _unit(rng) * rng.uniform(0.0, 1.0)
+    bias_t = _unit(rng) * rng.uniform(0.0, 0.05)
+    sensor = {
+        "noise": round(rng.uniform(0.05, 0.15), 3),
+        "torque_noise": 0.005,
+        "bias": [round(v, 4) for v in (*bias_f, *bias_t)],
+        "drift": 0.01,
+        "rate": float(rng.choice([250.0, 500.0, 1000.0])),
+    }
+    robot = {
+        "delay": round(rng.uniform(0.0, 0.003), 4),
+        "packet_loss": round(rng.uniform(0.0, 0.01), 4),
+    }
+    return {"world": world, "sensor": sensor, "robot": robot}
+
+
+def random_scenario_dict(seed: int) -> dict[str, Any]:
+    """The raw scenario table drawn from ``seed`` (the same seed, the same scenario)."""
+    rng = np.random.default_rng([seed, 0x5CE7])
+    workpiece, hx, hy = _part(rng)
+    data: dict[str, Any] = {
+        "name": f"random_{seed}",
+        "mode": "lockstep",
+        "seed": int(seed),
+        "workpiece": workpiece,
+        "path": _path(rng, hx, hy),
+        "task": {"force": round(rng.uniform(1.0, 5.0), 2)},
+    }
+    data.update(realistic_cell(rng, workpiece))
+    return data
+
+
+def random_scenario(seed: int) -> Scenario:
+    return scenario_from_dict(random_scenario_dict(seed))
