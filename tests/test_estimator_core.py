@@ -32,11 +32,17 @@ def status(
     z = np.zeros(3)
     return ControllerStatus(tick=max(tick, 0), stamp=0.0, wall_ns=0, phase=phase, v_des=v, v_cmd=v,
                             v_contact=v, v_measured=v, n_used=np.array(n_ref, float), x_des=z,
-                            x_cnt_hat=z)  # fmt: skip
+                            x_cnt_hat=z, wrench_offset_s=np.zeros(6),
+                            n_nom=np.array(n_ref, float))  # fmt: skip
 
 
-def run(cfg: EstimatorConfig, n_true: np.ndarray, mu: float, ticks: int, noise: float, seed=0):
-    """Slide along t (tangent to n_true) with Coulomb friction; return the last estimate."""
+def run(
+    cfg: EstimatorConfig, n_true: np.ndarray, mu: float, ticks: int, noise: float, seed=0,
+    n_nom: np.ndarray | None = None,
+):  # fmt: skip
+    """Slide along t (tangent to n_true) with Coulomb friction; return the last estimate.
+    ``n_nom``: the nominal part's normal the controller reports (default: the true one)."""
+    n_nom = n_true if n_nom is None else n_nom
     rng = np.random.default_rng(seed)
     core = EstimatorCore(cfg, PROBE, 1e-3)
     t = np.cross(n_true, [0.0, 1.0, 0.0])
@@ -47,7 +53,7 @@ def run(cfg: EstimatorConfig, n_true: np.ndarray, mu: float, ticks: int, noise: 
     for k in range(ticks):
         f = 2.0 * n_true - mu * 2.0 * t + rng.standard_normal(3) * noise
         phase = "press" if k < 10 else "trace"  # as in a run: pressed first, then tracing
-        est = core.update(state_with_force(k, f), status(k - 1, v, phase, n_ref=n_true))
+        est = core.update(state_with_force(k, f), status(k - 1, v, phase, n_ref=n_nom))
         if k >= ticks // 2:
             errors.append(angle_between_deg(est.n_hat, n_true))
     core.error_rms_deg = float(np.sqrt(np.mean(np.square(errors))))
@@ -57,10 +63,33 @@ def run(cfg: EstimatorConfig, n_true: np.ndarray, mu: float, ticks: int, noise: 
 @pytest.mark.parametrize("mu", [0.1, 0.3, 0.5])
 def test_friction_compensated_normal_and_mu_converge(mu: float) -> None:
     n_true = np.array([np.sin(0.4), 0.0, np.cos(0.4)])
-    core, est = run(EstimatorConfig(), n_true, mu, 2000, noise=0.03)
+    core, est = run(EstimatorConfig(method="friction"), n_true, mu, 2000, noise=0.03)
     assert est.mu_bar == pytest.approx(mu, abs=0.01)
     assert core.error_rms_deg < 0.3  # 0.03 N noise per axis on 2 N
     assert est.valid
+
+
+def test_model_method_learns_the_part_error_with_less_noise() -> None:
+    """The nominal normal is 2 deg off the true one; "model" learns the deviation (seen by
+    Algorithm 1's normal) and averages it over residual_tau, so at 0.1 N noise it is ~3x
+    less noisy than Algorithm 1 alone; the nominal normal keeps its 2 deg."""
+    n_true = np.array([np.sin(0.4), 0.0, np.cos(0.4)])
+    n_nom = np.array([np.sin(0.4 + np.radians(2.0)), 0.0, np.cos(0.4 + np.radians(2.0))])
+    errors = {}
+    for method in ("model", "friction"):
+        core, est = run(EstimatorConfig(method=method), n_true, 0.3, 3000, 0.1, n_nom=n_nom)
+        errors[method] = core.error_rms_deg
+    assert errors["model"] < 0.3  # measured 0.15 deg
+    assert errors["model"] < 0.6 * errors["friction"]  # measured 0.15 vs 0.42 deg
+
+
+def test_tangent_method_needs_no_mu() -> None:
+    """Removing the force along the slip leaves the normal, whatever mu is (no warm-up)."""
+    n_true = np.array([np.sin(0.3), 0.0, np.cos(0.3)])
+    for mu in (0.1, 0.6):
+        core, est = run(EstimatorConfig(method="tangent"), n_true, mu, 600, noise=0.0)
+        assert angle_between_deg(est.n_hat, n_true) < 1e-6
+        assert est.mu_bar == pytest.approx(mu, abs=1e-6)
 
 
 def test_raw_method_is_biased_by_the_friction_angle() -> None:

@@ -60,20 +60,32 @@ def metrics(out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
+# Measured (lateral error RMS [mm], force error RMS [N], normal error RMS [deg]), in-process
+# = distributed to the bit; the test allows 3x (README "Results").
+MEASURED = {
+    "plate_line": (0.0072, 0.0068, 0.106),
+    "plate_sine_path": (0.0121, 0.0059, 0.136),
+    "sine_surface": (0.0026, 0.0135, 0.337),
+    "dome_arc": (0.0065, 0.0079, 0.108),
+    "cylinder_cross": (0.0063, 0.0099, 0.123),
+}
+
+
 @pytest.mark.parametrize("name", BUILTINS)
 def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
     out = run_scenario(name)
     m = metrics(out)
-    path_limit = 0.15 if name.startswith("plate") else 0.5
-    assert m["path_error_rms_mm"] <= path_limit, m
-    assert m["force_error_rms_n"] <= 0.15, m
-    assert m["normal_error_rms_deg"] <= 3.0, m
+    lateral, force, normal = MEASURED[name]
+    assert m["lateral_error_rms_mm"] <= 3 * lateral, m
+    assert m["force_error_rms_n"] <= 3 * force, m
+    assert m["normal_error_rms_deg"] <= 3 * normal, m
     assert m["no_contact_ticks"] == 0, m
-    assert m["coverage"] >= 0.95, m
+    assert m["coverage"] >= 0.98, m
+    assert m["status"] == "ok" and m["failure"] is None
     assert m["transport"] == "zenoh"
     cols = read_samples_csv(out / "samples.csv")
     assert list(cols)[: len(CONTRACT_COLUMNS)] == CONTRACT_COLUMNS
-    assert set(cols["phase"]) >= {"approach", "seek", "press", "trace", "retract", "done"}
+    assert set(cols["phase"]) >= {"approach", "tare", "seek", "press", "trace", "retract", "done"}
     assert (out / "scenario.toml").is_file() and "[workpiece]" in (
         out / "scenario.toml"
     ).read_text()
@@ -244,7 +256,13 @@ def test_compare_writes_the_side_by_side_table(tmp_path: Path) -> None:
     )
     assert res.returncode == 0, res.stderr
     data = json.loads((out / "compare.json").read_text())
-    assert set(data) == {"estimated", "fixed_normal", "raw_estimator"}
+    assert set(data) == {
+        "estimated",
+        "algorithm1",
+        "nominal_normal",
+        "fixed_normal",
+        "raw_estimator",
+    }
     table = (out / "compare.md").read_text()
     for variant in data:
         assert f"| {variant} |" in table

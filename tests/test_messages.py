@@ -57,7 +57,8 @@ def test_round_trip_is_bit_exact() -> None:
         ControllerStatus(tick=9, stamp=0.009, wall_ns=1, phase="trace", v_des=np.ones(3),
                          v_cmd=np.ones(3), v_contact=np.ones(3), v_measured=np.ones(3),
                          n_used=np.array([0, 0, 1.0]), x_des=np.ones(3), x_cnt_hat=np.ones(3),
-                         f_des=2.0, trace_tick=4),
+                         f_des=2.0, trace_tick=4, wrench_offset_s=np.arange(6.0),
+                         n_nom=np.array([0, 0, 1.0]), fault="seek: no contact"),
     ],
 )  # fmt: skip
 def test_every_type_round_trips(msg) -> None:
@@ -143,5 +144,6 @@ def test_unknown_phase_rejected() -> None:
             msgpack.packb({**_raw(ControllerStatus(
                 tick=0, stamp=0.0, wall_ns=0, v_des=np.ones(3), v_cmd=np.ones(3),
                 v_contact=np.ones(3), v_measured=np.ones(3), n_used=np.ones(3),
-                x_des=np.ones(3), x_cnt_hat=np.ones(3))), "phase": "flying"})
+                x_des=np.ones(3), x_cnt_hat=np.ones(3), wrench_offset_s=np.zeros(6),
+                n_nom=np.ones(3))), "phase": "flying"})
         )  # fmt: skip

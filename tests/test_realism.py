@@ -1,0 +1,329 @@
+"""A realistic world: the part is not its model, the sensor and the command path are real.
+
+Pure cores on the real Panda model and real MuJoCo; whole in-process runs where the number
+asserted is a run's result (bounds ~3x the measured values, README "Results").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+from common.config import (
+    RobotConfig,
+    Scenario,
+    SensorConfig,
+    WorldConfig,
+    load_scenario,
+)
+from common.errors import ConfigError, KinematicsError, PathError
+from common.generate import random_scenario, random_scenario_dict
+from common.geometry import Surface, angle_between_deg, matrix_to_rpy, rpy_to_matrix
+from common.kinematics import ArmKinematics
+from common.runfolder import compute_metrics, lateral_error, samples_columns
+from common.tool import Tare, ToolModel
+from services.inprocess import run_inprocess
+from services.planner.core import PlannerCore
+from services.robot_sim.core import SimCore
+from services.robot_sim.devices import CommandPath, FTSensorModel
+from tests.helpers import Presser, scenario_for
+
+KINDS = ["plane", "sine", "dome", "cylinder"]
+POINTS = {
+    "plane": (0.02, 0.01),
+    "sine": (0.013, 0.0),
+    "dome": (0.04, 0.02),
+    "cylinder": (0.05, 0.02),
+}
+
+
+def _metrics(sc: Scenario) -> tuple[dict, str | None]:
+    r = run_inprocess(sc)
+    return compute_metrics(samples_columns(r.samples), r.path, sc.run.dt, r.wall_s), r.failure
+
+
+# --- the scenario contract ----------------------------------------------------------------
+def test_world_overrides_only_what_it_names() -> None:
+    sc = load_scenario("dome_arc", ["world.position=[0.551, 0.0, 0.102]", "world.friction=0.5"])
+    w = sc.world_workpiece
+    assert w.position == (0.551, 0.0, 0.102) and w.friction == 0.5
+    assert (w.kind, w.radius, w.rpy) == (sc.workpiece.kind, sc.workpiece.radius, sc.workpiece.rpy)
+    assert sc.workpiece.position == (0.55, 0.0, 0.10)  # the nominal part is untouched
+    assert load_scenario("dome_arc").world_workpiece == load_scenario("dome_arc").workpiece
+    with pytest.raises(ConfigError, match=r"world\.height"):
+        load_scenario("dome_arc", ["world.height=0.5"])
+    with pytest.raises(ConfigError, match=r"world\.kind"):
+        load_scenario("dome_arc", ["world.kind='torus'"])
+    with pytest.raises(ConfigError, match=r"world\.colour.*allowed here"):
+        load_scenario("dome_arc", ["world.colour=1"])
+
+
+def test_realism_keys_are_validated() -> None:
+    for override, key in (
+        ("sensor.drift=-1", "sensor.drift"),
+        ("sensor.rate=1", "sensor.rate"),
+        ("sensor.bias=[1,2,3]", "sensor.bias"),
+        ("robot.delay=0.5", "robot.delay"),
+        ("robot.packet_loss=0.9", "robot.packet_loss"),
+        ("task.normal_source='cad'", "task.normal_source"),
+        ("robot.q0=[0,0,0,0,0,0,0]", "robot.q0[3]"),
+    ):
+        with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]")):
+            load_scenario("dome_arc", [override])
+    fixed = load_scenario("dome_arc", ["task.normal_update=false"])
+    assert fixed.task.normal_source == "fixed"  # the old key is an alias
+    with pytest.raises(ConfigError, match="task.normal_update"):
+        load_scenario("dome_arc", ["task.normal_update=false", "task.normal_source='nominal'"])
+
+
+# --- robot_sim's devices --------------------------------------------------------------------
+def test_sensor_model_bias_noise_drift_and_sample_hold() -> None:
+    cfg = SensorConfig(noise=0.1, torque_noise=0.0, bias=(1.0, -2.0, 0.5, 0, 0, 0), rate=250.0)
+    sensor = FTSensorModel(cfg, 0.001, seed=3)
+    true = np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0])
+    reads = []
+    for k in range(4000):
+        reads.append(sensor.read(true, k * 0.001))
+        sensor.advance()
+    reads = np.array(reads)
+    assert np.allclose(reads[:, :3].mean(axis=0), [1.0, -2.0, 2.5], atol=0.01)
+    assert reads[:, 0].std() == pytest.approx(0.1, rel=0.15)
+    # 250 Hz on a 1 kHz loop: each sample is held for 4 ticks
+    changes = np.count_nonzero(np.diff(reads[:, 0]))
+    assert changes == pytest.approx(999, abs=2)
+    drifting = FTSensorModel(dataclasses.replace(cfg, noise=0.0, drift=0.01), 0.001, seed=3)
+    finals = []
+    for seed in range(40):
+        d = FTSensorModel(dataclasses.replace(cfg, noise=0.0, drift=0.01), 0.001, seed=seed)
+        for _ in range(1000):
+            d.advance()
+        finals.append(d.drift[0])
+    # a random walk of 0.01 N/sqrt(s): after 1 s the spread is 0.01 N
+    assert np.std(finals) == pytest.approx(0.01, rel=0.35)
+    assert drifting.drift[3] == 0.0  # nothing walked before advance()
+
+
+def test_command_path_delays_and_holds_lost_commands() -> None:
+    path = CommandPath(RobotConfig(delay=0.003), 0.001, seed=0)
+    out = [path.push(np.full(7, float(k)))[0] for k in range(1, 8)]
+    assert out == [0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0]  # 3 ticks late
+    lossy = CommandPath(RobotConfig(packet_loss=0.2), 0.001, seed=1)
+    applied = [lossy.push(np.full(7, float(k)))[0] for k in range(1, 2001)]
+    assert lossy.lost == pytest.approx(400, rel=0.15)
+    held = sum(1 for k, a in enumerate(applied, start=1) if a != k)
+    assert held == lossy.lost  # a lost command: the previous one is held
+    assert all(a <= k for k, a in enumerate(applied, start=1))
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_ground_truth_is_the_analytic_contact_of_the_world_part(kind: str) -> None:
+    """Truth is good to 0.1 deg on every kind, on the facets of the sine model too, and it
+    comes from [world], not from [workpiece]."""
+    base = scenario_for(kind)
+    world = WorldConfig(position=(0.5515, 0.001, 0.1012), rpy=(0.02, -0.015, 0.01))
+    sc = dataclasses.replace(base, world=world)
+    pr = Presser(sc)
+    pr.surface = Surface(sc.world_workpiece)  # press on the real part
+    x, y = POINTS[kind]
+    point, normal = pr.surface_point(x, y)
+    target = pr.place(point, normal)
+    worst = 0.0
+    for step in range(6):
+        pr.hold(target + step * 0.0003 * np.cross(normal, [0, 0, 1.0]), normal, 150)
+        truth = pr.sim.truth()
+        assert truth.in_contact
+        wp = pr.surface.to_wp(truth.contact_pos_w)
+        analytic = pr.surface.R_base_wp @ pr.surface.normal_wp(wp[0], wp[1])
+        assert abs(wp[2] - pr.surface.height(wp[0], wp[1])) < 1e-9  # on the world surface
+        worst = max(worst, angle_between_deg(truth.normal_w, analytic))
+        # MuJoCo's own contact normal agrees (facets of the sine model: within 0.5 deg)
+        assert angle_between_deg(pr.sim.mujoco_contact_normal(), truth.normal_w) < 0.5
+    assert worst < 0.1
+    nominal = Surface(base.workpiece)
+    wp_nom = nominal.to_wp(truth.contact_pos_w)
+    n_nom = nominal.R_base_wp @ nominal.normal_wp(wp_nom[0], wp_nom[1])
+    assert angle_between_deg(truth.normal_w, n_nom) > 0.5  # the model is not the world
+
+
+# --- the tool model and the tare ------------------------------------------------------------
+def test_tare_removes_bias_for_every_later_orientation() -> None:
+    sc = Scenario(sensor=SensorConfig(noise=0.05, bias=(1.5, -2.0, 1.8, 0.04, -0.05, 0.03)))
+    sim = SimCore(sc)
+    tool = ToolModel(sc.probe)
+    tare = Tare(tool)
+    for _ in range(500):  # the arm settles on its servo first
+        sim.step(np.zeros(7))
+    for _ in range(300):
+        st = sim.state()
+        tare.add(st.wrench_s, st.tip_rot_w)
+        sim.step(np.zeros(7))
+    assert tare.force_noise == pytest.approx(0.05, rel=0.2)
+    # another orientation, in the air: the tared surface force is ~0 (weight removed)
+    q = np.array(sc.robot.q0) + np.array([0.3, -0.2, 0.4, 0.3, -0.5, 0.4, 0.8])
+    sim.set_configuration(q)
+    sim.step(np.zeros(7))
+    forces = []
+    for _ in range(200):
+        st = sim.state()
+        forces.append(tool.surface_force_w(st.wrench_w, st.tip_rot_w, tare.offset_s))
+        sim.step(np.zeros(7))
+    assert np.linalg.norm(np.mean(forces, axis=0)) < 0.02
+    untared = tool.surface_force_w(st.wrench_w, st.tip_rot_w)
+    assert np.linalg.norm(untared) > 2.0  # without the tare the bias would be "contact"
+
+
+def test_a_large_bias_leaves_no_visible_force_error() -> None:
+    """+-2 N / 0.05 N m of unknown bias: the same trace as without it, to 1 %."""
+    base = load_scenario("dome_arc", ["path.end=[-0.02, 0.0]"])
+    clean, f0 = _metrics(base)
+    biased = dataclasses.replace(
+        base, sensor=dataclasses.replace(base.sensor, bias=(2.0, -2.0, 2.0, 0.05, -0.05, 0.05))
+    )
+    m, f1 = _metrics(biased)
+    assert f0 is None and f1 is None
+    assert m["force_error_rms_n"] <= 1.01 * clean["force_error_rms_n"] + 1e-4
+    assert m["normal_error_rms_deg"] <= 1.01 * clean["normal_error_rms_deg"] + 1e-3
+    assert m["force_error_rms_n"] < 0.03  # measured 0.0086 N
+
+
+# --- phases that cannot hang ----------------------------------------------------------------
+def test_noisy_sensor_settles_and_traces() -> None:
+    """0.15 N noise: the press settles on the filtered force (it never did on raw samples)."""
+    m, failure = _metrics(load_scenario("dome_arc", ["sensor.noise=0.15", "path.end=[-0.02, 0]"]))
+    assert failure is None
+    assert m["trace_ticks"] > 2000 and m["no_contact_ticks"] == 0
+    assert m["force_error_rms_n"] < 0.08  # measured 0.024 N (whole arc)
+
+
+def test_a_part_far_below_its_model_fails_in_seek_naming_it() -> None:
+    sc = load_scenario("plate_line", ["world.position=[0.55, 0.0, 0.05]"])
+    m, failure = _metrics(sc)
+    assert failure is not None and "seek: no contact within 30 mm" in failure
+    assert m["trace_ticks"] == 0
+    json.dumps(m, allow_nan=False)  # valid JSON: no NaN
+
+
+def test_max_time_names_the_phase() -> None:
+    m, failure = _metrics(load_scenario("dome_arc", ["run.max_time=4.0"]))
+    assert failure is not None and "run.max_time (4 s)" in failure and "phase" in failure
+    json.dumps(m, allow_nan=False)
+
+
+def test_press_limit_names_the_force() -> None:
+    sc = load_scenario("plate_line", ["controller.press_time_max=0.2", "controller.settle_time=1"])
+    _, failure = _metrics(sc)
+    assert failure is not None and failure.startswith("controller: press:")
+
+
+def test_turned_sine_part_is_approached_within_the_limits() -> None:
+    """The case that stalled 30 mm short of the stand-off point (a joint at its limit)."""
+    sc = load_scenario(
+        "sine_surface",
+        ["workpiece.rpy=[0.0, 0.0, 1.9]", "workpiece.position=[0.45, 0.25, 0.12]",
+         "path.end=[-0.03, 0.0]"],
+    )  # fmt: skip
+    m, failure = _metrics(sc)
+    assert failure is None, failure
+    assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98
+
+
+# --- reach ----------------------------------------------------------------------------------
+def test_limit_aware_ik_reaches_what_the_arm_reaches() -> None:
+    kin = ArmKinematics(Scenario().probe)
+    rng = np.random.default_rng(5)
+    q0 = np.array(Scenario().robot.q0)
+    solved = 0
+    for _ in range(30):
+        q = rng.uniform(kin.q_min + 0.1, kin.q_max - 0.1)
+        p, R = kin.forward(q)
+        try:
+            qs = kin.solve_ik(p, R[:, 2], q0, tol=1e-9)
+        except KinematicsError:
+            continue
+        solved += 1
+        p2, R2 = kin.forward(qs)
+        assert np.linalg.norm(p2 - p) < 1e-8 and R2[:, 2] @ R[:, 2] > 1 - 1e-12
+        assert np.all(qs >= kin.q_min) and np.all(qs <= kin.q_max)
+    assert solved >= 28  # measured 30/30 (59/60 over a larger draw)
+    with pytest.raises(KinematicsError, match="did not converge"):
+        kin.solve_ik(np.array([1.5, 0.0, 0.1]), np.array([0, 0, -1.0]), q0)
+
+
+def test_reach_check_names_the_first_unreachable_point() -> None:
+    sc = load_scenario("plate_line", ["workpiece.position=[0.85, 0.0, 0.1]", "path.end=[0.09, 0]"])
+    with pytest.raises(PathError, match=r"out of the arm's reach"):
+        PlannerCore(sc)
+
+
+# --- metrics ----------------------------------------------------------------------------------
+def test_lateral_error_ignores_the_offset_along_the_normal() -> None:
+    poly = np.array([[x, 0.0, 0.0] for x in np.linspace(0, 0.1, 101)])
+    pts = np.array([[0.05, 0.0004, 0.003], [0.02, -0.001, -0.002]])
+    normals = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    assert np.allclose(lateral_error(pts, normals, poly), [0.0004, 0.001])
+    tilted = np.array([[0.0, math.sin(0.1), math.cos(0.1)]] * 2)
+    d = lateral_error(pts, tilted, poly)
+    assert d[0] == pytest.approx(abs(0.0004 * math.cos(0.1) - 0.003 * math.sin(0.1)), rel=1e-6)
+
+
+def test_matrix_to_rpy_inverts_rpy_to_matrix() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        rpy = rng.uniform([-3, -1.5, -3], [3, 1.5, 3])
+        assert np.allclose(matrix_to_rpy(rpy_to_matrix(rpy)), rpy, atol=1e-12)
+
+
+# --- estimation and the baselines -----------------------------------------------------------
+def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None:
+    """dome_real: 2 deg turned, 2 mm high, 0.1 N noise, 1 N bias, drift, 500 Hz, 2 ms delay,
+    1 % loss. Measured: lateral 0.045 mm, force 0.039 N, normal 0.39 deg; nominal normal
+    2.03 deg (5.2x)."""
+    sc = load_scenario("dome_real")
+    est, f0 = _metrics(sc)
+    assert f0 is None
+    assert est["lateral_error_rms_mm"] <= 0.1
+    assert est["force_error_rms_n"] <= 0.08
+    assert est["normal_error_rms_deg"] <= 1.0
+    assert est["no_contact_ticks"] == 0 and est["coverage"] >= 0.98
+    nominal, _ = _metrics(load_scenario("dome_real", ["task.normal_source=nominal"]))
+    assert nominal["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
+
+
+# --- the generator -------------------------------------------------------------------------
+def test_generator_is_seeded_and_valid() -> None:
+    assert random_scenario_dict(7) == random_scenario_dict(7)
+    assert random_scenario_dict(7) != random_scenario_dict(8)
+    kinds = {random_scenario(s).workpiece.kind for s in range(40)}
+    assert kinds == set(KINDS)
+    for s in range(40):
+        sc = random_scenario(s)
+        turn = angle_between_deg(
+            rpy_to_matrix(sc.world_workpiece.rpy)[:, 2], rpy_to_matrix(sc.workpiece.rpy)[:, 2]
+        )
+        assert turn <= 2.0 + 1e-6
+        offset = np.subtract(sc.world_workpiece.position, sc.workpiece.position)
+        assert np.linalg.norm(offset) <= 0.003 + 1e-6
+        assert sc.sensor.noise >= 0.05 and max(map(abs, sc.sensor.bias[:3])) <= 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
+    """Never a hang, never a silent success: refused before start, or traced and measured.
+    The first four seeds; bounds ~2.5x the worst of them (lateral 0.123 mm, force 0.047 N,
+    normal 1.35 deg: seeds 0 and 2 miss the 1 deg / 0.1 mm targets, see the README). The
+    benchmark runs 50 and reports every miss."""
+    sc = random_scenario(seed)
+    try:
+        PlannerCore(sc)
+    except PathError:
+        return
+    m, failure = _metrics(sc)
+    assert failure is None, failure
+    assert m["no_contact_ticks"] == 0 and m["coverage"] >= 0.98
+    assert m["lateral_error_rms_mm"] <= 0.3
+    assert m["force_error_rms_n"] <= 0.12
+    assert m["normal_error_rms_deg"] <= 3.0
