@@ -269,6 +269,10 @@ class ControllerConfig:
     k_i: float = 60.0  # 1/s^2, integral precision term on the motion-projected error
     k_adm: float = 0.01  # (m/s)/N, admittance gain
     k_f: float = 10.0  # 1/s, feedback to the admittance reference (force directions)
+    # probe alignment: "task" (the two tilts as a task below the contact point's, with the
+    # nominal normal's rate fed forward) | "nullspace" (the paper's gradient, eq. 49)
+    alignment: str = "task"
+    k_align: float = 1.0  # 1/s, "task": gain on the tilt error (3 and 10 measured worse)
     alpha: float = 1.0  # null-space alignment gain (eq. 39) in contact
     alpha_free: float = 10.0  # the same before contact (approach), where slip cannot occur
     k_posture: float = 0.5  # 1/s, null-space pull toward q0 (secondary to alignment)
@@ -304,6 +308,8 @@ class ControllerConfig:
         _in_range("controller.approach_tolerance", self.approach_tolerance, 1e-5, 0.01)
         _in_range("controller.retract_distance", self.retract_distance, 0.0, 0.2)
         _choice("controller.task_point", self.task_point, ("contact", "ball"))
+        _choice("controller.alignment", self.alignment, ("task", "nullspace"))
+        _in_range("controller.k_align", self.k_align, 0.0, 200.0)
         _in_range("controller.settle_tau", self.settle_tau, 0.0, 1.0)
         _in_range("controller.settle_tolerance", self.settle_tolerance, 0.01, 0.5)
         _in_range("controller.tare_time", self.tare_time, 0.01, 5.0)

@@ -296,6 +296,7 @@ class GroundTruth(Message):
     ball_pos_w: np.ndarray = arr((3,))  # m, true ball centre (with tip deflection)
     deflection: float = 0.0  # m, tip slide travel (positive: pushed into the probe)
     n_contacts: int = 0
+    probe_axis_w: np.ndarray = arr((3,))  # unit probe axis, flange -> tip, of the true pose
 
 
 # --------------------------------------------------------------------------------------------

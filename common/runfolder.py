@@ -25,7 +25,7 @@ CONTRACT_COLUMNS = [
 ]  # fmt: skip
 EXTRA_COLUMNS = [
     "tick", "x_hat_cnt", "y_hat_cnt", "z_hat_cnt", "deflection", "f_n_hat", "alignment_deg",
-    "n_raw_x", "n_raw_y", "n_raw_z", "estimate_valid",
+    "n_raw_x", "n_raw_y", "n_raw_z", "estimate_valid", "axis_x", "axis_y", "axis_z",
 ]  # fmt: skip
 COLUMNS = CONTRACT_COLUMNS + EXTRA_COLUMNS
 PHASE_CODES = PHASES
@@ -61,6 +61,7 @@ class Samples:
                 status.alignment_deg,
                 *est.n_raw,
                 int(est.valid),
+                *truth.probe_axis_w,
             ]
         )
 
@@ -230,6 +231,13 @@ def compute_metrics(
     lateral = (
         lateral_error(contact_pts, n_true, path.points) if len(contact_pts) else np.array([np.nan])
     )
+    # probe alignment: the true probe axis against the true normal (where in contact)
+    axis = np.stack([cols["axis_x"], cols["axis_y"], cols["axis_z"]], axis=1)[trace][in_contact]
+    align = (
+        np.array([angle_between_deg(a, -b) for a, b in zip(axis, n_true)])
+        if len(axis)
+        else np.array([np.nan])
+    )
     des = np.stack([cols["x_des"], cols["y_des"], cols["z_des"]], axis=1)[trace][in_contact]
     track = np.linalg.norm(contact_pts - des, axis=1) if len(contact_pts) else np.array([np.nan])
     f_err = (cols["f_n_true"] - cols["f_des"])[trace]
@@ -245,8 +253,8 @@ def compute_metrics(
         force_error_max_n=float(np.max(np.abs(f_err))),
         normal_error_rms_deg=float(np.sqrt(np.mean(ang**2))),
         normal_error_max_deg=float(np.max(ang)),
-        alignment_rms_deg=float(np.sqrt(np.mean(cols["alignment_deg"][trace] ** 2))),
-        alignment_max_deg=float(np.max(cols["alignment_deg"][trace])),
+        alignment_rms_deg=float(np.sqrt(np.mean(align**2))),
+        alignment_max_deg=float(np.max(align)),
         no_contact_fraction=float(1.0 - in_contact.mean()),
         no_contact_ticks=int((~in_contact).sum()),
         coverage=_coverage(contact_pts, n_true, path, coverage_tol),

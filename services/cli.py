@@ -301,10 +301,27 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("report", help="plots and report.md for a run or compare folder")
     rp.add_argument("run_dir")
     rp.set_defaults(func=cmd_report)
+    g = sub.add_parser("generate", help="write a seeded random scenario (a realistic cell)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", default=None, help="TOML file (default: standard output)")
+    g.set_defaults(func=cmd_generate)
     k = sub.add_parser("keys", help="list the Zenoh key expressions")
     k.add_argument("--namespace", default="forcetrace/panda")
     k.set_defaults(func=lambda a: _print_keys(a.namespace))
     return p
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from common.config import scenario_to_toml
+    from common.generate import random_scenario
+
+    text = scenario_to_toml(random_scenario(args.seed))
+    if args.out:
+        Path(args.out).write_text(text)
+        _out(f"scenario: {args.out}")
+    else:
+        _out(text.rstrip("\n"))
+    return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:

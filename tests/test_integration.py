@@ -60,14 +60,15 @@ def metrics(out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
-# Measured (lateral error RMS [mm], force error RMS [N], normal error RMS [deg]), in-process
+# Measured (lateral error RMS [mm], force error RMS [N], normal error RMS [deg], probe
+# alignment RMS [deg]: the probe axis against the true normal), in-process
 # = distributed to the bit; the test allows 3x (README "Results").
 MEASURED = {
-    "plate_line": (0.0072, 0.0068, 0.106),
-    "plate_sine_path": (0.0121, 0.0059, 0.136),
-    "sine_surface": (0.0026, 0.0135, 0.337),
-    "dome_arc": (0.0065, 0.0079, 0.108),
-    "cylinder_cross": (0.0063, 0.0099, 0.123),
+    "plate_line": (0.0072, 0.0071, 0.106, 0.073),
+    "plate_sine_path": (0.0116, 0.0061, 0.133, 0.086),
+    "sine_surface": (0.0036, 0.0164, 0.269, 0.116),
+    "dome_arc": (0.0059, 0.0135, 0.081, 0.059),
+    "cylinder_cross": (0.0055, 0.0173, 0.107, 0.078),
 }
 
 
@@ -75,8 +76,9 @@ MEASURED = {
 def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
     out = run_scenario(name)
     m = metrics(out)
-    lateral, force, normal = MEASURED[name]
+    lateral, force, normal, alignment = MEASURED[name]
     assert m["lateral_error_rms_mm"] <= 3 * lateral, m
+    assert m["alignment_rms_deg"] <= 3 * alignment, m
     assert m["force_error_rms_n"] <= 3 * force, m
     assert m["normal_error_rms_deg"] <= 3 * normal, m
     assert m["no_contact_ticks"] == 0, m
@@ -271,3 +273,31 @@ def test_compare_writes_the_side_by_side_table(tmp_path: Path) -> None:
     assert fixed["tracking_error_rms_mm"] > 3 * est["tracking_error_rms_mm"]
     assert raw["normal_error_rms_deg"] > 3 * est["normal_error_rms_deg"]
     assert (out / "report.md").is_file() and (out / "plots" / "errors.png").stat().st_size > 10_000
+
+
+def test_a_failed_run_exits_1_naming_the_phase_and_keeps_its_folder(tmp_path: Path) -> None:
+    """The real part sits 50 mm below its model: seek gives up, the probe retracts, the run
+    exits 1 naming the phase and the reason, and the folder is complete (valid JSON)."""
+    out = tmp_path / "failed"
+    res = cli(
+        "run", "plate_line", "--out", str(out), "--no-report", "--namespace",
+        f"ft-it/{uuid.uuid4().hex}", "--set", "world.position=[0.55, 0.0, 0.05]",
+    )  # fmt: skip
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "service 'controller' failed: seek: no contact within 30 mm" in res.stderr
+    m = json.loads((out / "metrics.json").read_text())  # strict JSON: no NaN literals
+    assert m["status"] == "failed" and "seek" in m["failure"]
+    assert m["trace_ticks"] == 0 and m["lateral_error_rms_mm"] is None
+    cols = read_samples_csv(out / "samples.csv")
+    assert {"approach", "tare", "seek", "retract", "failed"} <= set(cols["phase"])
+
+
+def test_a_noisy_biased_sensor_still_traces(tmp_path: Path) -> None:
+    """0.15 N noise and a 1 N bias (the cases that hung in press and cost 20 % force)."""
+    out = run_scenario(
+        "dome_arc", "sensor.noise=0.15", "sensor.bias=[0.3, -0.2, 0.5, 0.0, 0.0, 0.0]",
+        "path.end=[-0.02, 0.0]",
+    )  # fmt: skip
+    m = metrics(out)
+    assert m["status"] == "ok" and m["no_contact_ticks"] == 0
+    assert m["force_error_rms_n"] < 0.08  # measured 0.024 N (the noise alone)

@@ -47,6 +47,7 @@ def test_round_trip_is_bit_exact() -> None:
         GroundTruth(
             tick=3, stamp=0.003, wall_ns=1, in_contact=False, contact_pos_w=np.full(3, np.nan),
             normal_w=np.full(3, np.nan), force_w=np.zeros(3), ball_pos_w=np.ones(3),
+            probe_axis_w=np.array([0, 0, -1.0]),
         ),
         Estimate(tick=1, stamp=0.001, wall_ns=1, n_hat=np.array([0, 0, 1.0]), n_raw=np.ones(3),
                  f_s_w=np.ones(3), mu_bar=0.3, valid=True),
@@ -94,11 +95,13 @@ def test_nan_and_inf_rejected_naming_the_field() -> None:
 def test_nan_allowed_only_where_declared_but_never_inf() -> None:
     nan3 = np.full(3, np.nan)
     g = GroundTruth(tick=0, stamp=0.0, wall_ns=0, contact_pos_w=nan3, normal_w=nan3.copy(),
-                    force_w=np.zeros(3), ball_pos_w=np.zeros(3))  # fmt: skip
+                    force_w=np.zeros(3), ball_pos_w=np.zeros(3),
+                    probe_axis_w=np.zeros(3))  # fmt: skip
     assert np.isnan(GroundTruth.decode(g.encode()).contact_pos_w).all()
     with pytest.raises(MessageError, match="contact_pos_w: must not hold Inf"):
         GroundTruth(tick=0, stamp=0.0, wall_ns=0, contact_pos_w=np.full(3, np.inf),
-                    normal_w=np.zeros(3), force_w=np.zeros(3), ball_pos_w=np.zeros(3))  # fmt: skip
+                    normal_w=np.zeros(3), force_w=np.zeros(3), ball_pos_w=np.zeros(3),
+                    probe_axis_w=np.zeros(3))  # fmt: skip
 
 
 def test_wrong_shape_rejected() -> None:

@@ -280,8 +280,8 @@ def test_matrix_to_rpy_inverts_rpy_to_matrix() -> None:
 # --- estimation and the baselines -----------------------------------------------------------
 def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None:
     """dome_real: 2 deg turned, 2 mm high, 0.1 N noise, 1 N bias, drift, 500 Hz, 2 ms delay,
-    1 % loss. Measured: lateral 0.045 mm, force 0.039 N, normal 0.39 deg; nominal normal
-    2.03 deg (5.2x)."""
+    1 % loss. Measured: lateral 0.044 mm, force 0.026 N, normal 0.53 deg, probe alignment
+    0.81 deg; nominal normal 2.03 deg (3.8x)."""
     sc = load_scenario("dome_real")
     est, f0 = _metrics(sc)
     assert f0 is None
@@ -289,6 +289,7 @@ def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None
     assert est["force_error_rms_n"] <= 0.08
     assert est["normal_error_rms_deg"] <= 1.0
     assert est["no_contact_ticks"] == 0 and est["coverage"] >= 0.98
+    assert est["alignment_rms_deg"] <= 2.5
     nominal, _ = _metrics(load_scenario("dome_real", ["task.normal_source=nominal"]))
     assert nominal["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
 

@@ -38,10 +38,10 @@ K_adm = 0.01 (m/s)/N; J_w and n_ee in the world frame (LOCAL_WORLD_ALIGNED).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
+from common.approach import JointMove, plan_approach
 from common.config import Scenario
 from common.errors import KinematicsError
 from common.geometry import Surface, angle_between_deg, cross3, norm3
@@ -60,46 +60,25 @@ MAX_TIP_SPEED = 0.1  # m/s, cap on the Cartesian command
 FORCE_INTEGRAL_MAX = 2.0  # N s
 POSITION_INTEGRAL_MAX = 2e-4  # m s
 JOINT_TRACK_GAIN = 10.0  # 1/s, joint-space approach: feedback on the reference
-JOINT_SPEED_SHARE = 0.5  # of each joint's velocity limit, at the approach's peak
-CLEARANCE_VIA = 0.05  # m above the stand-off point: via point of a joint move near the part
 CONTACT_FILTER_TAU = 0.01  # s, low-pass of the normal force for the contact test
 LIMIT_ZONE = 0.15  # rad from a joint limit where the null-space term pushes away from it
 LIMIT_GAIN = 2.0  # 1/s
 RETRACT_TOLERANCE = 5e-4  # m
+ALIGN_DAMPING = 0.02  # damped least squares of the alignment task (rad/s scale)
+COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
+COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
+
+
+def _tilt_basis(a: np.ndarray) -> np.ndarray:
+    """3x2: two unit vectors perpendicular to the probe axis ``a`` (its tilt directions)."""
+    b = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = cross3(a, b)
+    b1 /= norm3(b1)
+    return np.stack([b1, cross3(a, b1)], axis=1)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _min_jerk(tau: float) -> tuple[float, float]:
-    """(s, ds/dtau) of the minimum-jerk profile on [0, 1]."""
-    tau = min(max(tau, 0.0), 1.0)
-    return (
-        tau**3 * (10 - 15 * tau + 6 * tau * tau),
-        30 * tau * tau * (1 - tau) ** 2,
-    )
-
-
-@dataclass
-class JointMove:
-    """Minimum-jerk joint-space moves through waypoints, timed to the velocity caps."""
-
-    waypoints: list[np.ndarray]
-    durations: list[float]
-
-    @property
-    def duration(self) -> float:
-        return float(sum(self.durations))
-
-    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(q_ref [rad], dq_ref [rad/s]) at ``t`` s after the start."""
-        for q_a, q_b, T in zip(self.waypoints[:-1], self.waypoints[1:], self.durations):
-            if t <= T:
-                s, ds = _min_jerk(t / T)
-                return q_a + s * (q_b - q_a), (ds / T) * (q_b - q_a)
-            t -= T
-        return self.waypoints[-1].copy(), np.zeros_like(self.waypoints[-1])
 
 
 class LowPass:
@@ -150,6 +129,9 @@ class ControllerCore:
         self._move: JointMove | None = None
         self._hold_q: np.ndarray | None = None
         self._tare = Tare(self.tool)
+        self._approach_ref_s: np.ndarray | None = None  # reading minus weight at the start
+        # the force limit in contact: beyond it the probe is stuck or on the wrong side
+        self.max_force = max(3.0 * self.f_des, self.f_des + 5.0)
         self.offset_s = np.zeros(6)
         self.force_noise = 0.0  # N, per-axis sensor noise measured at the tare
         self._f_contact = LowPass(CONTACT_FILTER_TAU, self.dt)
@@ -160,6 +142,8 @@ class ControllerCore:
         self._retract_from: np.ndarray | None = None
         self._retract_normal = self.n0
         self._seek_from: np.ndarray | None = None
+        self._omega_ff = np.zeros(3)  # rad/s, the nominal normal's turn rate (feed-forward)
+        self._n_nom_prev: np.ndarray | None = None
         self._eye = np.eye(3)
         self._lambda2 = cfg.damping**2
 
@@ -190,47 +174,14 @@ class ControllerCore:
 
     # --- approach --------------------------------------------------------------------------
     def _plan_approach(self, q: np.ndarray) -> JointMove:
-        """Joint-space move from ``q`` to the stand-off configuration (KinematicsError if the
-        stand-off pose has no IK solution within the joint limits)."""
-        q_goal = self.kin.solve_ik(self.x_standoff, -self.n0, q, iterations=400, tol=1e-9)
-        waypoints = [q.copy(), q_goal]
-        if self._too_close(q, q_goal):
-            via = self.kin.solve_ik(
-                self.x_standoff + CLEARANCE_VIA * self.n0, -self.n0, q_goal, tol=1e-7
-            )
-            waypoints = [q.copy(), via, q_goal]
-        self.q_posture = q_goal.copy()  # the posture the trace starts from
-        durations = [self._move_time(a, b) for a, b in zip(waypoints[:-1], waypoints[1:])]
-        return JointMove(waypoints, durations)
-
-    def _tip_positions(self, q_a: np.ndarray, q_b: np.ndarray, n: int = 30) -> np.ndarray:
-        pts = []
-        for s in np.linspace(0.0, 1.0, n):
-            p, _ = self.kin.forward(q_a + s * (q_b - q_a))
-            pts.append(p)
-        return np.array(pts)
-
-    def _too_close(self, q_a: np.ndarray, q_b: np.ndarray) -> bool:
-        """Whether the straight joint path brings the ball nearer the nominal surface than
-        half the stand-off (before its last tenth, which is the arrival)."""
-        pts = self._tip_positions(q_a, q_b)
-        limit = self.radius + 0.5 * self.cfg.approach_offset
-        for p in pts[: int(0.9 * len(pts))]:
-            w = self.surface.to_wp(p)
-            if self.surface.contains_xy(w[0], w[1]):
-                if w[2] - self.surface.height(w[0], w[1]) < limit:
-                    return True
-        return False
-
-    def _move_time(self, q_a: np.ndarray, q_b: np.ndarray) -> float:
-        """Duration so that the peak joint speed stays under JOINT_SPEED_SHARE of the limit
-        and the tip's mean speed x 1.875 (min-jerk peak) under the approach speed."""
-        dq = np.abs(q_b - q_a)
-        t_joint = 1.875 * float(np.max(dq / (JOINT_SPEED_SHARE * self.kin.dq_max)))
-        pts = self._tip_positions(q_a, q_b)
-        length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
-        t_tip = 1.875 * length / self.cfg.approach_speed
-        return max(t_joint, t_tip, 0.2)
+        """Joint-space move from ``q`` to the stand-off configuration (KinematicsError if
+        the stand-off pose is unreachable or no path clear of the part is found)."""
+        move = plan_approach(
+            self.kin, self.surface, q, self.x_standoff, self.n0, self.radius,
+            self.cfg.approach_offset, self.cfg.approach_speed,
+        )  # fmt: skip
+        self.q_posture = move.waypoints[-1].copy()  # the posture the trace starts from
+        return move
 
     # --- one tick --------------------------------------------------------------------------
     def step(
@@ -253,9 +204,12 @@ class ControllerCore:
         x_ee = p_tip - deflection * a  # ball centre estimate
 
         n = self._normal_in_use(est, sp)
+        self._check_force(tick, state, f_s, x_ee, n)
+        n = self._normal_in_use(est, sp)  # a fault may have changed the phase
         x_cnt_hat = x_ee + ToolModel.lever(n, self.radius)  # eq. 6 with d = -r
         f_n = float(np.dot(f_s, n))
         in_trace = self.phase == "trace" and sp is not None
+        self._update_feedforward(sp if in_trace else None)
         x_des = sp.x_des if in_trace else self.x0
         v_path = sp.v_des if in_trace else np.zeros(3)
 
@@ -300,6 +254,46 @@ class ControllerCore:
             n_nom=np.asarray(sp.n_nom if in_trace else self.n0, dtype=float).copy(),
         )  # fmt: skip
         return cmd, status
+
+    def _update_feedforward(self, sp: Setpoint | None) -> None:
+        """omega_ff = n x dn/dt of the nominal normal along the path (zero out of the trace)."""
+        if sp is None:
+            self._omega_ff = np.zeros(3)
+            self._n_nom_prev = None
+            return
+        if self._n_nom_prev is not None:
+            self._omega_ff = cross3(sp.n_nom, (sp.n_nom - self._n_nom_prev) / self.dt)
+        self._n_nom_prev = np.asarray(sp.n_nom, dtype=float).copy()
+
+    def _check_force(
+        self, tick: int, state: RobotState, f_s: np.ndarray, x_ee: np.ndarray, n: np.ndarray
+    ) -> None:
+        """Faults no phase may ignore: a collision on the way in (the untared reading moved
+        by more than COLLISION_FORCE since the approach began), a contact force beyond
+        ``max_force`` (stuck, or touching the part from the wrong side). The retract then
+        goes along the measured force: away from whatever pushes the probe."""
+        if self.fault:
+            return
+        if self.phase in ("approach", "tare"):
+            load = state.wrench_s - self.tool.weight_load_s(state.tip_rot_w)
+            if self._approach_ref_s is None:
+                # the reference: after the start-up transient (the arm settling on its
+                # servo, the tip spring on its stop), still before any motion
+                if tick - self._phase_tick >= COLLISION_REF_TICKS:
+                    self._approach_ref_s = load.copy()
+                return
+            change = float(np.linalg.norm(load[:3] - self._approach_ref_s[:3]))
+            if change > COLLISION_FORCE:
+                self._fail(tick, f"{self.phase}: unexpected contact ({change:.1f} N) before "
+                           "the stand-off point", x_ee, n)  # fmt: skip
+            return
+        if self.phase in ("seek", "press", "trace", "retract"):
+            f = norm3(f_s)
+            if f > self.max_force:
+                away = f_s / f
+                self.phase = "trace" if self.phase == "retract" else self.phase
+                self._fail(tick, f"{self.phase}: contact force {f:.1f} N over the limit "
+                           f"{self.max_force:.1f} N", x_ee, away)  # fmt: skip
 
     def _normal_in_use(self, est: Estimate | None, sp: Setpoint | None) -> np.ndarray:
         """The normal N of eq. 13 for this tick."""
@@ -487,8 +481,22 @@ class ControllerCore:
         )
         J6J6t = J6 @ J6.T + self._lambda2 * np.eye(6)
         posture = posture - J6.T @ np.linalg.solve(J6J6t, J6 @ posture)
-        rho = alpha * grad_g + posture
-        dq = dq_task + rho - Jp @ (Jt @ rho)  # eq. 25
+        if cfg.alignment == "task" and self.phase != "approach":
+            # Alignment as a task of its own, below the contact point's: the two tilts of the
+            # probe (its rotation about its own axis is free) toward -n, with the nominal
+            # normal's rate as feed-forward; solved in the null space of the primary task,
+            # which holds the contact point, so the rotation does not slip the ball.
+            null1 = np.eye(7) - Jp @ Jt
+            B = _tilt_basis(a)
+            J2 = B.T @ Jw  # 2x7
+            omega = self._omega_ff + cfg.k_align * cross3(a, -np.asarray(n_align))
+            J2N = J2 @ null1
+            J2Np = J2N.T @ np.linalg.inv(J2N @ J2N.T + ALIGN_DAMPING**2 * np.eye(2))
+            dq = dq_task + J2Np @ (B.T @ omega - J2 @ dq_task)
+            dq = dq + (null1 - J2Np @ J2N) @ posture
+        else:
+            rho = alpha * grad_g + posture
+            dq = dq_task + rho - Jp @ (Jt @ rho)  # eq. 25
         scale = np.max(np.abs(dq) / self.kin.dq_max)
         if scale > 1.0:
             dq = dq / scale

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.approach import plan_approach
 from common.config import PathConfig, Scenario
 from common.errors import KinematicsError, PathError
 from common.geometry import Surface
@@ -170,14 +171,22 @@ class PlannedPath:
         kin = ArmKinematics(scenario.probe)
         q = np.asarray(scenario.robot.q0, dtype=float)
         r = scenario.probe.radius
-        standoff = self.points[0] + self.normals[0] * (r + scenario.controller.approach_offset)
+        ctl = scenario.controller
+        standoff = self.points[0] + self.normals[0] * (r + ctl.approach_offset)
         try:
-            q = kin.solve_ik(standoff, -self.normals[0], q, iterations=400, tol=1e-7)
-        except KinematicsError:
-            raise PathError(
-                f"the stand-off point {np.round(standoff, 4).tolist()} m above the path's first "
-                "point is out of the arm's reach with the probe along the surface normal"
-            ) from None
+            move = plan_approach(
+                kin, self.surface, q, standoff, self.normals[0], r, ctl.approach_offset,
+                ctl.approach_speed,
+            )  # fmt: skip
+        except KinematicsError as exc:
+            if "did not converge" in str(exc):
+                raise PathError(
+                    f"the stand-off point {np.round(standoff, 4).tolist()} m above the path's "
+                    "first point is out of the arm's reach with the probe along the surface "
+                    "normal"
+                ) from None
+            raise PathError(f"no safe approach: {exc}") from None
+        q = move.waypoints[-1]
         idx = np.unique(np.linspace(0, len(self.s) - 1, REACH_CHECKS).astype(int))
         for i in idx:
             target = self.points[i] + r * self.normals[i]

@@ -197,12 +197,13 @@ class SimCore:
         contacts = self.contact_forces()
         ball = d.site_xpos[self._ball_site].copy()
         deflection = -float(d.qpos[self._slide_qpos])
+        axis = d.site_xmat[self._tip_site].reshape(3, 3)[:, 2].copy()
         if not contacts:
             nan3 = np.full(3, np.nan)
             return GroundTruth(
                 tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=False,
                 contact_pos_w=nan3, normal_w=nan3.copy(), force_w=np.zeros(3), f_n=0.0, f_t=0.0,
-                ball_pos_w=ball, deflection=deflection, n_contacts=0,
+                ball_pos_w=ball, deflection=deflection, n_contacts=0, probe_axis_w=axis,
             )  # fmt: skip
         force = contacts[0][2].copy()
         for c in contacts[1:]:
@@ -220,6 +221,7 @@ class SimCore:
             tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=True,
             contact_pos_w=pos, normal_w=normal, force_w=force, f_n=f_n, f_t=f_t,
             ball_pos_w=ball, deflection=deflection, n_contacts=len(contacts),
+            probe_axis_w=axis,
         )  # fmt: skip
 
     @property
