@@ -16,6 +16,7 @@ from typing import Any
 import msgpack
 import zenoh
 
+from common.bulk import Reassembler
 from common.config import Scenario, load_scenario
 from common.errors import ConfigError, ForcetraceError, NodeStop
 from common.join import Channel
@@ -96,6 +97,25 @@ def run_main(
         logging.getLogger(prog).error("%s", exc)
         code = 1
     sys.exit(code)
+
+
+def query_bulk(session: zenoh.Session, key: str, timeout_s: float = 0.5) -> bytes | None:
+    """Ask a queryable for a chunked payload (common.bulk) and reassemble its replies; None
+    if no complete payload came within ``timeout_s``. Malformed chunks are dropped, logged."""
+    asm = Reassembler()
+    # every chunk replies on the same key: no consolidation, or only the last one is kept
+    replies = session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+    for reply in replies:
+        if reply.ok is None:
+            continue
+        try:
+            whole = asm.add(reply.ok.payload.to_bytes())
+        except ForcetraceError as exc:
+            log.warning("dropped a bad chunk on %s: %s", key, exc)
+            continue
+        if whole is not None:
+            return whole
+    return None
 
 
 class NodeBase:

@@ -23,7 +23,7 @@ from common.config import load_scenario
 from common.errors import MessageError
 from common.keys import Keys, default_namespace
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
-from common.node import NodeBase, NodeConfig, build_parser, serve, setup_logging
+from common.node import NodeBase, NodeConfig, build_parser, query_bulk, serve, setup_logging
 from common.transport import zenoh_args_from
 from dashboards.live import DashboardCore
 
@@ -71,19 +71,11 @@ class DashboardNode(NodeBase):
             self.keys.telemetry_all, zenoh.handlers.RingChannel(256)
         )
         self.track(self._sub.undeclare)
-        path_sub = self.session.declare_subscriber(self.keys.path, zenoh.handlers.RingChannel(4))
-        self.track(path_sub.undeclare)
-        self._path_sub = path_sub
         self.prefix = self.keys.telemetry("")
 
     def _try_path(self) -> None:
-        sample = self._path_sub.try_recv()
-        payload = sample.payload.to_bytes() if sample is not None else None
-        if payload is None:
-            for reply in self.session.get(self.keys.path, timeout=0.2):
-                if reply.ok is not None:
-                    payload = reply.ok.payload.to_bytes()
-                    break
+        """The path from the planner's queryable (chunked: common.bulk)."""
+        payload = query_bulk(self.session, self.keys.path, timeout_s=1.0)
         if payload is not None:
             try:
                 self.core.on_path(PathMsg.decode(payload))

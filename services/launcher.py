@@ -28,6 +28,7 @@ from pathlib import Path
 import msgpack
 import zenoh
 
+from common.bulk import Reassembler
 from common.config import Scenario, scenario_to_toml
 from common.errors import ForcetraceError, Interrupted, MessageError
 from common.keys import Keys
@@ -93,6 +94,7 @@ class Recorder:
     sim_tick: int = -1
     last_progress: float = field(default_factory=time.monotonic)
     path: PathMsg | None = None
+    _path_chunks: Reassembler = field(default_factory=Reassembler)
 
     def subscribe(self, session: zenoh.Session, keys: Keys) -> list[zenoh.Subscriber]:
         def on_phase(sample: zenoh.Sample) -> None:
@@ -104,9 +106,11 @@ class Recorder:
             if msg.phase in TERMINAL_PHASES:
                 self.done_event.set()
 
-        def on_path(sample: zenoh.Sample) -> None:
+        def on_path(sample: zenoh.Sample) -> None:  # chunks (common.bulk)
             try:
-                self.path = PathMsg.decode(sample.payload.to_bytes())
+                whole = self._path_chunks.add(sample.payload.to_bytes())
+                if whole is not None:
+                    self.path = PathMsg.decode(whole)
             except MessageError:
                 pass
 

@@ -14,7 +14,7 @@ import zenoh
 
 from common.errors import ServiceError
 from common.messages import Estimate, PathMsg, PhaseChange, RobotState, Setpoint, now_ns
-from common.node import NodeBase, NodeConfig, serve
+from common.node import NodeBase, NodeConfig, query_bulk, serve
 from services.controller.core import ControllerCore
 
 log = logging.getLogger(__name__)
@@ -24,9 +24,9 @@ def fetch_path(session: zenoh.Session, key: str, timeout_s: float, stop: object)
     """Ask the planner's queryable for the path until it answers or ``timeout_s`` passes."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not stop.is_set():
-        for reply in session.get(key, timeout=0.5):
-            if reply.ok is not None:
-                return PathMsg.decode(reply.ok.payload.to_bytes())
+        payload = query_bulk(session, key, timeout_s=2.0)
+        if payload is not None:
+            return PathMsg.decode(payload)
         time.sleep(0.05)
     raise ServiceError(f"no path from the planner on {key!r} within {timeout_s} s")
 

@@ -10,6 +10,7 @@ import logging
 
 import zenoh
 
+from common.bulk import split
 from common.join import TickOnly
 from common.messages import ControllerStatus
 from common.node import NodeBase, NodeConfig, serve
@@ -24,7 +25,9 @@ class PlannerNode(NodeBase):
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
         self.core = PlannerCore(cfg.scenario)
-        self.path_payload = self.core.path.to_msg().encode()
+        # the path in chunks: a long path is megabytes, and the low-latency transport drops
+        # any message over ~64 KiB (common.bulk)
+        self.path_chunks = split(self.core.path.to_msg().encode())
         queryable = self.session.declare_queryable(self.keys.path, self._on_query)
         self.track(queryable.undeclare)
         self.pub_path = self.publisher(self.keys.path)
@@ -32,16 +35,18 @@ class PlannerNode(NodeBase):
         self.states = self.channel(self.keys.robot_state, TickOnly)
         self.statuses = self.channel(self.keys.controller_status, ControllerStatus)
         log.info(
-            "path: %d points, %.4f m, %.3f s at %.4f m/s",
+            "path: %d points, %.4f m, %.3f s at %.4f m/s, %d chunks",
             len(self.core.path.s), self.core.path.length, self.core.path.duration,
-            cfg.scenario.path.speed,
+            cfg.scenario.path.speed, len(self.path_chunks),
         )  # fmt: skip
 
     def _on_query(self, query: zenoh.Query) -> None:
-        query.reply(self.keys.path, self.path_payload)
+        for chunk in self.path_chunks:
+            query.reply(self.keys.path, chunk)
 
     def run(self) -> int:
-        self.pub_path.put(self.path_payload)
+        for chunk in self.path_chunks:
+            self.pub_path.put(chunk)
 
         def compute(state: TickOnly, status: ControllerStatus | None) -> bytes:
             trace_tick = status.trace_tick if status is not None else -1
