@@ -287,6 +287,9 @@ class ControllerConfig:
     settle_time: float = 0.3  # s, press before tracing starts
     settle_tau: float = 0.05  # s, low-pass on the normal force for the settle test
     settle_tolerance: float = 0.1  # fraction of task.force the filtered force must stay within
+    # N: a contact force beyond this ends the run (retract along the force, exit 1); 0 means
+    # max(3 x task.force, task.force + 5 N)
+    max_force: float = 0.0
     tare: bool = True  # measure the sensor offset at the stand-off point (probe in the air)
     tare_time: float = 0.3  # s held still at the stand-off point: half settling, half averaging
     seek_distance: float = 0.03  # m beyond the stand-off point searched before giving up
@@ -311,6 +314,7 @@ class ControllerConfig:
         _choice("controller.alignment", self.alignment, ("task", "nullspace"))
         _in_range("controller.k_align", self.k_align, 0.0, 200.0)
         _in_range("controller.settle_tau", self.settle_tau, 0.0, 1.0)
+        _in_range("controller.max_force", self.max_force, 0.0, 200.0)
         _in_range("controller.settle_tolerance", self.settle_tolerance, 0.01, 0.5)
         _in_range("controller.tare_time", self.tare_time, 0.01, 5.0)
         _in_range("controller.seek_distance", self.seek_distance, 0.001, 0.2)

@@ -100,7 +100,10 @@ def test_fixed_normal_baseline_is_at_least_3x_worse(name: str) -> None:
     path *curve* cannot see it (README); the distance to the desired point of the same tick
     (tracking error) does, and so do the normal and force errors."""
     est = metrics(run_scenario(name))
-    fixed = metrics(run_scenario(name, "task.normal_update=false"))
+    # Held 45 deg off the true normal at the end of the arc, the fixed normal presses up to
+    # 8.9 N where 2 N is wanted, and the controller's force limit (7 N) rightly ends that run
+    # (exit 1); to measure the baseline over the whole path the limit is lifted here.
+    fixed = metrics(run_scenario(name, "task.normal_update=false", "controller.max_force=30"))
     assert fixed["tracking_error_rms_mm"] >= 3 * est["tracking_error_rms_mm"], (fixed, est)
     assert fixed["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
     assert fixed["force_error_rms_n"] >= 3 * est["force_error_rms_n"]

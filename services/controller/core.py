@@ -131,7 +131,7 @@ class ControllerCore:
         self._tare = Tare(self.tool)
         self._approach_ref_s: np.ndarray | None = None  # reading minus weight at the start
         # the force limit in contact: beyond it the probe is stuck or on the wrong side
-        self.max_force = max(3.0 * self.f_des, self.f_des + 5.0)
+        self.max_force = cfg.max_force or max(3.0 * self.f_des, self.f_des + 5.0)
         self.offset_s = np.zeros(6)
         self.force_noise = 0.0  # N, per-axis sensor noise measured at the tare
         self._f_contact = LowPass(CONTACT_FILTER_TAU, self.dt)

@@ -1,0 +1,175 @@
+"""Controller core on the real Panda model (Pinocchio) and the real simulator (MuJoCo)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from common.approach import plan_approach
+from common.config import Scenario, SensorConfig, load_scenario
+from common.errors import KinematicsError
+from common.geometry import Surface, angle_between_deg
+from common.kinematics import ArmKinematics
+from common.messages import Estimate, RobotState, now_ns
+from services.controller.core import ControllerCore, _tilt_basis
+from services.planner.core import PlannerCore
+from services.robot_sim.core import SimCore
+
+
+def _controller(sc: Scenario) -> tuple[ControllerCore, PlannerCore]:
+    planner = PlannerCore(sc)
+    path = planner.path.to_msg()
+    return ControllerCore(sc, path.points[0], path.start_normal, path.duration), planner
+
+
+def _estimate(tick: int, n: np.ndarray) -> Estimate:
+    return Estimate(
+        tick=tick, stamp=0.0, wall_ns=now_ns(), n_hat=n, n_raw=n, f_s_w=np.zeros(3), f_n=0.0,
+        mu_bar=0.0, mu_k=0.0, valid=False,
+    )  # fmt: skip
+
+
+def test_joint_move_reaches_the_stand_off_pose_within_the_limits() -> None:
+    sc = load_scenario("dome_arc")
+    ctl, _ = _controller(sc)
+    q0 = np.array(sc.robot.q0)
+    move = ctl._plan_approach(q0)
+    q_ref, dq_ref = move.at(0.0)
+    assert np.allclose(q_ref, q0) and np.allclose(dq_ref, 0.0)
+    q_end, dq_end = move.at(move.duration + 1.0)
+    p, R = ctl.kin.forward(q_end)
+    assert np.linalg.norm(p - ctl.x_standoff) < 1e-8
+    assert angle_between_deg(R[:, 2], -ctl.n0) < 1e-5
+    speeds = []
+    for t in np.linspace(0.0, move.duration, 200):
+        q, dq = move.at(t)
+        assert np.all(q >= ctl.kin.q_min) and np.all(q <= ctl.kin.q_max)
+        speeds.append(np.max(np.abs(dq) / ctl.kin.dq_max))
+    assert max(speeds) <= 0.5 + 1e-6  # JOINT_SPEED_SHARE at the peak
+
+
+def test_an_approach_from_under_the_part_is_refused() -> None:
+    sc = load_scenario("plate_line", ["workpiece.position=[0.55, 0.0, 0.2]"])
+    kin = ArmKinematics(sc.probe)
+    surface = Surface(sc.workpiece)
+    point = surface.to_base(surface.project_wp(-0.06, 0.0))
+    n = surface.R_base_wp @ surface.normal_wp(-0.06, 0.0)
+    with pytest.raises(KinematicsError, match="passes under"):
+        plan_approach(kin, surface, np.array(sc.robot.q0), point + n * 0.015, n, 0.005, 0.01, 0.1)
+
+
+def test_tare_measures_the_bias_and_the_noise() -> None:
+    bias = (1.2, -0.8, 1.5, 0.02, -0.01, 0.03)
+    sc = load_scenario("dome_arc", [f"sensor.bias={list(bias)}", "sensor.noise=0.1"])
+    ctl, planner = _controller(sc)
+    sim = SimCore(sc)
+    status = None
+    for _ in range(8000):
+        st = sim.state()
+        sp = planner.setpoint(st.tick, -1)
+        cmd, status = ctl.step(st, _estimate(st.tick, ctl.n0), sp)
+        if status.phase == "seek":
+            break
+        sim.step(cmd.dq)
+    assert status is not None and status.phase == "seek"
+    assert np.allclose(ctl.offset_s[:3], bias[:3], atol=0.03)
+    assert np.allclose(status.wrench_offset_s, ctl.offset_s)
+    assert ctl.force_noise == pytest.approx(0.1, rel=0.25)
+
+
+def _in_contact_state(ctl: ControllerCore, sim: SimCore, force_w: np.ndarray) -> RobotState:
+    """A state at the stand-off configuration whose reading says ``force_w`` (tared)."""
+    q = ctl._plan_approach(np.array(ctl.sc.robot.q0)).waypoints[-1]
+    sim.set_configuration(q)
+    st = sim.state()
+    R = st.tip_rot_w
+    wrench_s = np.concatenate([R.T @ (force_w + ctl.tool.mass * np.array([0, 0, -9.81])), [0] * 3])
+    return dataclasses.replace(
+        st, wrench_s=wrench_s, wrench_w=np.concatenate([R @ wrench_s[:3], R @ wrench_s[3:]])
+    )
+
+
+def test_a_force_over_the_limit_retracts_along_the_force_and_fails() -> None:
+    sc = load_scenario("plate_line")
+    ctl, planner = _controller(sc)
+    sim = SimCore(sc)
+    ctl.phase = "trace"
+    ctl.trace_tick = 0
+    push = np.array([3.0, 0.0, 8.0])  # 8.5 N against a 7 N limit, tilted
+    st = _in_contact_state(ctl, sim, push)
+    _, status = ctl.step(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, 0))
+    assert status.phase == "retract" and "contact force 8.5 N over the limit 7.0 N" in status.fault
+    assert np.allclose(ctl._retract_normal, push / np.linalg.norm(push))
+    ok = _in_contact_state(ctl, sim, np.array([0.0, 0.0, 2.0]))
+    ctl2, _ = _controller(sc)
+    ctl2.phase = "trace"
+    _, s2 = ctl2.step(ok, _estimate(ok.tick, ctl2.n0), planner.setpoint(ok.tick, 0))
+    assert s2.phase == "trace" and s2.fault == ""
+
+
+@pytest.mark.parametrize("alignment", ["task", "nullspace"])
+def test_alignment_moves_neither_the_contact_point_nor_the_force_direction(alignment) -> None:
+    """In the trace, the alignment (task or the paper's gradient) acts in the null space of
+    the contact point's task: J_t dq is the commanded contact velocity with or without it,
+    to first order, while the probe turns toward -n."""
+    sc = load_scenario("dome_arc", [f"controller.alignment={alignment}"])
+    ctl, planner = _controller(sc)
+    sim = SimCore(sc)
+    st = _in_contact_state(ctl, sim, 2.0 * ctl.n0)
+    ctl.kin.update(st.q)
+    J6 = ctl.kin.tip_jacobian()
+    Jv, Jw = J6[:3], J6[3:]
+    p, R = ctl.kin.tip_pose()
+    a = R[:, 2]
+    tilted = np.array([np.sin(0.1), 0.0, np.cos(0.1)])  # the normal 5.7 deg off the probe
+    ctl.phase = "trace"
+    v = np.array([0.015, 0.0, 0.0])
+    dq = ctl._solve(st.q, J6, Jv, Jw, a, tilted, v)
+    lever = -ctl.radius * tilted
+    skew = np.array([[0, -lever[2], lever[1]], [lever[2], 0, -lever[0]], [-lever[1], lever[0], 0]])
+    Jt = Jv - skew @ Jw
+    assert np.linalg.norm(Jt @ dq - v) < 1e-3 * np.linalg.norm(v)  # measured 2e-4 (DLS)
+    omega = Jw @ dq
+    # the probe turns toward -n: its axis' rate points from a to -n
+    da = np.cross(omega, a)
+    assert float(da @ (-tilted - a)) > 0.0
+
+
+def test_tilt_basis_is_orthonormal_and_normal_to_the_axis() -> None:
+    for a in (np.array([0, 0, 1.0]), np.array([0.99, 0.1, 0.0]) / np.linalg.norm([0.99, 0.1])):
+        B = _tilt_basis(a)
+        assert np.allclose(B.T @ B, np.eye(2)) and np.allclose(B.T @ a, 0.0)
+
+
+def test_force_step_response_rise_time_and_overshoot() -> None:
+    """The press on a plate, from the contact to the settled force: the normal force rises
+    to 90 % of 2 N in 0.071 s and overshoots by 13 % (bounds ~3x those)."""
+    sc = load_scenario("plate_line", ["sensor.noise=0.0", "sensor.torque_noise=0.0"])
+    ctl, planner = _controller(sc)
+    sim = SimCore(sc)
+    forces, phases = [], []
+    for _ in range(6000):
+        st = sim.state()
+        cmd, status = ctl.step(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, -1))
+        forces.append(sim.truth().f_n)
+        phases.append(status.phase)
+        if status.phase == "trace":
+            break
+        sim.step(cmd.dq)
+    f = np.array(forces)
+    start = phases.index("press")
+    step = f[start:]
+    rise = int(np.argmax(step >= 0.9 * 2.0)) * sc.run.dt
+    overshoot = (step.max() - 2.0) / 2.0
+    assert 0.0 < rise < 0.25  # measured 0.071 s
+    assert overshoot < 0.4  # measured 0.133
+    assert abs(step[-100:].mean() - 2.0) < 0.02
+
+
+def test_sensor_noise_is_unknown_to_the_core() -> None:
+    """What the controller knows comes from the scenario's nominal sections only."""
+    sc = dataclasses.replace(Scenario(), sensor=SensorConfig(noise=0.3, bias=(1.0,) * 6))
+    ctl, _ = _controller(sc)
+    assert ctl.force_noise == 0.0 and not ctl.offset_s.any()  # until the tare measures them
