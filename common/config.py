@@ -28,7 +28,7 @@ Vec3 = tuple[float, float, float]
 WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder")
 PATH_KINDS = ("line", "polyline", "sine", "csv")
 MODES = ("lockstep", "realtime")
-ESTIMATOR_METHODS = ("model", "friction", "tangent", "raw")
+ESTIMATOR_METHODS = ("model", "fit", "friction", "tangent", "raw")
 NORMAL_SOURCES = ("estimate", "nominal", "fixed")
 
 
@@ -327,12 +327,16 @@ class ControllerConfig:
 class EstimatorConfig:
     """Algorithm 1 and the safety gates where the paper is silent (see README)."""
 
-    # "model": Algorithm 1's normal taken as a deviation from the nominal part's normal at
-    # the desired point, the deviation (a slowly varying rotation: the part's pose and shape
-    # error) low-passed over residual_tau | "friction": Algorithm 1 | "tangent": the force
-    # with its component along the measured slip removed (no mu) | "raw": f_s / ||f_s||
-    method: str = "model"
+    # "fit": the nominal part moved by a rigid motion fitted to the traced contact points and
+    # Algorithm 1's normals (README) | "model": Algorithm 1's normal as a deviation from the
+    # nominal normal at the desired point, low-passed over residual_tau | "friction":
+    # Algorithm 1 | "tangent": the force less its component along the measured slip (no mu)
+    # | "raw": f_s / ||f_s||
+    method: str = "fit"
     residual_tau: float = 0.3  # s, "model": low-pass of the deviation from the nominal normal
+    fit_memory: float = 3.0  # s, "fit": memory of the part's pose-error fit
+    fit_position_sigma: float = 5e-5  # m, "fit": noise of one contact point's height
+    fit_normal_sigma: float = 0.05  # rad, "fit": noise of one force-based normal
     window: int = 500  # m, number of past mu_k in the moving average
     weights: str = "uniform"  # "uniform" | "linear" (newest weighs most)
     v_eps: float = 0.002  # m/s, velocity threshold of Algorithm 1
@@ -358,6 +362,9 @@ class EstimatorConfig:
         _in_range("estimator.filter_tau", self.filter_tau, 0.0, 1.0)
         _in_range("estimator.warmup", self.warmup, 0.0, 10.0)
         _in_range("estimator.residual_tau", self.residual_tau, 0.0, 10.0)
+        _in_range("estimator.fit_memory", self.fit_memory, 0.0, 600.0)
+        _in_range("estimator.fit_position_sigma", self.fit_position_sigma, 1e-7, 0.01)
+        _in_range("estimator.fit_normal_sigma", self.fit_normal_sigma, 1e-4, 1.0)
         _choice("estimator.filter", self.filter, ("double", "single"))
         _choice("estimator.velocity", self.velocity, ("contact", "v_des", "measured"))
 

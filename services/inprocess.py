@@ -49,7 +49,7 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     planner = PlannerCore(scenario)
     path = planner.path.to_msg()
     sim = SimCore(scenario)
-    est = EstimatorCore(scenario.estimator, scenario.probe, scenario.run.dt)
+    est = EstimatorCore(scenario.estimator, scenario.probe, scenario.run.dt, scenario.workpiece)
     ctl = ControllerCore(scenario, path.points[0], path.start_normal, path.duration)
     samples = Samples()
     status: ControllerStatus | None = None

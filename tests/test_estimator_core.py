@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
 from common.config import EstimatorConfig, ProbeConfig
+from common.errors import ConfigError
 from common.geometry import angle_between_deg
 from common.messages import ControllerStatus, RobotState
 from common.tool import GRAVITY_W
@@ -83,6 +82,11 @@ def test_model_method_learns_the_part_error_with_less_noise() -> None:
     assert errors["model"] < 0.6 * errors["friction"]  # measured 0.15 vs 0.42 deg
 
 
+def test_fit_method_needs_the_nominal_part() -> None:
+    with pytest.raises(ConfigError, match="estimator.method"):
+        EstimatorCore(EstimatorConfig(method="fit"), PROBE, 1e-3)
+
+
 def test_tangent_method_needs_no_mu() -> None:
     """Removing the force along the slip leaves the normal, whatever mu is (no warm-up)."""
     n_true = np.array([np.sin(0.3), 0.0, np.cos(0.3)])
@@ -101,7 +105,7 @@ def test_raw_method_is_biased_by_the_friction_angle() -> None:
 
 
 def test_no_update_outside_trace_or_when_static_or_unloaded() -> None:
-    core = EstimatorCore(EstimatorConfig(), PROBE, 1e-3)
+    core = EstimatorCore(EstimatorConfig(method="model"), PROBE, 1e-3)
     tilted = np.array([0.5, 0.0, 1.0])
     # approach: the estimate is the controller's reference normal, whatever the force says
     est = core.update(
@@ -120,7 +124,7 @@ def test_no_update_outside_trace_or_when_static_or_unloaded() -> None:
 
 def test_jump_gate_rejects_outliers() -> None:
     n_true = np.array([0.0, 0.0, 1.0])
-    core, est = run(EstimatorConfig(), n_true, 0.3, 800, noise=0.0)
+    core, est = run(EstimatorConfig(method="model"), n_true, 0.3, 800, noise=0.0)
     before = est.n_hat.copy()
     sideways = np.array([2.0, 0.0, 0.2])  # 84 deg away: an impact, not a surface
     est = core.update(state_with_force(800, sideways), status(799, [0.015, 0, 0]))
@@ -128,7 +132,7 @@ def test_jump_gate_rejects_outliers() -> None:
 
 
 def test_mu_sign_kept_and_clipped() -> None:
-    core = EstimatorCore(dataclasses.replace(EstimatorConfig(), warmup=0.0), PROBE, 1e-3)
+    core = EstimatorCore(EstimatorConfig(method="model", warmup=0.0), PROBE, 1e-3)
     # a force along the motion is not friction: mu_k clipped at 0
     for k in range(50):
         est = core.update(
@@ -138,7 +142,7 @@ def test_mu_sign_kept_and_clipped() -> None:
 
 
 def test_linear_weights_favour_recent_samples() -> None:
-    cfg = EstimatorConfig(window=100, weights="linear", warmup=0.0)
+    cfg = EstimatorConfig(method="friction", window=100, weights="linear", warmup=0.0)
     core = EstimatorCore(cfg, PROBE, 1e-3)
     n = np.array([0.0, 0.0, 1.0])
     for k in range(100):

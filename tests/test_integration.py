@@ -64,11 +64,11 @@ def metrics(out: Path) -> dict:
 # alignment RMS [deg]: the probe axis against the true normal), in-process
 # = distributed to the bit; the test allows 3x (README "Results").
 MEASURED = {
-    "plate_line": (0.0072, 0.0071, 0.106, 0.073),
-    "plate_sine_path": (0.0116, 0.0061, 0.133, 0.086),
-    "sine_surface": (0.0036, 0.0164, 0.269, 0.116),
-    "dome_arc": (0.0059, 0.0135, 0.081, 0.059),
-    "cylinder_cross": (0.0055, 0.0173, 0.107, 0.078),
+    "plate_line": (0.0066, 0.0079, 0.105, 0.086),
+    "plate_sine_path": (0.0045, 0.0065, 0.079, 0.061),
+    "sine_surface": (0.0034, 0.0177, 0.352, 0.082),
+    "dome_arc": (0.0052, 0.0136, 0.094, 0.077),
+    "cylinder_cross": (0.0055, 0.0175, 0.100, 0.085),
 }
 
 

@@ -280,8 +280,8 @@ def test_matrix_to_rpy_inverts_rpy_to_matrix() -> None:
 # --- estimation and the baselines -----------------------------------------------------------
 def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None:
     """dome_real: 2 deg turned, 2 mm high, 0.1 N noise, 1 N bias, drift, 500 Hz, 2 ms delay,
-    1 % loss. Measured: lateral 0.044 mm, force 0.026 N, normal 0.53 deg, probe alignment
-    0.81 deg; nominal normal 2.03 deg (3.8x)."""
+    1 % loss. Measured: lateral 0.049 mm, force 0.027 N, normal 0.51 deg, probe alignment
+    0.79 deg; nominal normal 2.03 deg (4.0x)."""
     sc = load_scenario("dome_real")
     est, f0 = _metrics(sc)
     assert f0 is None
@@ -292,6 +292,18 @@ def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None
     assert est["alignment_rms_deg"] <= 2.5
     nominal, _ = _metrics(load_scenario("dome_real", ["task.normal_source=nominal"]))
     assert nominal["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
+
+
+def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
+    """plate_real (tilted 2 deg, drifting sensor): the traced contact points pin the plane,
+    so the normal no longer rests on the drifting force. Measured: fit 0.105 deg, model
+    0.89 deg, nominal 1.97 deg."""
+    fit, f0 = _metrics(load_scenario("plate_real"))
+    model, f1 = _metrics(load_scenario("plate_real", ["estimator.method=model"]))
+    assert f0 is None and f1 is None
+    assert fit["normal_error_rms_deg"] <= 0.35
+    assert fit["normal_error_rms_deg"] <= model["normal_error_rms_deg"] / 3
+    assert fit["lateral_error_rms_mm"] <= 0.03  # measured 0.0098
 
 
 # --- the generator -------------------------------------------------------------------------

@@ -39,17 +39,31 @@ import math
 
 import numpy as np
 
-from common.config import EstimatorConfig, ProbeConfig
-from common.geometry import norm3
+from common.config import EstimatorConfig, ProbeConfig, WorkpieceConfig
+from common.errors import ConfigError
+from common.geometry import Surface, norm3
 from common.messages import ControllerStatus, Estimate, RobotState, now_ns
 from common.tool import ToolModel
 
 
 class EstimatorCore:
-    def __init__(self, cfg: EstimatorConfig, probe: ProbeConfig, dt: float) -> None:
+    def __init__(
+        self, cfg: EstimatorConfig, probe: ProbeConfig, dt: float,
+        workpiece: WorkpieceConfig | None = None,
+    ) -> None:  # fmt: skip
+        """``workpiece``: the nominal part (what the estimator is told), for "fit"."""
         self.cfg = cfg
         self.dt = dt
         self.tool = ToolModel(probe)
+        self.radius = probe.radius
+        self.surface = Surface(workpiece) if workpiece is not None else None
+        if cfg.method == "fit" and self.surface is None:
+            raise ConfigError("estimator.method", "'fit' needs the nominal workpiece")
+        self._A = np.zeros((6, 6))  # "fit": information matrix of the part's pose error
+        self._b = np.zeros(6)
+        self.pose_error = np.zeros(6)  # translation [m], rotation vector [rad] (base frame)
+        self._S: np.ndarray | None = None
+        self._forget = math.exp(-dt / cfg.fit_memory) if cfg.fit_memory > 0 else 0.0
         m = cfg.window
         if cfg.weights == "uniform":
             w = np.ones(m)
@@ -67,7 +81,8 @@ class EstimatorCore:
         self._alpha = dt / (cfg.filter_tau + dt) if cfg.filter_tau > 0 else 1.0
         self._cos_max = math.cos(math.radians(cfg.max_step_deg))
         # only Algorithm 1 (and the model method built on it) needs mu first
-        self._warmup = int(round(cfg.warmup / dt)) if cfg.method in ("friction", "model") else 0
+        needs_mu = cfg.method in ("friction", "model", "fit")
+        self._warmup = int(round(cfg.warmup / dt)) if needs_mu else 0
         # "model": the deviation of the measured normal from the nominal one, as a rotation
         # vector [rad] (world), low-passed over residual_tau; learned from the press on
         self.deviation = np.zeros(3)
@@ -139,6 +154,8 @@ class EstimatorCore:
         n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.n_hat.copy()
         if cfg.method == "model":
             return self._model_update(state, status, f_s, n_raw, f_n_norm, moving, loaded)
+        if cfg.method == "fit":
+            return self._fit_update(state, status, f_s, n_raw, f_n_norm, moving, loaded)
         valid = False
         if not in_trace:
             self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
@@ -211,6 +228,96 @@ class EstimatorCore:
             n_ref = status.n_used if status is not None else self.n_hat
             self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
         return self._estimate(state, n_raw, f_s, f_n, valid)
+
+    def _nominal(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Closest point and outward normal of the nominal part to ``p`` (base frame)."""
+        srf = self.surface
+        assert srf is not None
+        q_wp, m_wp = srf.closest_point_normal_wp(srf.to_wp(p))
+        return srf.to_base(q_wp), srf.R_base_wp @ m_wp
+
+    def _fit_update(
+        self, state: RobotState, status: ControllerStatus | None, f_s: np.ndarray,
+        n_raw: np.ndarray, f_n: float, moving: bool, loaded: bool,
+    ) -> Estimate:  # fmt: skip
+        """The nominal part moved by a small rigid motion (t, w) fitted to what was traced.
+
+        Each tick in contact gives one equation from the kinematics: the ball centre is r
+        above the real surface, so its distance d from the nominal one is the part's
+        displacement there along the nominal normal m: m . (t + w x r_q) = d (the
+        point-to-plane linearisation; r_q from the part's origin). Moving (or pressing) with
+        a valid force adds two from Algorithm 1's normal: n_raw - m = w x m - S (t + w x r_q)
+        in the tangent plane (S: the nominal surface's shape operator). A recursive least
+        squares with a memory of ``fit_memory`` s weighs them by their noise. The contact
+        points come from the joint angles (drift-free), so where the traced path spans the
+        surface the tilt no longer rests on the drifting force alone, and a part shifted on
+        a curved surface (which turns its normal *along* the path) is fitted as the shift it
+        is. The normal is then the nominal one at the back-moved point, turned by w.
+        """
+        cfg = self.cfg
+        phase = status.phase if status is not None else "approach"
+        valid = False
+        if status is None or phase not in ("press", "trace", "retract"):
+            self._A[:] = 0.0
+            self._b[:] = 0.0
+            self.pose_error = np.zeros(6)
+            self._S = None
+            n_ref = status.n_used if status is not None else self.n_hat
+            self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+            return self._estimate(state, n_raw, f_s, f_n, valid)
+        srf = self.surface
+        assert srf is not None
+        ball = status.x_cnt_hat + self.radius * status.n_used
+        q, m = self._nominal(ball)
+        r_q = q - srf.p_base_wp
+        if loaded and phase in ("press", "trace"):
+            self._A *= self._forget
+            self._b *= self._forget
+            d = float(np.dot(ball - q, m)) - self.radius
+            h = np.concatenate([m, np.cross(r_q, m)])
+            wp = 1.0 / cfg.fit_position_sigma**2
+            self._A += wp * np.outer(h, h)
+            self._b += wp * d * h
+            warm = min(self._count, cfg.window) >= self._warmup
+            if (phase == "press" or (moving and warm)) and float(np.dot(n_raw, m)) > 0.9:
+                B = _tangent_basis(m)
+                if self._S is None or state.tick % FIT_EVERY == 0:  # the shape changes slowly
+                    step = 1e-4
+                    dn = [(self._nominal(q + step * B[:, i])[1] - m) / step for i in range(2)]
+                    self._S = np.stack(dn, axis=1) @ B.T  # 3x3, d n / d p along the surface
+                S = self._S
+                Jn = np.hstack([-S, -_skew(m) + S @ _skew(r_q)])  # d n_true / d (t, w)
+                rows = B.T @ Jn
+                y = B.T @ (n_raw - m)
+                wf = 1.0 / cfg.fit_normal_sigma**2
+                self._A += wf * rows.T @ rows
+                self._b += wf * rows.T @ y
+                valid = True
+            if state.tick % FIT_EVERY == 0 or not self.pose_error.any():
+                self.pose_error = np.linalg.solve(self._A + FIT_PRIOR, self._b)
+        t, w = self.pose_error[:3], self.pose_error[3:]
+        shift = t + np.cross(w, r_q)
+        _, m_back = self._nominal(ball - shift)
+        self.n_hat = _rotate(m_back, w)
+        return self._estimate(state, n_raw, f_s, f_n, valid)
+
+
+# "fit": the prior on the part's pose error (a fixture or vision localisation leaves a few mm
+# and a few deg: realism-notes), which also pins what the traced points cannot tell (on a
+# sphere, rotations about its centre; on a plane, in-plane motions)
+FIT_EVERY = 10  # ticks between solves of the fit (and updates of the shape operator)
+FIT_PRIOR = np.diag([1 / 0.005**2] * 3 + [1 / 0.05**2] * 3)
+
+
+def _tangent_basis(m: np.ndarray) -> np.ndarray:
+    b = np.array([1.0, 0.0, 0.0]) if abs(m[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = np.cross(m, b)
+    b1 /= norm3(b1)
+    return np.stack([b1, np.cross(m, b1)], axis=1)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _rotate(v: np.ndarray, w: np.ndarray) -> np.ndarray:
