@@ -219,7 +219,10 @@ class ProbeConfig:
     length: float = 0.10  # m, sensor face to nominal ball centre
     sensor_offset: float = 0.015  # m, flange to sensor measuring frame
     mass: float = 0.15  # kg, probe shaft (below the sensor)
-    ball_mass: float = 0.01  # kg
+    # kg: the moving mass of the compliant tip, here the ball itself (a 10 mm steel ball:
+    # 4.1 g). 10 g chattered (one-tick contact drops every ~20 ms) at mu >= 0.5 above
+    # ~20 mm/s, and at 50 mm/s on the dome (README "Simulation").
+    ball_mass: float = 0.0041
     stiffness: float = 2000.0  # N/m, tip compliance along the probe axis
     damping: float = 9.0  # N s/m
 

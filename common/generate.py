@@ -6,7 +6,8 @@ it (line, polyline or sinusoid, 40-150 mm), speed, force, friction, and a realis
 delay and loss, and the real part moved and turned from its nominal pose. It returns the
 raw scenario table (TOML-ready), validated by the same loader as any scenario file; a drawn
 path the arm cannot reach is not filtered out here: the planner refuses it (exit 2), which
-is part of what the generator tests.
+is part of what the generator tests. The start pose (robot.q0) is set 80 mm above the part,
+as a user would for a new part.
 """
 
 from __future__ import annotations
@@ -127,6 +128,23 @@ def realistic_cell(rng: np.random.Generator, workpiece: dict[str, Any]) -> dict[
     return {"world": world, "sensor": sensor, "robot": robot}
 
 
+def start_above(workpiece: dict[str, Any], height: float = 0.08) -> list[float] | None:
+    """robot.q0 with the probe ``height`` above the part's origin along its z axis, pointing
+    at it, as a user sets the start pose for a new part (None if the arm cannot)."""
+    from common.config import ProbeConfig, RobotConfig
+    from common.errors import KinematicsError
+    from common.kinematics import ArmKinematics
+
+    kin = ArmKinematics(ProbeConfig())
+    z = rpy_to_matrix(workpiece["rpy"])[:, 2]
+    target = np.asarray(workpiece["position"], dtype=float) + height * z
+    try:
+        q = kin.solve_ik(target, -z, np.asarray(RobotConfig().q0), tol=1e-9)
+    except KinematicsError:
+        return None
+    return [round(float(v), 6) for v in q]
+
+
 def random_scenario_dict(seed: int) -> dict[str, Any]:
     """The raw scenario table drawn from ``seed`` (the same seed, the same scenario)."""
     rng = np.random.default_rng([seed, 0x5CE7])
@@ -140,6 +158,9 @@ def random_scenario_dict(seed: int) -> dict[str, Any]:
         "task": {"force": round(rng.uniform(1.0, 5.0), 2)},
     }
     data.update(realistic_cell(rng, workpiece))
+    q0 = start_above(workpiece)
+    if q0 is not None:
+        data["robot"]["q0"] = q0
     return data
 
 

@@ -64,11 +64,11 @@ def metrics(out: Path) -> dict:
 # alignment RMS [deg]: the probe axis against the true normal), in-process
 # = distributed to the bit; the test allows 3x (README "Results").
 MEASURED = {
-    "plate_line": (0.0066, 0.0079, 0.105, 0.086),
-    "plate_sine_path": (0.0045, 0.0065, 0.079, 0.061),
-    "sine_surface": (0.0034, 0.0177, 0.352, 0.082),
-    "dome_arc": (0.0052, 0.0136, 0.094, 0.077),
-    "cylinder_cross": (0.0055, 0.0175, 0.100, 0.085),
+    "plate_line": (0.0064, 0.0067, 0.090, 0.075),
+    "plate_sine_path": (0.0037, 0.0056, 0.047, 0.033),
+    "sine_surface": (0.0030, 0.0153, 0.154, 0.056),
+    "dome_arc": (0.0048, 0.0122, 0.075, 0.068),
+    "cylinder_cross": (0.0052, 0.0173, 0.083, 0.080),
 }
 
 

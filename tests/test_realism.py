@@ -31,14 +31,8 @@ from services.planner.core import PlannerCore
 from services.robot_sim.core import SimCore
 from services.robot_sim.devices import CommandPath, FTSensorModel
 from tests.helpers import Presser, scenario_for
-
-KINDS = ["plane", "sine", "dome", "cylinder"]
-POINTS = {
-    "plane": (0.02, 0.01),
-    "sine": (0.013, 0.0),
-    "dome": (0.04, 0.02),
-    "cylinder": (0.05, 0.02),
-}
+from tests.test_robot_sim_core import KINDS
+from tests.test_robot_sim_core import TILTED_POINTS as POINTS
 
 
 def _metrics(sc: Scenario) -> tuple[dict, str | None]:
@@ -280,8 +274,8 @@ def test_matrix_to_rpy_inverts_rpy_to_matrix() -> None:
 # --- estimation and the baselines -----------------------------------------------------------
 def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None:
     """dome_real: 2 deg turned, 2 mm high, 0.1 N noise, 1 N bias, drift, 500 Hz, 2 ms delay,
-    1 % loss. Measured: lateral 0.049 mm, force 0.027 N, normal 0.51 deg, probe alignment
-    0.79 deg; nominal normal 2.03 deg (4.0x)."""
+    1 % loss. Measured: lateral 0.047 mm, force 0.025 N, normal 0.51 deg, probe alignment
+    0.80 deg; nominal normal 2.04 deg (4.0x)."""
     sc = load_scenario("dome_real")
     est, f0 = _metrics(sc)
     assert f0 is None
@@ -296,14 +290,14 @@ def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None
 
 def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
     """plate_real (tilted 2 deg, drifting sensor): the traced contact points pin the plane,
-    so the normal no longer rests on the drifting force. Measured: fit 0.105 deg, model
-    0.89 deg, nominal 1.97 deg."""
+    so the normal no longer rests on the drifting force. Measured: fit 0.087 deg, model
+    0.90 deg, nominal 1.97 deg."""
     fit, f0 = _metrics(load_scenario("plate_real"))
     model, f1 = _metrics(load_scenario("plate_real", ["estimator.method=model"]))
     assert f0 is None and f1 is None
     assert fit["normal_error_rms_deg"] <= 0.35
     assert fit["normal_error_rms_deg"] <= model["normal_error_rms_deg"] / 3
-    assert fit["lateral_error_rms_mm"] <= 0.03  # measured 0.0098
+    assert fit["lateral_error_rms_mm"] <= 0.03  # measured 0.009
 
 
 # --- the generator -------------------------------------------------------------------------
@@ -326,9 +320,9 @@ def test_generator_is_seeded_and_valid() -> None:
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
-    The first four seeds; bounds ~2.5x the worst of them (lateral 0.123 mm, force 0.047 N,
-    normal 1.35 deg: seeds 0 and 2 miss the 1 deg / 0.1 mm targets, see the README). The
-    benchmark runs 50 and reports every miss."""
+    The first four seeds; bounds ~3x the worst of them (lateral 0.088 mm, force 0.045 N,
+    normal 1.07 deg: seed 0 misses the 1 deg target, see the README). The benchmark runs 50
+    and reports every miss."""
     sc = random_scenario(seed)
     try:
         PlannerCore(sc)
@@ -337,6 +331,6 @@ def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     m, failure = _metrics(sc)
     assert failure is None, failure
     assert m["no_contact_ticks"] == 0 and m["coverage"] >= 0.98
-    assert m["lateral_error_rms_mm"] <= 0.3
+    assert m["lateral_error_rms_mm"] <= 0.25
     assert m["force_error_rms_n"] <= 0.12
     assert m["normal_error_rms_deg"] <= 3.0
