@@ -41,7 +41,7 @@ import numpy as np
 
 from common.config import EstimatorConfig, ProbeConfig, WorkpieceConfig
 from common.errors import ConfigError
-from common.geometry import Surface, norm3
+from common.geometry import Surface, cross3, norm3
 from common.messages import ControllerStatus, Estimate, RobotState, now_ns
 from common.tool import ToolModel
 
@@ -207,7 +207,7 @@ class EstimatorCore:
         valid = False
         if phase == "press" and loaded:
             n_static = f_s / max(norm3(f_s), 1e-12)
-            self.deviation += self._alpha_dev * (np.cross(n_nom, n_static) - self.deviation)
+            self.deviation += self._alpha_dev * (cross3(n_nom, n_static) - self.deviation)
         elif phase == "trace":
             n_pred = _rotate(n_nom, self.deviation)
             if (
@@ -216,7 +216,7 @@ class EstimatorCore:
                 and min(self._count, cfg.window) >= self._warmup
                 and float(np.dot(n_raw, n_pred)) >= self._cos_max
             ):
-                self.deviation += self._alpha_dev * (np.cross(n_nom, n_raw) - self.deviation)
+                self.deviation += self._alpha_dev * (cross3(n_nom, n_raw) - self.deviation)
                 valid = True
             elif loaded and moving and min(self._count, cfg.window) >= self._warmup:
                 self.rejected += 1
@@ -274,7 +274,7 @@ class EstimatorCore:
             self._A *= self._forget
             self._b *= self._forget
             d = float(np.dot(ball - q, m)) - self.radius
-            h = np.concatenate([m, np.cross(r_q, m)])
+            h = np.concatenate([m, cross3(r_q, m)])
             wp = 1.0 / cfg.fit_position_sigma**2
             self._A += wp * np.outer(h, h)
             self._b += wp * d * h
@@ -296,7 +296,7 @@ class EstimatorCore:
             if state.tick % FIT_EVERY == 0 or not self.pose_error.any():
                 self.pose_error = np.linalg.solve(self._A + FIT_PRIOR, self._b)
         t, w = self.pose_error[:3], self.pose_error[3:]
-        shift = t + np.cross(w, r_q)
+        shift = t + cross3(w, r_q)
         _, m_back = self._nominal(ball - shift)
         self.n_hat = _rotate(m_back, w)
         return self._estimate(state, n_raw, f_s, f_n, valid)
@@ -311,9 +311,9 @@ FIT_PRIOR = np.diag([1 / 0.005**2] * 3 + [1 / 0.05**2] * 3)
 
 def _tangent_basis(m: np.ndarray) -> np.ndarray:
     b = np.array([1.0, 0.0, 0.0]) if abs(m[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    b1 = np.cross(m, b)
+    b1 = cross3(m, b)
     b1 /= norm3(b1)
-    return np.stack([b1, np.cross(m, b1)], axis=1)
+    return np.stack([b1, cross3(m, b1)], axis=1)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -327,4 +327,4 @@ def _rotate(v: np.ndarray, w: np.ndarray) -> np.ndarray:
         return np.asarray(v, dtype=float).copy()
     k = w / theta
     c, s = math.cos(theta), math.sin(theta)
-    return v * c + np.cross(k, v) * s + k * float(np.dot(k, v)) * (1.0 - c)
+    return v * c + cross3(k, v) * s + k * float(np.dot(k, v)) * (1.0 - c)
