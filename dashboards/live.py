@@ -30,7 +30,7 @@ from common.config import Scenario
 from common.geometry import Surface, angle_between_deg
 from common.kinematics import ArmKinematics, panda_description_dir
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
-from common.runfolder import point_to_polyline
+from common.runfolder import lateral_error
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +46,7 @@ def blueprint(look_at: tuple[float, float, float] = (0.55, 0.0, 0.1)) -> rrb.Blu
         rrb.Horizontal(
             rrb.Spatial3DView(name="cell", origin="world", eye_controls=eye),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="path error [mm]", origin="plots/path_error_mm"),
+                rrb.TimeSeriesView(name="lateral error [mm]", origin="plots/path_error_mm"),
                 rrb.TimeSeriesView(name="normal force [N]", origin="plots/force"),
                 rrb.TimeSeriesView(name="normal error [deg]", origin="plots/normal_error_deg"),
                 rrb.TimeSeriesView(name="mu_hat", origin="plots/mu_hat"),
@@ -232,7 +232,8 @@ class DashboardCore:
         self._cols["plots/force/f_n"].add(t, scalars=msg.f_n)
         self.trace.append(p)
         if self.path is not None:
-            d = float(point_to_polyline(p[None, :], self.path)[0])
+            # in the true tangent plane (metrics.json's lateral error)
+            d = float(lateral_error(p[None, :], msg.normal_w[None, :], self.path)[0])
             self._cols["plots/path_error_mm"].add(t, scalars=d * 1e3)
         self._count("truth")
 

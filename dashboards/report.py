@@ -2,7 +2,7 @@
 
 ``forcetrace report RUN_DIR`` (also run at the end of ``run`` and ``compare``):
 - ``plots/path_normals.png``: the 3-D trace with estimated vs true normals (cf. Fig. 7),
-- ``plots/errors.png``: path error and normal force against time (cf. Fig. 8; a compare
+- ``plots/errors.png``: lateral path error and normal force against time (cf. Fig. 8; a compare
   folder overlays the variants),
 - ``plots/normal_error.png``: the normal angle error,
 - ``plots/mu.png``: mu_hat against the true friction coefficient,
@@ -26,7 +26,7 @@ from common.errors import ForcetraceError  # noqa: E402
 from common.runfolder import (  # noqa: E402
     SUMMARY_METRICS,
     format_metric,
-    point_to_polyline,
+    lateral_error,
     read_samples_csv,
 )
 
@@ -54,7 +54,11 @@ class Run:
         ok = ~np.isnan(self.cnt[:, 0])
         self.path_err_mm = np.full(len(self.cnt), np.nan)
         if ok.any():
-            self.path_err_mm[ok] = point_to_polyline(self.cnt[ok], self.path_points) * 1e3
+            # in the true tangent plane, as metrics.json's lateral error: a part that sits
+            # higher or lower than its model does not show as a path error
+            self.path_err_mm[ok] = (
+                lateral_error(self.cnt[ok], self.n_true[ok], self.path_points) * 1e3
+            )
         dots = np.clip(np.einsum("ij,ij->i", self.n_true, self.n_hat), -1.0, 1.0)
         self.normal_err_deg = np.degrees(np.arccos(dots))
 
@@ -102,8 +106,8 @@ def errors_figure(runs: list[Run]) -> plt.Figure:
     f_des = runs[0].cols["f_des"][runs[0].trace]
     if len(f_des):
         a2.axhline(float(f_des[0]), color="k", ls="--", lw=1, label="desired force")
-    a1.set_ylabel("path error [mm]")
-    a1.set_title("distance from the true contact point to the desired path")
+    a1.set_ylabel("lateral error [mm]")
+    a1.set_title("distance from the true contact point to the desired path, in the tangent plane")
     a2.set_ylabel("normal force [N]")
     a2.set_xlabel("trace time [s]")
     for a in (a1, a2):
