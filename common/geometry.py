@@ -63,6 +63,20 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
+def perpendicular_basis(a: np.ndarray) -> np.ndarray:
+    """3x2: two orthonormal vectors perpendicular to the unit vector ``a`` (the tilts of a
+    probe axis, or the tangent plane of a normal)."""
+    b = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = cross3(a, b)
+    b1 /= norm3(b1)
+    return np.stack([b1, cross3(a, b1)], axis=1)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x: skew(v) @ w == v x w."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
 def norm3(a: np.ndarray) -> float:
     return math.sqrt(float(a[0]) ** 2 + float(a[1]) ** 2 + float(a[2]) ** 2)
 

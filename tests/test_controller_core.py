@@ -10,10 +10,10 @@ import pytest
 from common.approach import plan_approach
 from common.config import Scenario, SensorConfig, load_scenario
 from common.errors import KinematicsError
-from common.geometry import Surface, angle_between_deg
+from common.geometry import Surface, angle_between_deg, perpendicular_basis
 from common.kinematics import ArmKinematics
 from common.messages import Estimate, RobotState, now_ns
-from services.controller.core import ControllerCore, _tilt_basis
+from services.controller.core import ControllerCore
 from services.planner.core import PlannerCore
 from services.robot_sim.core import SimCore
 
@@ -139,7 +139,7 @@ def test_alignment_moves_neither_the_contact_point_nor_the_force_direction(align
 
 def test_tilt_basis_is_orthonormal_and_normal_to_the_axis() -> None:
     for a in (np.array([0, 0, 1.0]), np.array([0.99, 0.1, 0.0]) / np.linalg.norm([0.99, 0.1])):
-        B = _tilt_basis(a)
+        B = perpendicular_basis(a)
         assert np.allclose(B.T @ B, np.eye(2)) and np.allclose(B.T @ a, 0.0)
 
 

@@ -44,7 +44,7 @@ import numpy as np
 from common.approach import JointMove, plan_approach
 from common.config import Scenario
 from common.errors import KinematicsError
-from common.geometry import Surface, angle_between_deg, cross3, norm3
+from common.geometry import Surface, angle_between_deg, cross3, norm3, perpendicular_basis, skew
 from common.kinematics import ArmKinematics
 from common.messages import (
     ControllerStatus,
@@ -67,18 +67,6 @@ RETRACT_TOLERANCE = 5e-4  # m
 ALIGN_DAMPING = 0.02  # damped least squares of the alignment task (rad/s scale)
 COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
 COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
-
-
-def _tilt_basis(a: np.ndarray) -> np.ndarray:
-    """3x2: two unit vectors perpendicular to the probe axis ``a`` (its tilt directions)."""
-    b = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    b1 = cross3(a, b)
-    b1 /= norm3(b1)
-    return np.stack([b1, cross3(a, b1)], axis=1)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 class LowPass:
@@ -462,7 +450,7 @@ class ControllerCore:
         # contact, the ball centre before. Rotating about the contact point does not make
         # the ball slide, so the null-space alignment cannot slip the contact.
         if cfg.task_point == "contact" and self.phase in ("press", "trace"):
-            Jt = Jv - _skew(ToolModel.lever(n, self.radius)) @ Jw
+            Jt = Jv - skew(ToolModel.lever(n, self.radius)) @ Jw
         else:
             Jt = Jv
         JJt = Jt @ Jt.T + self._lambda2 * self._eye
@@ -487,7 +475,7 @@ class ControllerCore:
             # normal's rate as feed-forward; solved in the null space of the primary task,
             # which holds the contact point, so the rotation does not slip the ball.
             null1 = np.eye(7) - Jp @ Jt
-            B = _tilt_basis(a)
+            B = perpendicular_basis(a)
             J2 = B.T @ Jw  # 2x7
             omega = self._omega_ff + cfg.k_align * cross3(a, -np.asarray(n_align))
             J2N = J2 @ null1

@@ -41,7 +41,7 @@ import numpy as np
 
 from common.config import EstimatorConfig, ProbeConfig, WorkpieceConfig
 from common.errors import ConfigError
-from common.geometry import Surface, cross3, norm3
+from common.geometry import Surface, cross3, norm3, perpendicular_basis, skew
 from common.messages import ControllerStatus, Estimate, RobotState, now_ns
 from common.tool import ToolModel
 
@@ -280,13 +280,13 @@ class EstimatorCore:
             self._b += wp * d * h
             warm = min(self._count, cfg.window) >= self._warmup
             if (phase == "press" or (moving and warm)) and float(np.dot(n_raw, m)) > 0.9:
-                B = _tangent_basis(m)
+                B = perpendicular_basis(m)
                 if self._S is None or state.tick % FIT_EVERY == 0:  # the shape changes slowly
                     step = 1e-4
                     dn = [(self._nominal(q + step * B[:, i])[1] - m) / step for i in range(2)]
                     self._S = np.stack(dn, axis=1) @ B.T  # 3x3, d n / d p along the surface
                 S = self._S
-                Jn = np.hstack([-S, -_skew(m) + S @ _skew(r_q)])  # d n_true / d (t, w)
+                Jn = np.hstack([-S, -skew(m) + S @ skew(r_q)])  # d n_true / d (t, w)
                 rows = B.T @ Jn
                 y = B.T @ (n_raw - m)
                 wf = 1.0 / cfg.fit_normal_sigma**2
@@ -307,17 +307,6 @@ class EstimatorCore:
 # sphere, rotations about its centre; on a plane, in-plane motions)
 FIT_EVERY = 10  # ticks between solves of the fit (and updates of the shape operator)
 FIT_PRIOR = np.diag([1 / 0.005**2] * 3 + [1 / 0.05**2] * 3)
-
-
-def _tangent_basis(m: np.ndarray) -> np.ndarray:
-    b = np.array([1.0, 0.0, 0.0]) if abs(m[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    b1 = cross3(m, b)
-    b1 /= norm3(b1)
-    return np.stack([b1, cross3(m, b1)], axis=1)
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _rotate(v: np.ndarray, w: np.ndarray) -> np.ndarray:
