@@ -104,7 +104,11 @@ def query_bulk(session: zenoh.Session, key: str, timeout_s: float = 0.5) -> byte
     if no complete payload came within ``timeout_s``. Malformed chunks are dropped, logged."""
     asm = Reassembler()
     # every chunk replies on the same key: no consolidation, or only the last one is kept
-    replies = session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+    # (replies follow the query's congestion control: block, never drop a chunk)
+    replies = session.get(
+        key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    )  # fmt: skip
     for reply in replies:
         if reply.ok is None:
             continue

@@ -84,7 +84,11 @@ def test_a_20_m_path_of_100k_points_arrives_intact(namespace: str) -> None:
         expected = node.core.path.to_msg()
         assert len(expected.s) >= 100_000 and expected.s[-1] >= 20.0
         assert len(expected.encode()) > 5_000_000  # ~90x what one message may carry
-        payload = query_bulk(client, node.keys.path, timeout_s=10.0)
+        payload = None
+        for _ in range(3):  # as the controller does: ask again if a query came back short
+            payload = query_bulk(client, node.keys.path, timeout_s=10.0)
+            if payload is not None:
+                break
         assert payload is not None
         got = PathMsg.decode(payload)
         assert np.array_equal(got.points, expected.points)

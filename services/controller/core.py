@@ -67,6 +67,7 @@ RETRACT_TOLERANCE = 5e-4  # m
 ALIGN_DAMPING = 0.02  # damped least squares of the alignment task (rad/s scale)
 COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
 COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
+COLLISION_TAU = 0.03  # s, low-pass of the reading for the collision test
 
 
 class LowPass:
@@ -118,6 +119,9 @@ class ControllerCore:
         self._hold_q: np.ndarray | None = None
         self._tare = Tare(self.tool)
         self._approach_ref_s: np.ndarray | None = None  # reading minus weight at the start
+        self._load_lp: np.ndarray | None = None  # low-passed reading minus weight [N]
+        self._first_tick = 0
+        self._a_collision = self.dt / (COLLISION_TAU + self.dt)
         # the force limit in contact: beyond it the probe is stuck or on the wrong side
         self.max_force = cfg.max_force or max(3.0 * self.f_des, self.f_des + 5.0)
         self.offset_s = np.zeros(6)
@@ -263,14 +267,20 @@ class ControllerCore:
         if self.fault:
             return
         if self.phase in ("approach", "tare"):
-            load = state.wrench_s - self.tool.weight_load_s(state.tip_rot_w)
+            # low-passed: an inertial spike (a stale-command stop decelerates the probe at
+            # up to ~100 m/s^2 for a tick or two) is not a collision; a contact persists
+            load = (state.wrench_s - self.tool.weight_load_s(state.tip_rot_w))[:3]
+            if self._load_lp is None:
+                self._load_lp = load.copy()
+                self._first_tick = tick
+            self._load_lp += self._a_collision * (load - self._load_lp)
             if self._approach_ref_s is None:
                 # the reference: after the start-up transient (the arm settling on its
-                # servo, the tip spring on its stop), still before any motion
-                if tick - self._phase_tick >= COLLISION_REF_TICKS:
-                    self._approach_ref_s = load.copy()
+                # servo, the tip spring on its stop)
+                if tick - self._first_tick >= COLLISION_REF_TICKS:
+                    self._approach_ref_s = self._load_lp.copy()
                 return
-            change = float(np.linalg.norm(load[:3] - self._approach_ref_s[:3]))
+            change = float(np.linalg.norm(self._load_lp - self._approach_ref_s))
             if change > COLLISION_FORCE:
                 self._fail(tick, f"{self.phase}: unexpected contact ({change:.1f} N) before "
                            "the stand-off point", x_ee, n)  # fmt: skip

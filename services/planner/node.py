@@ -30,7 +30,11 @@ class PlannerNode(NodeBase):
         self.path_chunks = split(self.core.path.to_msg().encode())
         queryable = self.session.declare_queryable(self.keys.path, self._on_query)
         self.track(queryable.undeclare)
-        self.pub_path = self.publisher(self.keys.path)
+        # chunks must not be dropped under load: block rather than drop (start-up only)
+        self.pub_path = self.session.declare_publisher(
+            self.keys.path, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self.track(self.pub_path.undeclare)
         self.pub = self.publisher(self.keys.setpoint)
         self.states = self.channel(self.keys.robot_state, TickOnly)
         self.statuses = self.channel(self.keys.controller_status, ControllerStatus)
