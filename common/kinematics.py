@@ -22,6 +22,7 @@ import pinocchio as pin
 
 from common.config import ProbeConfig
 from common.errors import ForcetraceError, KinematicsError
+from common.geometry import perpendicular_basis
 
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FLANGE = "panda_link8"
@@ -185,7 +186,7 @@ class ArmKinematics:
             if residual < tol and float(a @ axis_target) > 0.0:
                 return q, residual
             if float(a @ axis_target) <= 0.0:  # pointing away: turn about any perpendicular
-                e[3:] = np.cross(a, _perpendicular(a)) * 1.0
+                e[3:] = np.cross(a, perpendicular_basis(a)[:, 0])
             J = self.tip_jacobian()
             J5 = np.vstack([J[:3], J[3:]])  # the axis error is already normal to a
             JJt = J5 @ J5.T + (1e-6 if residual > 1e-4 else 1e-10) * np.eye(6)
@@ -204,10 +205,3 @@ class ArmKinematics:
 
 
 IK_LIMIT_MARGIN = 0.02  # rad kept free inside each limit (the simulator keeps 0.01)
-
-
-def _perpendicular(a: np.ndarray) -> np.ndarray:
-    """Some unit vector perpendicular to ``a``."""
-    b = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    v = np.cross(a, b)
-    return v / np.linalg.norm(v)

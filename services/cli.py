@@ -127,7 +127,7 @@ def _summary(m: dict[str, Any]) -> str:
         f"force error RMS {f('force_error_rms_n', '.4f')} N, "
         f"normal error RMS {f('normal_error_rms_deg', '.3f')} deg "
         f"(max {f('normal_error_max_deg', '.2f')}), "
-        f"no-contact ticks {m.get('no_contact_ticks', 'n/a')}, coverage {f('coverage', '.3f')}, "
+        f"no-contact ticks {f('no_contact_ticks', 'd')}, coverage {f('coverage', '.3f')}, "
         f"real-time factor {f('realtime_factor', '.2f')}"
     )
 

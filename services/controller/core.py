@@ -148,11 +148,12 @@ class ControllerCore:
         return (tick - self._phase_tick) * self.dt
 
     def _fail(self, tick: int, reason: str, x_ee: np.ndarray, n: np.ndarray) -> None:
-        """Record the fault; retract if the probe may touch the part, else stop."""
+        """Record the fault; retract along ``n`` if the probe may touch the part (also from a
+        retract that is itself pressing too hard), else stop."""
         if self.fault:
             return
         self.fault = reason
-        if self.phase in ("seek", "press", "trace"):
+        if self.phase in ("seek", "press", "trace", "retract"):
             self._retract_from = x_ee.copy()
             self._retract_normal = np.asarray(n, dtype=float).copy()
             self._enter("retract", tick)
@@ -289,7 +290,6 @@ class ControllerCore:
             f = norm3(f_s)
             if f > self.max_force:
                 away = f_s / f
-                self.phase = "trace" if self.phase == "retract" else self.phase
                 self._fail(tick, f"{self.phase}: contact force {f:.1f} N over the limit "
                            f"{self.max_force:.1f} N", x_ee, away)  # fmt: skip
 
@@ -467,8 +467,6 @@ class ControllerCore:
         Jp = Jt.T @ np.linalg.inv(JJt)
         dq_task = Jp @ v_total
         n_align = self.n0 if self.phase in ("approach", "seek", "press") else n
-        grad_g = -Jw.T @ cross3(a, n_align)  # eq. 49: -J_w^T [n_ee]x n
-        alpha = cfg.alpha_free if self.phase == "approach" else cfg.alpha
         # posture: toward the stand-off configuration and away from the joint limits, only
         # in the self-motion that moves neither the tip nor the probe axis
         posture = cfg.k_posture * (self.q_posture - q)
@@ -493,6 +491,8 @@ class ControllerCore:
             dq = dq_task + J2Np @ (B.T @ omega - J2 @ dq_task)
             dq = dq + (null1 - J2Np @ J2N) @ posture
         else:
+            grad_g = -Jw.T @ cross3(a, n_align)  # eq. 49: -J_w^T [n_ee]x n
+            alpha = cfg.alpha_free if self.phase == "approach" else cfg.alpha
             rho = alpha * grad_g + posture
             dq = dq_task + rho - Jp @ (Jt @ rho)  # eq. 25
         scale = np.max(np.abs(dq) / self.kin.dq_max)

@@ -113,9 +113,9 @@ class EstimatorCore:
                 "v_des": status.v_des,
                 "measured": status.v_measured,
             }[cfg.velocity]
-            phase, n_ref = status.phase, status.n_used
+            phase = status.phase
         else:
-            v_hat, phase, n_ref = np.zeros(3), "approach", self.n_hat
+            v_hat, phase = np.zeros(3), "approach"
         f_norm = float(norm3(f_s))
         speed = float(norm3(v_hat))
         moving = speed > cfg.v_eps
@@ -158,7 +158,7 @@ class EstimatorCore:
             return self._fit_update(state, status, f_s, n_raw, f_n_norm, moving, loaded)
         valid = False
         if not in_trace:
-            self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+            self._hold_reference(status)
             self._s1 = self.n_hat.copy()
             self._s2 = self.n_hat.copy()
         elif not loaded or min(self._count, cfg.window) < self._warmup:
@@ -178,6 +178,11 @@ class EstimatorCore:
         else:
             self.rejected += 1  # an outlier (impact, edge): dropped
         return self._estimate(state, n_raw, f_s, f_n_norm, valid)
+
+    def _hold_reference(self, status: ControllerStatus | None) -> None:
+        """Outside the trace the estimate is the controller's reference normal N."""
+        n_ref = status.n_used if status is not None else self.n_hat
+        self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
 
     def _estimate(
         self, state: RobotState, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
@@ -225,8 +230,7 @@ class EstimatorCore:
         if phase in ("trace", "retract"):
             self.n_hat = _rotate(n_nom, self.deviation)
         else:
-            n_ref = status.n_used if status is not None else self.n_hat
-            self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+            self._hold_reference(status)
         return self._estimate(state, n_raw, f_s, f_n, valid)
 
     def _nominal(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -262,8 +266,7 @@ class EstimatorCore:
             self._b[:] = 0.0
             self.pose_error = np.zeros(6)
             self._S = None
-            n_ref = status.n_used if status is not None else self.n_hat
-            self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+            self._hold_reference(status)
             return self._estimate(state, n_raw, f_s, f_n, valid)
         srf = self.surface
         assert srf is not None
