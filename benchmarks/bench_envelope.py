@@ -35,8 +35,11 @@ from common.generate import random_scenario_dict, realistic_cell  # noqa: E402
 BUILTINS = ("plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross")
 REAL = ("dome_real", "plate_real")
 VARIANTS = {
-    "estimate": ["task.normal_source=estimate"],
+    "estimate": ["task.normal_source=estimate"],  # estimator.method = "fit" (the default)
+    "model": ["task.normal_source=estimate", "estimator.method=model"],
     "algorithm1": ["task.normal_source=estimate", "estimator.method=friction"],
+    "tangent": ["task.normal_source=estimate", "estimator.method=tangent"],
+    "raw": ["task.normal_source=estimate", "estimator.method=raw"],
     "nominal": ["task.normal_source=nominal"],
     "fixed": ["task.normal_source=fixed"],
 }
