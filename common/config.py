@@ -247,6 +247,10 @@ class RobotConfig:
     armature: float = 0.1  # kg m^2, reflected rotor inertia per joint
     delay: float = 0.0  # s, a command takes effect this long after it was sent
     packet_loss: float = 0.0  # fraction of commands lost (the robot holds the last one)
+    # real time: this many consecutive ticks whose command came late or not at all stop the
+    # arm and end the run (the FCI stops on a burst; a late command is not applied in time,
+    # the previous one is held meanwhile, as the Franka controller extrapolates)
+    max_late: int = 100
 
     def __post_init__(self) -> None:
         _check(
@@ -261,6 +265,8 @@ class RobotConfig:
         _non_negative("robot.armature", self.armature)
         _in_range("robot.delay", self.delay, 0.0, 0.1)
         _in_range("robot.packet_loss", self.packet_loss, 0.0, 0.5)
+        _check("robot.max_late", type(self.max_late) is int and 1 <= self.max_late <= 100_000,
+               f"must be an integer in [1, 100000], got {self.max_late!r}")  # fmt: skip
         _check_joint_limits(self.q0)
 
 
@@ -268,6 +274,9 @@ class RobotConfig:
 class ControllerConfig:
     """Gains of the hybrid force-motion controller (eqs. 1-27, 39-49) and the phase logic."""
 
+    # the estimate is of tick k-1 (the estimator runs beside the controller): extrapolate the
+    # normal one tick along its rate (benchmarks/bench_loop.py measures both)
+    predict_estimate: bool = True
     k_ee: float = 30.0  # 1/s, position feedback inside v_des (approach and trace)
     k_i: float = 60.0  # 1/s^2, integral precision term on the motion-projected error
     k_adm: float = 0.01  # (m/s)/N, admittance gain
@@ -377,10 +386,11 @@ class RunConfig:
     dt: float = 0.001  # s, control and simulation period
     max_time: float = 60.0  # s of simulated time before the run is cut
     lockstep_timeout: float = 10.0  # s of wall time a lockstep peer may stay silent
-    # s a node polls its next input (yielding the CPU) before it blocks; 0: block at once.
-    # 0.002 measured +15 % lockstep speed on dome_arc, but keeps the cores busy, so the
-    # dashboard then costs the loop 6.6 % instead of ~1 % (README "Results"): off by default.
-    spin_wait: float = 0.0
+    # s the per-tick chain's receivers (the controller's state input; robot_sim's command
+    # input in lockstep) poll (yielding the CPU) before they block; 0: block at once. A
+    # blocked thread's wake-up costs ~0.1-0.2 ms a hop here; 0.001 measured +8 % lockstep
+    # speed on dome_arc (benchmarks/bench_loop.py --transport); the estimator never polls.
+    spin_wait: float = 0.001
 
     def __post_init__(self) -> None:
         _in_range("run.dt", self.dt, 1e-4, 0.01)

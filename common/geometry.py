@@ -66,10 +66,15 @@ def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def perpendicular_basis(a: np.ndarray) -> np.ndarray:
     """3x2: two orthonormal vectors perpendicular to the unit vector ``a`` (the tilts of a
     probe axis, or the tangent plane of a normal)."""
-    b = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    b1 = cross3(a, b)
-    b1 /= norm3(b1)
-    return np.stack([b1, cross3(a, b1)], axis=1)
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    if abs(a0) < 0.9:  # b1 = a x e_x
+        u0, u1, u2 = 0.0, a2, -a1
+    else:  # b1 = a x e_y
+        u0, u1, u2 = -a2, 0.0, a0
+    s = 1.0 / math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0, u1, u2 = u0 * s, u1 * s, u2 * s
+    v0, v1, v2 = a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0  # a x b1
+    return np.array([[u0, v0], [u1, v1], [u2, v2]])
 
 
 def skew(v: np.ndarray) -> np.ndarray:

@@ -11,12 +11,13 @@ counted and logged, never applied.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
-import msgpack
 import zenoh
 
 from common.errors import MessageError, NodeStop
@@ -29,25 +30,6 @@ CHANNEL_CAPACITY = 4096
 RING_CAPACITY = 64
 
 
-class TickOnly:
-    """What a node that needs only the tick of a message keeps (no full decode)."""
-
-    __slots__ = ("tick",)
-
-    def __init__(self, tick: int) -> None:
-        self.tick = tick
-
-    @staticmethod
-    def decode(payload: bytes) -> TickOnly:
-        try:
-            tick = msgpack.unpackb(payload)["tick"]
-        except Exception:
-            raise MessageError("Message", "tick", "payload has no tick") from None
-        if type(tick) is not int or tick < 0:
-            raise MessageError("Message", "tick", f"must be an int >= 0, got {tick!r}")
-        return TickOnly(tick)
-
-
 class Channel(Generic[M]):
     """One subscribed topic, decoded into ``cls`` on the node's own thread."""
 
@@ -55,7 +37,7 @@ class Channel(Generic[M]):
         self,
         session: zenoh.Session,
         key: str,
-        cls: type[M] | type[TickOnly],
+        cls: type[M],
         track: Callable[[Callable[[], None]], None],
         ring: bool = False,
         spin_s: float = 0.0,
@@ -76,6 +58,7 @@ class Channel(Generic[M]):
         self._sub = session.declare_subscriber(key, handler)
         track(self._sub.undeclare)
         self.dropped = 0
+        self.bad_log = RateLimitedLog(log, f"dropped messages on {key} that failed to decode")
         self.latest: M | None = None
 
     def _decode(self, sample: zenoh.Sample) -> M | None:
@@ -83,12 +66,7 @@ class Channel(Generic[M]):
             msg = self.cls.decode(sample.payload.to_bytes())
         except MessageError as exc:
             self.dropped += 1
-            log.warning(
-                "dropped a message on %s that failed to decode (#%d): %s",
-                self.key,
-                self.dropped,
-                exc,
-            )
+            self.bad_log.add(str(exc))
             return None
         if self.latest is None or msg.tick >= self.latest.tick:
             self.latest = msg
@@ -138,3 +116,85 @@ class Channel(Generic[M]):
             msg = self.recv()
             if msg.tick >= tick:
                 return msg
+
+
+class StampedInbox(Generic[M]):
+    """A subscribed topic whose samples are stamped on arrival (``time.time_ns``) by a short
+    Zenoh callback (append to a bounded deque) and decoded later on the node's own thread.
+
+    For the robot's command input in real time: the arrival stamp gives the State -> Command
+    latency and tells a command that came in time from one that came late, although the
+    robot's loop only looks at its inbox once per tick. When more than ``capacity`` samples
+    wait, the oldest are overwritten and counted (``overwritten``), apart from payloads that
+    fail to decode (``dropped``).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        cls: type[M],
+        track: Callable[[Callable[[], None]], None],
+        capacity: int = RING_CAPACITY,
+    ) -> None:
+        self.key = key
+        self.cls = cls
+        self._q: deque[tuple[int, bytes]] = deque(maxlen=capacity)
+        self._arrived = 0
+        self._taken = 0
+        clock = time.time_ns
+        q, arrived = self._q, self
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            q.append((clock(), sample.payload.to_bytes()))
+            arrived._arrived += 1
+
+        self._sub = session.declare_subscriber(key, on_sample)
+        track(self._sub.undeclare)
+        self.dropped = 0
+        self.bad_log = RateLimitedLog(log, f"dropped messages on {key} that failed to decode")
+
+    @property
+    def overwritten(self) -> int:
+        return self._arrived - self._taken - len(self._q)
+
+    def take(self) -> list[tuple[int, M]]:
+        """Every valid message that arrived since the last call, with its arrival stamp."""
+        out: list[tuple[int, M]] = []
+        q = self._q
+        while q:
+            try:
+                t, payload = q.popleft()
+            except IndexError:
+                break
+            self._taken += 1
+            try:
+                out.append((t, self.cls.decode(payload)))
+            except MessageError as exc:
+                self.dropped += 1
+                self.bad_log.add(str(exc))
+        return out
+
+
+class RateLimitedLog:
+    """At most one warning per ``period_s`` for a recurring event, with the count since the
+    last line and the newest detail (a flood of bad messages is one line a second)."""
+
+    def __init__(self, logger: logging.Logger, what: str, period_s: float = 1.0) -> None:
+        self.logger = logger
+        self.what = what
+        self.period_s = period_s
+        self._last = -math.inf
+        self._pending = 0
+        self.total = 0
+
+    def add(self, detail: str) -> None:
+        self.total += 1
+        self._pending += 1
+        now = time.monotonic()
+        if now - self._last >= self.period_s:
+            self.logger.warning(
+                "%s: %d (total %d), newest: %s", self.what, self._pending, self.total, detail
+            )
+            self._pending = 0
+            self._last = now

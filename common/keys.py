@@ -61,10 +61,6 @@ class Keys:
         return self._k("controller/phase")
 
     @property
-    def setpoint(self) -> str:
-        return self._k("planner/setpoint")
-
-    @property
     def path(self) -> str:
         """Published once and served by a queryable (late joiners ``get`` it)."""
         return self._k("planner/path")
@@ -103,9 +99,8 @@ class Keys:
             (self.robot_command, "JointVelocityCommand", "controller -> robot_sim"),
             (self.sim_truth, "GroundTruth", "robot_sim -> recorder/dashboard only"),
             (self.estimate, "Estimate", "estimator -> controller"),
-            (self.setpoint, "Setpoint", "planner -> controller"),
-            (self.path, "PathMsg", "planner -> all (put once + queryable)"),
-            (self.controller_status, "ControllerStatus", "controller -> estimator, planner"),
+            (self.path, "PathMsg", "planner -> all: the timed trajectory (put once + queryable)"),
+            (self.controller_status, "ControllerStatus", "controller -> estimator, recorder"),
             (self.phase, "PhaseChange", "controller -> launcher, dashboard (on change)"),
             (self.run_control, "RunControl", "launcher -> all"),
             (self.telemetry_all, "(as the source)", "state/truth/estimate/status every 20 ticks"),

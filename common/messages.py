@@ -29,6 +29,7 @@ PHASES = ("approach", "tare", "seek", "press", "trace", "retract", "done", "fail
 TERMINAL_PHASES = ("done", "failed")
 
 M = TypeVar("M", bound="Message")
+MAX_TICK = 2**40  # 35 years at 1 kHz: a larger tick is garbage, not a tick
 _F64 = np.dtype(np.float64)
 
 
@@ -73,6 +74,26 @@ class Message:
 
     def __post_init__(self) -> None:
         self.validate()
+        self.check()
+
+    @classmethod
+    def unchecked(cls: type[M], **fields: Any) -> M:
+        """Build without validation, for the 1 kHz producers (robot_sim's state and truth,
+        the estimate, the controller's status and setpoint): ~10 us a message saved on the
+        per-tick path. Safe because every receiver's ``decode`` validates in full; the one
+        message an actuator obeys, :class:`JointVelocityCommand`, is always validated."""
+        if len(fields) != len(cls._fields_spec()):
+            missing = {f for f, _, _ in cls._fields_spec()} - set(fields)
+            raise MessageError(
+                cls.__name__, sorted(missing or set(fields))[0], "missing or unknown"
+            )
+        obj = object.__new__(cls)
+        obj.__dict__.update(fields)
+        return obj
+
+    def check(self) -> None:
+        """Checks across fields (lengths, order); MessageError naming the field. A decoder
+        runs it too, so a message that decodes is one that could have been constructed."""
 
     def validate(self) -> None:
         """Check every field; fast path first, the precise error on failure."""
@@ -103,8 +124,10 @@ class Message:
                 if not math.isfinite(v) and not (fname in self._nan_ok and math.isnan(v)):
                     raise MessageError(type(self).__name__, fname, f"must be finite, got {v!r}")
             elif tp is int:
-                if fname == "tick" and v < 0:
-                    raise MessageError(type(self).__name__, fname, f"must be >= 0, got {v}")
+                if fname == "tick" and not 0 <= v < MAX_TICK:
+                    raise MessageError(
+                        type(self).__name__, fname, f"must be in [0, 2**40), got {v}"
+                    )
             elif tp is str:
                 choices = self._choices.get(fname)
                 if choices and v not in choices:
@@ -183,8 +206,10 @@ class Message:
                 if not math.isfinite(v) and not (fname in cls._nan_ok and math.isnan(v)):
                     raise MessageError(name, fname, f"must be finite, got {v!r}")
             elif tp is int:
-                if type(v) is not int or (fname == "tick" and v < 0):
-                    raise MessageError(name, fname, f"must be an int (tick >= 0), got {v!r}")
+                if type(v) is not int or (fname == "tick" and not 0 <= v < MAX_TICK):
+                    raise MessageError(
+                        name, fname, f"must be an int (tick in [0, 2**40)), got {v!r}"
+                    )
             elif tp is bool:
                 if type(v) is not bool:
                     raise MessageError(name, fname, f"must be a bool, got {v!r}")
@@ -212,6 +237,7 @@ class Message:
             n = len(data) // 8
             setattr_(obj, fname, flat[offset : offset + n].reshape(dims))
             offset += n
+        obj.check()
         return obj
 
     def __eq__(self, other: object) -> bool:
@@ -268,6 +294,10 @@ class RobotState(Message):
     clamped: bool = False  # the last command was clamped to a limit
     late_ticks: int = 0  # real-time mode: ticks that overran the period so far
     dropped: int = 0  # commands that failed to decode so far
+    # the robot's view of its link: State(k-1) published -> Command(k-1) received [us]
+    # (-1: none arrived in time), and the ticks whose command missed its deadline so far
+    command_latency_us: float = -1.0
+    late_commands: int = 0
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -330,13 +360,37 @@ class Setpoint(Message):
 
 @dataclass(frozen=True, eq=False, kw_only=True)
 class PathMsg(Message):
-    """The whole resampled path (base frame)."""
+    """The whole timed trajectory (base frame): samples every ``resolution`` of arc length,
+    each with its nominal normal, the time from the trace start and the planned speed."""
 
-    points: np.ndarray = arr((-1, 3))
-    normals: np.ndarray = arr((-1, 3))
-    s: np.ndarray = arr((-1,))
+    points: np.ndarray = arr((-1, 3))  # m
+    normals: np.ndarray = arr((-1, 3))  # unit outward normals of the nominal part
+    s: np.ndarray = arr((-1,))  # m, arc length, increasing from 0
+    t: np.ndarray = arr((-1,))  # s, time of each sample after the trace start, from 0
+    v: np.ndarray = arr((-1,))  # m/s, planned speed at each sample (>= 0)
     duration: float = 0.0  # s, trace duration at the planned speed profile
     start_normal: np.ndarray = arr((3,))
+
+    def check(self) -> None:
+        n = len(self.s)
+        name = type(self).__name__
+        if n < 2:
+            raise MessageError(name, "s", f"a path needs at least 2 samples, got {n}")
+        for fname in ("points", "normals", "t", "v"):
+            if len(getattr(self, fname)) != n:
+                raise MessageError(
+                    name,
+                    fname,
+                    f"must have one row per sample ({n}), got {len(getattr(self, fname))}",
+                )
+        if self.s[0] != 0.0 or not np.all(np.diff(self.s) > 0):
+            raise MessageError(name, "s", "must start at 0 and increase strictly")
+        if self.t[0] != 0.0 or not np.all(np.diff(self.t) > 0):
+            raise MessageError(name, "t", "must start at 0 and increase strictly")
+        if np.any(self.v < 0):
+            raise MessageError(name, "v", "speeds must be >= 0")
+        if np.any(np.abs(np.linalg.norm(self.normals, axis=1) - 1.0) > 1e-6):
+            raise MessageError(name, "normals", "must be unit vectors")
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

@@ -3,17 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import msgpack
+import numpy as np
 import zenoh
 
 from common.bulk import Reassembler
@@ -122,6 +125,35 @@ def query_bulk(session: zenoh.Session, key: str, timeout_s: float = 0.5) -> byte
     return None
 
 
+class Timing:
+    """Per-tick wall-clock stamps of one node [ns, ``time.time_ns``: one clock for every
+    process on a host], saved as ``records/<service>.timing.npz`` (tick + one column per
+    stamp) for the latency metrics and ``benchmarks/bench_loop.py``'s per-node budget."""
+
+    def __init__(self, columns: tuple[str, ...]) -> None:
+        self.columns = columns
+        self.rows: list[tuple[int, ...]] = []
+
+    def add(self, *row: int) -> None:
+        """One tick: ``add(tick, stamp_1, ..., stamp_n)`` in the order of ``columns``."""
+        self.rows.append(row)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        a = np.array(self.rows, dtype=np.int64).reshape(-1, 1 + len(self.columns))
+        out = {"tick": a[:, 0]}
+        out.update({c: a[:, i + 1] for i, c in enumerate(self.columns)})
+        return out
+
+
+def load_timing(records: str | os.PathLike[str], service: str) -> dict[str, np.ndarray] | None:
+    """A node's saved :class:`Timing` (None if it saved none)."""
+    path = os.path.join(records, f"{service}.timing.npz")
+    if not os.path.exists(path):
+        return None
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
 class NodeBase:
     """Session, liveliness token, stop (SIGINT/SIGTERM or RunControl stop), cleanup.
 
@@ -185,12 +217,13 @@ class NodeBase:
 
         threading.Thread(target=beat, name=f"{self.service}-heartbeat", daemon=True).start()
 
-    def channel(self, key: str, cls: Any) -> Any:
-        """An input channel: FIFO in lockstep, a ring (newest wins) in real time."""
+    def channel(self, key: str, cls: Any, critical: bool = False) -> Any:
+        """An input channel: FIFO in lockstep, a ring (newest wins) in real time.
+        ``critical``: on the per-tick chain (the controller's state input), where
+        ``run.spin_wait`` polls before blocking; other inputs block at once."""
         sc = self.cfg.scenario
-        return Channel(
-            self.session, key, cls, self.track, ring=sc.mode != "lockstep", spin_s=sc.run.spin_wait
-        )
+        spin = sc.run.spin_wait if critical else 0.0
+        return Channel(self.session, key, cls, self.track, ring=sc.mode != "lockstep", spin_s=spin)
 
     def follow_states(
         self,
@@ -205,8 +238,11 @@ class NodeBase:
         (``repeat`` True), so a re-send never updates a filter twice."""
         lockstep = self.cfg.scenario.mode == "lockstep"
         cached = b""
+        clock = time.time_ns
+        timing = self.timing = Timing(("state_in", "status_in", "done", "out"))
         while not self.stop_event.is_set():
             state = states.recv()
+            t_state = clock()
             if state.tick <= self.last_tick:
                 if state.tick == self.last_tick:
                     publish(state.tick, cached, True)
@@ -215,8 +251,11 @@ class NodeBase:
                 state = states.drain() or state
             k = state.tick
             status = statuses.wait_tick(k - 1) if lockstep and k > 0 else statuses.drain()
+            t_status = clock()
             cached = compute(state, status)
+            t_done = clock()
             publish(k, cached, False)
+            timing.add(k, t_state, t_status, t_done, clock())
             self.last_tick = k
 
     def telemetry_publisher(self, topic: str):  # type: ignore[no-untyped-def]
@@ -250,8 +289,12 @@ class NodeBase:
             signal.signal(signal.SIGTERM, handler)
             self._signals_installed = True
 
+    timing: Timing | None = None  # per-tick stamps, saved beside the record
+
     def save_record(self) -> None:
         """Write what this node published per tick (run folder assembly) to record_dir."""
+        if self.timing is not None:
+            self.save_timing(self.timing)
         if self.record is None or not self.cfg.record_dir:
             return
         path = os.path.join(self.cfg.record_dir, f"{self.service}.msgpack")
@@ -262,6 +305,13 @@ class NodeBase:
         if self.summary is not None:
             with open(os.path.join(self.cfg.record_dir, f"{self.service}.json"), "w") as fh:
                 json.dump(self.summary, fh)
+
+    def save_timing(self, timing: Timing) -> None:
+        if not self.cfg.record_dir:
+            return
+        os.makedirs(self.cfg.record_dir, exist_ok=True)
+        path = os.path.join(self.cfg.record_dir, f"{self.service}.timing.npz")
+        np.savez(path, **timing.arrays())
 
     def close(self) -> None:
         """Undeclare everything (newest first), then close the session if we opened it."""
@@ -276,9 +326,70 @@ class NodeBase:
             self.session.close()
 
 
+def set_timer_slack(ns: int = 1000) -> None:
+    """Linux: timed sleeps of this process may overshoot by ``ns`` at most, not the default
+    50 us (prctl PR_SET_TIMERSLACK; halves the median overshoot of a 0.7 ms sleep here)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(29, ns, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+CRITICAL_SERVICES = ("robot_sim", "controller")  # the per-tick chain State -> Command
+
+
+def raise_priority(kind: str) -> None:
+    """Every thread of this process (Zenoh's included) above the other services: ``nice``
+    (nice -10) or ``fifo`` (SCHED_FIFO 10, needs root or CAP_SYS_NICE), as robot control
+    stacks do for their 1 kHz loop. Not allowed: a warning, nothing changed."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            if kind == "fifo":
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(10))
+            else:
+                os.setpriority(os.PRIO_PROCESS, tid, -10)
+        except (OSError, AttributeError) as exc:
+            log.warning("priority %r not applied to thread %d: %s", kind, tid, exc)
+            return
+
+
+def tune_process(service: str) -> None:
+    """Process settings for the 1 kHz loop, from the environment (benchmarks/bench_loop.py
+    measures each): ``FORCETRACE_GC`` = ``freeze`` (default: move everything allocated at
+    start-up out of the collector's view) or ``off`` (no cyclic collection in the loop) or
+    ``default``; ``FORCETRACE_AFFINITY`` = ``service:cpu,...`` pins a service to CPUs."""
+    mode = os.environ.get("FORCETRACE_GC", "default")
+    if mode == "freeze":
+        gc.collect()
+        gc.freeze()
+    elif mode == "off":
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    set_timer_slack()
+    prio = os.environ.get("FORCETRACE_PRIORITY", "none")
+    if service in CRITICAL_SERVICES and prio != "none":
+        raise_priority(prio)
+    spec = os.environ.get("FORCETRACE_AFFINITY", "")
+    for item in filter(None, spec.split(",")):
+        name, _, cpus = item.partition(":")
+        if name == service and cpus:
+            try:
+                os.sched_setaffinity(0, {int(c) for c in cpus.split("+")})
+            except (OSError, ValueError) as exc:
+                log.warning("%s: FORCETRACE_AFFINITY %r not applied: %s", service, item, exc)
+
+
 def serve(node: NodeBase) -> int:
     """Run a node until it ends or is stopped; save its record and close it."""
     node.install_signal_handlers()
+    tune_process(node.service)
     node.stage = "running"
     log.info("%s: running", node.service)
     try:

@@ -11,7 +11,7 @@ Entity tree (times are the simulation time of each message, timeline ``sim_time`
     world/trace             the true contact trace, growing
     world/normal/true, world/normal/estimated, world/force    arrows at the contact
     plots/path_error_mm, plots/force/{f_n,f_des}, plots/normal_error_deg, plots/mu_hat,
-    plots/latency_ms        (state publish -> controller status of the same tick)
+    plots/latency_ms        (State(k) published -> Command(k) received, robot_sim's stamps)
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def blueprint(look_at: tuple[float, float, float] = (0.55, 0.0, 0.1)) -> rrb.Blu
                 rrb.TimeSeriesView(name="normal force [N]", origin="plots/force"),
                 rrb.TimeSeriesView(name="normal error [deg]", origin="plots/normal_error_deg"),
                 rrb.TimeSeriesView(name="mu_hat", origin="plots/mu_hat"),
-                rrb.TimeSeriesView(name="tick latency [ms]", origin="plots/latency_ms"),
+                rrb.TimeSeriesView(name="State->Command latency [ms]", origin="plots/latency_ms"),
             ),
             column_shares=[3, 2],
         ),
@@ -128,7 +128,6 @@ class DashboardCore:
         self.trace: list[np.ndarray] = []
         self._trace_logged = 0
         self.counts: dict[str, int] = {}
-        self._state_wall: dict[int, int] = {}
         self._n_true: dict[int, np.ndarray] = {}
         self._pending = 0
         self._last_t = 0.0
@@ -215,7 +214,9 @@ class DashboardCore:
             self._cols[f"world/robot/link{i}"].add(
                 t, translation=M.translation.copy(), quaternion=pin.Quaternion(M.rotation).coeffs()
             )  # xyzw: Rerun converts quaternion columns far faster than 3x3 matrices
-        self._state_wall[msg.tick] = msg.wall_ns
+        if msg.command_latency_us >= 0 and msg.tick > 1:  # tick 0: the start-up hand-shake
+            # the robot's own figure (State(k-1) -> Command(k-1)): metrics.json's latency
+            self._cols["plots/latency_ms"].add(t, scalars=msg.command_latency_us / 1e3)
         self._count("state")
         self._last_t = max(self._last_t, t)
         self._pending += 1
@@ -253,10 +254,7 @@ class DashboardCore:
             self._cols["plots/normal_error_deg"].add(
                 t, scalars=angle_between_deg(n_true, msg.n_used)
             )
-        wall = self._state_wall.pop(msg.tick, None)
-        if wall is not None and msg.tick > 0:  # tick 0 waits for every service to join
-            self._cols["plots/latency_ms"].add(t, scalars=(msg.wall_ns - wall) / 1e6)
-        for store in (self._state_wall, self._n_true):
+        for store in (self._n_true,):
             for k in [k for k in store if k < msg.tick - 200]:
                 del store[k]
         self._count("status")

@@ -30,7 +30,14 @@ from common.runfolder import (  # noqa: E402
     read_samples_csv,
 )
 
-METRIC_ROWS = (*SUMMARY_METRICS, ("realtime_factor", "real-time factor", ".2f"))
+METRIC_ROWS = (
+    *SUMMARY_METRICS,
+    ("realtime_factor", "real-time factor", ".2f"),
+    ("latency_p50_us", "State->Command latency p50 [us]", ".0f"),
+    ("latency_p99_us", "State->Command latency p99 [us]", ".0f"),
+    ("latency_max_us", "State->Command latency max [us]", ".0f"),
+    ("late_commands", "late commands (real time)", "d"),
+)
 
 
 class Run:

@@ -56,6 +56,24 @@ class RunOutcome:
     failure: str | None = None  # why the trace did not complete (the folder is written)
 
 
+def transport_metrics(records: Path, mode: str) -> dict[str, Any]:
+    """What the distributed loop measured of itself: State -> Command latency (robot_sim's
+    stamps) and, in real time, the commands that missed their tick."""
+    from common.latency import latency_metrics
+
+    m: dict[str, Any] = latency_metrics(records)
+    try:
+        sim = json.loads((records / "robot_sim.json").read_text())
+    except (OSError, ValueError):
+        sim = {}
+    if mode == "realtime":
+        for key in ("late_commands", "ahead_commands", "stale_events", "overwritten_commands"):
+            if key in sim:
+                m[key] = int(sim[key])
+    m["dropped_commands"] = int(sim.get("dropped", 0))
+    return m
+
+
 def execute_run(
     scenario: Scenario,
     out: Path,
@@ -98,6 +116,8 @@ def execute_run(
         late = res.late_ticks if scenario.mode == "realtime" else None
         failure = str(res.failure) if res.failure is not None else None
     metrics = compute_metrics(samples_columns(samples), path, scenario.run.dt, wall, late)
+    if not inprocess:
+        metrics.update(transport_metrics(out / "records", scenario.mode))
     metrics["mode"] = scenario.mode
     metrics["transport"] = "inprocess" if inprocess else "zenoh"
     metrics["interrupted"] = interrupted
@@ -129,6 +149,13 @@ def _summary(m: dict[str, Any]) -> str:
         f"(max {f('normal_error_max_deg', '.2f')}), "
         f"no-contact ticks {f('no_contact_ticks', 'd')}, coverage {f('coverage', '.3f')}, "
         f"real-time factor {f('realtime_factor', '.2f')}"
+        + (
+            f", State->Command latency p50 {f('latency_p50_us', '.0f')} us / p99 "
+            f"{f('latency_p99_us', '.0f')} us"
+            if m.get("latency_p50_us") is not None
+            else ""
+        )
+        + (f", late commands {f('late_commands', 'd')}" if "late_commands" in m else "")
     )
 
 

@@ -1,10 +1,10 @@
 """The same cores in one process without Zenoh (sweeps, and the transport's cost).
 
 The per-tick dataflow is the distributed one (README "Dataflow"):
+    trajectory  = planner (once)
     state(k), truth(k) = sim
-    estimate(k)  = estimator(state(k), status(k-1))
-    setpoint(k)  = planner(k, status(k-1).trace_tick)
-    command(k), status(k) = controller(state(k), estimate(k), setpoint(k))
+    command(k), status(k) = controller(state(k), estimate(k-1))   (setpoint from the trajectory)
+    estimate(k) = estimator(state(k), status(k-1))                (beside the controller)
     sim.step(command(k))
 """
 
@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 
 from common.config import Scenario
-from common.messages import TERMINAL_PHASES, ControllerStatus, PathMsg
+from common.messages import TERMINAL_PHASES, ControllerStatus, Estimate, PathMsg
 from common.runfolder import Samples
 from services.controller.core import ControllerCore
 from services.estimator.core import EstimatorCore
@@ -50,17 +50,18 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     path = planner.path.to_msg()
     sim = SimCore(scenario)
     est = EstimatorCore(scenario.estimator, scenario.probe, scenario.run.dt, scenario.workpiece)
-    ctl = ControllerCore(scenario, path.points[0], path.start_normal, path.duration)
+    ctl = ControllerCore.from_path(scenario, path)
     samples = Samples()
     status: ControllerStatus | None = None
+    estimate: Estimate | None = None
     max_ticks = int(round(scenario.run.max_time / scenario.run.dt))
     t0 = time.perf_counter()
     for _ in range(max_ticks):
         state = sim.state()
         truth = sim.truth()
-        estimate = est.update(state, status)
-        sp = planner.setpoint(state.tick, status.trace_tick if status else -1)
-        cmd, status = ctl.step(state, estimate, sp)
+        cmd, new_status = ctl.step(state, estimate)  # estimate(k-1)
+        estimate = est.update(state, status)  # status(k-1)
+        status = new_status
         samples.add(truth, estimate, status)
         if status.phase in TERMINAL_PHASES:
             break

@@ -20,6 +20,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -230,7 +231,13 @@ class Launcher:
         )  # fmt: skip
         # An explicit full mesh on loopback: every service listens on a port of its own and
         # connects to all the others, so no pair depends on discovery (gossip) timing.
-        self.service_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in services}
+        if os.environ.get("FORCETRACE_LOCAL_LINK", "tcp") == "unix":
+            sock_dir = tempfile.mkdtemp(prefix="ft-zenoh-")  # short: sun_path <= 107 bytes
+            self.service_endpoints = {
+                name: f"unixsock-stream/{sock_dir}/{name}.sock" for name in services
+            }
+        else:
+            self.service_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in services}
         self.child_zargs = {
             name: ZenohArgs(
                 mode="peer",

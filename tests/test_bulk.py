@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import random
+import time
 
 import msgpack
 import numpy as np
@@ -85,10 +86,13 @@ def test_a_20_m_path_of_100k_points_arrives_intact(namespace: str) -> None:
         assert len(expected.s) >= 100_000 and expected.s[-1] >= 20.0
         assert len(expected.encode()) > 5_000_000  # ~90x what one message may carry
         payload = None
-        for _ in range(3):  # as the controller does: ask again if a query came back short
+        deadline = time.monotonic() + 30.0
+        while payload is None and time.monotonic() < deadline:
+            # as the controller does: ask again if a query came back short or found no
+            # queryable yet (its declaration may not have reached the client)
             payload = query_bulk(client, node.keys.path, timeout_s=10.0)
-            if payload is not None:
-                break
+            if payload is None:
+                time.sleep(0.05)
         assert payload is not None
         got = PathMsg.decode(payload)
         assert np.array_equal(got.points, expected.points)

@@ -173,3 +173,38 @@ def test_sensor_noise_is_unknown_to_the_core() -> None:
     sc = dataclasses.replace(Scenario(), sensor=SensorConfig(noise=0.3, bias=(1.0,) * 6))
     ctl, _ = _controller(sc)
     assert ctl.force_noise == 0.0 and not ctl.offset_s.any()  # until the tare measures them
+
+
+def test_the_controller_interpolates_the_trajectory_as_the_planner_would() -> None:
+    """The per-tick setpoint no longer crosses the network: the controller's own
+    interpolation of the planner's timed trajectory equals the planner's setpoint, bit for
+    bit, at every tick of a trace (through a msgpack round trip of the trajectory)."""
+    from common.messages import PathMsg
+    from common.trajectory import Trajectory
+
+    sc = load_scenario("sine_surface")
+    planner = PlannerCore(sc)
+    traj = Trajectory(PathMsg.decode(planner.path.to_msg().encode()), sc.run.dt)
+    trace_tick = 1234
+    n_ticks = int(planner.path.duration / sc.run.dt) + 20
+    for tick in list(range(trace_tick - 3, trace_tick + n_ticks, 7)):
+        a, b = traj.setpoint(tick, trace_tick), planner.setpoint(tick, trace_tick)
+        assert a == b, tick
+    end = traj.setpoint(trace_tick + n_ticks, trace_tick)
+    assert end.done and np.allclose(end.x_des, planner.path.points[-1]) and end.s == traj.length
+    mid = traj.setpoint(trace_tick + n_ticks // 2, trace_tick)
+    assert 0.0 < mid.s < traj.length and np.linalg.norm(mid.v_des) > 0.5 * sc.path.speed
+
+
+def test_estimate_of_the_previous_tick_drives_the_same_trace() -> None:
+    """The controller takes Estimate(k-1) (the estimator runs beside it): a whole in-process
+    dome_arc run completes with the accuracy of the integration bar (3x measured)."""
+    from common.runfolder import compute_metrics, samples_columns
+    from services.inprocess import run_inprocess
+
+    sc = load_scenario("dome_arc")
+    res = run_inprocess(sc)
+    assert res.failure is None
+    m = compute_metrics(samples_columns(res.samples), res.path, sc.run.dt)
+    assert m["lateral_error_rms_mm"] <= 3 * 0.0048 and m["normal_error_rms_deg"] <= 3 * 0.078
+    assert m["no_contact_ticks"] == 0

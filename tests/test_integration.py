@@ -85,6 +85,9 @@ def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
     assert m["coverage"] >= 0.98, m
     assert m["status"] == "ok" and m["failure"] is None
     assert m["transport"] == "zenoh"
+    # State(k) -> Command(k) from robot_sim's stamps, every tick but the hand-shake
+    assert 0 < m["latency_p50_us"] <= m["latency_p99_us"] <= m["latency_max_us"], m
+    assert m["latency_ticks"] >= m["total_ticks"] - 2, m  # all but tick 0 (and the last)
     cols = read_samples_csv(out / "samples.csv")
     assert list(cols)[: len(CONTRACT_COLUMNS)] == CONTRACT_COLUMNS
     assert set(cols["phase"]) >= {"approach", "tare", "seek", "press", "trace", "retract", "done"}
@@ -252,6 +255,11 @@ def test_realtime_run_keeps_the_clock() -> None:
         assert m["late_ticks"] > 0, m
     assert m["path_error_rms_mm"] <= 0.5
     assert m["no_contact_ticks"] == 0
+    # the robot's view of its link: every tick's command in time or counted late
+    assert 0 <= m["late_commands"] < m["total_ticks"], m
+    assert 0 <= m["late_burst_max"] < 100, m  # robot.max_late ends the run at 100
+    assert 0 < m["latency_p50_us"] <= m["latency_p99_us"] <= m["latency_max_us"], m
+    assert m["ahead_commands"] == 0 and m["dropped_commands"] == 0, m
 
 
 def test_compare_writes_the_side_by_side_table(tmp_path: Path) -> None:

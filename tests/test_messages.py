@@ -53,8 +53,9 @@ def test_round_trip_is_bit_exact() -> None:
                  f_s_w=np.ones(3), mu_bar=0.3, valid=True),
         Setpoint(tick=1, stamp=0.0, wall_ns=1, x_des=np.ones(3), v_des=np.zeros(3),
                  n_nom=np.array([0, 0, 1.0]), s=0.1, length=0.2, done=True),
-        PathMsg(tick=0, stamp=0.0, wall_ns=1, points=np.ones((5, 3)), normals=np.ones((5, 3)),
-                s=np.arange(5.0), duration=2.0, start_normal=np.array([0, 0, 1.0])),
+        PathMsg(tick=0, stamp=0.0, wall_ns=1, points=np.ones((5, 3)),
+                normals=np.tile([0, 0, 1.0], (5, 1)), s=np.arange(5.0), t=np.arange(5.0) / 2,
+                v=np.ones(5), duration=2.0, start_normal=np.array([0, 0, 1.0])),
         ControllerStatus(tick=9, stamp=0.009, wall_ns=1, phase="trace", v_des=np.ones(3),
                          v_cmd=np.ones(3), v_contact=np.ones(3), v_measured=np.ones(3),
                          n_used=np.array([0, 0, 1.0]), x_des=np.ones(3), x_cnt_hat=np.ones(3),
@@ -150,3 +151,59 @@ def test_unknown_phase_rejected() -> None:
                 x_des=np.ones(3), x_cnt_hat=np.ones(3), wrench_offset_s=np.zeros(6),
                 n_nom=np.ones(3))), "phase": "flying"})
         )  # fmt: skip
+
+
+def _path(n: int = 5, **override: object) -> dict:
+    fields = dict(
+        tick=0, stamp=0.0, wall_ns=1, points=np.ones((n, 3)), normals=np.tile([0, 0, 1.0], (n, 1)),
+        s=np.arange(float(n)), t=np.arange(float(n)) / 2, v=np.ones(n), duration=2.0,
+        start_normal=np.array([0, 0, 1.0]),
+    )  # fmt: skip
+    fields.update(override)
+    return fields
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ({"t": np.arange(4.0)}, "t"),  # one row short
+        ({"points": np.ones((6, 3))}, "points"),
+        ({"s": np.array([0.0, 1.0, 1.0, 2.0, 3.0])}, "s"),  # not increasing
+        ({"t": np.array([0.0, 1.0, 0.5, 2.0, 3.0])}, "t"),
+        ({"v": -np.ones(5)}, "v"),
+        ({"normals": np.ones((5, 3))}, "normals"),  # not unit
+    ],
+)
+def test_an_inconsistent_trajectory_is_rejected_on_decode(override: dict, field: str) -> None:
+    """Cross-field checks run on every decode path: a payload that no constructor could
+    have made is refused, naming the field."""
+    good = PathMsg(**_path())
+    raw = msgpack.unpackb(good.encode())
+    for k, v in override.items():
+        raw[k] = [list(v.shape), v.astype("<f8").tobytes()]
+    with pytest.raises(MessageError, match=field):
+        PathMsg.decode(msgpack.packb(raw))
+    with pytest.raises(MessageError, match=field):
+        PathMsg(**_path(**override))
+
+
+def test_absurd_ticks_are_rejected() -> None:
+    """A tick of 2**64-1 (the reported wedge) or any beyond 2**40 is garbage on decode."""
+    cmd = JointVelocityCommand(tick=3, stamp=0.0, wall_ns=1, dq=np.zeros(7))
+    raw = msgpack.unpackb(cmd.encode())
+    for bad in (2**64 - 1, 2**40, -1):
+        raw["tick"] = bad
+        with pytest.raises(MessageError, match="tick"):
+            JointVelocityCommand.decode(msgpack.packb(raw))
+    raw["tick"] = 2**40 - 1
+    assert JointVelocityCommand.decode(msgpack.packb(raw)).tick == 2**40 - 1
+
+
+def test_unchecked_needs_every_field_and_round_trips_like_the_checked_one() -> None:
+    kw = dict(tick=1, stamp=0.001, wall_ns=1, n_hat=np.array([0, 0, 1.0]), n_raw=np.ones(3),
+              f_s_w=np.ones(3), f_n=2.0, mu_bar=0.3, mu_k=0.2, valid=True)  # fmt: skip
+    fast = Estimate.unchecked(**kw)
+    assert Estimate.decode(fast.encode()) == Estimate(**kw)
+    kw.pop("mu_k")
+    with pytest.raises(MessageError, match="mu_k"):
+        Estimate.unchecked(**kw)

@@ -11,7 +11,8 @@ import pytest
 
 from common.config import PathConfig, Scenario, WorkpieceConfig, load_scenario
 from common.errors import PathError
-from services.planner.core import PlannerCore, SpeedProfile
+from common.trajectory import SpeedProfile
+from services.planner.core import PlannerCore
 
 BUILTINS = ["plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross"]
 
@@ -38,7 +39,7 @@ def test_dome_arc_length_is_the_arc() -> None:
 
 def test_speed_profile_bounded_acceleration_and_duration() -> None:
     s_grid = np.linspace(0.0, 0.12, 601)
-    prof = SpeedProfile(s_grid, np.zeros_like(s_grid), speed=0.015, accel=0.1)
+    prof = SpeedProfile.plan(s_grid, np.zeros_like(s_grid), speed=0.015, accel=0.1)
     ts = np.arange(0, prof.duration + 0.01, 1e-3)
     s = np.array([prof.at(t)[0] for t in ts])
     v = np.array([prof.at(t)[1] for t in ts])
@@ -47,7 +48,7 @@ def test_speed_profile_bounded_acceleration_and_duration() -> None:
     assert np.abs(np.diff(v) / 1e-3).max() <= 0.1 + 1e-9
     assert prof.duration == pytest.approx(0.12 / 0.015 + 0.015 / 0.1, rel=1e-4)
     short_s = np.linspace(0.0, 1e-3, 6)
-    short = SpeedProfile(short_s, np.zeros_like(short_s), speed=0.015, accel=0.1)  # triangular
+    short = SpeedProfile.plan(short_s, np.zeros_like(short_s), speed=0.015, accel=0.1)  # triangular
     assert short.at(short.duration / 2)[1] < 0.015
 
 

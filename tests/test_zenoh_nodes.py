@@ -27,8 +27,10 @@ def sessions() -> tuple[zenoh.Session, zenoh.Session]:
     return server, client
 
 
-def node_config(namespace: str, mode: str, max_time: float, spin: float = 0.0) -> NodeConfig:
-    sc = load_scenario("plate_line", [f"mode={mode}"])
+def node_config(
+    namespace: str, mode: str, max_time: float, spin: float = 0.0, max_late: int = 100_000
+) -> NodeConfig:
+    sc = load_scenario("plate_line", [f"mode={mode}", f"robot.max_late={max_late}"])
     run = RunConfig(max_time=max_time, lockstep_timeout=5.0, spin_wait=spin)
     sc = dataclasses.replace(sc, run=run)
     return NodeConfig(scenario=sc, zenoh=ZenohArgs(), namespace=namespace)
@@ -39,16 +41,28 @@ def command(tick: int, dq: np.ndarray) -> bytes:
 
 
 @contextmanager
-def rig(namespace: str, mode: str, max_time: float, handler: object, spin: float = 0.0):
+def rig(
+    namespace: str, mode: str, max_time: float, handler: object, spin: float = 0.0,
+    max_late: int = 100_000,
+):  # fmt: skip
     """A SimNode on its own session in a thread, and a client publishing commands and
-    receiving states; everything undeclared and closed afterwards."""
+    receiving states; everything undeclared and closed afterwards. What ``node.run``
+    raised is in ``node.raised``."""
     server, client = sessions()
     keys = Keys(namespace)
-    node = SimNode(node_config(namespace, mode, max_time, spin), server)
+    node = SimNode(node_config(namespace, mode, max_time, spin, max_late), server)
     states = client.declare_subscriber(keys.robot_state, handler)
     pub = client.declare_publisher(keys.robot_command)
     time.sleep(0.3)  # let the subscriptions reach the other session
-    thread = threading.Thread(target=node.run, daemon=True)
+    node.raised = []
+
+    def run() -> None:
+        try:
+            node.run()
+        except Exception as exc:  # the test asserts on it
+            node.raised.append(exc)
+
+    thread = threading.Thread(target=run, daemon=True)
     thread.start()
     try:
         yield node, pub, states, thread
@@ -126,3 +140,30 @@ def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
         assert abs(st2.q[0] - st1.q[0]) < 1e-4  # it does not creep
         assert node.stale_events >= 1  # (a loaded machine may add a gap at the start)
         thread.join(timeout=5)
+
+
+def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str) -> None:
+    """A command that misses its tick is counted and the previous one held; robot.max_late
+    missed ticks in a row stop the arm and end the run, naming the limit; a command for a
+    tick not simulated yet is refused and counted."""
+    with rig(namespace, "realtime", 5.0, None, max_late=30) as (node, pub, _, thread):
+        dq = np.array([0.2, 0, 0, 0, 0, 0, 0])
+        t_end = time.monotonic() + 0.3
+        while time.monotonic() < t_end:
+            pub.put(command(node.core.tick, dq))  # answers the tick now running: in time
+            time.sleep(0.001)
+        pub.put(command(node.core.tick + 500, dq))  # ahead of the simulator
+        late_before = node.late_commands
+        thread.join(timeout=5)  # no more commands: the burst ends the run
+        assert not thread.is_alive()
+        assert node.raised and "robot.max_late = 30" in str(node.raised[0])
+        assert "max_late" in node.failure
+        assert node.ahead_commands == 1
+        assert node.late_commands >= late_before + 25  # (the burst may start before the read)
+        st = node.core.state()
+        assert st.stale and abs(st.dq_applied[0]) < 1e-9  # stopped, not holding 0.2 rad/s
+        timing = node.timing.arrays()
+        got = timing["command_in"] > 0
+        assert got.sum() > 100  # the in-time commands were stamped on arrival
+        lat = timing["command_in"][got] - timing["state_out"][got]
+        assert np.all(lat > -1_000_000)  # an answer to tick k arrives after state(k) (1 ms slack)

@@ -50,11 +50,13 @@ from common.messages import (
     ControllerStatus,
     Estimate,
     JointVelocityCommand,
+    PathMsg,
     RobotState,
     Setpoint,
     now_ns,
 )
 from common.tool import Tare, ToolModel
+from common.trajectory import Trajectory
 
 MAX_TIP_SPEED = 0.1  # m/s, cap on the Cartesian command
 FORCE_INTEGRAL_MAX = 2.0  # N s
@@ -68,6 +70,26 @@ ALIGN_DAMPING = 0.02  # damped least squares of the alignment task (rad/s scale)
 COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
 COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
 COLLISION_TAU = 0.03  # s, low-pass of the reading for the collision test
+PREDICT_MAX_TICKS = 5  # the estimated normal is extrapolated this many ticks at most
+
+
+def inv_sym3(m: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive definite 3x3 matrix by cofactors (a third of what
+    ``np.linalg.inv`` costs at this size; the damped J J^T of the task is never singular)."""
+    (a, b, c), (_, d, e), (_, _, f) = m.tolist()
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    inv_det = 1.0 / (a * A + b * B + c * C)
+    return np.array([[A, B, C], [B, D, E], [C, E, F]]) * inv_det
+
+
+def inv_sym2(m: np.ndarray, damping2: float) -> np.ndarray:
+    """(m + damping2 I)^-1 of a symmetric 2x2 matrix, closed form."""
+    (a, b), (_, c) = m.tolist()
+    a += damping2
+    c += damping2
+    inv_det = 1.0 / (a * c - b * b)
+    return np.array([[c, -b], [-b, a]]) * inv_det
 
 
 class LowPass:
@@ -137,6 +159,9 @@ class ControllerCore:
         self._omega_ff = np.zeros(3)  # rad/s, the nominal normal's turn rate (feed-forward)
         self._n_nom_prev: np.ndarray | None = None
         self._eye = np.eye(3)
+        self._eye6 = np.eye(6)
+        self._eye7 = np.eye(7)
+        self._inv_dq_max = 1.0 / self.kin.dq_max
         self._lambda2 = cfg.damping**2
 
     # --- phase machine ---------------------------------------------------------------------
@@ -176,12 +201,40 @@ class ControllerCore:
         self.q_posture = move.waypoints[-1].copy()  # the posture the trace starts from
         return move
 
+    _plan_error = ""
+
+    def prepare(self, q: np.ndarray) -> None:
+        """Plan the approach from the arm's configuration ``q`` [rad] (seconds of IK): a node
+        calls it on the first state, before its loop, so the plan never holds up a tick;
+        otherwise the first tick of the approach does."""
+        if self._move is not None or self._plan_error:
+            return
+        try:
+            self._move = self._plan_approach(np.asarray(q, dtype=float))
+        except KinematicsError as exc:
+            self._plan_error = str(exc)
+
     # --- one tick --------------------------------------------------------------------------
+    @classmethod
+    def from_path(cls, scenario: Scenario, path: PathMsg) -> ControllerCore:
+        """A controller that interpolates the planner's timed trajectory itself (no per-tick
+        setpoint messages): ``step(state, est)``."""
+        core = cls(scenario, path.points[0], path.start_normal, path.duration)
+        core.trajectory = Trajectory(path, scenario.run.dt)
+        return core
+
+    trajectory: Trajectory | None = None
+
     def step(
-        self, state: RobotState, est: Estimate | None, sp: Setpoint | None
+        self, state: RobotState, est: Estimate | None, sp: Setpoint | None = None
     ) -> tuple[JointVelocityCommand, ControllerStatus]:
+        """Command and status of ``state.tick`` from the newest estimate (``est``: Estimate
+        of tick k-1 in lockstep, the newest in real time; None before the first) and the
+        setpoint (from the trajectory when none is given; only the trace phase uses it)."""
         cfg = self.cfg
         tick = state.tick
+        if sp is None and self.trajectory is not None and self.phase == "trace":
+            sp = self.trajectory.setpoint(tick, self.trace_tick)
         q = state.q
         self.kin.update(q)
         p_tip, R_tip = self.kin.tip_pose()
@@ -196,9 +249,10 @@ class ControllerCore:
         )
         x_ee = p_tip - deflection * a  # ball centre estimate
 
-        n = self._normal_in_use(est, sp)
+        est_n = self._predicted_normal(tick, est)
+        n = self._normal_in_use(est_n, sp)
         self._check_force(tick, state, f_s, x_ee, n)
-        n = self._normal_in_use(est, sp)  # a fault may have changed the phase
+        n = self._normal_in_use(est_n, sp)  # a fault may have changed the phase
         x_cnt_hat = x_ee + ToolModel.lever(n, self.radius)  # eq. 6 with d = -r
         f_n = float(np.dot(f_s, n))
         in_trace = self.phase == "trace" and sp is not None
@@ -236,7 +290,7 @@ class ControllerCore:
         # Measured velocity of the same point, from the measured joint velocities.
         v_measured = Jv @ state.dq + cross3(Jw @ state.dq, lever)
         cmd = JointVelocityCommand(tick=tick, stamp=state.stamp, wall_ns=now_ns(), dq=dq)
-        status = ControllerStatus(
+        status = ControllerStatus.unchecked(
             tick=tick, stamp=state.stamp, wall_ns=now_ns(), phase=self.phase, v_des=v_des,
             v_cmd=v_total, n_used=np.asarray(n, dtype=float).copy(),
             x_des=np.asarray(x_des, dtype=float).copy(), x_cnt_hat=x_cnt_hat,
@@ -293,11 +347,33 @@ class ControllerCore:
                 self._fail(tick, f"{self.phase}: contact force {f:.1f} N over the limit "
                            f"{self.max_force:.1f} N", x_ee, away)  # fmt: skip
 
-    def _normal_in_use(self, est: Estimate | None, sp: Setpoint | None) -> np.ndarray:
-        """The normal N of eq. 13 for this tick."""
+    def _predicted_normal(self, tick: int, est: Estimate | None) -> np.ndarray | None:
+        """The estimated normal brought to ``tick``: the estimate is of an older tick (k-1 in
+        lockstep, the estimator runs beside the controller), so it is extrapolated along its
+        own rate between the last two estimates (at most PREDICT_MAX_TICKS ahead)."""
+        if est is None:
+            return None
+        prev = self._est_prev
+        if prev is None or est.tick > prev[0]:
+            if prev is not None and est.tick > prev[0]:
+                self._est_rate = (est.n_hat - prev[1]) / (est.tick - prev[0])
+            self._est_prev = (est.tick, est.n_hat)
+        if not self.cfg.predict_estimate or self._est_rate is None:
+            return est.n_hat
+        lag = min(tick - est.tick, PREDICT_MAX_TICKS)
+        if lag <= 0:
+            return est.n_hat
+        n = est.n_hat + lag * self._est_rate
+        return n / norm3(n)
+
+    _est_prev: tuple[int, np.ndarray] | None = None
+    _est_rate: np.ndarray | None = None
+
+    def _normal_in_use(self, est_n: np.ndarray | None, sp: Setpoint | None) -> np.ndarray:
+        """The normal N of eq. 13 for this tick (``est_n``: the estimate brought to it)."""
         if self.phase == "trace":
-            if self.normal_source == "estimate" and est is not None:
-                return est.n_hat
+            if self.normal_source == "estimate" and est_n is not None:
+                return est_n
             if self.normal_source == "nominal" and sp is not None:
                 return sp.n_nom
             return self.n0
@@ -311,11 +387,11 @@ class ControllerCore:
         """Joint-space move, then the Cartesian fine approach (returns dq or None, v_des)."""
         cfg = self.cfg
         if self._move is None:
-            try:
-                self._move = self._plan_approach(q)
-            except KinematicsError as exc:
-                self._fail(tick, f"approach: the stand-off pose is unreachable ({exc})", x_ee, a)
-                return np.zeros(7), np.zeros(3)
+            self.prepare(q)
+        if self._move is None:
+            self._fail(tick, f"approach: the stand-off pose is unreachable ({self._plan_error})",
+                       x_ee, a)  # fmt: skip
+            return np.zeros(7), np.zeros(3)
         t = self._elapsed(tick)
         e = self.x_standoff - x_ee
         if t < self._move.duration:
@@ -362,7 +438,7 @@ class ControllerCore:
     ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """Seek, press and trace: the hybrid law; returns (v_des, v_total)."""
         cfg = self.cfg
-        Omega_f = np.outer(n, n)
+        Omega_f = n[:, None] * n[None, :]
         Omega_m = self._eye - Omega_f
         e_m = Omega_m @ (x_des - x_cnt_hat)
         v_des = v_path + cfg.k_ee * e_m
@@ -463,8 +539,7 @@ class ControllerCore:
             Jt = Jv - skew(ToolModel.lever(n, self.radius)) @ Jw
         else:
             Jt = Jv
-        JJt = Jt @ Jt.T + self._lambda2 * self._eye
-        Jp = Jt.T @ np.linalg.inv(JJt)
+        Jp = Jt.T @ inv_sym3(Jt @ Jt.T + self._lambda2 * self._eye)
         dq_task = Jp @ v_total
         n_align = self.n0 if self.phase in ("approach", "seek", "press") else n
         # posture: toward the stand-off configuration and away from the joint limits, only
@@ -475,19 +550,19 @@ class ControllerCore:
         posture += LIMIT_GAIN * (
             np.maximum(LIMIT_ZONE - lo, 0.0) - np.maximum(LIMIT_ZONE - hi, 0.0)
         )
-        J6J6t = J6 @ J6.T + self._lambda2 * np.eye(6)
+        J6J6t = J6 @ J6.T + self._lambda2 * self._eye6
         posture = posture - J6.T @ np.linalg.solve(J6J6t, J6 @ posture)
         if cfg.alignment == "task" and self.phase != "approach":
             # Alignment as a task of its own, below the contact point's: the two tilts of the
             # probe (its rotation about its own axis is free) toward -n, with the nominal
             # normal's rate as feed-forward; solved in the null space of the primary task,
             # which holds the contact point, so the rotation does not slip the ball.
-            null1 = np.eye(7) - Jp @ Jt
+            null1 = self._eye7 - Jp @ Jt
             B = perpendicular_basis(a)
             J2 = B.T @ Jw  # 2x7
             omega = self._omega_ff + cfg.k_align * cross3(a, -np.asarray(n_align))
             J2N = J2 @ null1
-            J2Np = J2N.T @ np.linalg.inv(J2N @ J2N.T + ALIGN_DAMPING**2 * np.eye(2))
+            J2Np = J2N.T @ inv_sym2(J2N @ J2N.T, ALIGN_DAMPING**2)
             dq = dq_task + J2Np @ (B.T @ omega - J2 @ dq_task)
             dq = dq + (null1 - J2Np @ J2N) @ posture
         else:
@@ -495,7 +570,7 @@ class ControllerCore:
             alpha = cfg.alpha_free if self.phase == "approach" else cfg.alpha
             rho = alpha * grad_g + posture
             dq = dq_task + rho - Jp @ (Jt @ rho)  # eq. 25
-        scale = np.max(np.abs(dq) / self.kin.dq_max)
+        scale = float((np.abs(dq) * self._inv_dq_max).max())
         if scale > 1.0:
             dq = dq / scale
         return dq

@@ -1,8 +1,9 @@
-"""controller node: command(k) and status(k) from state(k), estimate(k) and setpoint(k).
+"""controller node: command(k) and status(k) from state(k) and the newest estimate.
 
-It processes the newest tick for which all three have arrived (lockstep: every tick; real
-time: a tick whose inputs are incomplete is skipped, and the robot's stale-command watchdog
-stops the arm if that goes on). The path comes from the planner's queryable at start-up.
+The only per-tick chain is State(k) -> controller -> Command(k): the setpoint comes from the
+planner's timed trajectory (fetched once from its queryable at start-up and interpolated
+here), the estimate is the newest one (lockstep: Estimate(k-1), so the estimator runs beside
+the controller; real time: whatever arrived last). The command goes out before the status.
 """
 
 from __future__ import annotations
@@ -13,8 +14,8 @@ import time
 import zenoh
 
 from common.errors import ServiceError
-from common.messages import Estimate, PathMsg, PhaseChange, RobotState, Setpoint, now_ns
-from common.node import NodeBase, NodeConfig, query_bulk, serve
+from common.messages import Estimate, PathMsg, PhaseChange, RobotState, now_ns
+from common.node import NodeBase, NodeConfig, Timing, query_bulk, serve
 from services.controller.core import ControllerCore
 
 log = logging.getLogger(__name__)
@@ -37,24 +38,34 @@ class ControllerNode(NodeBase):
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
         self.lockstep = cfg.scenario.mode == "lockstep"
-        self.states = self.channel(self.keys.robot_state, RobotState)
+        self.states = self.channel(self.keys.robot_state, RobotState, critical=True)
         self.estimates = self.channel(self.keys.estimate, Estimate)
-        self.setpoints = self.channel(self.keys.setpoint, Setpoint)
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_cmd = self.publisher(self.keys.robot_command)
         self.pub_phase = self.publisher(self.keys.phase)
         self.telemetry = self.telemetry_publisher("status")
         self.core: ControllerCore | None = None
+        self.timing = Timing(("state_in", "estimate_in", "done", "out"))
+        self.stale_estimates = 0  # real time: ticks whose newest estimate was older than k-1
 
     def run(self) -> int:
         sc = self.cfg.scenario
         path = fetch_path(self.session, self.keys.path, sc.run.lockstep_timeout, self.stop_event)
-        self.core = core = ControllerCore(sc, path.points[0], path.start_normal, path.duration)
-        log.info("path received: %d points; approaching", len(path.s))
+        self.core = core = ControllerCore.from_path(sc, path)
+        log.info("trajectory received: %d points, %.3f s", len(path.s), path.duration)
+        pending: RobotState | None = self.states.recv()
+        assert pending is not None
+        core.prepare(pending.q)  # plan the approach from the arm's pose, before the loop
+        log.info("approach planned; approaching")
         phase = core.phase
         cached = (b"", b"")
+        clock = time.time_ns
         while not self.stop_event.is_set():
-            state = self.states.recv()
+            if pending is not None:
+                state, pending = pending, None
+            else:
+                state = self.states.recv()
+            t_state = clock()
             if state.tick <= self.last_tick:
                 if state.tick == self.last_tick:  # a re-sent state: the same answer
                     self.pub_status.put(cached[0])
@@ -63,14 +74,23 @@ class ControllerNode(NodeBase):
             if not self.lockstep:
                 state = self.states.drain() or state
             k = state.tick
-            est = self.estimates.wait_tick(k)
-            sp = self.setpoints.wait_tick(k)
-            if est.tick != k or sp.tick != k:
-                continue  # real time: an input is already newer, this tick is skipped
-            cmd, status = core.step(state, est, sp)
-            cached = (status.encode(), cmd.encode())
+            # The newest estimate, not this tick's: the estimator runs beside the controller,
+            # off the critical path (lockstep: exactly Estimate(k-1), deterministic).
+            if self.lockstep:
+                est = self.estimates.wait_tick(k - 1) if k > 0 else None
+            else:
+                est = self.estimates.drain()
+                if est is not None and est.tick < k - 1:
+                    self.stale_estimates += 1
+            t_est = clock()
+            cmd, status = core.step(state, est)
+            t_done = clock()
+            cmd_bytes = cmd.encode()
+            self.pub_cmd.put(cmd_bytes)  # the command first: it is the critical path
+            t_out = clock()
+            cached = (status.encode(), cmd_bytes)
             self.pub_status.put(cached[0])
-            self.pub_cmd.put(cached[1])
+            self.timing.add(k, t_state, t_est, t_done, t_out)
             self.telemetry(k, cached[0])
             if self.record is not None:
                 self.record.append(cached[0])

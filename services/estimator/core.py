@@ -187,7 +187,7 @@ class EstimatorCore:
     def _estimate(
         self, state: RobotState, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
     ) -> Estimate:
-        return Estimate(
+        return Estimate.unchecked(
             tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
             n_raw=n_raw, f_s_w=f_s, f_n=f_n, mu_bar=float(self.mu_bar),
             mu_k=float(self.mu_k), valid=valid,

@@ -1,4 +1,4 @@
-"""``python -m services.planner``: paths on the workpiece and per-tick setpoints."""
+"""``python -m services.planner``: plans the timed trajectory and serves it."""
 
 from common.node import run_main
 from services.planner.node import main

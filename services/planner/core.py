@@ -21,6 +21,7 @@ from common.errors import KinematicsError, PathError
 from common.geometry import Surface
 from common.kinematics import ArmKinematics
 from common.messages import PathMsg, Setpoint, now_ns
+from common.trajectory import SpeedProfile, Trajectory, path_tangents
 
 MIN_LENGTH = 0.001  # m
 REACH_CHECKS = 9  # IK checks spread along the path
@@ -92,49 +93,6 @@ def _read_csv(path: Path) -> np.ndarray:
     return np.array(rows)
 
 
-class SpeedProfile:
-    """s(t) along a resampled path: at most ``speed``, every acceleration within ``accel``.
-
-    The speed at each sample is bounded by ``speed`` and by sqrt(accel / kappa), kappa the
-    3-D path curvature there (the normal curvature of the surface along the path and the
-    turning of the path within it): crests, troughs and corners are passed slower, so the
-    force loop never has to follow more than ``accel`` normal to the path, and a polyline
-    corner is passed at a near stop. A forward and a backward pass bound the along-path
-    acceleration by ``accel`` too; the path starts and ends at rest. On a straight line this
-    is the trapezoid (cruise at ``speed``).
-    """
-
-    def __init__(self, s: np.ndarray, curvature: np.ndarray, speed: float, accel: float) -> None:
-        ds = np.diff(s)
-        v_max = np.minimum(speed, np.sqrt(accel / np.maximum(curvature, 1e-12)))
-        v = v_max.copy()
-        v[0] = v[-1] = 0.0
-        for i in range(len(ds)):  # forward: accelerate at most at accel
-            v[i + 1] = min(v[i + 1], math.sqrt(v[i] ** 2 + 2 * accel * ds[i]))
-        for i in range(len(ds) - 1, -1, -1):  # backward: brake at most at accel
-            v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * accel * ds[i]))
-        dt = 2 * ds / np.maximum(v[:-1] + v[1:], 1e-12)
-        self.s = s
-        self.v = v
-        self.t = np.concatenate([[0.0], np.cumsum(dt)])
-        self.length = float(s[-1])
-        self.duration = float(self.t[-1])
-        self.curvature_limited = bool(np.any(v_max < speed))
-
-    def at(self, t: float) -> tuple[float, float]:
-        """(s [m], ds/dt [m/s]) at time t [s] after the trace started."""
-        if t <= 0:
-            return 0.0, 0.0
-        if t >= self.duration:
-            return self.length, 0.0
-        i = int(np.searchsorted(self.t, t, side="right")) - 1
-        h = self.t[i + 1] - self.t[i]
-        tau = t - self.t[i]
-        v0, v1 = self.v[i], self.v[i + 1]
-        acc = (v1 - v0) / h  # constant acceleration between samples
-        return float(self.s[i] + v0 * tau + 0.5 * acc * tau * tau), float(v0 + acc * tau)
-
-
 class PlannedPath:
     """A path resampled by arc length on the nominal surface, base frame."""
 
@@ -157,11 +115,10 @@ class PlannedPath:
         R, p0 = self.surface.R_base_wp, self.surface.p_base_wp
         self.points = pts @ R.T + p0
         self.normals = nrm @ R.T
-        tang = np.gradient(self.points, self.s, axis=0)
-        self.tangents = tang / np.linalg.norm(tang, axis=1, keepdims=True)
+        self.tangents = path_tangents(self.points, self.s)
         dtan = np.gradient(self.tangents, self.s, axis=0)
         self.curvature = np.linalg.norm(dtan, axis=1)  # 1/m
-        self.profile = SpeedProfile(self.s, self.curvature, cfg.speed, cfg.accel)
+        self.profile = SpeedProfile.plan(self.s, self.curvature, cfg.speed, cfg.accel)
         self.duration = self.profile.duration
         self.resolution = float(self.s[1] - self.s[0])
 
@@ -198,26 +155,17 @@ class PlannedPath:
                     "is out of the arm's reach with the probe along the surface normal"
                 ) from None
 
-    def sample(self, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(point, unit tangent, unit nominal normal) at arc length s, linear between samples."""
-        u = min(max(s / self.resolution, 0.0), len(self.s) - 1.0)
-        i = min(int(u), len(self.s) - 2)
-        w = u - i
-        p = (1 - w) * self.points[i] + w * self.points[i + 1]
-        t = (1 - w) * self.tangents[i] + w * self.tangents[i + 1]
-        n = (1 - w) * self.normals[i] + w * self.normals[i + 1]
-        return p, t / np.linalg.norm(t), n / np.linalg.norm(n)
-
     def to_msg(self) -> PathMsg:
         return PathMsg(
             tick=0, stamp=0.0, wall_ns=now_ns(), points=self.points.copy(),
-            normals=self.normals.copy(), s=self.s.copy(), duration=float(self.duration),
+            normals=self.normals.copy(), s=self.s.copy(), t=self.profile.t.copy(),
+            v=self.profile.v.copy(), duration=float(self.duration),
             start_normal=self.normals[0].copy(),
         )  # fmt: skip
 
 
 class PlannerCore:
-    """Setpoint for each tick from the trace start the controller reports."""
+    """Plans the path once; the timed trajectory it sends is all the controller needs."""
 
     def __init__(self, scenario: Scenario, check_reach: bool = True) -> None:
         self.scenario = scenario
@@ -225,14 +173,8 @@ class PlannerCore:
         self.path = PlannedPath(scenario)
         if check_reach:
             self.path.check_reach(scenario)
+        self.trajectory = Trajectory(self.path.to_msg(), self.dt)
 
     def setpoint(self, tick: int, trace_tick: int) -> Setpoint:
-        """Setpoint of ``tick``; ``trace_tick`` is the controller's first trace tick (-1: none)."""
-        t = (tick - trace_tick) * self.dt if trace_tick >= 0 else 0.0
-        s, sdot = self.path.profile.at(t)
-        p, tangent, n = self.path.sample(s)
-        return Setpoint(
-            tick=tick, stamp=tick * self.dt, wall_ns=now_ns(), x_des=p, v_des=sdot * tangent,
-            n_nom=n, s=float(s), length=self.path.length,
-            done=trace_tick >= 0 and t >= self.path.duration,
-        )  # fmt: skip
+        """Setpoint of ``tick`` (the controller computes the same from the trajectory)."""
+        return self.trajectory.setpoint(tick, trace_tick)

@@ -1,7 +1,7 @@
-"""planner node: publishes the path (once, and answers queries for it) and Setpoint(k).
+"""planner node: plans the timed trajectory once, publishes it and answers queries for it.
 
-Setpoint(k) is computed from RobotState(k) (the tick) and ControllerStatus(k-1) (the trace
-start); lockstep waits for both, real-time uses the newest status.
+Nothing per tick: the controller interpolates the trajectory from its own trace start, so
+the planner is off the per-tick chain (README "Dataflow").
 """
 
 from __future__ import annotations
@@ -11,8 +11,6 @@ import logging
 import zenoh
 
 from common.bulk import split
-from common.join import TickOnly
-from common.messages import ControllerStatus
 from common.node import NodeBase, NodeConfig, serve
 from services.planner.core import PlannerCore
 
@@ -35,9 +33,6 @@ class PlannerNode(NodeBase):
             self.keys.path, congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.track(self.pub_path.undeclare)
-        self.pub = self.publisher(self.keys.setpoint)
-        self.states = self.channel(self.keys.robot_state, TickOnly)
-        self.statuses = self.channel(self.keys.controller_status, ControllerStatus)
         log.info(
             "path: %d points, %.4f m, %.3f s at %.4f m/s, %d chunks",
             len(self.core.path.s), self.core.path.length, self.core.path.duration,
@@ -51,12 +46,8 @@ class PlannerNode(NodeBase):
     def run(self) -> int:
         for chunk in self.path_chunks:
             self.pub_path.put(chunk)
-
-        def compute(state: TickOnly, status: ControllerStatus | None) -> bytes:
-            trace_tick = status.trace_tick if status is not None else -1
-            return self.core.setpoint(state.tick, trace_tick).encode()
-
-        self.follow_states(self.states, self.statuses, compute, lambda k, p, r: self.pub.put(p))
+        while not self.stop_event.wait(0.5):  # serve queries until stopped
+            pass
         return 0
 
 

@@ -145,12 +145,15 @@ class SimCore:
             ]
         )
 
-    def state(self, late_ticks: int = 0, dropped: int = 0) -> RobotState:
+    def state(
+        self, late_ticks: int = 0, dropped: int = 0, command_latency_us: float = -1.0,
+        late_commands: int = 0,
+    ) -> RobotState:  # fmt: skip
         d = self.data
         R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
         wrench_s = self.sensor.read(self.true_wrench_s(), self.time)
         wrench_w = np.concatenate([R_ws @ wrench_s[:3], R_ws @ wrench_s[3:]])
-        return RobotState(
+        return RobotState.unchecked(
             tick=self.tick,
             stamp=self.time,
             wall_ns=now_ns(),
@@ -165,6 +168,8 @@ class SimCore:
             clamped=self.last_clamped,
             late_ticks=late_ticks,
             dropped=dropped,
+            command_latency_us=float(command_latency_us),
+            late_commands=late_commands,
         )
 
     def contact_forces(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -200,7 +205,7 @@ class SimCore:
         axis = d.site_xmat[self._tip_site].reshape(3, 3)[:, 2].copy()
         if not contacts:
             nan3 = np.full(3, np.nan)
-            return GroundTruth(
+            return GroundTruth.unchecked(
                 tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=False,
                 contact_pos_w=nan3, normal_w=nan3.copy(), force_w=np.zeros(3), f_n=0.0, f_t=0.0,
                 ball_pos_w=ball, deflection=deflection, n_contacts=0, probe_axis_w=axis,
@@ -217,7 +222,7 @@ class SimCore:
         normal = srf.R_base_wp @ n_wp
         f_n = float(force @ normal)
         f_t = float(np.linalg.norm(force - f_n * normal))
-        return GroundTruth(
+        return GroundTruth.unchecked(
             tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=True,
             contact_pos_w=pos, normal_w=normal, force_w=force, f_n=f_n, f_t=f_t,
             ball_pos_w=ball, deflection=deflection, n_contacts=len(contacts),

@@ -19,11 +19,12 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
-from common.errors import ServiceError
-from common.join import Channel
-from common.messages import JointVelocityCommand
-from common.node import NodeBase, NodeConfig, serve
+from common.errors import MessageError, ServiceError
+from common.join import Channel, StampedInbox
+from common.messages import TERMINAL_PHASES, JointVelocityCommand, PhaseChange
+from common.node import NodeBase, NodeConfig, Timing, serve
 from services.robot_sim.core import SimCore
 
 log = logging.getLogger(__name__)
@@ -47,16 +48,42 @@ class SimNode(NodeBase):
         self.max_ticks = int(round(cfg.scenario.run.max_time / cfg.scenario.run.dt))
         self._truth = b""
         self.failure = ""  # why robot_sim ended the run (saved in its summary)
-        # lockstep: a FIFO, every command in order; real time: a ring, the newest wins
-        self.commands = Channel(
-            self.session, self.keys.robot_command, JointVelocityCommand, self.track,
-            ring=cfg.scenario.mode != "lockstep", spin_s=cfg.scenario.run.spin_wait,
-        )  # fmt: skip
+        # per tick: state(k) published, command(k) received [ns]: the State -> Command latency
+        self.timing = Timing(("state_out", "command_in", "late"))
+        self.late_commands = 0  # real time: ticks whose command did not arrive in time
+        self.ahead_commands = 0  # commands for a tick not simulated yet (refused)
+        self.inbox: StampedInbox | None = None
+        # after the controller's terminal phase no more commands come: none is late then
+        self.trace_over = False
+        sub = self.session.declare_subscriber(self.keys.phase, self._on_phase)
+        self.track(sub.undeclare)
+        self._t_put = 0
+        # lockstep: a FIFO, every command in order (real time: an inbox stamping arrivals)
+        self.commands = (
+            Channel(
+                self.session,
+                self.keys.robot_command,
+                JointVelocityCommand,
+                self.track,
+                spin_s=cfg.scenario.run.spin_wait,
+            )  # fmt: skip
+            if cfg.scenario.mode == "lockstep"
+            else None
+        )
 
     # ---------------------------------------------------------------------------------------
+    def _state(self):  # type: ignore[no-untyped-def]
+        """The state with the robot's link figures: the previous tick's latency."""
+        rows = self.timing.rows
+        lat = -1.0
+        if rows and rows[-1][2] > 0:
+            lat = (rows[-1][2] - rows[-1][1]) / 1e3
+        return self.core.state(self.late_ticks, self.dropped, lat, self.late_commands)
+
     def publish(self) -> None:
         tick = self.core.tick
-        state = self.core.state(self.late_ticks, self.dropped).encode()
+        state = self._state().encode()
+        self._t_put = time.time_ns()
         self.pub_state.put(state)
         self._truth = self.core.truth().encode()  # kept for the watchdog's re-sends
         if self.record is not None:
@@ -79,6 +106,8 @@ class SimNode(NodeBase):
                 "stale_events": self.stale_events, "dropped": self.dropped,
                 "clamped": self.core.clamped_count, "failure": self.failure,
                 "lost_commands": self.core.command_path.lost,
+                "late_commands": self.late_commands, "ahead_commands": self.ahead_commands,
+                "overwritten_commands": self.inbox.overwritten if self.inbox else 0,
             }  # fmt: skip
             log.info(
                 "robot_sim stops at tick %d: %d late ticks, %d stale-command events, "
@@ -90,6 +119,7 @@ class SimNode(NodeBase):
     def run_lockstep(self) -> int:
         """Block on the command channel; a watchdog thread re-sends and times out."""
         commands = self.commands
+        assert commands is not None
         timeout = self.cfg.scenario.run.lockstep_timeout
         self._progress = time.monotonic()
         self._payload_lock = threading.Lock()
@@ -103,10 +133,14 @@ class SimNode(NodeBase):
             if self._failure:
                 break
             if cmd.tick != self.core.tick:
+                if cmd.tick > self.core.tick:
+                    self.ahead_commands += 1  # for a tick not simulated yet: refused
                 continue  # a duplicate for an older tick
+            t_cmd = time.time_ns()
             if self.core.tick == 0:
                 self._loop_t0 = time.monotonic()  # lockstep time runs from the first command
             with self._payload_lock:
+                self.timing.add(self.core.tick, self._t_put, t_cmd, 0)
                 self.core.step(cmd.dq)
                 self.publish()
                 self._progress = time.monotonic()
@@ -140,38 +174,90 @@ class SimNode(NodeBase):
                 return
             if idle > RESEND_S:
                 with self._payload_lock:
-                    self.pub_state.put(self.core.state(self.late_ticks, self.dropped).encode())
+                    self.pub_state.put(self._state().encode())
                     self.pub_truth.put(self._truth)
 
+    def _on_phase(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = PhaseChange.decode(sample.payload.to_bytes())
+        except MessageError:
+            return
+        if msg.phase in TERMINAL_PHASES:
+            self.trace_over = True
+
+    def _stamp_late(self, tick: int, t_arr: int) -> None:
+        rows = self.timing.rows
+        if 0 <= tick < len(rows) and rows[tick][0] == tick and rows[tick][2] == 0:
+            rows[tick] = (tick, rows[tick][1], t_arr, rows[tick][3])
+
     def run_realtime(self) -> int:
-        commands = self.commands
-        last: JointVelocityCommand | None = None
-        dt = self.cfg.scenario.run.dt
-        timeout = self.cfg.scenario.robot.command_timeout
-        cmd_dq = np.zeros(7)
-        cmd_wall = -np.inf
+        """Tick by the wall clock. Command(k) is due before tick k+1 starts: one that came in
+        time is applied; otherwise the tick counts as late (``late_commands``) and the
+        previous command is held (as the Franka controller extrapolates); ``robot.max_late``
+        such ticks in a row stop the arm and end the run. A command older than
+        ``robot.command_timeout`` is replaced by zero velocity (a stale-command stop)."""
+        sc = self.cfg.scenario
+        inbox = StampedInbox(self.session, self.keys.robot_command, JointVelocityCommand,
+                             self.track)  # fmt: skip
+        self.inbox = inbox
+        dt = sc.run.dt
+        timeout = sc.robot.command_timeout
+        max_late = sc.robot.max_late
+        cmd_wall = -np.inf  # when the newest applied command arrived (monotonic)
+        newest_tick = -1
         stale_logged = False
+        late_run = 0
         self.publish()
         next_t = time.monotonic() + dt
         while not self.stop_event.is_set() and self.core.tick < self.max_ticks:
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            cmd = commands.drain()  # the newest valid command (undecodable ones are counted)
-            self.dropped = commands.dropped
+            wait_until(next_t)
+            k = self.core.tick
+            fresh: JointVelocityCommand | None = None
+            t_in = 0
+            for t_arr, cmd in inbox.take():
+                if cmd.tick > k:
+                    self.ahead_commands += 1  # for a tick not simulated yet: refused
+                    continue
+                if cmd.tick == k:
+                    t_in = t_arr
+                else:  # came after its deadline: its latency still counts
+                    self._stamp_late(cmd.tick, t_arr)
+                if cmd.tick > newest_tick:
+                    newest_tick = cmd.tick
+                    fresh = cmd
+            self.dropped = inbox.dropped
             now = time.monotonic()
-            if cmd is not None and cmd is not last:
-                last = cmd
-                cmd_dq, cmd_wall = cmd.dq, now
+            if fresh is not None:
+                cmd_wall = now
+            started = np.isfinite(cmd_wall)
+            late = t_in == 0 and started and not self.trace_over
+            self.timing.add(k, self._t_put, t_in, int(late))
+            if late:
+                self.late_commands += 1
+                late_run += 1
+                if late_run >= max_late:
+                    self.core.step(np.zeros(7), stale=True)  # stop the arm where it is
+                    self.publish()
+                    self.failure = (
+                        f"robot: {late_run} consecutive ticks without a command in time "
+                        f"(robot.max_late = {max_late}) at tick {k}: arm stopped"
+                    )
+                    log.error("%s", self.failure)
+                    raise ServiceError(self.failure)
+            else:
+                late_run = 0
             stale = now - cmd_wall > timeout
-            if stale and not stale_logged and np.isfinite(cmd_wall):
+            if stale and not stale_logged and started:
                 self.stale_events += 1
                 log.warning(
                     "command stale (> %.0f ms) at tick %d: zero velocity applied",
-                    timeout * 1e3, self.core.tick,
+                    timeout * 1e3, k,
                 )  # fmt: skip
             stale_logged = stale
-            self.core.step(np.zeros(7) if stale else cmd_dq, stale=stale)
+            if stale:
+                self.core.step(np.zeros(7), stale=True)
+            else:
+                self.core.step(fresh.dq if fresh is not None else None)  # None: hold
             self.publish()
             next_t += dt
             if time.monotonic() > next_t:
@@ -179,6 +265,20 @@ class SimNode(NodeBase):
                 if time.monotonic() > next_t + 10 * dt:  # far behind: resynchronise
                     next_t = time.monotonic() + dt
         return self._end_of_time()
+
+
+SLEEP_MARGIN_S = float(os.environ.get("FORCETRACE_SLEEP_MARGIN", "2e-4"))  # s polled before a tick
+
+
+def wait_until(t_mono: float) -> None:
+    """Sleep until ``time.monotonic()`` reaches ``t_mono``, the last SLEEP_MARGIN_S polled
+    (yielding the CPU): a sleep overshoots by 50-250 us on this kind of VM (p50-p99,
+    measured), a poll by ~0-100 us."""
+    delay = t_mono - time.monotonic() - SLEEP_MARGIN_S
+    if delay > 0:
+        time.sleep(delay)
+    while time.monotonic() < t_mono:
+        os.sched_yield()
 
 
 def main(cfg: NodeConfig) -> int:
