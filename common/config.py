@@ -251,6 +251,14 @@ class RobotConfig:
     # arm and end the run (the FCI stops on a burst; a late command is not applied in time,
     # the previous one is held meanwhile, as the Franka controller extrapolates)
     max_late: int = 100
+    # actuator-boundary limits, the robot's own (defence in depth behind the controller's):
+    # the contact force from the F/T reading minus the tool's weight [N] (0: auto, above the
+    # controller's own limit: max(3 task.force, task.force + 5) + 3 N), never above
+    # ``force_cap``; and a workspace box: the nominal part's box and the start pose, grown by
+    # ``workspace_margin`` [m]. Exceeded: zero velocity, a short retract, the run ends (exit 1).
+    max_force: float = 0.0
+    force_cap: float = 50.0
+    workspace_margin: float = 0.1
 
     def __post_init__(self) -> None:
         _check(
@@ -265,6 +273,11 @@ class RobotConfig:
         _non_negative("robot.armature", self.armature)
         _in_range("robot.delay", self.delay, 0.0, 0.1)
         _in_range("robot.packet_loss", self.packet_loss, 0.0, 0.5)
+        _in_range("robot.max_force", self.max_force, 0.0, 1000.0)
+        _in_range("robot.force_cap", self.force_cap, 0.5, 1000.0)
+        _in_range("robot.workspace_margin", self.workspace_margin, 0.02, 2.0)
+        _check("robot.max_force", self.max_force <= self.force_cap,
+               f"must be <= robot.force_cap ({self.force_cap}), got {self.max_force}")  # fmt: skip
         _check("robot.max_late", type(self.max_late) is int and 1 <= self.max_late <= 100_000,
                f"must be an integer in [1, 100000], got {self.max_late!r}")  # fmt: skip
         _check_joint_limits(self.q0)
@@ -277,6 +290,9 @@ class ControllerConfig:
     # the estimate is of tick k-1 (the estimator runs beside the controller): extrapolate the
     # normal one tick along its rate (benchmarks/bench_loop.py measures both)
     predict_estimate: bool = True
+    # s: in contact, an estimate older than this (the estimator stalled or died) is a fault:
+    # the probe retracts and the run ends, naming it (real time; lockstep waits instead)
+    estimate_timeout: float = 0.05
     k_ee: float = 30.0  # 1/s, position feedback inside v_des (approach and trace)
     k_i: float = 60.0  # 1/s^2, integral precision term on the motion-projected error
     k_adm: float = 0.01  # (m/s)/N, admittance gain
@@ -319,6 +335,7 @@ class ControllerConfig:
         for name in ("k_i", "k_f", "alpha", "alpha_free", "k_posture", "damping", "settle_time"):
             _non_negative(f"controller.{name}", getattr(self, name))
         _in_range("controller.k_adm", self.k_adm, 1e-5, 0.1)
+        _in_range("controller.estimate_timeout", self.estimate_timeout, 0.005, 10.0)
         _in_range("controller.approach_offset", self.approach_offset, 0.0, 0.05)
         _in_range("controller.approach_tolerance", self.approach_tolerance, 1e-5, 0.01)
         _in_range("controller.retract_distance", self.retract_distance, 0.0, 0.2)

@@ -114,6 +114,20 @@ class Surface:
         # cylinder: top half, along y
         return abs(x) < c.radius * math.sin(math.radians(80.0)) and abs(y) <= c.length / 2
 
+    def extent_base(self, n: int = 25) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) corners [m] of the base-frame box around the top surface, from an
+        n x n grid of its points (any kind of surface)."""
+        c = self.cfg
+        half = max(c.size[0] / 2, c.size[1] / 2, c.radius, c.length / 2)
+        pts = [
+            self.to_base(np.array([x, y, self.height(x, y)]))
+            for x in np.linspace(-half, half, n)
+            for y in np.linspace(-half, half, n)
+            if self.contains_xy(x, y)
+        ]
+        arr = np.array(pts) if pts else self.p_base_wp[None, :]
+        return arr.min(axis=0), arr.max(axis=0)
+
     def height(self, x: float, y: float) -> float:
         """Surface z [m] at (x, y), workpiece frame."""
         c = self.cfg

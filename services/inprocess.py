@@ -66,7 +66,9 @@ def run_inprocess(scenario: Scenario) -> RunResult:
         if status.phase in TERMINAL_PHASES:
             break
         sim.step(cmd.dq)
+        if sim.stopped:  # the robot's own limit (force, workspace): as robot_sim's node does
+            break
     return RunResult(
         samples=samples, path=path, wall_s=time.perf_counter() - t0,
-        failure=run_failure(status, scenario.run.max_time),
+        failure=sim.fault or run_failure(status, scenario.run.max_time),
     )  # fmt: skip

@@ -47,6 +47,7 @@ from common.runfolder import Samples
 from common.transport import DEFAULT_LISTEN, ZenohArgs, free_port, open_session
 
 log = logging.getLogger(__name__)
+TICKING = ("robot_sim", "controller", "estimator")  # services whose heartbeat tick advances
 
 SERVICES = ("planner", "estimator", "controller", "robot_sim")
 STOP_GRACE_S = 1.5
@@ -91,6 +92,8 @@ class Recorder:
     phases: list[PhaseChange] = field(default_factory=list)
     done_event: threading.Event = field(default_factory=threading.Event)
     heartbeats: dict[str, int] = field(default_factory=dict)
+    beat_time: dict[str, float] = field(default_factory=dict)  # last heartbeat (monotonic)
+    tick_time: dict[str, float] = field(default_factory=dict)  # when its tick last moved
     stages: dict[str, str] = field(default_factory=dict)
     sim_tick: int = -1
     last_progress: float = field(default_factory=time.monotonic)
@@ -122,6 +125,10 @@ class Recorder:
                 stage = str(beat.get("stage", "running"))
             except Exception:
                 return
+            now = time.monotonic()
+            self.beat_time[service] = now
+            if self.heartbeats.get(service) != tick:
+                self.tick_time[service] = now
             self.heartbeats[service] = tick
             self.stages[service] = stage
             if service == "robot_sim" and tick != self.sim_tick:
@@ -142,10 +149,28 @@ class Recorder:
                 return msg.reason or "the controller reported a failure"
         return None
 
+    def silent_service(self, services: tuple[str, ...], stall: float) -> str | None:
+        """A service gone quiet while the loop goes on (real time: the robot ticks on its
+        clock whatever the others do): no heartbeat for ``stall`` s, or (a per-tick service)
+        its tick stuck for ``stall`` s while robot_sim's moved on."""
+        now = time.monotonic()
+        sim_moved = now - self.tick_time.get("robot_sim", now) < stall
+        for s in services:
+            if now - self.beat_time.get(s, now) > stall:
+                return f"{s}: no heartbeat for {now - self.beat_time[s]:.1f} s"
+            if s in TICKING and s != "robot_sim" and sim_moved:
+                if now - self.tick_time.get(s, now) > stall:
+                    return (
+                        f"{s}: stuck at tick {self.heartbeats.get(s)} for "
+                        f"{now - self.tick_time[s]:.1f} s while robot_sim went on to tick "
+                        f"{self.heartbeats.get('robot_sim')}"
+                    )
+        return None
+
     def stalled_service(self, services: tuple[str, ...]) -> str:
         """The service furthest behind by its heartbeat (the one the loop waits for)."""
-        known = {s: self.heartbeats.get(s, -2) for s in services}
-        return min(known, key=lambda s: known[s])
+        known = {s: self.heartbeats.get(s, -2) for s in services if s in TICKING}
+        return min(known, key=lambda s: known[s]) if known else services[0]
 
     def describe(self, services: tuple[str, ...]) -> str:
         """Each service's last heartbeat: its tick and stage, or that none arrived."""
@@ -376,6 +401,14 @@ class Launcher:
                         )  # fmt: skip
                         break
                     continue
+                silent = rec.silent_service(self.services, stall)
+                if silent is not None:
+                    culprit = silent.split(":", 1)[0]
+                    failure = RunFailed(
+                        culprit, f"stopped answering ({silent.split(': ', 1)[1]}; heartbeats: "
+                        f"{rec.describe(self.services)})", tail(self.logs[culprit]),
+                    )  # fmt: skip
+                    break
                 if time.monotonic() - rec.last_progress > stall:
                     culprit = rec.stalled_service(self.services)
                     others = "".join(

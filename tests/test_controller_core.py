@@ -208,3 +208,28 @@ def test_estimate_of_the_previous_tick_drives_the_same_trace() -> None:
     m = compute_metrics(samples_columns(res.samples), res.path, sc.run.dt)
     assert m["lateral_error_rms_mm"] <= 3 * 0.0048 and m["normal_error_rms_deg"] <= 3 * 0.078
     assert m["no_contact_ticks"] == 0
+
+
+def test_a_stalled_estimator_ends_the_trace_named() -> None:
+    """In contact, an estimate older than controller.estimate_timeout (50 ms) is a fault:
+    the probe retracts and the run fails naming the estimator, instead of tracing on a
+    frozen normal."""
+    sc = load_scenario("plate_line")
+    planner = PlannerCore(sc)
+    ctl = ControllerCore.from_path(sc, planner.path.to_msg())
+    sim = SimCore(sc)
+    est = None
+    frozen_at = None
+    for _ in range(20000):
+        st = sim.state()
+        cmd, status = ctl.step(st, est)
+        if status.phase == "trace" and frozen_at is None and st.tick - ctl.trace_tick > 200:
+            frozen_at = st.tick  # the estimator stops here: est keeps its last tick
+        if frozen_at is None:
+            est = _estimate(st.tick, ctl.n0)
+        if status.fault:
+            break
+        sim.step(cmd.dq)
+    assert frozen_at is not None and "estimate_timeout" in status.fault, status.fault
+    assert status.phase == "retract"
+    assert 50 <= st.tick - frozen_at <= 53  # caught at the timeout, not later

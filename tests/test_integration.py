@@ -169,11 +169,12 @@ def _start(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen[str], str, Pat
 
 
 def _wait_under_way(out: Path, seconds: float = 60.0) -> None:
-    """Until the loop runs (the controller got the path), however slow the start-up."""
+    """Until the loop runs (the controller got the trajectory and planned the approach),
+    however slow the start-up."""
     log = out / "logs" / "controller.log"
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
-        if log.is_file() and "path received" in log.read_text(errors="replace"):
+        if log.is_file() and "approach planned" in log.read_text(errors="replace"):
             return
         time.sleep(0.1)
     raise AssertionError(f"the loop did not start within {seconds} s")

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from common.config import Scenario
+from common.config import Scenario, load_scenario
 from common.geometry import angle_between_deg
 from common.kinematics import ArmKinematics
 from services.robot_sim.core import SimCore
@@ -134,3 +134,49 @@ def test_same_seed_same_noise_other_seed_other_noise() -> None:
     assert np.array_equal(a.state().wrench_s, b.state().wrench_s)
     assert not np.array_equal(a.state().wrench_s, c.state().wrench_s)
     assert math.isfinite(a.state().wrench_s.sum())
+
+
+def _tip_velocity_command(sim: SimCore, v: np.ndarray) -> np.ndarray:
+    sim._kin.update(sim.data.qpos[:7].copy())
+    Jv = sim._kin.tip_jacobian()[:3]
+    return Jv.T @ np.linalg.solve(Jv @ Jv.T + 1e-6 * np.eye(3), v)
+
+
+def test_the_robot_stops_and_retracts_at_its_own_force_limit() -> None:
+    """Whoever commands it, the robot pushes no harder than robot.max_force (auto: above the
+    controller's own limit): it stops, retracts along the measured force and ignores every
+    command after; the reason names the limit."""
+    sc = load_scenario("plate_line")
+    sim = SimCore(sc)
+    assert sim.guard.max_force == pytest.approx(10.0)  # max(3 * 2, 2 + 5) + 3
+    peak, z_trip = 0.0, None
+    for _ in range(4000):
+        if sim.fault and z_trip is None:
+            z_trip = float(sim.data.site_xpos[sim._tip_site][2])
+        sim.step(_tip_velocity_command(sim, np.array([0.0, 0.0, -0.05])))
+        peak = max(peak, sim.truth().f_n)
+        if sim.stopped:
+            break
+    assert sim.stopped and "robot.max_force" in sim.fault, sim.fault
+    assert peak < 1.5 * sim.guard.max_force, peak  # caught early, not at 66 N
+    z_end = float(sim.data.site_xpos[sim._tip_site][2])
+    assert z_trip is not None and z_end > z_trip + 0.003  # it backed off ~5 mm
+    for _ in range(200):  # commands are ignored now
+        sim.step(_tip_velocity_command(sim, np.array([0.0, 0.0, -0.05])))
+    assert sim.truth().f_n < 0.5
+    assert abs(float(sim.data.site_xpos[sim._tip_site][2]) - z_end) < 1e-4
+
+
+def test_the_robot_stops_when_the_tip_leaves_its_workspace_box() -> None:
+    sc = load_scenario("plate_line", ["robot.workspace_margin=0.05"])
+    sim = SimCore(sc)
+    for _ in range(3000):
+        sim.step(_tip_velocity_command(sim, np.array([0.0, 0.08, 0.0])))  # sideways, away
+        if sim.stopped:
+            break
+    assert sim.stopped and "workspace box" in sim.fault, sim.fault
+    tip = sim.data.site_xpos[sim._tip_site]
+    assert tip[1] < sim.guard.box_hi[1] + 0.01  # stopped within a few mm of the box
+    dq = sim.data.qvel[:7].copy()
+    sim.step(_tip_velocity_command(sim, np.array([0.0, 0.08, 0.0])))
+    assert np.abs(sim.data.qvel[:7]).max() <= np.abs(dq).max() + 1e-6  # not moving on

@@ -252,6 +252,7 @@ class ControllerCore:
         est_n = self._predicted_normal(tick, est)
         n = self._normal_in_use(est_n, sp)
         self._check_force(tick, state, f_s, x_ee, n)
+        self._check_estimate_age(tick, est, x_ee, n)
         n = self._normal_in_use(est_n, sp)  # a fault may have changed the phase
         x_cnt_hat = x_ee + ToolModel.lever(n, self.radius)  # eq. 6 with d = -r
         f_n = float(np.dot(f_s, n))
@@ -311,6 +312,21 @@ class ControllerCore:
         if self._n_nom_prev is not None:
             self._omega_ff = cross3(sp.n_nom, (sp.n_nom - self._n_nom_prev) / self.dt)
         self._n_nom_prev = np.asarray(sp.n_nom, dtype=float).copy()
+
+    def _check_estimate_age(
+        self, tick: int, est: Estimate | None, x_ee: np.ndarray, n: np.ndarray
+    ) -> None:
+        """In contact the estimate must be fresh: an estimator that stalled or died ends the
+        trace (retract), named, instead of the probe following a frozen normal."""
+        if self.fault or self.phase not in ("seek", "press", "trace"):
+            return
+        age = (tick - (est.tick if est is not None else -1)) * self.dt
+        if age > self.cfg.estimate_timeout:
+            self._fail(
+                tick, f"{self.phase}: no estimate for {age * 1e3:.0f} ms "
+                f"(controller.estimate_timeout {self.cfg.estimate_timeout * 1e3:.0f} ms): the "
+                "estimator stalled", x_ee, n,
+            )  # fmt: skip
 
     def _check_force(
         self, tick: int, state: RobotState, f_s: np.ndarray, x_ee: np.ndarray, n: np.ndarray

@@ -28,6 +28,42 @@ LIMIT_MARGIN = 0.01  # rad kept free inside each joint limit
 MAX_TRACKING_ERROR = 0.05  # rad, the joint reference never runs further ahead than this
 
 
+RETRACT_SPEED = 0.02  # m/s, the robot's own retract after a limit
+RETRACT_DISTANCE = 0.005  # m
+FORCE_TAU = 0.005  # s, low-pass of the measured contact force for the force limit
+
+
+class ActuatorGuard:
+    """The robot's limits: contact force (from the F/T reading, low-passed) and a workspace
+    box; ``check`` returns why a limit is exceeded ("" while none is)."""
+
+    def __init__(self, scenario: Scenario, tip_start_w: np.ndarray) -> None:
+        rc, f = scenario.robot, scenario.task.force
+        auto = max(3.0 * f, f + 5.0) + 3.0  # above the controller's own limit
+        self.max_force = min(rc.max_force or auto, rc.force_cap)
+        lo, hi = Surface(scenario.workpiece).extent_base()
+        lo, hi = np.minimum(lo, tip_start_w), np.maximum(hi, tip_start_w)
+        self.box_lo = lo - rc.workspace_margin
+        self.box_hi = hi + rc.workspace_margin
+        self._a = scenario.run.dt / (FORCE_TAU + scenario.run.dt)
+        self._f_lp = 0.0
+
+    def check(self, f_w: np.ndarray, tip_w: np.ndarray) -> str:
+        self._f_lp += self._a * (float(np.linalg.norm(f_w)) - self._f_lp)
+        if self._f_lp > self.max_force:
+            return (
+                f"contact force {self._f_lp:.1f} N over the robot's limit {self.max_force:.1f} N "
+                "(robot.max_force)"
+            )
+        if np.any(tip_w < self.box_lo) or np.any(tip_w > self.box_hi):
+            return (
+                f"tip {np.round(tip_w, 3).tolist()} m left the workspace box "
+                f"{np.round(self.box_lo, 3).tolist()}..{np.round(self.box_hi, 3).tolist()} m "
+                "(robot.workspace_margin)"
+            )
+        return ""
+
+
 class SimCore:
     """One simulated robot cell. ``step(dq_cmd)`` advances one tick of ``run.dt``."""
 
@@ -72,6 +108,10 @@ class SimCore:
         self.last_clamped = False
         self.last_stale = False
         mujoco.mj_forward(m, self.data)
+        self.guard = ActuatorGuard(scenario, self.data.site_xpos[self._tip_site].copy())
+        self.fault = ""  # why the robot stopped itself ("" while it has not)
+        self._retract_ticks = 0
+        self._retract_v = np.zeros(3)
 
     # ---------------------------------------------------------------------------------------
     @property
@@ -105,10 +145,15 @@ class SimCore:
                 stale = True
         d = self.data
         q = d.qpos[:7]
+        if not self.fault:
+            self._check_limits()
+        if self.fault:  # the robot's own stop: commands are ignored from now on
+            dq_cmd, stale = self._retract_command(q), False
+            self.command_path.reset()
         if stale:
             self.command_path.reset()
             dq_cmd = np.zeros(7)
-        else:
+        elif not self.fault:
             dq_cmd = self.command_path.push(dq_cmd)
         if stale and not self.last_stale:
             self.q_ref = q.copy()  # stop where the arm is, not where the last command led
@@ -129,6 +174,47 @@ class SimCore:
         mujoco.mj_step(self.model, d)
         self.tick += 1
         self.sensor.advance()
+
+    # --- the robot's own limits (what a driver for a real arm does at its boundary) --------
+    def _check_limits(self) -> None:
+        """Force and workspace limits on what the robot itself measures: the F/T reading
+        minus the tool's weight (low-passed over 5 ms), and the tip position."""
+        d = self.data
+        R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
+        # the reading of this tick (the one state() reported: a sample is drawn once per index)
+        reading = self.sensor.read(self.true_wrench_s(), self.time)
+        f_w = R_ws @ reading[:3] - self._tool_mass * GRAVITY_W
+        tip = d.site_xpos[self._tip_site]
+        reason = self.guard.check(f_w, tip)
+        if reason:
+            self.fault = f"robot: {reason} at tick {self.tick}: stopped and retracted"
+            log.error("%s", self.fault)
+            f = float(np.linalg.norm(f_w))
+            # away from what pushes the probe (a force fault), else stay where it is
+            if "force" in reason and f > 0:
+                # back off the tip spring's deflection at this force and RETRACT_DISTANCE more
+                dist = f / self.scenario.probe.stiffness + RETRACT_DISTANCE
+                self._retract_v = (f_w / f) * RETRACT_SPEED
+                self._retract_ticks = int(dist / RETRACT_SPEED / self.dt)
+            else:  # out of the workspace: stop where it is
+                self._retract_v = np.zeros(3)
+                self._retract_ticks = 0
+            self.q_ref = d.qpos[:7].copy()
+
+    def _retract_command(self, q: np.ndarray) -> np.ndarray:
+        """The robot's own retract after a limit: the tip along ``_retract_v`` for
+        RETRACT_DISTANCE (damped least squares on the tip Jacobian), then at rest."""
+        if self._retract_ticks <= 0 or not np.any(self._retract_v):
+            return np.zeros(7)
+        self._retract_ticks -= 1
+        self._kin.update(q)
+        Jv = self._kin.tip_jacobian()[:3]
+        return Jv.T @ np.linalg.solve(Jv @ Jv.T + 1e-4 * np.eye(3), self._retract_v)
+
+    @property
+    def stopped(self) -> bool:
+        """The robot stopped itself after a limit and its retract is over."""
+        return bool(self.fault) and self._retract_ticks <= 0
 
     # ---------------------------------------------------------------------------------------
     def true_wrench_s(self) -> np.ndarray:

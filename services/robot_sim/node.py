@@ -144,11 +144,18 @@ class SimNode(NodeBase):
                 self.core.step(cmd.dq)
                 self.publish()
                 self._progress = time.monotonic()
+            self._check_stopped()
         self.dropped = commands.dropped
         if self._failure:
             self.failure = self._failure
             raise ServiceError(self._failure)
         return self._end_of_time()
+
+    def _check_stopped(self) -> None:
+        """The robot stopped itself at a limit (force, workspace) and retracted: end the run."""
+        if self.core.stopped:
+            self.failure = self.core.fault
+            raise ServiceError(self.failure)
 
     def _end_of_time(self) -> int:
         """The loop left: if run.max_time was reached, that is a failure of the run."""
@@ -259,6 +266,7 @@ class SimNode(NodeBase):
             else:
                 self.core.step(fresh.dq if fresh is not None else None)  # None: hold
             self.publish()
+            self._check_stopped()
             next_t += dt
             if time.monotonic() > next_t:
                 self.late_ticks += 1
