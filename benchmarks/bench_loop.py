@@ -57,7 +57,8 @@ def table(rows: list[tuple[str, float, str, dict]]) -> str:
 
 # variant name -> (environment of every service, scenario overrides); "baseline" = defaults
 VARIANTS: dict[str, tuple[dict[str, str], list[str]]] = {
-    "baseline (spin 1 ms on the chain)": ({}, []),
+    "baseline (spin 1 ms on the chain, controller pinned)": ({}, []),
+    "no CPU pinning": ({"FORCETRACE_AFFINITY": ""}, []),
     "no spin (block at once)": ({}, ["run.spin_wait=0"]),
     "spin 2 ms": ({}, ["run.spin_wait=0.002"]),
     "ZENOH_RUNTIME rx: 1 thread": ({"ZENOH_RUNTIME": "(rx: (worker_threads: 1))"}, []),
@@ -65,9 +66,6 @@ VARIANTS: dict[str, tuple[dict[str, str], list[str]]] = {
     "gc off in the loop": ({"FORCETRACE_GC": "off"}, []),
     "nice -10 for robot_sim + controller": ({"FORCETRACE_PRIORITY": "nice"}, []),
     "SCHED_FIFO for robot_sim + controller": ({"FORCETRACE_PRIORITY": "fifo"}, []),
-    "CPU affinity sim:0 ctl:1 est:0": (
-        {"FORCETRACE_AFFINITY": "robot_sim:0,controller:1,estimator:0,planner:0"}, [],
-    ),
     "robot_sim sleeps to the tick (no 0.2 ms poll)": ({"FORCETRACE_SLEEP_MARGIN": "0"}, []),
 }  # fmt: skip
 
@@ -175,7 +173,7 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     reps = args.reps or (2 if args.quick else 3)
-    variants = list(VARIANTS)[:3] if args.quick else list(VARIANTS)
+    variants = list(VARIANTS)[:4] if args.quick else list(VARIANTS)
     if args.transport:
         sys.stdout.write(transport("dome_arc", reps, variants) + "\n\n")
         sys.stdout.write(realtime("dome_arc", 2 if args.quick else 5) + "\n")

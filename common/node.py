@@ -376,6 +376,12 @@ def tune_process(service: str) -> None:
     prio = os.environ.get("FORCETRACE_PRIORITY", "none")
     if service in CRITICAL_SERVICES and prio != "none":
         raise_priority(prio)
+    pin_process(service)
+
+
+def pin_process(service: str) -> None:
+    """Pin this process to the CPUs ``FORCETRACE_AFFINITY`` (``service:cpu+cpu,...``) gives
+    ``service`` (the launcher sets a default: services.launcher.default_affinity)."""
     spec = os.environ.get("FORCETRACE_AFFINITY", "")
     for item in filter(None, spec.split(",")):
         name, _, cpus = item.partition(":")

@@ -106,10 +106,14 @@ class Trajectory:
     def setpoint(self, tick: int, trace_tick: int) -> Setpoint:
         """Setpoint of ``tick``; ``trace_tick`` is the first trace tick (-1: not yet)."""
         t = (tick - trace_tick) * self.dt if trace_tick >= 0 else 0.0
+        return self.setpoint_at(tick, t, trace_tick >= 0)
+
+    def setpoint_at(self, tick: int, t: float, started: bool = True) -> Setpoint:
+        """Setpoint ``t`` [s] into the trajectory, labelled ``tick``."""
         s, sdot = self.profile.at(t)
         p, tangent, n = self.sample(s)
         return Setpoint.unchecked(
             tick=tick, stamp=tick * self.dt, wall_ns=0, x_des=p, v_des=sdot * tangent,
             n_nom=n, s=float(s), length=self.length,
-            done=trace_tick >= 0 and t >= self.duration,
+            done=started and t >= self.duration,
         )  # fmt: skip

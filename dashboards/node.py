@@ -23,7 +23,15 @@ from common.config import load_scenario
 from common.errors import MessageError
 from common.keys import Keys, default_namespace
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
-from common.node import NodeBase, NodeConfig, build_parser, query_bulk, serve, setup_logging
+from common.node import (
+    NodeBase,
+    NodeConfig,
+    build_parser,
+    pin_process,
+    query_bulk,
+    serve,
+    setup_logging,
+)
 from common.transport import zenoh_args_from
 from dashboards.live import DashboardCore
 
@@ -126,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--web-port", type=int, default=0)
     args = parser.parse_args(argv)
     setup_logging(args.log_level, "dashboard")
+    pin_process("dashboard")  # off the controller's CPU in a local run (FORCETRACE_AFFINITY)
     if not (args.spawn or args.viewer_url or args.serve or args.save):
         args.spawn = bool(os.environ.get("DISPLAY"))
         args.serve = not args.spawn

@@ -49,6 +49,27 @@ from common.transport import DEFAULT_LISTEN, ZenohArgs, free_port, open_session
 log = logging.getLogger(__name__)
 TICKING = ("robot_sim", "controller", "estimator")  # services whose heartbeat tick advances
 
+
+def default_affinity(cpus: set[int] | None = None) -> str:
+    """CPU pinning for a local run (``FORCETRACE_AFFINITY``, see ``common.node``): the
+    controller on a CPU of its own, the others on the rest; with 4 CPUs or more robot_sim gets
+    one too. The two ends of the per-tick chain then wake on their own warm CPUs, and the
+    estimator fills robot_sim's CPU while robot_sim waits for the command: +28 % lockstep
+    speed on this 2-core machine (benchmarks/bench_loop.py --transport). One CPU: none."""
+    cpus = sorted(cpus if cpus is not None else os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return ""
+    ctl, rest = cpus[-1], cpus[:-1]
+    if len(cpus) >= 4:
+        sim, rest = rest[-1], rest[:-1]
+    else:
+        sim = None
+    others = "+".join(str(c) for c in rest)
+    parts = [f"controller:{ctl}", f"robot_sim:{sim if sim is not None else others}"]
+    parts += [f"{s}:{others}" for s in ("estimator", "planner", "dashboard")]
+    return ",".join(parts)
+
+
 SERVICES = ("planner", "estimator", "controller", "robot_sim")
 STOP_GRACE_S = 1.5
 START_TIMEOUT_S = 60.0  # imports and model builds on a loaded machine
@@ -306,6 +327,7 @@ class Launcher:
             ]  # fmt: skip
         fh = self.logs[name].open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.setdefault("FORCETRACE_AFFINITY", default_affinity())
         self.procs[name] = subprocess.Popen(
             cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             preexec_fn=_pdeathsig, env=env,

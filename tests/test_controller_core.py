@@ -233,3 +233,38 @@ def test_a_stalled_estimator_ends_the_trace_named() -> None:
     assert frozen_at is not None and "estimate_timeout" in status.fault, status.fault
     assert status.phase == "retract"
     assert 50 <= st.tick - frozen_at <= 53  # caught at the timeout, not later
+
+
+def test_after_a_hold_the_trace_resumes_from_the_arm_without_a_lurch() -> None:
+    """0.5 s of stale-command stop mid-trace (a paused service): the trajectory clock
+    follows the arm, so the trace resumes from where the arm is: no contact lost, the tip
+    never faster than 1.5 x the path speed, and the trace completes (the reported lurch was
+    116 mm/s at 15 mm/s after a 7.5 mm gap)."""
+    sc = load_scenario("plate_line")
+    planner = PlannerCore(sc)
+    ctl = ControllerCore.from_path(sc, planner.path.to_msg())
+    sim = SimCore(sc)
+    est: Estimate | None = None
+    hold = None
+    balls, contact = [], []
+    status = None
+    for _ in range(40000):
+        st = sim.state()
+        cmd, status = ctl.step(st, est)
+        est = _estimate(st.tick, ctl.n0)
+        if status.phase in ("done", "failed"):
+            break
+        if status.phase == "trace":
+            truth = sim.truth()
+            balls.append(truth.ball_pos_w.copy())
+            contact.append(truth.in_contact)
+            if hold is None and st.tick - ctl.trace_tick == 1000:
+                hold = st.tick
+        held = hold is not None and hold <= st.tick < hold + 500
+        sim.step(np.zeros(7), stale=True) if held else sim.step(cmd.dq)
+    assert status is not None and status.phase == "done", status.fault
+    assert hold is not None and all(contact)
+    b = np.array(balls)
+    speed = np.linalg.norm(b[10:] - b[:-10], axis=1) / (10 * sc.run.dt)
+    assert speed.max() <= 1.5 * sc.path.speed, speed.max()
+    assert ctl._time_debt_ticks > 300  # the clock waited for the arm most of the hold

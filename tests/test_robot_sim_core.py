@@ -44,7 +44,7 @@ def test_pinocchio_and_mujoco_agree_on_the_tip() -> None:
 
 
 def test_commands_are_clamped_to_velocity_and_position_limits() -> None:
-    sim = SimCore(Scenario())
+    sim = SimCore(load_scenario("dome_arc", ["robot.workspace_margin=2.0"]))  # far from the part
     big = np.array([10.0, -10.0, 0.1, 5.0, -0.2, 9.0, 0.0])
     sim.step(big)
     st = sim.state()

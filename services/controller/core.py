@@ -70,6 +70,8 @@ ALIGN_DAMPING = 0.02  # damped least squares of the alignment task (rad/s scale)
 COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
 COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
 COLLISION_TAU = 0.03  # s, low-pass of the reading for the collision test
+LAG_FREE = 2e-4  # m: the trajectory clock runs freely while the arm lags less than this
+LAG_STOP = 5e-4  # m: ... and stands still from this lag on (it follows the arm)
 PREDICT_MAX_TICKS = 5  # the estimated normal is extrapolated this many ticks at most
 
 
@@ -162,6 +164,7 @@ class ControllerCore:
         self._eye6 = np.eye(6)
         self._eye7 = np.eye(7)
         self._inv_dq_max = 1.0 / self.kin.dq_max
+        self.feedback_speed_max = max(0.5 * scenario.path.speed, 0.002)  # m/s
         self._lambda2 = cfg.damping**2
 
     # --- phase machine ---------------------------------------------------------------------
@@ -202,6 +205,33 @@ class ControllerCore:
         return move
 
     _plan_error = ""
+    _time_debt_ticks = 0.0  # trace ticks the trajectory clock was held back (arm behind)
+    _robot_held = False
+    _last_sp: Setpoint | None = None
+    _last_x_cnt: np.ndarray | None = None
+
+    def _trajectory_setpoint(self, tick: int) -> Setpoint:
+        """The trajectory's setpoint for ``tick`` on a clock that follows the arm: while the
+        contact point lags the setpoint along the path by more than LAG_FREE (after a hold:
+        stale commands, a paused service), the clock slows, and stops at LAG_STOP, so the
+        trace resumes from where the arm is instead of chasing where the clock says. In a
+        normal trace the lag is ~0.01 mm and the clock is the tick count, exactly."""
+        assert self.trajectory is not None
+        sp, x = self._last_sp, self._last_x_cnt
+        if self._robot_held:
+            self._time_debt_ticks += 1.0
+        elif sp is not None and x is not None:
+            speed = norm3(sp.v_des)
+            if speed > 1e-9:
+                lag = float(np.dot(sp.x_des - x, sp.v_des)) / speed
+                if lag > LAG_FREE:
+                    self._time_debt_ticks += min((lag - LAG_FREE) / (LAG_STOP - LAG_FREE), 1.0)
+        t = (tick - self.trace_tick) * self.dt
+        if self._time_debt_ticks:
+            t -= self._time_debt_ticks * self.dt
+        sp = self.trajectory.setpoint_at(tick, t)
+        self._last_sp = sp
+        return sp
 
     def prepare(self, q: np.ndarray) -> None:
         """Plan the approach from the arm's configuration ``q`` [rad] (seconds of IK): a node
@@ -233,8 +263,11 @@ class ControllerCore:
         setpoint (from the trajectory when none is given; only the trace phase uses it)."""
         cfg = self.cfg
         tick = state.tick
+        # the robot held the arm (a stale-command stop): it did not execute our commands, so
+        # neither the integrators nor the trajectory clock may run on meanwhile
+        self._robot_held = state.stale
         if sp is None and self.trajectory is not None and self.phase == "trace":
-            sp = self.trajectory.setpoint(tick, self.trace_tick)
+            sp = self._trajectory_setpoint(tick)
         q = state.q
         self.kin.update(q)
         p_tip, R_tip = self.kin.tip_pose()
@@ -255,6 +288,7 @@ class ControllerCore:
         self._check_estimate_age(tick, est, x_ee, n)
         n = self._normal_in_use(est_n, sp)  # a fault may have changed the phase
         x_cnt_hat = x_ee + ToolModel.lever(n, self.radius)  # eq. 6 with d = -r
+        self._last_x_cnt = x_cnt_hat
         f_n = float(np.dot(f_s, n))
         in_trace = self.phase == "trace" and sp is not None
         self._update_feedforward(sp if in_trace else None)
@@ -457,7 +491,13 @@ class ControllerCore:
         Omega_f = n[:, None] * n[None, :]
         Omega_m = self._eye - Omega_f
         e_m = Omega_m @ (x_des - x_cnt_hat)
-        v_des = v_path + cfg.k_ee * e_m
+        # the position feedback's own speed is capped: after a hold it closes the gap at
+        # most at half the path speed, no lurch (a normal trace needs ~0.2 mm/s of it)
+        fb = cfg.k_ee * e_m
+        fb_speed = norm3(fb)
+        if fb_speed > self.feedback_speed_max:
+            fb = fb * (self.feedback_speed_max / fb_speed)
+        v_des = v_path + fb
         f_err = self.f_des - f_n
         v_adm = -cfg.k_adm * f_err * n
         f_contact = self._f_contact(f_n)
@@ -480,7 +520,7 @@ class ControllerCore:
                 )  # fmt: skip
             elif self._elapsed(tick) > seek_time_max:
                 self._fail(tick, f"seek: no contact after {self._elapsed(tick):.1f} s", x_ee, n)
-        else:
+        elif not self._robot_held:  # no wind-up while the robot holds the arm
             self._f_int = min(
                 max(self._f_int + f_err * self.dt, -FORCE_INTEGRAL_MAX), FORCE_INTEGRAL_MAX
             )
@@ -513,7 +553,10 @@ class ControllerCore:
                 self._retract_from = x_ee.copy()
                 self._retract_normal = np.asarray(n, dtype=float).copy()
                 self._enter("retract", tick)
-            elif self.trace_limit is not None and self._elapsed(tick) > self.trace_limit:
+            elif (
+                self.trace_limit is not None
+                and self._elapsed(tick) - self._time_debt_ticks * self.dt > self.trace_limit
+            ):
                 self._fail(
                     tick, f"trace: not done after {self._elapsed(tick):.1f} s (planned "
                     f"{(self.trace_limit - cfg.trace_time_margin) / 1.2:.1f} s)", x_ee, n,

@@ -163,7 +163,7 @@ class SimCore:
         )
         self.dq_applied = dq
         self.last_clamped = clamped
-        self.last_stale = stale
+        self.last_stale = stale or bool(self.fault)  # not executing commands either way
         if clamped:
             self.clamped_count += 1
         # servo: tau = kp (q_ref - q) + kd (dq - dq_meas) == kp * ctrl - kp q - kd dq_meas
