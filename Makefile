@@ -42,6 +42,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_loop.py
 	$(PY) benchmarks/bench_dashboard.py
 	$(PY) benchmarks/bench_envelope.py
+	$(PY) benchmarks/bench_speed.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

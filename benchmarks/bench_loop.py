@@ -57,13 +57,14 @@ def table(rows: list[tuple[str, float, str, dict]]) -> str:
 
 # variant name -> (environment of every service, scenario overrides); "baseline" = defaults
 VARIANTS: dict[str, tuple[dict[str, str], list[str]]] = {
-    "baseline (spin 1 ms on the chain, controller pinned)": ({}, []),
+    "defaults (spin 2 ms, pinned, gc.freeze, Zenoh rx 1 thread)": ({}, []),
     "no CPU pinning": ({"FORCETRACE_AFFINITY": ""}, []),
     "no spin (block at once)": ({}, ["run.spin_wait=0"]),
-    "spin 2 ms": ({}, ["run.spin_wait=0.002"]),
-    "ZENOH_RUNTIME rx: 1 thread": ({"ZENOH_RUNTIME": "(rx: (worker_threads: 1))"}, []),
-    "gc.freeze() after start-up": ({"FORCETRACE_GC": "freeze"}, []),
+    "spin 1 ms": ({}, ["run.spin_wait=0.001"]),
+    "Zenoh's default rx threads": ({"ZENOH_RUNTIME": "()"}, []),
+    "no gc.freeze()": ({"FORCETRACE_GC": "default"}, []),
     "gc off in the loop": ({"FORCETRACE_GC": "off"}, []),
+    "Unix sockets between services": ({"FORCETRACE_LOCAL_LINK": "unix"}, []),
     "nice -10 for robot_sim + controller": ({"FORCETRACE_PRIORITY": "nice"}, []),
     "SCHED_FIFO for robot_sim + controller": ({"FORCETRACE_PRIORITY": "fifo"}, []),
     "robot_sim sleeps to the tick (no 0.2 ms poll)": ({"FORCETRACE_SLEEP_MARGIN": "0"}, []),

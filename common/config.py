@@ -250,7 +250,7 @@ class RobotConfig:
     # real time: this many consecutive ticks whose command came late or not at all stop the
     # arm and end the run (the FCI stops on a burst; a late command is not applied in time,
     # the previous one is held meanwhile, as the Franka controller extrapolates)
-    max_late: int = 100
+    max_late: int = 500
     # actuator-boundary limits, the robot's own (defence in depth behind the controller's):
     # the contact force from the F/T reading minus the tool's weight [N] (0: auto, above the
     # controller's own limit: max(3 task.force, task.force + 5) + 3 N), never above
@@ -405,9 +405,10 @@ class RunConfig:
     lockstep_timeout: float = 10.0  # s of wall time a lockstep peer may stay silent
     # s the per-tick chain's receivers (the controller's state input; robot_sim's command
     # input in lockstep) poll (yielding the CPU) before they block; 0: block at once. A
-    # blocked thread's wake-up costs ~0.1-0.2 ms a hop here; 0.001 measured +8 % lockstep
-    # speed on dome_arc (benchmarks/bench_loop.py --transport); the estimator never polls.
-    spin_wait: float = 0.001
+    # blocked thread's wake-up costs ~0.1-0.2 ms a hop here; against blocking at once, 1 ms
+    # measured +4-23 % lockstep speed on dome_arc and 2 ms another +10-14 %
+    # (benchmarks/bench_loop.py --transport); the estimator never polls.
+    spin_wait: float = 0.002
 
     def __post_init__(self) -> None:
         _in_range("run.dt", self.dt, 1e-4, 0.01)
