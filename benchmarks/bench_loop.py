@@ -57,11 +57,11 @@ def table(rows: list[tuple[str, float, str, dict]]) -> str:
 
 # variant name -> (environment of every service, scenario overrides); "baseline" = defaults
 VARIANTS: dict[str, tuple[dict[str, str], list[str]]] = {
-    "defaults (spin 2 ms, pinned, gc.freeze, Zenoh rx 1 thread)": ({}, []),
+    "defaults (spin 2 ms, controller pinned, gc.freeze)": ({}, []),
     "no CPU pinning": ({"FORCETRACE_AFFINITY": ""}, []),
     "no spin (block at once)": ({}, ["run.spin_wait=0"]),
     "spin 1 ms": ({}, ["run.spin_wait=0.001"]),
-    "Zenoh's default rx threads": ({"ZENOH_RUNTIME": "()"}, []),
+    "ZENOH_RUNTIME rx: 1 thread": ({"ZENOH_RUNTIME": "(rx: (worker_threads: 1))"}, []),
     "no gc.freeze()": ({"FORCETRACE_GC": "default"}, []),
     "gc off in the loop": ({"FORCETRACE_GC": "off"}, []),
     "Unix sockets between services": ({"FORCETRACE_LOCAL_LINK": "unix"}, []),

@@ -403,8 +403,8 @@ class RunConfig:
     dt: float = 0.001  # s, control and simulation period
     max_time: float = 60.0  # s of simulated time before the run is cut
     lockstep_timeout: float = 10.0  # s of wall time a lockstep peer may stay silent
-    # s the per-tick chain's receivers (the controller's state input; robot_sim's command
-    # input in lockstep) poll (yielding the CPU) before they block; 0: block at once. A
+    # s the per-tick chain's receivers in lockstep (the controller's state input, robot_sim's
+    # command input) poll (yielding the CPU) before they block; 0: block at once. A
     # blocked thread's wake-up costs ~0.1-0.2 ms a hop here; against blocking at once, 1 ms
     # measured +4-23 % lockstep speed on dome_arc and 2 ms another +10-14 %
     # (benchmarks/bench_loop.py --transport); the estimator never polls.

@@ -220,9 +220,11 @@ class NodeBase:
     def channel(self, key: str, cls: Any, critical: bool = False) -> Any:
         """An input channel: FIFO in lockstep, a ring (newest wins) in real time.
         ``critical``: on the per-tick chain (the controller's state input), where
-        ``run.spin_wait`` polls before blocking; other inputs block at once."""
+        ``run.spin_wait`` polls before blocking in lockstep; other inputs block at once."""
         sc = self.cfg.scenario
-        spin = sc.run.spin_wait if critical else 0.0
+        # lockstep only: in real time the clock paces the loop, and a poll would take the
+        # CPU from the dashboard or a viewer on the same machine
+        spin = sc.run.spin_wait if critical and sc.mode == "lockstep" else 0.0
         return Channel(self.session, key, cls, self.track, ring=sc.mode != "lockstep", spin_s=spin)
 
     def follow_states(

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import random
 import socket
 from dataclasses import dataclass, field
@@ -135,14 +134,8 @@ def make_config(args: ZenohArgs) -> zenoh.Config:
     return conf
 
 
-# One receive thread for Zenoh's rx runtime (the default is several): fewer threads to wake
-# per message on a small machine; with spin 2 ms and gc.freeze() it measured +12 % lockstep
-# speed on dome_arc here (benchmarks/bench_loop.py --transport). Read when Zenoh first starts
-# its runtimes, so it is set before the first session opens; an explicit ZENOH_RUNTIME wins.
-ZENOH_RUNTIME_DEFAULT = "(rx: (worker_threads: 1))"
-
-
 def open_session(args: ZenohArgs) -> zenoh.Session:
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)
+    # (ZENOH_RUNTIME with one rx thread measured +1-23 % lockstep speed, but with it the
+    # planner's path queryable stopped answering in some runs of the test suite: not used)
     log.debug("opening zenoh session: %s", args)
     return zenoh.open(make_config(args))

@@ -38,7 +38,10 @@ def test_web_viewer_shows_the_live_run(tmp_path: Path) -> None:
     env = dict(os.environ, RERUN_ANALYTICS="0")
     run = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(tmp_path / "run"),
-         "--namespace", ns, "--no-report", "--no-dashboard", "--listen", f"tcp/127.0.0.1:{zport}"],
+         "--namespace", ns, "--no-report", "--no-dashboard", "--listen", f"tcp/127.0.0.1:{zport}",
+         # as the demo: real time (no polling receivers: the browser needs the CPU), ~60 s
+         # of trace, so the run is still going when the page has loaded
+         "--set", "mode=realtime", "--set", "path.speed=0.002"],
         cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     dash = subprocess.Popen(

@@ -148,18 +148,17 @@ def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str
     tick not simulated yet is refused and counted."""
     with rig(namespace, "realtime", 5.0, None, max_late=30) as (node, pub, _, thread):
         dq = np.array([0.2, 0, 0, 0, 0, 0, 0])
+        pub.put(command(node.core.tick + 500, dq))  # ahead of the simulator
         t_end = time.monotonic() + 0.3
-        while time.monotonic() < t_end:
+        while time.monotonic() < t_end and thread.is_alive():
             pub.put(command(node.core.tick, dq))  # answers the tick now running: in time
             time.sleep(0.001)
-        pub.put(command(node.core.tick + 500, dq))  # ahead of the simulator
-        late_before = node.late_commands
         thread.join(timeout=5)  # no more commands: the burst ends the run
         assert not thread.is_alive()
         assert node.raised and "robot.max_late = 30" in str(node.raised[0])
         assert "max_late" in node.failure
         assert node.ahead_commands == 1
-        assert node.late_commands >= late_before + 25  # (the burst may start before the read)
+        assert node.late_commands >= 30
         st = node.core.state()
         assert st.stale and abs(st.dq_applied[0]) < 1e-9  # stopped, not holding 0.2 rad/s
         timing = node.timing.arrays()
