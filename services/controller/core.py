@@ -70,8 +70,6 @@ ALIGN_DAMPING = 0.02  # damped least squares of the alignment task (rad/s scale)
 COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
 COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
 COLLISION_TAU = 0.03  # s, low-pass of the reading for the collision test
-LAG_FREE = 2e-4  # m: the trajectory clock runs freely while the arm lags less than this
-LAG_STOP = 5e-4  # m: ... and stands still from this lag on (it follows the arm)
 PREDICT_MAX_TICKS = 5  # the estimated normal is extrapolated this many ticks at most
 
 
@@ -207,31 +205,23 @@ class ControllerCore:
     _plan_error = ""
     _time_debt_ticks = 0.0  # trace ticks the trajectory clock was held back (arm behind)
     _robot_held = False
-    _last_sp: Setpoint | None = None
-    _last_x_cnt: np.ndarray | None = None
+    _last_tick = -1
 
     def _trajectory_setpoint(self, tick: int) -> Setpoint:
-        """The trajectory's setpoint for ``tick`` on a clock that follows the arm: while the
-        contact point lags the setpoint along the path by more than LAG_FREE (after a hold:
-        stale commands, a paused service), the clock slows, and stops at LAG_STOP, so the
-        trace resumes from where the arm is instead of chasing where the clock says. In a
-        normal trace the lag is ~0.01 mm and the clock is the tick count, exactly."""
+        """The trajectory's setpoint for ``tick`` on a clock that stands still while the
+        robot holds the arm (a stale-command stop: a paused or late service; the ticks this
+        controller did not see because it was itself paused count too), so the trace
+        resumes from where the arm is instead of chasing where the clock says. In a normal
+        trace the clock is the tick count, exactly. (A clock slowed by the measured lag was
+        tried: a biased contact estimate, e.g. a fixed normal, reads as lag and stalled it.)"""
         assert self.trajectory is not None
-        sp, x = self._last_sp, self._last_x_cnt
-        if self._robot_held:
-            self._time_debt_ticks += 1.0
-        elif sp is not None and x is not None:
-            speed = norm3(sp.v_des)
-            if speed > 1e-9:
-                lag = float(np.dot(sp.x_des - x, sp.v_des)) / speed
-                if lag > LAG_FREE:
-                    self._time_debt_ticks += min((lag - LAG_FREE) / (LAG_STOP - LAG_FREE), 1.0)
+        if self._robot_held and self._last_tick >= 0:
+            self._time_debt_ticks += max(tick - self._last_tick, 1)
+        self._last_tick = tick
         t = (tick - self.trace_tick) * self.dt
         if self._time_debt_ticks:
             t -= self._time_debt_ticks * self.dt
-        sp = self.trajectory.setpoint_at(tick, t)
-        self._last_sp = sp
-        return sp
+        return self.trajectory.setpoint_at(tick, t)
 
     def prepare(self, q: np.ndarray) -> None:
         """Plan the approach from the arm's configuration ``q`` [rad] (seconds of IK): a node
@@ -288,7 +278,6 @@ class ControllerCore:
         self._check_estimate_age(tick, est, x_ee, n)
         n = self._normal_in_use(est_n, sp)  # a fault may have changed the phase
         x_cnt_hat = x_ee + ToolModel.lever(n, self.radius)  # eq. 6 with d = -r
-        self._last_x_cnt = x_cnt_hat
         f_n = float(np.dot(f_s, n))
         in_trace = self.phase == "trace" and sp is not None
         self._update_feedforward(sp if in_trace else None)
