@@ -68,7 +68,8 @@ def node_budget(records: str | os.PathLike[str], skip: int = 200) -> list[tuple[
     est = load_timing(records, "estimator")
     if sim is None or ctl is None:
         return []
-    ticks = np.intersect1d(sim["tick"], ctl["tick"])
+    got = sim["tick"][sim["command_in"] > 0]  # ticks whose command came (real time: some not)
+    ticks = np.intersect1d(got, ctl["tick"])
     ticks = ticks[ticks >= skip]
     if len(ticks) == 0:
         return []
