@@ -148,11 +148,17 @@ def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str
     tick not simulated yet is refused and counted."""
     with rig(namespace, "realtime", 5.0, None, max_late=30) as (node, pub, _, thread):
         dq = np.array([0.2, 0, 0, 0, 0, 0, 0])
-        pub.put(command(node.core.tick + 500, dq))  # ahead of the simulator
         t_end = time.monotonic() + 0.3
-        while time.monotonic() < t_end and thread.is_alive():
+        ahead_sent = False
+        while thread.is_alive() and (
+            time.monotonic() < t_end or (not ahead_sent and time.monotonic() < t_end + 10)
+        ):
             pub.put(command(node.core.tick, dq))  # answers the tick now running: in time
+            if not ahead_sent and node.timing.arrays()["command_in"].any():  # link is up
+                pub.put(command(node.core.tick + 500, dq))  # ahead of the simulator
+                ahead_sent = True
             time.sleep(0.001)
+        assert ahead_sent
         thread.join(timeout=5)  # no more commands: the burst ends the run
         assert not thread.is_alive()
         assert node.raised and "robot.max_late = 30" in str(node.raised[0])

@@ -52,7 +52,13 @@ class SimNode(NodeBase):
         self.timing = Timing(("state_out", "command_in", "late"))
         self.late_commands = 0  # real time: ticks whose command did not arrive in time
         self.ahead_commands = 0  # commands for a tick not simulated yet (refused)
-        self.inbox: StampedInbox | None = None
+        self.inbox: StampedInbox | None = (
+            None
+            if cfg.scenario.mode == "lockstep"
+            else StampedInbox(
+                self.session, self.keys.robot_command, JointVelocityCommand, self.track
+            )  # fmt: skip
+        )
         # after the controller's terminal phase no more commands come: none is late then
         self.trace_over = False
         sub = self.session.declare_subscriber(self.keys.phase, self._on_phase)
@@ -204,9 +210,8 @@ class SimNode(NodeBase):
         such ticks in a row stop the arm and end the run. A command older than
         ``robot.command_timeout`` is replaced by zero velocity (a stale-command stop)."""
         sc = self.cfg.scenario
-        inbox = StampedInbox(self.session, self.keys.robot_command, JointVelocityCommand,
-                             self.track)  # fmt: skip
-        self.inbox = inbox
+        inbox = self.inbox
+        assert inbox is not None
         dt = sc.run.dt
         timeout = sc.robot.command_timeout
         max_late = sc.robot.max_late
