@@ -251,6 +251,9 @@ class RobotConfig:
     # arm and end the run (the FCI stops on a burst; a late command is not applied in time,
     # the previous one is held meanwhile, as the Franka controller extrapolates)
     max_late: int = 500
+    # s: a stale-command hold (no command at all) longer than this ends the run, exit 1,
+    # naming it (the launcher adds whose heartbeat stopped); the arm is stopped meanwhile
+    max_hold: float = 1.0
     # actuator-boundary limits, the robot's own (defence in depth behind the controller's):
     # the contact force from the F/T reading minus the tool's weight [N] (0: auto, above the
     # controller's own limit: max(3 task.force, task.force + 5) + 3 N), never above
@@ -273,6 +276,7 @@ class RobotConfig:
         _non_negative("robot.armature", self.armature)
         _in_range("robot.delay", self.delay, 0.0, 0.1)
         _in_range("robot.packet_loss", self.packet_loss, 0.0, 0.5)
+        _in_range("robot.max_hold", self.max_hold, 0.05, 3600.0)
         _in_range("robot.max_force", self.max_force, 0.0, 1000.0)
         _in_range("robot.force_cap", self.force_cap, 0.5, 1000.0)
         _in_range("robot.workspace_margin", self.workspace_margin, 0.02, 2.0)

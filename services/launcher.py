@@ -405,7 +405,7 @@ class Launcher:
                         )
                         own = self._summary(name).get("failure")
                         if own:
-                            reason = f"{reason}: {own}"
+                            reason = f"{reason}: {own} (heartbeats: {rec.describe(self.services)})"
                         failure = RunFailed(name, reason, tail(self.logs[name]))
                         break
                 if failure:

@@ -28,9 +28,12 @@ def sessions() -> tuple[zenoh.Session, zenoh.Session]:
 
 
 def node_config(
-    namespace: str, mode: str, max_time: float, spin: float = 0.0, max_late: int = 100_000
-) -> NodeConfig:
-    sc = load_scenario("plate_line", [f"mode={mode}", f"robot.max_late={max_late}"])
+    namespace: str, mode: str, max_time: float, spin: float = 0.0, max_late: int = 100_000,
+    max_hold: float = 3600.0,
+) -> NodeConfig:  # fmt: skip
+    sc = load_scenario(
+        "plate_line", [f"mode={mode}", f"robot.max_late={max_late}", f"robot.max_hold={max_hold}"]
+    )
     run = RunConfig(max_time=max_time, lockstep_timeout=5.0, spin_wait=spin)
     sc = dataclasses.replace(sc, run=run)
     return NodeConfig(scenario=sc, zenoh=ZenohArgs(), namespace=namespace)
@@ -43,14 +46,14 @@ def command(tick: int, dq: np.ndarray) -> bytes:
 @contextmanager
 def rig(
     namespace: str, mode: str, max_time: float, handler: object, spin: float = 0.0,
-    max_late: int = 100_000,
+    max_late: int = 100_000, max_hold: float = 3600.0,
 ):  # fmt: skip
     """A SimNode on its own session in a thread, and a client publishing commands and
     receiving states; everything undeclared and closed afterwards. What ``node.run``
     raised is in ``node.raised``."""
     server, client = sessions()
     keys = Keys(namespace)
-    node = SimNode(node_config(namespace, mode, max_time, spin, max_late), server)
+    node = SimNode(node_config(namespace, mode, max_time, spin, max_late, max_hold), server)
     states = client.declare_subscriber(keys.robot_state, handler)
     pub = client.declare_publisher(keys.robot_command)
     time.sleep(0.3)  # let the subscriptions reach the other session
@@ -172,3 +175,20 @@ def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str
         assert got.sum() > 100  # the in-time commands were stamped on arrival
         lat = timing["command_in"][got] - timing["state_out"][got]
         assert np.all(lat > -1_000_000)  # an answer to tick k arrives after state(k) (1 ms slack)
+
+
+def test_realtime_a_hold_longer_than_max_hold_ends_the_run(namespace: str) -> None:
+    """No command at all for robot.max_hold: the arm is already stopped (stale-command stop
+    after 20 ms); after max_hold the run ends, exit 1, naming the limit."""
+    with rig(namespace, "realtime", 10.0, None, max_hold=0.2) as (node, pub, _, thread):
+        dq = np.array([0.2, 0, 0, 0, 0, 0, 0])
+        t_end = time.monotonic() + 0.3
+        while time.monotonic() < t_end:
+            pub.put(command(node.core.tick, dq))
+            time.sleep(0.001)
+        t_stop = time.monotonic()
+        thread.join(timeout=5)
+        assert not thread.is_alive()
+        assert node.raised and "robot.max_hold = 0.2 s" in str(node.raised[0])
+        assert time.monotonic() - t_stop < 2.0
+        assert node.stale_events >= 1 and node.core.state().stale

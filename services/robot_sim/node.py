@@ -215,6 +215,7 @@ class SimNode(NodeBase):
         dt = sc.run.dt
         timeout = sc.robot.command_timeout
         max_late = sc.robot.max_late
+        max_hold = sc.robot.max_hold
         cmd_wall = -np.inf  # when the newest applied command arrived (monotonic)
         newest_tick = -1
         stale_logged = False
@@ -259,6 +260,13 @@ class SimNode(NodeBase):
             else:
                 late_run = 0
             stale = now - cmd_wall > timeout
+            if stale and started and not self.trace_over and now - cmd_wall > max_hold:
+                self.failure = (
+                    f"robot: held {now - cmd_wall:.2f} s without a command (robot.max_hold = "
+                    f"{max_hold:g} s) at tick {k}: arm stopped"
+                )
+                log.error("%s", self.failure)
+                raise ServiceError(self.failure)
             if stale and not stale_logged and started:
                 self.stale_events += 1
                 log.warning(
