@@ -30,7 +30,26 @@ CHANNEL_CAPACITY = 4096
 RING_CAPACITY = 64
 
 
-class Channel(Generic[M]):
+class _Input(Generic[M]):
+    """What every input shares: decode into ``cls`` on the node's own thread; a payload that
+    fails is dropped, counted (``dropped``) and logged at most once a second."""
+
+    def __init__(self, key: str, cls: type[M]) -> None:
+        self.key = key
+        self.cls = cls
+        self.dropped = 0
+        self.bad_log = RateLimitedLog(log, f"dropped messages on {key} that failed to decode")
+
+    def _decode_payload(self, payload: bytes) -> M | None:
+        try:
+            return self.cls.decode(payload)
+        except MessageError as exc:
+            self.dropped += 1
+            self.bad_log.add(str(exc))
+            return None
+
+
+class Channel(_Input[M]):
     """One subscribed topic, decoded into ``cls`` on the node's own thread."""
 
     def __init__(
@@ -47,8 +66,7 @@ class Channel(Generic[M]):
         ``spin_s``: ``recv`` polls for up to this long (yielding the CPU between polls)
         before it blocks: a blocked thread's wake-up costs ~0.1-0.4 ms per hop on a loaded
         2-core machine, a poll a few microseconds."""
-        self.key = key
-        self.cls = cls
+        super().__init__(key, cls)
         self.spin_s = spin_s
         handler = (
             zenoh.handlers.RingChannel(RING_CAPACITY)
@@ -57,16 +75,11 @@ class Channel(Generic[M]):
         )
         self._sub = session.declare_subscriber(key, handler)
         track(self._sub.undeclare)
-        self.dropped = 0
-        self.bad_log = RateLimitedLog(log, f"dropped messages on {key} that failed to decode")
         self.latest: M | None = None
 
     def _decode(self, sample: zenoh.Sample) -> M | None:
-        try:
-            msg = self.cls.decode(sample.payload.to_bytes())
-        except MessageError as exc:
-            self.dropped += 1
-            self.bad_log.add(str(exc))
+        msg = self._decode_payload(sample.payload.to_bytes())
+        if msg is None:
             return None
         if self.latest is None or msg.tick >= self.latest.tick:
             self.latest = msg
@@ -118,7 +131,7 @@ class Channel(Generic[M]):
                 return msg
 
 
-class StampedInbox(Generic[M]):
+class StampedInbox(_Input[M]):
     """A subscribed topic whose samples are stamped on arrival (``time.time_ns``) by a short
     Zenoh callback (append to a bounded deque) and decoded later on the node's own thread.
 
@@ -137,22 +150,16 @@ class StampedInbox(Generic[M]):
         track: Callable[[Callable[[], None]], None],
         capacity: int = RING_CAPACITY,
     ) -> None:
-        self.key = key
-        self.cls = cls
+        super().__init__(key, cls)
         self._q: deque[tuple[int, bytes]] = deque(maxlen=capacity)
         self._arrived = 0
         self._taken = 0
-        clock = time.time_ns
-        q, arrived = self._q, self
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            q.append((clock(), sample.payload.to_bytes()))
-            arrived._arrived += 1
-
-        self._sub = session.declare_subscriber(key, on_sample)
+        self._sub = session.declare_subscriber(key, self._on_sample)
         track(self._sub.undeclare)
-        self.dropped = 0
-        self.bad_log = RateLimitedLog(log, f"dropped messages on {key} that failed to decode")
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:  # on a Zenoh thread: stamp, queue
+        self._q.append((time.time_ns(), sample.payload.to_bytes()))
+        self._arrived += 1
 
     @property
     def overwritten(self) -> int:
@@ -168,11 +175,9 @@ class StampedInbox(Generic[M]):
             except IndexError:
                 break
             self._taken += 1
-            try:
-                out.append((t, self.cls.decode(payload)))
-            except MessageError as exc:
-                self.dropped += 1
-                self.bad_log.add(str(exc))
+            msg = self._decode_payload(payload)
+            if msg is not None:
+                out.append((t, msg))
         return out
 
 

@@ -56,16 +56,13 @@ class RunOutcome:
     failure: str | None = None  # why the trace did not complete (the folder is written)
 
 
-def transport_metrics(records: Path, mode: str) -> dict[str, Any]:
+def transport_metrics(records: Path, mode: str, sim: dict[str, Any]) -> dict[str, Any]:
     """What the distributed loop measured of itself: State -> Command latency (robot_sim's
-    stamps) and, in real time, the commands that missed their tick."""
+    stamps) and, in real time, the commands that missed their tick (``sim``: robot_sim's
+    summary)."""
     from common.latency import latency_metrics
 
     m: dict[str, Any] = latency_metrics(records)
-    try:
-        sim = json.loads((records / "robot_sim.json").read_text())
-    except (OSError, ValueError):
-        sim = {}
     if mode == "realtime":
         for key in ("late_commands", "ahead_commands", "stale_events", "overwritten_commands"):
             if key in sim:
@@ -95,6 +92,7 @@ def execute_run(
         res = run_inprocess(scenario)
         samples, path, wall, late, interrupted = res.samples, res.path, res.wall_s, None, False
         failure = res.failure
+        link: dict[str, Any] = {}
     else:
         from services.launcher import Launcher
 
@@ -115,9 +113,9 @@ def execute_run(
         samples, path, wall, interrupted = res.samples, res.path, res.wall_s, res.interrupted
         late = res.late_ticks if scenario.mode == "realtime" else None
         failure = str(res.failure) if res.failure is not None else None
+        link = transport_metrics(out / "records", scenario.mode, res.sim_summary)
     metrics = compute_metrics(samples_columns(samples), path, scenario.run.dt, wall, late)
-    if not inprocess:
-        metrics.update(transport_metrics(out / "records", scenario.mode))
+    metrics.update(link)
     metrics["mode"] = scenario.mode
     metrics["transport"] = "inprocess" if inprocess else "zenoh"
     metrics["interrupted"] = interrupted

@@ -17,6 +17,7 @@ import ctypes
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -245,6 +246,7 @@ class DistributedResult:
     wall_s: float
     late_ticks: int
     interrupted: bool = False
+    sim_summary: dict = field(default_factory=dict)  # what robot_sim wrote at exit
     failure: RunFailed | None = None  # why the run did not complete (None: it did)
 
 
@@ -277,8 +279,9 @@ class Launcher:
         )  # fmt: skip
         # An explicit full mesh on loopback: every service listens on a port of its own and
         # connects to all the others, so no pair depends on discovery (gossip) timing.
+        self._sock_dir: str | None = None
         if os.environ.get("FORCETRACE_LOCAL_LINK", "tcp") == "unix":
-            sock_dir = tempfile.mkdtemp(prefix="ft-zenoh-")  # short: sun_path <= 107 bytes
+            sock_dir = self._sock_dir = tempfile.mkdtemp(prefix="ft-zenoh-")  # sun_path <= 107
             self.service_endpoints = {
                 name: f"unixsock-stream/{sock_dir}/{name}.sock" for name in services
             }
@@ -449,6 +452,8 @@ class Launcher:
             for s in subs:
                 s.undeclare()
             session.close()
+            if self._sock_dir:
+                shutil.rmtree(self._sock_dir, ignore_errors=True)
         if failure is None and not interrupted and rec.controller_failure:
             failure = RunFailed(
                 "controller", rec.controller_failure, tail(self.logs.get("controller", Path()))
@@ -471,6 +476,7 @@ class Launcher:
         loop_s = float(self._sim_summary().get("loop_wall_s", t_end - t0))
         return DistributedResult(
             samples=samples, path=path, wall_s=loop_s, late_ticks=late,
+            sim_summary=self._sim_summary(),
             interrupted=interrupted, failure=failure,
         )  # fmt: skip
 

@@ -46,7 +46,6 @@ class ControllerNode(NodeBase):
         self.telemetry = self.telemetry_publisher("status")
         self.core: ControllerCore | None = None
         self.timing = Timing(("state_in", "estimate_in", "done", "out"))
-        self.stale_estimates = 0  # real time: ticks whose newest estimate was older than k-1
 
     def run(self) -> int:
         sc = self.cfg.scenario
@@ -79,9 +78,7 @@ class ControllerNode(NodeBase):
             if self.lockstep:
                 est = self.estimates.wait_tick(k - 1) if k > 0 else None
             else:
-                est = self.estimates.drain()
-                if est is not None and est.tick < k - 1:
-                    self.stale_estimates += 1
+                est = self.estimates.drain()  # (too old in contact: the core's fault)
             t_est = clock()
             cmd, status = core.step(state, est)
             t_done = clock()

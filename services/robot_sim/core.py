@@ -181,9 +181,7 @@ class SimCore:
         minus the tool's weight (low-passed over 5 ms), and the tip position."""
         d = self.data
         R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
-        # the reading of this tick (the one state() reported: a sample is drawn once per index)
-        reading = self.sensor.read(self.true_wrench_s(), self.time)
-        f_w = R_ws @ reading[:3] - self._tool_mass * GRAVITY_W
+        f_w = R_ws @ self.reading()[:3] - self._tool_mass * GRAVITY_W
         tip = d.site_xpos[self._tip_site]
         reason = self.guard.check(f_w, tip)
         if reason:
@@ -231,13 +229,24 @@ class SimCore:
             ]
         )
 
+    def reading(self) -> np.ndarray:
+        """This tick's F/T reading [N, N m], sensor frame: the one the state reports and the
+        robot's own force limit checks (made once per tick)."""
+        if self._reading_tick != self.tick:
+            self._reading = self.sensor.read(self.true_wrench_s(), self.time)
+            self._reading_tick = self.tick
+        return self._reading
+
+    _reading_tick = -1
+    _reading = np.zeros(6)
+
     def state(
         self, late_ticks: int = 0, dropped: int = 0, command_latency_us: float = -1.0,
         late_commands: int = 0,
     ) -> RobotState:  # fmt: skip
         d = self.data
         R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
-        wrench_s = self.sensor.read(self.true_wrench_s(), self.time)
+        wrench_s = self.reading().copy()
         wrench_w = np.concatenate([R_ws @ wrench_s[:3], R_ws @ wrench_s[3:]])
         return RobotState.unchecked(
             tick=self.tick,
