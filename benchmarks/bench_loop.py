@@ -97,7 +97,10 @@ def distributed(
 
 def med(ms: list[dict], key: str) -> float:
     vals = [m[key] for m in ms if m.get(key) is not None]
-    return float(statistics.median(vals)) if vals else float("nan")
+    if not vals:  # name the cause, never print nan
+        why = "; ".join(str(m.get("failure") or m.get("status")) for m in ms)
+        raise SystemExit(f"bench_loop: no run measured {key!r} ({why})")
+    return float(statistics.median(vals))
 
 
 def transport(name: str, reps: int, variants: list[str]) -> str:
