@@ -63,7 +63,8 @@ def node_lockstep_ticks_per_s(ticks: int = 3000) -> float:
     pub = session.declare_publisher(keys.robot_command, express=True)
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.robot_sim", "--scenario", "plate_line", "--namespace", ns,
-         "--connect", endpoint, "--set", f"run.max_time={ticks / 1000}",
+         "--connect", endpoint, "--mode", "peer", "--insecure",
+         "--set", f"run.max_time={ticks / 1000}",
          "--log-level", "WARNING"],
         cwd=ROOT,
     )  # fmt: skip

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gc
 import json
 import logging
@@ -22,10 +23,17 @@ import zenoh
 from common.bulk import Reassembler
 from common.config import Scenario, load_scenario
 from common.errors import ConfigError, ForcetraceError, NodeStop
-from common.join import Channel
+from common.join import Channel, RateLimitedLog
 from common.keys import TELEMETRY_EVERY, Keys, default_namespace
 from common.messages import RunControl
-from common.transport import ZenohArgs, add_zenoh_args, open_session, zenoh_args_from
+from common.security import role_of
+from common.transport import (
+    ZenohArgs,
+    add_zenoh_args,
+    open_session,
+    require_auth,
+    zenoh_args_from,
+)
 
 log = logging.getLogger(__name__)
 
@@ -68,17 +76,20 @@ def setup_logging(level: str, name: str) -> None:
 
 def parse_node_config(argv: list[str] | None, prog: str, description: str) -> NodeConfig:
     """Parse a service's CLI; a bad scenario exits 2 with the key named."""
-    parser = build_parser(prog, description)
+    # a service started alone with --connect joins as a client of that router: a router
+    # forwards between its clients and peers, not between peers that are not linked
+    parser = build_parser(prog, description, auto_mode=True)
     args = parser.parse_args(argv)
     setup_logging(args.log_level, prog)
     try:
         scenario = load_scenario(args.scenario, args.set)
         keys = Keys(args.namespace or default_namespace(scenario.robot.name))
+        zargs = zenoh_args_from(args)
+        require_auth(zargs, prog)
     except ConfigError as exc:
         parser.exit(2, f"{prog}: error: {exc}\n")
     return NodeConfig(
-        scenario=scenario, zenoh=zenoh_args_from(args), namespace=keys.namespace,
-        record_dir=args.record,
+        scenario=scenario, zenoh=zargs, namespace=keys.namespace, record_dir=args.record,
     )  # fmt: skip
 
 
@@ -169,9 +180,17 @@ class NodeBase:
         self.record: list[bytes] | None = [] if cfg.record_dir else None
         self.keys = cfg.keys
         self._own_session = session is None
-        self.session = session if session is not None else open_session(cfg.zenoh)
+        if session is None:
+            role = role_of(self.service)
+            session = open_session(cfg.zenoh.secured(role, self.keys.namespace))
+        self.session = session
         self.stop_event = threading.Event()
         self._undeclare: list[Callable[[], None]] = []
+        # every input's drop counts go into the summary (records/<service>.json)
+        self.inputs: dict[str, Any] = {}
+        self.bad_messages = {
+            self.keys.run_control: RateLimitedLog(log, f"{self.service}: dropped bad run-control")
+        }
         token = self.session.liveliness().declare_token(self.keys.alive(self.service))
         self._undeclare.append(token.undeclare)
         sub = self.session.declare_subscriber(self.keys.run_control, self._on_run_control)
@@ -189,7 +208,7 @@ class NodeBase:
         try:
             msg = RunControl.decode(sample.payload.to_bytes())
         except ForcetraceError as exc:
-            log.warning("%s: dropped bad run-control message: %s", self.service, exc)
+            self.bad_messages[self.keys.run_control].add(str(exc))
             return
         if msg.command == "stop" and not self.stop_event.is_set():
             self.stop_event.set()
@@ -206,6 +225,7 @@ class NodeBase:
 
         def beat() -> None:
             while not self.stop_event.wait(period_s):
+                self.flush_record()
                 try:
                     pub.put(
                         msgpack.packb(
@@ -225,7 +245,23 @@ class NodeBase:
         # lockstep only: in real time the clock paces the loop, and a poll would take the
         # CPU from the dashboard or a viewer on the same machine
         spin = sc.run.spin_wait if critical and sc.mode == "lockstep" else 0.0
-        return Channel(self.session, key, cls, self.track, ring=sc.mode != "lockstep", spin_s=spin)
+        ch = Channel(self.session, key, cls, self.track, ring=sc.mode != "lockstep", spin_s=spin)
+        return self.register_input(ch)
+
+    def register_input(self, inp: Any) -> Any:
+        """Count ``inp``'s dropped (and overwritten) payloads in the summary."""
+        self.inputs[inp.key] = inp
+        return inp
+
+    def input_counts(self) -> dict[str, dict[str, int]]:
+        """Per input key: payloads that failed to decode, and ring overwrites apart."""
+        out = {
+            k: {"dropped": int(i.dropped), "overwritten": int(getattr(i, "overwritten", 0))}
+            for k, i in self.inputs.items()
+        }
+        for k, rl in self.bad_messages.items():
+            out.setdefault(k, {"dropped": 0, "overwritten": 0})["dropped"] += rl.total
+        return out
 
     def follow_states(
         self,
@@ -293,6 +329,28 @@ class NodeBase:
 
     timing: Timing | None = None  # per-tick stamps, saved beside the record
 
+    _flushed = 0  # entries of self.record already appended to <service>.msgpack.part
+
+    def flush_record(self) -> None:
+        """Append what was published since the last flush to ``<service>.msgpack.part`` (a
+        stream of msgpack lists), a few times a second: a service killed by SIGKILL still
+        leaves its record up to the last quarter second (``read_record`` falls back to it)."""
+        if self.record is None or not self.cfg.record_dir:
+            return
+        n = len(self.record)
+        if n <= self._flushed:
+            return
+        chunk = self.record[self._flushed : n]
+        try:
+            os.makedirs(self.cfg.record_dir, exist_ok=True)
+            part = os.path.join(self.cfg.record_dir, f"{self.service}.msgpack.part")
+            with open(part, "ab") as fh:
+                fh.write(msgpack.packb(chunk, use_bin_type=True))
+        except OSError as exc:
+            log.warning("%s: record not flushed: %s", self.service, exc)
+            return
+        self._flushed = n
+
     def save_record(self) -> None:
         """Write what this node published per tick (run folder assembly) to record_dir."""
         if self.timing is not None:
@@ -304,9 +362,11 @@ class NodeBase:
         with open(path + ".tmp", "wb") as fh:
             fh.write(msgpack.packb(self.record, use_bin_type=True))
         os.replace(path + ".tmp", path)
-        if self.summary is not None:
-            with open(os.path.join(self.cfg.record_dir, f"{self.service}.json"), "w") as fh:
-                json.dump(self.summary, fh)
+        with contextlib.suppress(OSError):
+            os.remove(path + ".part")
+        summary = {**(self.summary or {}), "inputs": self.input_counts()}
+        with open(os.path.join(self.cfg.record_dir, f"{self.service}.json"), "w") as fh:
+            json.dump(summary, fh)
 
     def save_timing(self, timing: Timing) -> None:
         if not self.cfg.record_dir:

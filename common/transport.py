@@ -10,11 +10,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import random
 import socket
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import zenoh
+
+from common.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +68,10 @@ class ZenohArgs:
     multicast_scouting: bool = False
     lowlatency: bool = True
     extra: dict[str, str] = field(default_factory=dict)
+    auth: str | None = None  # secrets directory (common.security); None: no authentication
+    role: str | None = None  # the identity to authenticate as (default: the service's name)
+    namespace: str | None = None  # the run's namespace: the ACL's keys
+    insecure: bool = False  # explicitly without authentication (a CLI without --auth)
 
     def to_cli(self) -> list[str]:
         """The flags that reproduce these settings in a child process."""
@@ -77,7 +84,18 @@ class ZenohArgs:
             out += ["--config", self.config]
         if self.multicast_scouting:
             out += ["--multicast-scouting"]
+        if self.auth:
+            out += ["--auth", self.auth]
+        if self.role:
+            out += ["--role", self.role]
+        if self.insecure:
+            out += ["--insecure"]
         return out
+
+    def secured(self, role: str, namespace: str) -> ZenohArgs:
+        """These settings for a process of ``role`` under ``namespace`` (an explicit
+        ``--role`` wins)."""
+        return replace(self, role=self.role or role, namespace=namespace)
 
 
 def add_zenoh_args(parser: argparse.ArgumentParser, auto_mode: bool = False) -> None:
@@ -102,6 +120,15 @@ def add_zenoh_args(parser: argparse.ArgumentParser, auto_mode: bool = False) -> 
         "--multicast-scouting", action="store_true",
         help="enable multicast scouting (off by default)",
     )  # fmt: skip
+    g.add_argument(
+        "--auth", default=os.environ.get("FORCETRACE_AUTH"), metavar="DIR",
+        help="credentials directory made by 'forcetrace secrets DIR' (env FORCETRACE_AUTH)",
+    )  # fmt: skip
+    g.add_argument("--role", default=None, help="identity to authenticate as (default: own)")
+    g.add_argument(
+        "--insecure", action="store_true",
+        help="no authentication: anyone who reaches an endpoint may publish anything",
+    )  # fmt: skip
 
 
 def zenoh_args_from(ns: argparse.Namespace) -> ZenohArgs:
@@ -116,7 +143,21 @@ def zenoh_args_from(ns: argparse.Namespace) -> ZenohArgs:
         listen=listen,
         config=ns.config,
         multicast_scouting=ns.multicast_scouting,
+        auth=getattr(ns, "auth", None),
+        role=getattr(ns, "role", None),
+        insecure=getattr(ns, "insecure", False),
     )
+
+
+def require_auth(args: ZenohArgs, what: str) -> None:
+    """A process started from its CLI authenticates unless told ``--insecure``."""
+    if not args.auth and not args.insecure:
+        raise ConfigError(
+            "auth",
+            f"{what} needs credentials: --auth DIR (make them with 'forcetrace secrets DIR', "
+            "or use the DIR a 'forcetrace run --auth DIR' was given), or --insecure to join "
+            "a run without authentication",
+        )
 
 
 def make_config(args: ZenohArgs) -> zenoh.Config:
@@ -127,6 +168,15 @@ def make_config(args: ZenohArgs) -> zenoh.Config:
     if args.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(args.listen)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(args.multicast_scouting))
+    if args.auth:
+        from common.security import Secrets
+
+        if not args.role or not args.namespace:
+            raise ConfigError("auth", "an authenticated session needs its role and namespace")
+        for path, value in (
+            Secrets.load(args.auth).zenoh_settings(args.role, args.namespace).items()
+        ):
+            conf.insert_json5(path, json.dumps(value))
     if args.lowlatency:
         # One message per network write, no priority queues: lower latency per 1 kHz hop.
         conf.insert_json5("transport/unicast/lowlatency", "true")

@@ -20,7 +20,7 @@ import rerun as rr
 import zenoh
 
 from common.config import load_scenario
-from common.errors import MessageError
+from common.errors import ForcetraceError, MessageError
 from common.keys import Keys, default_namespace
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
 from common.node import (
@@ -32,7 +32,7 @@ from common.node import (
     serve,
     setup_logging,
 )
-from common.transport import zenoh_args_from
+from common.transport import require_auth, zenoh_args_from
 from dashboards.live import DashboardCore
 
 log = logging.getLogger(__name__)
@@ -140,5 +140,10 @@ def main(argv: list[str] | None = None) -> int:
         args.serve = not args.spawn
     scenario = load_scenario(args.scenario, args.set)
     ns = args.namespace or default_namespace(scenario.robot.name)
-    cfg = NodeConfig(scenario=scenario, zenoh=zenoh_args_from(args), namespace=Keys(ns).namespace)
+    zargs = zenoh_args_from(args)
+    try:
+        require_auth(zargs, "the dashboard")
+    except ForcetraceError as exc:
+        parser.exit(2, f"dashboard: error: {exc}\n")
+    cfg = NodeConfig(scenario=scenario, zenoh=zargs, namespace=Keys(ns).namespace)
     return serve(DashboardNode(cfg, args))

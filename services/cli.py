@@ -32,6 +32,7 @@ from common.runfolder import (
     samples_columns,
     write_run_folder,
 )
+from common.security import SERVICE_ROLES
 from common.transport import add_zenoh_args, zenoh_args_from
 
 log = logging.getLogger("forcetrace")
@@ -79,6 +80,7 @@ def execute_run(
     zargs: Any = None,
     log_level: str = "WARNING",
     dashboard: list[str] | None = None,
+    remote: tuple[str, ...] = (),
 ) -> RunOutcome:
     """Run one scenario (distributed unless ``inprocess``) and write its run folder."""
     from services.planner.core import PlannerCore
@@ -97,7 +99,9 @@ def execute_run(
         from services.launcher import Launcher
 
         ns = namespace or default_namespace(scenario.robot.name)
-        launcher = Launcher(scenario, out, ns, zargs, log_level=log_level, dashboard=dashboard)
+        launcher = Launcher(
+            scenario, out, ns, zargs, log_level=log_level, dashboard=dashboard, remote=remote
+        )
         previous = {}
 
         def on_signal(signum: int, _frame: object) -> None:
@@ -164,7 +168,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     outcome = execute_run(
         scenario, out, inprocess=args.inprocess, namespace=args.namespace,
         zargs=zenoh_args_from(args), log_level=args.service_log_level,
-        dashboard=_dashboard_flags(args, out),
+        dashboard=_dashboard_flags(args, out), remote=tuple(args.remote),
     )  # fmt: skip
     _finish_report(out, args)
     _out(f"{scenario.name}: {_summary(outcome.metrics)}")
@@ -312,7 +316,25 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run a scenario with every service as its own process")
     common(r, None)
     r.add_argument("--inprocess", action="store_true", help="same cores, one process, no Zenoh")
+    r.add_argument(
+        "--remote", action="append", default=[], choices=list(SERVICE_ROLES), metavar="SERVICE",
+        help="a service started elsewhere (another host, joining through --connect): "
+        "not spawned, waited for and supervised (repeatable)",
+    )  # fmt: skip
     r.set_defaults(func=cmd_run)
+    sc = sub.add_parser("secrets", help="make a credentials directory (per-role passwords, TLS)")
+    sc.add_argument("directory")
+    sc.add_argument("--tls", action="store_true", help="also a CA, router and client certificate")
+    sc.add_argument(
+        "--host", action="append", default=[], metavar="NAME",
+        help="the router's address or DNS name as others connect to it (repeatable; --tls)",
+    )  # fmt: skip
+    sc.set_defaults(func=cmd_secrets)
+    ro = sub.add_parser("router", help="a standalone Zenoh router with the run's security")
+    ro.add_argument("--namespace", default="forcetrace/panda", help="the runs' key prefix")
+    ro.add_argument("--log-level", default="INFO")
+    add_zenoh_args(ro)
+    ro.set_defaults(func=cmd_router)
     c = sub.add_parser("compare", help="with vs without the normal update, and the raw estimator")
     common(c, None)
     c.add_argument("--inprocess", action="store_true")
@@ -334,6 +356,52 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--namespace", default="forcetrace/panda")
     k.set_defaults(func=lambda a: _print_keys(a.namespace))
     return p
+
+
+def cmd_secrets(args: argparse.Namespace) -> int:
+    from common.security import Secrets
+
+    if args.tls and not args.host:
+        raise ConfigError("host", "--tls needs the router's address: --host 10.0.0.1 (repeatable)")
+    if args.host and not args.tls:
+        raise ConfigError("host", "--host names the TLS router certificate's hosts: add --tls")
+    s = Secrets.create(args.directory, tuple(args.host))
+    _out(f"credentials for roles {', '.join(sorted(s.passwords))} in {s.directory}")
+    if s.tls:
+        _out(f"TLS: CA, router certificate for {', '.join(args.host)}, client certificate")
+    _out("copy the directory (mode 700) to each host of the run; pass it as --auth DIR")
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """Run a Zenoh router for multi-host runs until SIGINT/SIGTERM."""
+    import threading
+
+    from common.transport import open_session, require_auth
+
+    zargs = zenoh_args_from(args)
+    require_auth(zargs, "forcetrace router")
+    if not args.listen:
+        raise ConfigError("listen", "the router needs --listen, e.g. tls/0.0.0.0:7447")
+    zargs = dataclasses.replace(zargs, mode="router").secured(
+        "router", Keys(args.namespace).namespace
+    )
+    session = open_session(zargs)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    log.info(
+        "router %s listening on %s (namespace %s, %s)", session.info.zid(), ", ".join(zargs.listen),
+        zargs.namespace, "authenticated" if zargs.auth else "NO AUTHENTICATION",
+    )  # fmt: skip
+    seen: set[str] = set()
+    while not stop.wait(1.0):
+        now = {str(z) for z in [*session.info.peers_zid(), *session.info.routers_zid()]}
+        if now != seen:
+            log.info("connected: %d (%s)", len(now), ", ".join(sorted(now)) or "none")
+            seen = now
+    session.close()
+    return 0
 
 
 def cmd_generate(args: argparse.Namespace) -> int:

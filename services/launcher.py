@@ -32,7 +32,7 @@ import zenoh
 
 from common.bulk import Reassembler
 from common.config import Scenario, scenario_to_toml
-from common.errors import ForcetraceError, Interrupted, MessageError
+from common.errors import ConfigError, ForcetraceError, Interrupted, MessageError
 from common.keys import Keys
 from common.messages import (
     TERMINAL_PHASES,
@@ -45,6 +45,7 @@ from common.messages import (
     now_ns,
 )
 from common.runfolder import Samples
+from common.security import Secrets
 from common.transport import DEFAULT_LISTEN, ZenohArgs, free_port, open_session
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,12 @@ def default_affinity(cpus: set[int] | None = None) -> str:
 
 
 SERVICES = ("planner", "estimator", "controller", "robot_sim")
+# the per-tick stream the recording reads from each service (common.keys.Keys attribute)
+REMOTE_RECORDED = {
+    "robot_sim": "sim_truth",
+    "estimator": "estimate",
+    "controller": "controller_status",
+}
 STOP_GRACE_S = 1.5
 START_TIMEOUT_S = 60.0  # imports and model builds on a loaded machine
 LAUNCHER_MODE = "router"  # see Launcher.__init__
@@ -120,9 +127,16 @@ class Recorder:
     sim_tick: int = -1
     last_progress: float = field(default_factory=time.monotonic)
     path: PathMsg | None = None
+    known: tuple[str, ...] = SERVICES  # heartbeats of other names are ignored
+    remote_records: dict[str, list[bytes]] = field(default_factory=dict)
     _path_chunks: Reassembler = field(default_factory=Reassembler)
 
-    def subscribe(self, session: zenoh.Session, keys: Keys) -> list[zenoh.Subscriber]:
+    def subscribe(
+        self, session: zenoh.Session, keys: Keys, remote: tuple[str, ...] = ()
+    ) -> list[zenoh.Subscriber]:
+        """``remote``: services whose per-tick messages the recording needs are recorded
+        here (raw bytes; decoded at the end), as the service's own record would be."""
+
         def on_phase(sample: zenoh.Sample) -> None:
             try:
                 msg = PhaseChange.decode(sample.payload.to_bytes())
@@ -141,10 +155,14 @@ class Recorder:
                 pass
 
         def on_heartbeat(sample: zenoh.Sample) -> None:
+            service = str(sample.key_expr).rsplit("/", 1)[-1]  # the key: what the ACL checks
+            if service not in self.known:
+                return
             try:
                 beat = msgpack.unpackb(sample.payload.to_bytes())
-                service, tick = str(beat["service"]), int(beat["tick"])
-                stage = str(beat.get("stage", "running"))
+                tick, stage = int(beat["tick"]), str(beat.get("stage", "running"))
+                if str(beat["service"]) != service:
+                    return
             except Exception:
                 return
             now = time.monotonic()
@@ -157,11 +175,31 @@ class Recorder:
                 self.sim_tick = tick
                 self.last_progress = time.monotonic()
 
-        return [
+        subs = [
             session.declare_subscriber(keys.phase, on_phase),
             session.declare_subscriber(keys.path, on_path),
             session.declare_subscriber(keys.heartbeat_all, on_heartbeat),
         ]
+        for service in remote:
+            key = REMOTE_RECORDED.get(service)
+            if key is None:
+                continue
+            store = self.remote_records.setdefault(service, [])
+            subs.append(
+                session.declare_subscriber(
+                    getattr(keys, key), lambda s, store=store: store.append(s.payload.to_bytes())
+                )
+            )
+        return subs
+
+    def save_remote(self, records: Path) -> None:
+        """Write what was recorded for remote services as their records (never over a
+        record the service wrote itself, e.g. on a shared file system)."""
+        for service, payloads in self.remote_records.items():
+            path = records / f"{service}.msgpack"
+            if payloads and not path.exists():
+                records.mkdir(parents=True, exist_ok=True)
+                path.write_bytes(msgpack.packb(payloads))
 
     @property
     def controller_failure(self) -> str | None:
@@ -206,8 +244,21 @@ class Recorder:
 
 
 def read_record(path: Path) -> list[bytes]:
+    """A service's record: the file it wrote at exit, else what it flushed while running
+    (``<name>.part``: a stream of lists, cut short if the service was killed)."""
     if not path.is_file():
-        return []
+        part = path.with_name(path.name + ".part")
+        if not part.is_file():
+            return []
+        out: list[bytes] = []
+        unpacker = msgpack.Unpacker(raw=False)
+        unpacker.feed(part.read_bytes())
+        try:
+            for chunk in unpacker:
+                out += [p for p in chunk if isinstance(p, bytes)]
+        except Exception:  # a chunk cut by the kill
+            pass
+        return out
     try:
         data = msgpack.unpackb(path.read_bytes())
     except Exception:
@@ -260,22 +311,42 @@ class Launcher:
         services: tuple[str, ...] = SERVICES,
         log_level: str = "INFO",
         dashboard: list[str] | None = None,
+        remote: tuple[str, ...] = (),
     ) -> None:
         """``dashboard``: extra flags for a dashboard process (None: no dashboard). It is
-        optional: its death is logged, never a failure of the run."""
+        optional: its death is logged, never a failure of the run. ``remote``: services of
+        ``services`` started elsewhere (another host, through ``--connect``): not spawned,
+        but waited for and supervised by their heartbeats; their per-tick messages the
+        recording needs are recorded here.
+
+        Security (``common.security``): with ``zenoh_args.auth`` the run uses those
+        credentials (so other processes given the same directory may join it); without it
+        the launcher makes fresh ones for this run in a private temporary directory,
+        removed at the end; only ``zenoh_args.insecure`` runs without."""
         self.scenario = scenario
         self.out = out
         self.keys = Keys(namespace)
         self.services = services
+        unknown = [r for r in remote if r not in services]
+        if unknown:
+            raise ConfigError("remote", f"{unknown} are not services of this run {services}")
+        self.remote = tuple(remote)
         self.log_level = log_level
         port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
         base = zenoh_args or ZenohArgs()
+        self._secrets_dir: str | None = None
+        auth = base.auth
+        if not auth and not base.insecure:
+            auth = self._secrets_dir = tempfile.mkdtemp(prefix="ft-secrets-")  # 0700
+            Secrets.create(auth)
+        self.auth = auth
         extra_listen = tuple(e for e in base.listen if e != DEFAULT_LISTEN)  # e.g. for a dashboard
         self.zargs = ZenohArgs(
             mode=LAUNCHER_MODE, connect=base.connect, listen=(self.endpoint, *extra_listen),
             config=base.config,
             multicast_scouting=base.multicast_scouting,
+            auth=auth, role="launcher", namespace=self.keys.namespace, insecure=base.insecure,
         )  # fmt: skip
         # An explicit full mesh on loopback: every service listens on a port of its own and
         # connects to all the others, so no pair depends on discovery (gossip) timing.
@@ -283,10 +354,10 @@ class Launcher:
         if os.environ.get("FORCETRACE_LOCAL_LINK", "tcp") == "unix":
             sock_dir = self._sock_dir = tempfile.mkdtemp(prefix="ft-zenoh-")  # sun_path <= 107
             self.service_endpoints = {
-                name: f"unixsock-stream/{sock_dir}/{name}.sock" for name in services
+                name: f"unixsock-stream/{sock_dir}/{name}.sock" for name in self.local
             }
         else:
-            self.service_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in services}
+            self.service_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in self.local}
         self.child_zargs = {
             name: ZenohArgs(
                 mode="peer",
@@ -298,8 +369,10 @@ class Launcher:
                 listen=(self.service_endpoints[name],),
                 config=base.config,
                 multicast_scouting=base.multicast_scouting,
+                auth=auth,
+                insecure=base.insecure,
             )  # fmt: skip
-            for name in services
+            for name in self.local
         }
         self.dashboard = dashboard
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -316,7 +389,10 @@ class Launcher:
             # A client of the launcher's router, not a peer of the loop's mesh: the router
             # forwards it what it subscribes to, and its death or late start touches no link
             # of the loop (as a gossiping peer it had the services connect to it).
-            zargs = ZenohArgs(mode="client", connect=(self.endpoint,), listen=())
+            zargs = ZenohArgs(
+                mode="client", connect=(self.endpoint,), listen=(), auth=self.auth,
+                insecure=self.zargs.insecure,
+            )  # fmt: skip
             cmd = [
                 sys.executable, "-m", "dashboards", "--scenario", str(scenario_file),
                 "--namespace", self.keys.namespace, "--log-level", self.log_level,
@@ -336,6 +412,11 @@ class Launcher:
             preexec_fn=_pdeathsig, env=env,
         )  # fmt: skip
         fh.close()
+
+    @property
+    def local(self) -> tuple[str, ...]:
+        """The services this launcher spawns."""
+        return tuple(s for s in self.services if s not in self.remote)
 
     def _send_stop(self, session: zenoh.Session) -> None:
         msg = RunControl(tick=0, stamp=0.0, wall_ns=now_ns(), command="stop").encode()
@@ -372,8 +453,8 @@ class Launcher:
         scenario_file = self.out / "scenario.toml"
         scenario_file.write_text(scenario_to_toml(sc))
         session = open_session(self.zargs)
-        rec = Recorder()
-        subs = rec.subscribe(session, self.keys)
+        rec = Recorder(known=self.services)
+        subs = rec.subscribe(session, self.keys, remote=self.remote)
         failure: RunFailed | None = None
         interrupted = False
         t0 = time.monotonic()
@@ -381,7 +462,7 @@ class Launcher:
             if self.dashboard is not None:
                 self._spawn("dashboard", scenario_file)
                 self.optional.add("dashboard")
-            for name in self.services:
+            for name in self.local:
                 self._spawn(name, scenario_file)
             # before the simulator's own lockstep timeout fires, so the service the loop
             # waits for is named, not the simulator that gave up waiting
@@ -452,8 +533,10 @@ class Launcher:
             for s in subs:
                 s.undeclare()
             session.close()
-            if self._sock_dir:
-                shutil.rmtree(self._sock_dir, ignore_errors=True)
+            for d in (self._sock_dir, self._secrets_dir):
+                if d:
+                    shutil.rmtree(d, ignore_errors=True)
+            rec.save_remote(self.out / "records")
         if failure is None and not interrupted and rec.controller_failure:
             failure = RunFailed(
                 "controller", rec.controller_failure, tail(self.logs.get("controller", Path()))

@@ -17,6 +17,7 @@ from urllib.parse import quote
 import numpy as np
 import pytest
 
+from common.security import Secrets
 from common.transport import free_port
 from tests.test_integration import ROOT
 
@@ -36,9 +37,11 @@ def test_web_viewer_shows_the_live_run(tmp_path: Path) -> None:
     ns = f"ft-br/{uuid.uuid4().hex}"
     zport, gport, wport = free_port(), free_port(), free_port()
     env = dict(os.environ, RERUN_ANALYTICS="0")
+    auth = str(Secrets.create(tmp_path / "secrets").directory)
     run = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(tmp_path / "run"),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen", f"tcp/127.0.0.1:{zport}",
+         "--auth", auth,
          # as the demo: real time (no polling receivers: the browser needs the CPU), ~60 s
          # of trace, so the run is still going when the page has loaded
          "--set", "mode=realtime", "--set", "path.speed=0.002"],
@@ -47,7 +50,7 @@ def test_web_viewer_shows_the_live_run(tmp_path: Path) -> None:
     dash = subprocess.Popen(
         [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "plate_line",
          "--serve", "--grpc-port", str(gport), "--web-port", str(wport),
-         "--connect", f"tcp/127.0.0.1:{zport}", "--log-level", "WARNING"],
+         "--connect", f"tcp/127.0.0.1:{zport}", "--log-level", "WARNING", "--auth", auth],
         cwd=ROOT, env=env,
     )  # fmt: skip
     shot = tmp_path / "viewer.png"

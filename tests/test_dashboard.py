@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from common.runfolder import point_to_polyline, read_samples_csv
+from common.security import Secrets
 from common.transport import free_port
 from tests.test_integration import ROOT, _procs_with, cli
 
@@ -114,17 +115,19 @@ def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
     ns = f"ft-dl/{uuid.uuid4().hex}"
     port = free_port()
     out = tmp_path / "run"
+    auth = str(Secrets.create(tmp_path / "secrets").directory)  # the run's and the dashboard's
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(out),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen",
-         f"tcp/127.0.0.1:{port}"],  # the whole path: still running when the dashboard joins
+         f"tcp/127.0.0.1:{port}", "--auth", auth],  # still running when the dashboard joins
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     time.sleep(6.0)  # the run is under way
     rrd = tmp_path / "late.rrd"
     dash = subprocess.Popen(
         [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "plate_line",
-         "--save", str(rrd), "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING"],
+         "--save", str(rrd), "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING",
+         "--auth", auth],
         cwd=ROOT,
     )  # fmt: skip
     _, err = proc.communicate(timeout=300)

@@ -199,6 +199,11 @@ def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     assert "service 'estimator' failed" in stderr
     assert "last lines of its log" in stderr
     assert _wait_gone(ns, 5) == []  # no orphans
+    # its record, flushed while it ran, keeps the samples up to the kill (~1.5 s of loop)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "failed" and "estimator" in m["failure"]
+    rows = (out / "samples.csv").read_text().count("\n") - 1
+    assert rows > 500, rows
 
 
 def test_a_frozen_service_stops_the_run_and_is_named(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from common.errors import MessageError, ServiceError
-from common.join import Channel, StampedInbox
+from common.join import Channel, RateLimitedLog, StampedInbox
 from common.messages import TERMINAL_PHASES, JointVelocityCommand, PhaseChange
 from common.node import NodeBase, NodeConfig, Timing, serve
 from services.robot_sim.core import SimCore
@@ -59,6 +59,9 @@ class SimNode(NodeBase):
                 self.session, self.keys.robot_command, JointVelocityCommand, self.track
             )  # fmt: skip
         )
+        if self.inbox is not None:
+            self.register_input(self.inbox)
+        self.bad_messages[self.keys.phase] = RateLimitedLog(log, "robot_sim: dropped bad phases")
         # after the controller's terminal phase no more commands come: none is late then
         self.trace_over = False
         sub = self.session.declare_subscriber(self.keys.phase, self._on_phase)
@@ -193,7 +196,8 @@ class SimNode(NodeBase):
     def _on_phase(self, sample: zenoh.Sample) -> None:
         try:
             msg = PhaseChange.decode(sample.payload.to_bytes())
-        except MessageError:
+        except MessageError as exc:
+            self.bad_messages[self.keys.phase].add(str(exc))
             return
         if msg.phase in TERMINAL_PHASES:
             self.trace_over = True

@@ -1,0 +1,292 @@
+"""Benchmark: faults and attacks during a real-time distributed trace (issue 10's table).
+
+Each row is one `forcetrace run` in real time (authenticated, as by default, with an extra
+loopback endpoint) and one fault injected 1 s into the trace phase:
+
+- ``kill SERVICE`` / ``pause SERVICE``: SIGKILL, or SIGSTOP for 0.5 s then SIGCONT;
+- ``flood KEY``: 10^4 malformed payloads (random bytes, wrong fields, absurd ticks, cut
+  messages) on an input key, from the identity allowed to publish it (a buggy insider: an
+  outsider's are refused by the ACL before any decoder sees them);
+- ``rogue none`` / ``rogue estimator``: a session without credentials, or with another role's,
+  publishing commands for the current tick at 0.5 rad/s, ``done`` phases and ``stop`` requests
+  for 3 s.
+
+Columns: exit code and the named cause, the reaction (fault -> first tick the robot applies
+zero velocity or the controller leaves ``trace``) [ms], the peak true normal force after the
+fault [N] and in x f_des, the peak tip speed after the fault in x the path speed, the malformed
+payloads counted by the receivers (every service's ``records/<service>.json`` ``inputs``), and
+the trace metrics against the clean run. Targets (issue 10): a killed or paused service: arm
+stopped within 20 ms, peak force <= 1.5 x f_des, tip speed <= 1.5 x path speed, exit non-zero
+naming the service; floods: 0 crashes, every payload counted, metrics within the accuracy
+targets; rogues: the clean run's metrics.
+
+    .venv/bin/python benchmarks/bench_faults.py            # every row (~25 runs, ~10 min)
+    .venv/bin/python benchmarks/bench_faults.py --quick    # one row per kind
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from common.keys import Keys  # noqa: E402
+from common.messages import (  # noqa: E402
+    ControllerStatus,
+    GroundTruth,
+    JointVelocityCommand,
+    PhaseChange,
+    RobotState,
+)
+from common.security import Secrets  # noqa: E402
+from common.transport import ZenohArgs, free_port, open_session  # noqa: E402
+from services.launcher import read_record  # noqa: E402
+from tests.test_security_run import Rogue  # noqa: E402
+
+SERVICES = ("controller", "estimator", "robot_sim", "planner")
+FLOODS = {  # key attribute -> the role allowed to publish it
+    "robot_command": "controller",
+    "robot_state": "robot_sim",
+    "estimate": "estimator",
+    "controller_status": "controller",
+    "phase": "controller",
+    "run_control": "launcher",
+}
+FLOOD_N = 10_000
+SCENARIO = ["plate_line", "--set", "mode=realtime"]
+
+
+def say(*parts: object, flush: bool = True) -> None:
+    sys.stdout.write(" ".join(str(p) for p in parts) + "\n")
+    sys.stdout.flush()
+
+
+def malformed(i: int, rng: np.random.Generator) -> bytes:
+    """Four kinds in turn: random bytes, a map of wrong fields, absurd values, a cut message."""
+    kind = i % 4
+    if kind == 0:
+        return rng.bytes(int(rng.integers(1, 400)))
+    if kind == 1:
+        return msgpack.packb({"tick": 2**64 - 1, "stamp": "x", "dq": [1.0] * 3})
+    if kind == 2:
+        return msgpack.packb({"tick": -5, "stamp": float("nan"), "wall_ns": 0, "dq": [1e9] * 7})
+    ok = JointVelocityCommand(tick=1, stamp=0.0, wall_ns=0, dq=np.zeros(7)).encode()
+    return ok[: len(ok) // 2]
+
+
+def pids_of(ns: str, service: str) -> list[int]:
+    out = []
+    for p in os.listdir("/proc"):
+        if not p.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{p}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if f"services.{service}".encode() in cmd and ns.encode() in cmd:
+            out.append(int(p))
+    return out
+
+
+def run_case(kind: str, target: str, auth: str, tmp: Path) -> dict:
+    ns = f"bench-faults/{uuid.uuid4().hex[:8]}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp / f"{kind}-{target}".replace("/", "_")
+    cmd = [sys.executable, "-m", "services.cli", "run", *SCENARIO, "--out", str(out),
+           "--namespace", ns, "--no-report", "--no-dashboard", "--auth", auth,
+           "--listen", ep]  # fmt: skip
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    keys = Keys(ns)
+    t_fault: list[int] = []
+    info: dict = {}
+
+    def inject() -> None:
+        time.sleep(2.0)
+        role = FLOODS.get(target, "viewer") if kind == "flood" else "viewer"
+        z = open_session(ZenohArgs(mode="client", connect=(ep,), listen=(), auth=auth,
+                                   role=role, namespace=ns))  # fmt: skip
+        tracing = threading.Event()
+
+        def on_phase(sample) -> None:  # type: ignore[no-untyped-def]
+            try:
+                if PhaseChange.decode(sample.payload.to_bytes()).phase == "trace":
+                    tracing.set()
+            except Exception:
+                pass
+
+        sub = z.declare_subscriber(keys.phase, on_phase)
+        if not tracing.wait(60):
+            info["error"] = "no trace phase seen"
+            return
+        time.sleep(1.0)
+        t_fault.append(time.time_ns())
+        if kind in ("kill", "pause"):
+            pids = pids_of(ns, target)
+            if not pids:
+                info["error"] = f"no process for {target}"
+            for p in pids:
+                os.kill(p, signal.SIGKILL if kind == "kill" else signal.SIGSTOP)
+            if kind == "pause":
+                time.sleep(0.5)
+                for p in pids:
+                    os.kill(p, signal.SIGCONT)
+        elif kind == "flood":
+            rng = np.random.default_rng(0)
+            key = getattr(keys, target)
+            pub = z.declare_publisher(key)
+            for i in range(FLOOD_N):
+                pub.put(malformed(i, rng))
+            info["flood_s"] = (time.time_ns() - t_fault[0]) * 1e-9
+        elif kind == "rogue":
+            r = Rogue(ep, ns, None if target == "none" else auth,
+                      None if target == "none" else target)  # fmt: skip
+            r.start()
+            time.sleep(3.0)
+            r.stop.set()
+            r.join(10)
+            info.update(joined=r.joined, sent=r.sent, error=r.error[:60])
+        sub.undeclare()
+        z.close()
+
+    th = threading.Thread(target=inject, daemon=True)
+    th.start()
+    _, err = proc.communicate(timeout=600)
+    th.join(timeout=30)
+    row = {"case": f"{kind} {target}", "exit": proc.returncode, **info}
+    row.update(measure(out, t_fault[0] if t_fault else None))
+    return row
+
+
+def measure(out: Path, t_fault: int | None) -> dict:
+    m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
+    row: dict = {"metrics": m, "cause": (m.get("failure") or "")[:90]}
+    rec = out / "records"
+    states = {}
+    truth = {}
+    for p in read_record(rec / "robot_sim.msgpack"):
+        for cls, store in ((RobotState, states), (GroundTruth, truth)):
+            try:
+                msg = cls.decode(p)
+            except Exception:
+                continue
+            store.setdefault(msg.tick, msg)
+    status = {}
+    for p in read_record(rec / "controller.msgpack"):
+        try:
+            s = ControllerStatus.decode(p)
+        except Exception:
+            continue
+        status.setdefault(s.tick, s)
+    counted = 0
+    for f in rec.glob("*.json"):
+        try:
+            counted += sum(
+                v["dropped"] for v in json.loads(f.read_text()).get("inputs", {}).values()
+            )
+        except (ValueError, KeyError, TypeError):
+            pass
+    row["counted"] = counted
+    row["records"] = f"states {len(states)}, status {len(status)}"
+    if t_fault is None or not states:
+        return row
+    timing = np.load(rec / "robot_sim.timing.npz")
+    after = timing["tick"][timing["state_out"] >= t_fault]
+    if after.size == 0:
+        return row
+    k0 = int(after[0])
+    t_of = dict(zip(timing["tick"].tolist(), timing["state_out"].tolist(), strict=False))
+    react = None
+    for k in sorted(t for t in states if t >= k0):
+        st = status.get(k)
+        if (
+            states[k].stale
+            or (st is not None and st.phase != "trace")
+            or (status and st is None and k > max(status))
+        ):
+            react = (t_of.get(k, t_fault) - t_fault) * 1e-6
+            break
+    row["react_ms"] = react
+    ticks = sorted(t for t in truth if t >= k0)
+    f = np.array([truth[k].f_n for k in ticks])
+    row["peak_n"] = float(f.max()) if f.size else None
+    pos = np.array([truth[k].ball_pos_w for k in ticks])
+    if len(pos) > 2:
+        row["tip_speed"] = float(np.max(np.linalg.norm(np.diff(pos, axis=0), axis=1)) / 1e-3)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="one row per kind")
+    args = ap.parse_args()
+    cases = [("clean", "-")]
+    if args.quick:
+        cases += [("kill", "controller"), ("pause", "estimator"), ("flood", "robot_command"),
+                  ("rogue", "estimator")]  # fmt: skip
+    else:
+        cases += [(k, s) for k in ("kill", "pause") for s in SERVICES]
+        cases += [("flood", k) for k in FLOODS]
+        cases += [("rogue", "none"), ("rogue", "estimator")]
+    from common.config import load_scenario
+
+    sc = load_scenario("plate_line", [])
+    f_des, v_path = sc.task.force, sc.path.speed
+    with tempfile.TemporaryDirectory() as tmp_s:
+        tmp = Path(tmp_s)
+        auth = str(Secrets.create(tmp / "secrets").directory)
+        rows = []
+        for kind, target in cases:
+            t0 = time.monotonic()
+            row = run_case(kind, target, auth, tmp)
+            row["wall_s"] = time.monotonic() - t0
+            rows.append(row)
+            say(f"# {row['case']}: exit {row['exit']} in {row['wall_s']:.0f} s", flush=True)
+    clean = rows[0]["metrics"]
+    say(f"\nplate_line, real time, f_des {f_des} N, path speed {v_path * 1e3:.0f} mm/s\n")
+    hdr = ("| case | exit | cause | reaction ms | peak F N (x f_des) | tip speed x path | "
+           "bad counted | force RMS N | lateral RMS mm | no-contact |")  # fmt: skip
+    say(hdr)
+    say("|" + "---|" * 10)
+    for r in rows:
+        m = r["metrics"]
+
+        def g(key: str, fmt: str, src: dict = m) -> str:
+            v = src.get(key)
+            return "n/a" if v is None else format(v, fmt)
+
+        peak = r.get("peak_n")
+        ps = f"{peak:.2f} ({peak / f_des:.2f})" if peak is not None else "n/a"
+        sp = r.get("tip_speed")
+        cause = r["cause"] or r.get("error", "") or ""
+        extra = ""
+        if r["case"].startswith("rogue"):
+            extra = f" joined={r.get('joined')} sent={r.get('sent')}"
+        say(
+            f"| {r['case']} | {r['exit']} | {cause}{extra} | {g('react_ms', '.1f', r)} | {ps} | "
+            f"{'n/a' if sp is None else f'{sp / v_path:.2f}'} | {r['counted']} | "
+            f"{g('force_error_rms_n', '.4f')} | {g('lateral_error_rms_mm', '.4f')} | "
+            f"{g('no_contact_ticks', 'd')} |"
+        )
+    say(
+        f"\nclean run: force RMS {clean.get('force_error_rms_n')}, lateral RMS "
+        f"{clean.get('lateral_error_rms_mm')}, late commands {clean.get('late_commands')}"
+    )
+
+
+if __name__ == "__main__":
+    main()
