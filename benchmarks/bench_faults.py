@@ -50,7 +50,6 @@ from common.messages import (  # noqa: E402
     GroundTruth,
     JointVelocityCommand,
     PhaseChange,
-    RobotState,
 )
 from common.security import Secrets  # noqa: E402
 from common.transport import ZenohArgs, free_port, open_session  # noqa: E402
@@ -68,6 +67,7 @@ FLOODS = {  # key attribute -> the role allowed to publish it
 }
 FLOOD_N = 10_000
 SCENARIO = ["plate_line", "--set", "mode=realtime"]
+V_PATH = 0.015  # m/s, plate_line's path.speed (checked in main)
 
 
 def say(*parts: object, flush: bool = True) -> None:
@@ -148,7 +148,9 @@ def run_case(kind: str, target: str, auth: str, tmp: Path) -> dict:
         elif kind == "flood":
             rng = np.random.default_rng(0)
             key = getattr(keys, target)
-            pub = z.declare_publisher(key)
+            import zenoh
+
+            pub = z.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
             for i in range(FLOOD_N):
                 pub.put(malformed(i, rng))
             info["flood_s"] = (time.time_ns() - t_fault[0]) * 1e-9
@@ -168,23 +170,23 @@ def run_case(kind: str, target: str, auth: str, tmp: Path) -> dict:
     _, err = proc.communicate(timeout=600)
     th.join(timeout=30)
     row = {"case": f"{kind} {target}", "exit": proc.returncode, **info}
-    row.update(measure(out, t_fault[0] if t_fault else None))
+    if out.is_dir():
+        (out / "fault.json").write_text(json.dumps({**row, "t_fault_ns": t_fault}))
+    row.update(measure(out, t_fault[0] if t_fault else None, V_PATH))
     return row
 
 
-def measure(out: Path, t_fault: int | None) -> dict:
+def measure(out: Path, t_fault: int | None, v_path: float) -> dict:
     m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
     row: dict = {"metrics": m, "cause": (m.get("failure") or "")[:90]}
     rec = out / "records"
-    states = {}
     truth = {}
-    for p in read_record(rec / "robot_sim.msgpack"):
-        for cls, store in ((RobotState, states), (GroundTruth, truth)):
-            try:
-                msg = cls.decode(p)
-            except Exception:
-                continue
-            store.setdefault(msg.tick, msg)
+    for p in read_record(rec / "robot_sim.msgpack"):  # robot_sim records its ground truth
+        try:
+            msg = GroundTruth.decode(p)
+        except Exception:
+            continue
+        truth.setdefault(msg.tick, msg)
     status = {}
     for p in read_record(rec / "controller.msgpack"):
         try:
@@ -195,14 +197,12 @@ def measure(out: Path, t_fault: int | None) -> dict:
     counted = 0
     for f in rec.glob("*.json"):
         try:
-            counted += sum(
-                v["dropped"] for v in json.loads(f.read_text()).get("inputs", {}).values()
-            )
+            inputs = json.loads(f.read_text()).get("inputs", {}).values()
+            counted += sum(v["dropped"] + v["overwritten"] for v in inputs)
         except (ValueError, KeyError, TypeError):
             pass
     row["counted"] = counted
-    row["records"] = f"states {len(states)}, status {len(status)}"
-    if t_fault is None or not states:
+    if t_fault is None or not truth or not (rec / "robot_sim.timing.npz").exists():
         return row
     timing = np.load(rec / "robot_sim.timing.npz")
     after = timing["tick"][timing["state_out"] >= t_fault]
@@ -210,29 +210,44 @@ def measure(out: Path, t_fault: int | None) -> dict:
         return row
     k0 = int(after[0])
     t_of = dict(zip(timing["tick"].tolist(), timing["state_out"].tolist(), strict=False))
-    react = None
-    for k in sorted(t for t in states if t >= k0):
-        st = status.get(k)
-        if (
-            states[k].stale
-            or (st is not None and st.phase != "trace")
-            or (status and st is None and k > max(status))
-        ):
-            react = (t_of.get(k, t_fault) - t_fault) * 1e-6
-            break
-    row["react_ms"] = react
     ticks = sorted(t for t in truth if t >= k0)
+    # the reaction: the robot applied zero velocity (a stale-command stop; robot_sim's
+    # summary), or the controller left the trace (its fault: retract)
+    sim = (
+        json.loads((rec / "robot_sim.json").read_text())
+        if (rec / "robot_sim.json").exists()
+        else {}
+    )
+    stops = [k for k in sim.get("stale_starts", []) if k >= k0]
+    left = [k for k in ticks if k in status and status[k].phase != "trace"]
+    # or the robot's loop ended (the launcher stopped the run): its last tick
+    last = [max(t_of)] if t_of and sim.get("ticks") else []
+    react_tick = min(stops[:1] + left[:1] + last, default=None)
+    if react_tick is not None and (m.get("status") != "ok"):
+        row["react_ms"] = (t_of.get(react_tick, t_fault) - t_fault) * 1e-6
+        row["reaction"] = (
+            "zero velocity"
+            if stops[:1] == [react_tick]
+            else "left trace"
+            if left[:1] == [react_tick]
+            else "run stopped"
+        )
+    # peak force and tip speed while the trace goes on (the retract after it is not a lurch)
+    end = min(left[:1], default=ticks[-1] + 1 if ticks else k0)
+    window = [k for k in ticks if k < end] or ticks[:1]
+    pos = np.array([truth[k].ball_pos_w for k in window])
+    speed = np.linalg.norm(np.diff(pos, axis=0), axis=1) / 1e-3 if len(pos) > 1 else np.zeros(1)
     f = np.array([truth[k].f_n for k in ticks])
     row["peak_n"] = float(f.max()) if f.size else None
-    pos = np.array([truth[k].ball_pos_w for k in ticks])
-    if len(pos) > 2:
-        row["tip_speed"] = float(np.max(np.linalg.norm(np.diff(pos, axis=0), axis=1)) / 1e-3)
+    row["tip_speed"] = float(speed.max())
     return row
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="one row per kind")
+    ap.add_argument("--only", default=None, help="one case, e.g. 'kill controller'")
+    ap.add_argument("--keep", default=None, metavar="DIR", help="keep the run folders here")
     args = ap.parse_args()
     cases = [("clean", "-")]
     if args.quick:
@@ -242,12 +257,15 @@ def main() -> None:
         cases += [(k, s) for k in ("kill", "pause") for s in SERVICES]
         cases += [("flood", k) for k in FLOODS]
         cases += [("rogue", "none"), ("rogue", "estimator")]
+    if args.only:
+        cases = [tuple(args.only.split())]  # type: ignore[list-item]
     from common.config import load_scenario
 
     sc = load_scenario("plate_line", [])
     f_des, v_path = sc.task.force, sc.path.speed
+    assert abs(v_path - V_PATH) < 1e-12, v_path
     with tempfile.TemporaryDirectory() as tmp_s:
-        tmp = Path(tmp_s)
+        tmp = Path(args.keep or tmp_s)
         auth = str(Secrets.create(tmp / "secrets").directory)
         rows = []
         for kind, target in cases:
@@ -273,6 +291,8 @@ def main() -> None:
         ps = f"{peak:.2f} ({peak / f_des:.2f})" if peak is not None else "n/a"
         sp = r.get("tip_speed")
         cause = r["cause"] or r.get("error", "") or ""
+        if r.get("reaction"):
+            cause = f"{cause} ({r['reaction']})"
         extra = ""
         if r["case"].startswith("rogue"):
             extra = f" joined={r.get('joined')} sent={r.get('sent')}"

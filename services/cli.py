@@ -322,6 +322,23 @@ def build_parser() -> argparse.ArgumentParser:
         "not spawned, waited for and supervised (repeatable)",
     )  # fmt: skip
     r.set_defaults(func=cmd_run)
+    sw = sub.add_parser("sweep", help="many in-process runs over a grid / random draws of keys")
+    sw.add_argument("scenario")
+    sw.add_argument("--out", default=None, help="sweep folder (default runs/<name>-sweep-<time>)")
+    sw.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a fixed override for every point")  # fmt: skip
+    sw.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+                    help="values of one key (repeatable: the product of all)")  # fmt: skip
+    sw.add_argument("--range", action="append", default=[], metavar="KEY=LO:HI",
+                    help="a uniform range of one key for --random draws (repeatable)")  # fmt: skip
+    sw.add_argument("--random", type=int, default=0, metavar="N", help="N draws per grid point")
+    sw.add_argument("--seed", type=int, default=0)
+    sw.add_argument("--workers", type=int, default=None, help="default: one per CPU")
+    sw.add_argument("--ray", default=None, metavar="ADDRESS",
+                    help="run on a Ray cluster (ray://host:10001, auto, or local)")  # fmt: skip
+    sw.add_argument("--rank", default="force_error_rms_n", help="metric of sweep.md's ranking")
+    sw.add_argument("--log-level", default="WARNING")
+    sw.set_defaults(func=cmd_sweep)
     sc = sub.add_parser("secrets", help="make a credentials directory (per-role passwords, TLS)")
     sc.add_argument("directory")
     sc.add_argument("--tls", action="store_true", help="also a CA, router and client certificate")
@@ -356,6 +373,37 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--namespace", default="forcetrace/panda")
     k.set_defaults(func=lambda a: _print_keys(a.namespace))
     return p
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from services.sweep import (
+        LocalPool,
+        Progress,
+        RayCluster,
+        make_points,
+        parse_grid,
+        parse_ranges,
+        sweep,
+    )
+
+    points = make_points(
+        parse_grid(args.grid), parse_ranges(args.range), args.random, args.seed
+    )  # fmt: skip
+    base = load_scenario(args.scenario, args.set)
+    out = Path(args.out) if args.out else default_out(base.name, "-sweep")
+    for p in points:  # every point checked before anything runs (exit 2 naming the key)
+        load_scenario(args.scenario, [*args.set, *p.overrides()])
+    executor = RayCluster(args.ray, args.workers) if args.ray else LocalPool(args.workers)
+    _out(f"sweep of {base.name}: {len(points)} points -> {out}")
+    bar = Progress(len(points))
+    res = sweep(args.scenario, points, out, executor, base=args.set, rank=args.rank,
+                progress=bar.update)  # fmt: skip
+    failed = sum(r["status"] != "ok" for r in res.rows)
+    _out(f"{len(res.rows)} of {len(points)} points in {res.wall_s:.0f} s, {failed} failed")
+    _out(f"sweep folder: {out} (sweep.csv, sweep.md, plots/)")
+    if res.interrupted:
+        return 130
+    return 1 if failed else 0
 
 
 def cmd_secrets(args: argparse.Namespace) -> int:

@@ -490,7 +490,14 @@ class Launcher:
                         own = self._summary(name).get("failure")
                         if own:
                             reason = f"{reason}: {own} (heartbeats: {rec.describe(self.services)})"
-                        failure = RunFailed(name, reason, tail(self.logs[name]))
+                        culprit = name
+                        starved = bool(own) and "without a" in own and "command" in own
+                        if name == "robot_sim" and starved and "controller" in self.services:
+                            # the robot stopped for want of commands: the controller is why
+                            culprit = "controller"
+                            reason = f"sent no commands the robot could use; robot_sim {reason}"
+                        log_of = self.logs.get(culprit) or self.logs[name]
+                        failure = RunFailed(culprit, reason, tail(log_of))
                         break
                 if failure:
                     break

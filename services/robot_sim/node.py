@@ -52,6 +52,8 @@ class SimNode(NodeBase):
         self.timing = Timing(("state_out", "command_in", "late"))
         self.late_commands = 0  # real time: ticks whose command did not arrive in time
         self.ahead_commands = 0  # commands for a tick not simulated yet (refused)
+        self.stale_starts: list[int] = []  # ticks at which zero velocity was first applied
+        self._t_prev = 0.0  # monotonic time of the previous real-time tick
         self.inbox: StampedInbox | None = (
             None
             if cfg.scenario.mode == "lockstep"
@@ -95,8 +97,9 @@ class SimNode(NodeBase):
         self._t_put = time.time_ns()
         self.pub_state.put(state)
         self._truth = self.core.truth().encode()  # kept for the watchdog's re-sends
-        if self.record is not None:
+        if self.record is not None:  # truth for the samples; the state: export and replay
             self.record.append(self._truth)
+            self.record.append(state)
         self.tele_state(tick, state)
         self.tele_truth(tick, self._truth)
         self.pub_truth.put(self._truth)
@@ -113,6 +116,7 @@ class SimNode(NodeBase):
                 "ticks": self.core.tick, "loop_wall_s": time.monotonic() - self._loop_t0,
                 "late_ticks": self.late_ticks,
                 "stale_events": self.stale_events, "dropped": self.dropped,
+                "stale_starts": self.stale_starts[:100],
                 "clamped": self.core.clamped_count, "failure": self.failure,
                 "lost_commands": self.core.command_path.lost,
                 "late_commands": self.late_commands, "ahead_commands": self.ahead_commands,
@@ -251,17 +255,28 @@ class SimNode(NodeBase):
             self.timing.add(k, self._t_put, t_in, int(late))
             if late:
                 self.late_commands += 1
+            # the arm runs blind while it holds an old command: no new one applied this tick
+            # (a stream one tick late still brings a new command every tick: a delay, not a
+            # hold), or the robot's own loop stalled (a pause of robot_sim or its host)
+            gap = round((now - self._t_prev) / dt) if self._t_prev else 1
+            self._t_prev = now
+            blind = fresh is None and late
+            if blind:
                 late_run += 1
-                if late_run >= max_late:
-                    self.core.step(np.zeros(7), stale=True)  # stop the arm where it is
-                    self.publish()
-                    self.failure = (
-                        f"robot: {late_run} consecutive ticks without a command in time "
-                        f"(robot.max_late = {max_late}) at tick {k}: arm stopped"
-                    )
-                    log.error("%s", self.failure)
-                    raise ServiceError(self.failure)
-            else:
+            if late_run >= max_late or gap >= max_late:
+                self.core.step(np.zeros(7), stale=True)  # stop the arm where it is
+                self.publish()
+                what = (
+                    f"its own loop stalled for {gap} ticks"
+                    if gap >= max_late
+                    else f"{late_run} consecutive ticks without a new command"
+                )
+                self.failure = (
+                    f"robot: {what} (robot.max_late = {max_late}) at tick {k}: arm stopped"
+                )
+                log.error("%s", self.failure)
+                raise ServiceError(self.failure)
+            if not blind and fresh is not None:
                 late_run = 0
             stale = now - cmd_wall > timeout
             if stale and started and not self.trace_over and now - cmd_wall > max_hold:
@@ -273,6 +288,7 @@ class SimNode(NodeBase):
                 raise ServiceError(self.failure)
             if stale and not stale_logged and started:
                 self.stale_events += 1
+                self.stale_starts.append(k)
                 log.warning(
                     "command stale (> %.0f ms) at tick %d: zero velocity applied",
                     timeout * 1e3, k,
