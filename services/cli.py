@@ -339,6 +339,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--rank", default="force_error_rms_n", help="metric of sweep.md's ranking")
     sw.add_argument("--log-level", default="WARNING")
     sw.set_defaults(func=cmd_sweep)
+    ex = sub.add_parser("export", help="a run folder as MCAP with ROS 2 schemas")
+    ex.add_argument("run_dir")
+    ex.add_argument("--mcap", required=True, metavar="FILE")
+    ex.add_argument("--every", type=int, default=20, help="normal markers every N samples")
+    ex.set_defaults(func=cmd_export)
     sc = sub.add_parser("secrets", help="make a credentials directory (per-role passwords, TLS)")
     sc.add_argument("directory")
     sc.add_argument("--tls", action="store_true", help="also a CA, router and client certificate")
@@ -404,6 +409,18 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if res.interrupted:
         return 130
     return 1 if failed else 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from services.export import export_mcap
+
+    if args.every < 1:
+        raise ConfigError("every", f"must be >= 1, got {args.every}")
+    counts = export_mcap(Path(args.run_dir), Path(args.mcap), every=args.every)
+    for topic, n in sorted(counts.items()):
+        _out(f"{topic:18s} {n}")
+    _out(f"mcap: {args.mcap}")
+    return 0
 
 
 def cmd_secrets(args: argparse.Namespace) -> int:

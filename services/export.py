@@ -1,0 +1,231 @@
+"""``forcetrace export RUN --mcap FILE``: a run folder as MCAP with ROS 2 schemas (CDR), for
+Foxglove, PlotJuggler and ``ros2 bag``. Written with the ``mcap`` and ``mcap-ros2-support``
+libraries; the message definitions are ROS 2's own (embedded, so no ROS install is needed to
+read the file).
+
+Topics (log time = simulation time, tick x dt, from 0):
+
+=====================  ==================================  ===============================
+topic                  schema                              from
+=====================  ==================================  ===============================
+``/joint_states``      ``sensor_msgs/msg/JointState``      every RobotState (q, dq)
+``/ft_sensor``         ``geometry_msgs/msg/WrenchStamped`` every RobotState (sensor frame)
+``/tip_pose``          ``geometry_msgs/msg/PoseStamped``   every RobotState (T_world_tip)
+``/path``              ``visualization_msgs/msg/MarkerArray``  once: the path, a line strip
+``/normals``           ``visualization_msgs/msg/MarkerArray``  every ``every``-th sample: true
+                                                           (green) and estimated (red) normal
+``/errors/force``      ``std_msgs/msg/Float64``            each sample: f_n_true - f_des [N]
+``/errors/lateral``    ``std_msgs/msg/Float64``            each sample: contact to path [mm]
+``/errors/normal``     ``std_msgs/msg/Float64``            each sample: angle(n_hat, n_true) [deg]
+=====================  ==================================  ===============================
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.errors import ForcetraceError
+from common.messages import RobotState
+from common.runfolder import point_to_polyline, read_samples_csv
+
+SEP = "=" * 80 + "\n"
+_TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n"
+_DURATION = "MSG: builtin_interfaces/Duration\nint32 sec\nuint32 nanosec\n"
+_HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
+_VEC3 = "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n"
+_POINT = "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n"
+_QUAT = "MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"
+_POSE = "MSG: geometry_msgs/Pose\nPoint position\nQuaternion orientation\n"
+_WRENCH = "MSG: geometry_msgs/Wrench\nVector3 force\nVector3 torque\n"
+_COLOR = "MSG: std_msgs/ColorRGBA\nfloat32 r\nfloat32 g\nfloat32 b\nfloat32 a\n"
+_MARKER = (
+    "MSG: visualization_msgs/Marker\nint32 ARROW=0\nint32 LINE_STRIP=4\nint32 ADD=0\n"
+    "std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\n"
+    "geometry_msgs/Pose pose\ngeometry_msgs/Vector3 scale\nstd_msgs/ColorRGBA color\n"
+    "builtin_interfaces/Duration lifetime\nbool frame_locked\ngeometry_msgs/Point[] points\n"
+    "std_msgs/ColorRGBA[] colors\nstring text\nstring mesh_resource\n"
+    "bool mesh_use_embedded_materials\n"
+)
+
+
+def _msgdef(main: str, *deps: str) -> str:
+    return main + "".join(SEP + d for d in deps)
+
+
+SCHEMAS = {
+    "sensor_msgs/msg/JointState": _msgdef(
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\n"
+        "float64[] effort\n",
+        _HEADER,
+        _TIME,
+    ),  # fmt: skip
+    "geometry_msgs/msg/WrenchStamped": _msgdef(
+        "std_msgs/Header header\ngeometry_msgs/Wrench wrench\n", _HEADER, _TIME, _WRENCH, _VEC3
+    ),
+    "geometry_msgs/msg/PoseStamped": _msgdef(
+        "std_msgs/Header header\ngeometry_msgs/Pose pose\n", _HEADER, _TIME, _POSE, _POINT, _QUAT
+    ),
+    "visualization_msgs/msg/MarkerArray": _msgdef(
+        "visualization_msgs/Marker[] markers\n",
+        _MARKER,
+        _HEADER,
+        _TIME,
+        _POSE,
+        _POINT,
+        _QUAT,
+        _VEC3,
+        _COLOR,
+        _DURATION,
+    ),  # fmt: skip
+    "std_msgs/msg/Float64": "float64 data\n",
+}
+JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
+BASE_FRAME = "panda_link0"
+IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+SENSOR_FRAME = "ft_sensor"
+
+
+def _stamp(t_ns: int) -> dict[str, int]:
+    return {"sec": t_ns // 1_000_000_000, "nanosec": t_ns % 1_000_000_000}
+
+
+def _header(t_ns: int, frame: str) -> dict[str, Any]:
+    return {"stamp": _stamp(t_ns), "frame_id": frame}
+
+
+def _xyz(v: np.ndarray) -> dict[str, float]:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def quaternion(r: np.ndarray) -> dict[str, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
+    m = np.asarray(r, dtype=float)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
+        q[i] = s / 4
+        q[j] = (m[j, i] + m[i, j]) / s
+        q[k] = (m[k, i] + m[i, k]) / s
+    q_arr = np.array(q) / np.linalg.norm(q)
+    return dict(zip("xyzw", (float(v) for v in q_arr), strict=True))
+
+
+def _marker(
+    t_ns: int, ns: str, mid: int, mtype: int, color: tuple[float, ...],
+    points: list[np.ndarray], scale: tuple[float, float, float],
+) -> dict[str, Any]:  # fmt: skip
+    return {
+        "header": _header(t_ns, BASE_FRAME), "ns": ns, "id": mid, "type": mtype, "action": 0,
+        "pose": {"position": _xyz(np.zeros(3)), "orientation": IDENTITY},
+        "scale": _xyz(np.array(scale)),
+        "color": dict(zip("rgba", color, strict=True)),
+        "lifetime": {"sec": 0, "nanosec": 0}, "frame_locked": False,
+        "points": [_xyz(p) for p in points], "colors": [], "text": "", "mesh_resource": "",
+        "mesh_use_embedded_materials": False,
+    }  # fmt: skip
+
+
+def robot_states(run: Path) -> list[RobotState]:
+    """The robot's states from ``records/robot_sim.msgpack``, one per tick, in order."""
+    from services.launcher import read_record
+
+    out: dict[int, RobotState] = {}
+    for p in read_record(run / "records" / "robot_sim.msgpack"):
+        try:
+            s = RobotState.decode(p)
+        except ForcetraceError:
+            continue
+        out.setdefault(s.tick, s)
+    return [out[k] for k in sorted(out)]
+
+
+def export_mcap(run: Path, file: Path, every: int = 20, dt: float = 1e-3) -> dict[str, int]:
+    """Write ``file``; return the message count per topic."""
+    from mcap_ros2.writer import Writer
+
+    if not (run / "samples.csv").is_file():
+        raise ForcetraceError(f"{run} is not a run folder (no samples.csv)")
+    cols = read_samples_csv(run / "samples.csv")
+    states = robot_states(run)
+    if not states:
+        raise ForcetraceError(
+            f"{run}/records/robot_sim.msgpack holds no robot states (an in-process run "
+            "records none: export a distributed run)"
+        )
+    path_pts = np.load(run / "path.npz")["points"]
+    counts: dict[str, int] = {}
+    dt_ns = int(round(dt * 1e9))
+    file.parent.mkdir(parents=True, exist_ok=True)
+    with file.open("wb") as fh:
+        w = Writer(fh)
+        schema = {name: w.register_msgdef(name, text) for name, text in SCHEMAS.items()}
+
+        def put(topic: str, kind: str, msg: dict[str, Any], t_ns: int) -> None:
+            w.write_message(topic, schema[kind], msg, log_time=t_ns, publish_time=t_ns)
+            counts[topic] = counts.get(topic, 0) + 1
+
+        line = _marker(0, "path", 0, 4, (0.2, 0.4, 1.0, 1.0), list(path_pts), (0.001, 0.0, 0.0))
+        put("/path", "visualization_msgs/msg/MarkerArray", {"markers": [line]}, 0)
+        for s in states:
+            t = s.tick * dt_ns
+            put("/joint_states", "sensor_msgs/msg/JointState", {
+                "header": _header(t, BASE_FRAME), "name": JOINTS,
+                "position": [float(v) for v in s.q], "velocity": [float(v) for v in s.dq],
+                "effort": [],
+            }, t)  # fmt: skip
+            ws = s.wrench_s
+            put("/ft_sensor", "geometry_msgs/msg/WrenchStamped", {
+                "header": _header(t, SENSOR_FRAME),
+                "wrench": {"force": _xyz(ws[:3]), "torque": _xyz(ws[3:])},
+            }, t)  # fmt: skip
+            put("/tip_pose", "geometry_msgs/msg/PoseStamped", {
+                "header": _header(t, BASE_FRAME),
+                "pose": {"position": _xyz(s.tip_pos_w), "orientation": quaternion(s.tip_rot_w)},
+            }, t)  # fmt: skip
+        ticks = cols["tick"].astype(np.int64)
+        cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)
+        n_true = np.stack([cols["n_true_x"], cols["n_true_y"], cols["n_true_z"]], axis=1)
+        n_hat = np.stack([cols["n_hat_x"], cols["n_hat_y"], cols["n_hat_z"]], axis=1)
+        lateral = point_to_polyline(cnt, path_pts) * 1e3
+        cosang = np.clip(np.sum(n_true * n_hat, axis=1), -1.0, 1.0)
+        normal_err = np.degrees(np.arccos(cosang))
+        force_err = cols["f_n_true"] - cols["f_des"]
+        for i, k in enumerate(ticks):
+            t = int(k) * dt_ns
+            for topic, v in (("/errors/force", force_err[i]), ("/errors/lateral", lateral[i]),
+                             ("/errors/normal", normal_err[i])):  # fmt: skip
+                put(topic, "std_msgs/msg/Float64", {"data": float(v)}, t)
+            if i % every == 0 and np.all(np.isfinite(cnt[i])) and np.all(np.isfinite(n_true[i])):
+                tip = cnt[i]
+                markers = [
+                    _marker(
+                        t,
+                        "normal_true",
+                        0,
+                        0,
+                        (0.1, 0.8, 0.1, 1.0),
+                        [tip, tip + 0.02 * n_true[i]],
+                        (0.001, 0.002, 0.003),
+                    ),  # fmt: skip
+                    _marker(
+                        t,
+                        "normal_estimated",
+                        1,
+                        0,
+                        (0.9, 0.1, 0.1, 1.0),
+                        [tip, tip + 0.02 * n_hat[i]],
+                        (0.001, 0.002, 0.003),
+                    ),  # fmt: skip
+                ]
+                put("/normals", "visualization_msgs/msg/MarkerArray", {"markers": markers}, t)
+        w.finish()
+    return counts

@@ -1,0 +1,105 @@
+"""forcetrace export --mcap: read back with the mcap libraries: topics, schemas, counts,
+timestamps and values against the run folder."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.runfolder import read_samples_csv
+from services.export import SCHEMAS, quaternion, robot_states
+
+ROOT = Path(__file__).resolve().parent.parent
+TOPICS = {
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/ft_sensor": "geometry_msgs/msg/WrenchStamped",
+    "/tip_pose": "geometry_msgs/msg/PoseStamped",
+    "/path": "visualization_msgs/msg/MarkerArray",
+    "/normals": "visualization_msgs/msg/MarkerArray",
+    "/errors/force": "std_msgs/msg/Float64",
+    "/errors/lateral": "std_msgs/msg/Float64",
+    "/errors/normal": "std_msgs/msg/Float64",
+}
+
+
+def test_quaternion_round_trips_rotations() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        a, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        r = a * np.sign(np.linalg.det(a))
+        q = quaternion(r)
+        x, y, z, w = q["x"], q["y"], q["z"], q["w"]
+        back = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ])  # fmt: skip
+        assert np.allclose(back, r, atol=1e-12)
+
+
+@pytest.mark.integration
+def test_exported_mcap_reads_back_with_every_topic_count_stamp_and_value(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    run = tmp_path / "run"
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    res = subprocess.run(
+        [sys.executable, "-m", "services.cli", "run", "plate_line", "--set",
+         "path.end=[-0.035, 0.0]", "--out", str(run), "--no-report", "--no-dashboard",
+         "--namespace", f"ft-ex/{uuid.uuid4().hex}"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    mcap_file = tmp_path / "run.mcap"
+    res = subprocess.run(
+        [sys.executable, "-m", "services.cli", "export", str(run), "--mcap", str(mcap_file)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    states = robot_states(run)
+    cols = read_samples_csv(run / "samples.csv")
+    n_states, n_samples = len(states), len(cols["tick"])
+    assert n_states > 1000 and n_samples > 1000
+    with mcap_file.open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        by_topic = {c.topic: c for c in summary.channels.values()}
+        assert {t: summary.schemas[c.schema_id].name for t, c in by_topic.items()} == TOPICS
+        assert all(summary.schemas[c.schema_id].encoding == "ros2msg" for c in by_topic.values())
+        counts = {t: summary.statistics.channel_message_counts[c.id] for t, c in by_topic.items()}
+        for t in ("/joint_states", "/ft_sensor", "/tip_pose"):
+            assert counts[t] == n_states, (t, counts)
+        for t in ("/errors/force", "/errors/lateral", "/errors/normal"):
+            assert counts[t] == n_samples, (t, counts)
+        assert counts["/path"] == 1 and 0 < counts["/normals"] <= n_samples // 20 + 1
+        joint, force, tip = [], [], []
+        for _schema, channel, message, msg in reader.iter_decoded_messages(
+            topics=["/joint_states", "/errors/force", "/tip_pose"]
+        ):
+            if channel.topic == "/joint_states":
+                joint.append((message.log_time, list(msg.position), msg.header.stamp.nanosec))
+            elif channel.topic == "/errors/force":
+                force.append((message.log_time, msg.data))
+            else:
+                p = msg.pose.position
+                tip.append((message.log_time, [p.x, p.y, p.z]))
+    by_tick = {s.tick: s for s in states}
+    for t_ns, q, _nsec in joint[::97]:
+        assert t_ns % 1_000_000 == 0
+        assert np.array_equal(q, by_tick[t_ns // 1_000_000].q)
+    assert [t for t, *_ in joint] == sorted(t for t, *_ in joint)
+    expected = cols["f_n_true"] - cols["f_des"]
+    got = np.array([v for _, v in force])
+    assert np.array_equal(got, expected)
+    assert [t for t, _ in force] == [int(k) * 1_000_000 for k in cols["tick"]]
+    for t_ns, p in tip[::211]:
+        assert np.allclose(p, by_tick[t_ns // 1_000_000].tip_pos_w, atol=0, rtol=0)
+    assert set(SCHEMAS) == set(TOPICS.values())

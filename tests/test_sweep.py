@@ -1,0 +1,114 @@
+"""forcetrace sweep: points, the CLI's refusals, failures kept, Ctrl-C, local pool = Ray."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from common.errors import ConfigError
+from services.sweep import make_points, parse_grid, parse_ranges
+
+ROOT = Path(__file__).resolve().parent.parent
+SHORT = ["--set", "path.end=[-0.035, 0.0]"]
+
+
+def _sweep(*args: str, **kw) -> subprocess.CompletedProcess[str]:  # type: ignore[no-untyped-def]
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", "sweep", *args], cwd=ROOT, env=env,
+        capture_output=True, text=True, timeout=600, **kw,
+    )  # fmt: skip
+
+
+def _rows(out: Path) -> list[dict[str, str]]:
+    with (out / "sweep.csv").open() as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_points_are_the_grid_product_times_seeded_draws() -> None:
+    grid = parse_grid(["task.force=1.5,2.5", "controller.alignment=task,nullspace"])
+    assert grid == {"task.force": [1.5, 2.5], "controller.alignment": ["task", "nullspace"]}
+    ranges = parse_ranges(["workpiece.friction=0.1:0.5"])
+    pts = make_points(grid, ranges, 3, seed=7)
+    assert len(pts) == 2 * 2 * 3 and [p.index for p in pts] == list(range(12))
+    mus = [p.values["workpiece.friction"] for p in pts]
+    assert all(0.1 <= m <= 0.5 for m in mus) and len(set(mus)) == 12
+    again = make_points(grid, ranges, 3, seed=7)
+    assert [p.values for p in again] == [p.values for p in pts]
+    assert make_points(grid, ranges, 3, seed=8)[0].values != pts[0].values
+    assert pts[0].overrides()[:2] == ["task.force=1.5", 'controller.alignment="task"']
+    for bad, match in (
+        (lambda: parse_grid(["task.force"]), "key=v1,v2"),
+        (lambda: parse_ranges(["x=2:1"]), "lo <= hi"),
+        (lambda: make_points({}, ranges, 0, 0), "--random N"),
+        (lambda: make_points({}, {}, 4, 0), "--range"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            bad()
+
+
+def test_a_bad_key_exits_2_before_anything_runs(tmp_path: Path) -> None:
+    res = _sweep("plate_line", "--grid", "task.forse=1,2", "--out", str(tmp_path / "s"))
+    assert res.returncode == 2, res.stderr
+    assert "task.forse" in res.stderr
+    assert not (tmp_path / "s" / "runs").exists()
+
+
+@pytest.mark.integration
+def test_failed_points_are_rows_and_do_not_stop_the_sweep(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    res = _sweep("plate_line", *SHORT, "--grid", "run.max_time=0.5,60", "--out", str(out))
+    assert res.returncode == 1, res.stderr
+    rows = _rows(out)
+    assert [r["status"] for r in rows] == ["failed", "ok"]
+    assert "max_time" in rows[0]["error"]
+    assert float(rows[1]["force_error_rms_n"]) < 0.05
+    assert (out / "runs" / "0000" / "metrics.json").is_file()  # the failed run's folder too
+    md = (out / "sweep.md").read_text()
+    assert "## Failed" in md and "run.max_time=0.5" in md
+    assert (out / "plots" / "run_max_time.png").is_file()
+
+
+@pytest.mark.integration
+def test_ctrl_c_keeps_what_finished(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "sweep", "plate_line", *SHORT, "--workers", "1",
+         "--grid", "task.force=1.0,1.5,2.0,2.5,3.0,3.5,4.0,4.5", "--out", str(out)],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert proc.stderr is not None
+    line = proc.stderr.readline()  # the first "[1/8] ..." line: one point finished
+    deadline = time.monotonic() + 120
+    while "[1/8]" not in line and time.monotonic() < deadline:
+        line = proc.stderr.readline()
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    rows = _rows(out)
+    assert 1 <= len(rows) < 8
+    assert "(interrupted)" in (out / "sweep.md").read_text()
+
+
+@pytest.mark.integration
+def test_a_local_pool_and_a_local_ray_instance_give_identical_rows(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    grid = ["--grid", "task.force=1.5,2.5", "--range", "workpiece.friction=0.1:0.5",
+            "--random", "2", "--seed", "3"]  # fmt: skip
+    a = _sweep("plate_line", *SHORT, *grid, "--out", str(tmp_path / "pool"))
+    b = _sweep("plate_line", *SHORT, *grid, "--out", str(tmp_path / "ray"), "--ray", "local")
+    assert a.returncode == 0, a.stderr
+    assert b.returncode == 0, b.stderr
+    assert (tmp_path / "pool" / "sweep.csv").read_bytes() == (
+        tmp_path / "ray" / "sweep.csv"
+    ).read_bytes()
+    assert len(_rows(tmp_path / "pool")) == 4
+    assert (tmp_path / "ray" / "runs" / "0003" / "samples.csv").is_file()  # sent back by Ray
