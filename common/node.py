@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
@@ -46,6 +46,7 @@ class NodeConfig:
     zenoh: ZenohArgs
     namespace: str
     record_dir: str | None = None  # write the published per-tick messages here at exit
+    options: dict[str, Any] = field(default_factory=dict)  # a service's own flags
 
     @property
     def keys(self) -> Keys:
@@ -74,11 +75,16 @@ def setup_logging(level: str, name: str) -> None:
     )
 
 
-def parse_node_config(argv: list[str] | None, prog: str, description: str) -> NodeConfig:
-    """Parse a service's CLI; a bad scenario exits 2 with the key named."""
+def parse_node_config(
+    argv: list[str] | None, prog: str, description: str,
+    extra: Callable[[argparse.ArgumentParser], list[str]] | None = None,
+) -> NodeConfig:  # fmt: skip
+    """Parse a service's CLI; a bad scenario exits 2 with the key named. ``extra`` adds a
+    service's own flags and returns their names (they land in ``NodeConfig.options``)."""
     # a service started alone with --connect joins as a client of that router: a router
     # forwards between its clients and peers, not between peers that are not linked
     parser = build_parser(prog, description, auto_mode=True)
+    names = extra(parser) if extra else []
     args = parser.parse_args(argv)
     setup_logging(args.log_level, prog)
     try:
@@ -90,13 +96,15 @@ def parse_node_config(argv: list[str] | None, prog: str, description: str) -> No
         parser.exit(2, f"{prog}: error: {exc}\n")
     return NodeConfig(
         scenario=scenario, zenoh=zargs, namespace=keys.namespace, record_dir=args.record,
+        options={n: getattr(args, n) for n in names},
     )  # fmt: skip
 
 
 def run_main(
-    main: Callable[[NodeConfig], int], argv: list[str] | None, prog: str, doc: str
-) -> None:
-    cfg = parse_node_config(argv, prog, doc)
+    main: Callable[[NodeConfig], int], argv: list[str] | None, prog: str, doc: str,
+    extra: Callable[[argparse.ArgumentParser], list[str]] | None = None,
+) -> None:  # fmt: skip
+    cfg = parse_node_config(argv, prog, doc, extra)
     profile_dir = os.environ.get("FORCETRACE_PROFILE")
     try:
         if profile_dir:  # developer aid: FORCETRACE_PROFILE=DIR writes DIR/<service>.prof

@@ -10,6 +10,8 @@ robot_sim     ``robot/state``, ``sim/truth``, ``telemetry/state``, ``telemetry/t
 estimator     ``estimator/estimate``, ``telemetry/estimate``
 controller    ``robot/command``, ``controller/status``, ``controller/phase``, ``telemetry/status``
 planner       ``planner/path`` (put, queryable, replies)
+replay        ``robot/state``, ``sim/truth``, ``controller/status``, ``controller/phase``
+              (``forcetrace replay``: a recording in place of robot_sim and the controller)
 launcher      ``run/control``; it is also the run's router, so it may forward everything
 router        (``forcetrace router``, multi-host) forwards everything
 viewer        nothing (dashboards, recorders: read only)
@@ -52,7 +54,7 @@ from typing import Any
 
 from common.errors import ConfigError
 
-SERVICE_ROLES = ("robot_sim", "estimator", "controller", "planner")
+SERVICE_ROLES = ("robot_sim", "estimator", "controller", "planner", "replay")
 ROLES = (*SERVICE_ROLES, "launcher", "router", "viewer")
 TRUSTED_ROLES = ("launcher", "router")  # routers: they forward what others publish
 
@@ -70,6 +72,8 @@ _PUTS: dict[str, tuple[str, ...]] = {
         "telemetry/status",
     ),
     "planner": ("planner/path",),
+    # replay plays a recording in place of robot_sim and the controller (never beside them)
+    "replay": ("robot/state", "sim/truth", "controller/status", "controller/phase"),
     "launcher": ("run/control",),
     "router": (),
     "viewer": (),
@@ -86,7 +90,7 @@ def owned_puts(role: str) -> tuple[str, ...]:
 
 def _denied(role: str) -> dict[str, list[str]]:
     """Key suffixes per message group that ``role`` may not send."""
-    puts = sorted({k for r in ROLES if r != role for k in owned_puts(r)})
+    puts = sorted({k for r in ROLES if r != role for k in owned_puts(r)} - set(owned_puts(role)))
     queryables = sorted({k for r, ks in _QUERYABLES.items() if r != role for k in ks})
     tokens = sorted(f"alive/{n}" for n, r in _BEATERS.items() if r != role)
     return {"puts": puts, "queryables": queryables, "tokens": tokens}

@@ -339,6 +339,17 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--rank", default="force_error_rms_n", help="metric of sweep.md's ranking")
     sw.add_argument("--log-level", default="WARNING")
     sw.set_defaults(func=cmd_sweep)
+    rpl = sub.add_parser("replay", help="the estimator on a recorded run (through Zenoh)")
+    rpl.add_argument("run_dir", help="a distributed run folder")
+    rpl.add_argument("--out", default=None, help="folder (default runs/<name>-replay-<time>)")
+    rpl.add_argument(
+        "--realtime", action="store_true",
+        help="the recording's 1 kHz pace (default: as fast as the estimator answers)",
+    )  # fmt: skip
+    rpl.add_argument("--log-level", default="INFO")
+    rpl.add_argument("--service-log-level", default="WARNING")
+    add_zenoh_args(rpl)
+    rpl.set_defaults(func=cmd_replay)
     ex = sub.add_parser("export", help="a run folder as MCAP with ROS 2 schemas")
     ex.add_argument("run_dir")
     ex.add_argument("--mcap", required=True, metavar="FILE")
@@ -409,6 +420,32 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if res.interrupted:
         return 130
     return 1 if failed else 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from services.replay.run import replay_run
+
+    run = Path(args.run_dir)
+    name = run.resolve().name
+    out = Path(args.out) if args.out else default_out(name, "-replay")
+    fig = replay_run(run, out, realtime=args.realtime, zargs=zenoh_args_from(args),
+                     log_level=args.service_log_level)  # fmt: skip
+    _out(
+        f"replayed {fig['states_replayed']} states: {fig['estimates']} estimates, "
+        f"{fig['identical_estimates']} of {fig['compared_estimates']} identical to the recorded"
+    )
+    if fig["estimator_normal_error_rms_deg"] is not None:
+        _out(
+            f"estimator against the recorded truth (trace): normal error RMS "
+            f"{fig['estimator_normal_error_rms_deg']:.3f} deg (max "
+            f"{fig['estimator_normal_error_max_deg']:.3f}), normal-force error RMS "
+            f"{fig['estimator_force_error_rms_n']:.4f} N"
+        )
+    _out(f"replay folder: {out}")
+    if fig["failure"]:
+        log.error("replay failed: %s", fig["failure"])
+        return 1
+    return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:

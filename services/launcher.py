@@ -49,7 +49,8 @@ from common.security import Secrets
 from common.transport import DEFAULT_LISTEN, ZenohArgs, free_port, open_session
 
 log = logging.getLogger(__name__)
-TICKING = ("robot_sim", "controller", "estimator")  # services whose heartbeat tick advances
+# services whose heartbeat tick advances (replay: in place of robot_sim, the run's clock)
+TICKING = ("robot_sim", "controller", "estimator", "replay")
 
 
 def default_affinity(cpus: set[int] | None = None) -> str:
@@ -128,6 +129,7 @@ class Recorder:
     last_progress: float = field(default_factory=time.monotonic)
     path: PathMsg | None = None
     known: tuple[str, ...] = SERVICES  # heartbeats of other names are ignored
+    clock: str = "robot_sim"  # the service whose tick is the run's progress
     remote_records: dict[str, list[bytes]] = field(default_factory=dict)
     _path_chunks: Reassembler = field(default_factory=Reassembler)
 
@@ -171,7 +173,7 @@ class Recorder:
                 self.tick_time[service] = now
             self.heartbeats[service] = tick
             self.stages[service] = stage
-            if service == "robot_sim" and tick != self.sim_tick:
+            if service == self.clock and tick != self.sim_tick:
                 self.sim_tick = tick
                 self.last_progress = time.monotonic()
 
@@ -214,16 +216,16 @@ class Recorder:
         clock whatever the others do): no heartbeat for ``stall`` s, or (a per-tick service)
         its tick stuck for ``stall`` s while robot_sim's moved on."""
         now = time.monotonic()
-        sim_moved = now - self.tick_time.get("robot_sim", now) < stall
+        sim_moved = now - self.tick_time.get(self.clock, now) < stall
         for s in services:
             if now - self.beat_time.get(s, now) > stall:
                 return f"{s}: no heartbeat for {now - self.beat_time[s]:.1f} s"
-            if s in TICKING and s != "robot_sim" and sim_moved:
+            if s in TICKING and s != self.clock and sim_moved:
                 if now - self.tick_time.get(s, now) > stall:
                     return (
                         f"{s}: stuck at tick {self.heartbeats.get(s)} for "
-                        f"{now - self.tick_time[s]:.1f} s while robot_sim went on to tick "
-                        f"{self.heartbeats.get('robot_sim')}"
+                        f"{now - self.tick_time[s]:.1f} s while {self.clock} went on to tick "
+                        f"{self.heartbeats.get(self.clock)}"
                     )
         return None
 
@@ -312,6 +314,7 @@ class Launcher:
         log_level: str = "INFO",
         dashboard: list[str] | None = None,
         remote: tuple[str, ...] = (),
+        extra_args: dict[str, list[str]] | None = None,
     ) -> None:
         """``dashboard``: extra flags for a dashboard process (None: no dashboard). It is
         optional: its death is logged, never a failure of the run. ``remote``: services of
@@ -331,6 +334,7 @@ class Launcher:
         if unknown:
             raise ConfigError("remote", f"{unknown} are not services of this run {services}")
         self.remote = tuple(remote)
+        self.extra_args = extra_args or {}  # a service's own flags (replay: --recording)
         self.log_level = log_level
         port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{port}"
@@ -403,6 +407,7 @@ class Launcher:
                 sys.executable, "-m", f"services.{name}", "--scenario", str(scenario_file),
                 "--namespace", self.keys.namespace, "--log-level", self.log_level,
                 "--record", str(self.out / "records"), *self.child_zargs[name].to_cli(),
+                *self.extra_args.get(name, []),
             ]  # fmt: skip
         fh = self.logs[name].open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -453,7 +458,9 @@ class Launcher:
         scenario_file = self.out / "scenario.toml"
         scenario_file.write_text(scenario_to_toml(sc))
         session = open_session(self.zargs)
-        rec = Recorder(known=self.services)
+        rec = Recorder(
+            known=self.services, clock="replay" if "replay" in self.services else "robot_sim"
+        )
         subs = rec.subscribe(session, self.keys, remote=self.remote)
         failure: RunFailed | None = None
         interrupted = False
@@ -549,7 +556,7 @@ class Launcher:
                 "controller", rec.controller_failure, tail(self.logs.get("controller", Path()))
             )
         path = rec.path
-        if path is None and not interrupted and failure is None:
+        if path is None and not interrupted and failure is None and "planner" in self.services:
             failure = RunFailed(
                 "planner", "no path was received", tail(self.logs.get("planner", Path()))
             )

@@ -33,7 +33,7 @@ def test_each_role_is_denied_exactly_what_others_own() -> None:
             continue
         denied = set(_denied(role)["puts"])
         assert not denied & set(owned_puts(role)), role
-        others = {k for r in ROLES if r != role for k in owned_puts(r)}
+        others = {k for r in ROLES if r != role for k in owned_puts(r)} - set(owned_puts(role))
         assert denied == others, role
     assert "robot/command" in _denied("estimator")["puts"]
     assert "robot/command" not in _denied("controller")["puts"]
@@ -43,10 +43,12 @@ def test_each_role_is_denied_exactly_what_others_own() -> None:
     assert acl["default_permission"] == "allow" and acl["enabled"] is True
     subjects = {s["id"] for s in acl["subjects"]}
     assert subjects == {f"user-{r}" for r in ROLES if r not in TRUSTED_ROLES}
-    # every key the run uses that a role publishes is owned by exactly one role
+    # every key the run uses is owned by exactly one role of a run (replay stands in for
+    # robot_sim and the controller, never beside them)
     suffixes = {k[len("ns/x/") :] for k, _m, _w in Keys("ns/x").table() if "*" not in k}
-    owners = {s: [r for r in ROLES if s in owned_puts(r)] for s in suffixes}
+    owners = {s: [r for r in ROLES if r != "replay" and s in owned_puts(r)] for s in suffixes}
     assert all(len(o) == 1 for s, o in owners.items()), owners
+    assert "robot/command" in _denied("replay")["puts"]  # a replay never moves an arm
 
 
 def test_secrets_directory_is_private_and_complete(tmp_path: Path) -> None:

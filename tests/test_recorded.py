@@ -1,8 +1,9 @@
-"""forcetrace export --mcap: read back with the mcap libraries: topics, schemas, counts,
-timestamps and values against the run folder."""
+"""Recorded runs: ``forcetrace export --mcap`` read back with the mcap libraries (topics,
+schemas, counts, timestamps, values) and ``forcetrace replay`` reproducing the estimator."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -43,25 +44,35 @@ def test_quaternion_round_trips_rotations() -> None:
         assert np.allclose(back, r, atol=1e-12)
 
 
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short distributed lockstep run (its records hold the robot's states)."""
+    run = tmp_path_factory.mktemp("recorded") / "run"
+    ns = f"ft-rec/{uuid.uuid4().hex}"
+    res = _cli("run", "plate_line", "--set", "path.end=[-0.035, 0.0]", "--out", str(run),
+               "--no-report", "--no-dashboard", "--namespace", ns)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    return run
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    return subprocess.run(
+        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, env=env, capture_output=True,
+        text=True, timeout=300,
+    )  # fmt: skip
+
+
 @pytest.mark.integration
-def test_exported_mcap_reads_back_with_every_topic_count_stamp_and_value(tmp_path: Path) -> None:
+def test_exported_mcap_reads_back_with_every_topic_count_stamp_and_value(
+    recorded: Path, tmp_path: Path
+) -> None:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    run = tmp_path / "run"
-    env = dict(os.environ, RERUN_ANALYTICS="0")
-    res = subprocess.run(
-        [sys.executable, "-m", "services.cli", "run", "plate_line", "--set",
-         "path.end=[-0.035, 0.0]", "--out", str(run), "--no-report", "--no-dashboard",
-         "--namespace", f"ft-ex/{uuid.uuid4().hex}"],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr
+    run = recorded
     mcap_file = tmp_path / "run.mcap"
-    res = subprocess.run(
-        [sys.executable, "-m", "services.cli", "export", str(run), "--mcap", str(mcap_file)],
-        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    res = _cli("export", str(run), "--mcap", str(mcap_file))
     assert res.returncode == 0, res.stderr
     states = robot_states(run)
     cols = read_samples_csv(run / "samples.csv")
@@ -103,3 +114,33 @@ def test_exported_mcap_reads_back_with_every_topic_count_stamp_and_value(tmp_pat
     for t_ns, p in tip[::211]:
         assert np.allclose(p, by_tick[t_ns // 1_000_000].tip_pos_w, atol=0, rtol=0)
     assert set(SCHEMAS) == set(TOPICS.values())
+
+
+@pytest.mark.integration
+def test_replay_reproduces_the_estimators_samples_exactly(recorded: Path, tmp_path: Path) -> None:
+    """Lockstep replay: the estimator, its own process, fed the recorded State(k) and
+    Status(k-1) through Zenoh, gives the recorded Estimate(k) in every field but the wall
+    clock, for every tick; its errors against the recorded truth are written."""
+    out = tmp_path / "replay"
+    res = _cli("replay", str(recorded), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    fig = json.loads((out / "replay.json").read_text())
+    n = len(robot_states(recorded))
+    assert fig["states_replayed"] == n and fig["estimates"] == n
+    # every estimate the recorded run has (its estimator stopped before the last state's)
+    assert fig["identical_estimates"] == fig["compared_estimates"] >= n - 1
+    original = json.loads((recorded / "metrics.json").read_text())
+    assert fig["estimator_normal_error_rms_deg"] < 3 * original["normal_error_rms_deg"] + 0.1
+    est = np.loadtxt(out / "estimates.csv", delimiter=",", skiprows=1)
+    assert est.shape == (n, 14)
+    rec_samples = read_samples_csv(recorded / "samples.csv")
+    new_samples = read_samples_csv(out / "samples.csv")
+    for col in ("mu_hat", "f_n_hat", "n_raw_x", "n_raw_z", "x_cnt", "f_n_true"):
+        assert np.array_equal(rec_samples[col], new_samples[col], equal_nan=True), col
+
+
+def test_replay_refuses_a_folder_without_records(tmp_path: Path) -> None:
+    (tmp_path / "scenario.toml").write_text("")
+    res = _cli("replay", str(tmp_path), "--out", str(tmp_path / "out"))
+    assert res.returncode == 2
+    assert "recording" in res.stderr and "records" in res.stderr

@@ -1,0 +1,125 @@
+"""``forcetrace replay RUN_DIR``: the estimator (its own process) on a recorded run, fed by the
+replay service through Zenoh; writes a run folder with the estimator's output, its errors
+against the recorded ground truth, and how it compares with the recorded estimates.
+
+Files: ``estimates.csv`` (per tick: the estimator's n_hat, n_raw, f_n, mu_bar, valid; the true
+normal and normal force when the recording has them), ``replay.json`` (the estimator's normal
+error RMS/max [deg] and normal-force error RMS [N] over the trace, and ``identical_estimates``
+/ ``compared_estimates``: ticks whose estimate equals the recorded one in every field but the
+wall-clock stamp), plus ``samples.csv``/``metrics.json`` as a run (trajectory columns from
+the recorded controller statuses, estimator columns from this replay).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.errors import ConfigError, MessageError
+from common.messages import ControllerStatus, Estimate, GroundTruth, Message
+
+log = logging.getLogger(__name__)
+
+
+def same_message(a: Message, b: Message) -> bool:
+    """Every field equal (arrays to the bit, NaN equal to NaN) but the wall-clock stamp."""
+    import dataclasses
+
+    for f in dataclasses.fields(a):
+        name = f.name
+        if name == "wall_ns":
+            continue
+        va, vb = getattr(a, name), getattr(b, name)
+        if isinstance(va, np.ndarray):
+            if not np.array_equal(va, vb, equal_nan=True):
+                return False
+        elif va != vb and not (isinstance(va, float) and np.isnan(va) and np.isnan(vb)):
+            return False
+    return True
+
+
+def _decode_all(payloads: dict[int, bytes], cls: type[Message]) -> dict[int, Any]:
+    out = {}
+    for k, p in payloads.items():
+        try:
+            out[k] = cls.decode(p)
+        except MessageError:
+            continue
+    return out
+
+
+def replay_run(
+    run_dir: Path, out: Path, realtime: bool = False, zargs: Any = None, log_level: str = "WARNING"
+) -> dict[str, Any]:
+    """Replay ``run_dir`` into ``out``; returns ``replay.json``'s figures (``failure`` set when
+    the replay did not complete)."""
+    from common.config import load_scenario
+    from common.runfolder import compute_metrics, samples_columns, write_run_folder
+    from services.launcher import Launcher, read_record
+    from services.planner.core import PlannerCore
+    from services.replay.core import Recording
+
+    scenario_file = run_dir / "scenario.toml"
+    if not scenario_file.is_file():
+        raise ConfigError("recording", f"{run_dir}: no scenario.toml (not a run folder)")
+    rec = Recording.from_run(run_dir)  # refused before anything starts
+    sc = load_scenario(str(scenario_file), [f"mode={'realtime' if realtime else 'lockstep'}"])
+    path = PlannerCore(sc).path.to_msg()
+    ns = f"forcetrace-replay/{uuid.uuid4().hex[:12]}"
+    launcher = Launcher(
+        sc, out, ns, zargs, services=("estimator", "replay"), log_level=log_level,
+        extra_args={"replay": ["--recording", str(run_dir.resolve())]},
+    )  # fmt: skip
+    res = launcher.run(planned_path=path)
+    metrics = compute_metrics(samples_columns(res.samples), path, sc.run.dt, res.wall_s, None)
+    metrics["mode"] = sc.mode
+    metrics["status"] = "failed" if res.failure else ("interrupted" if res.interrupted else "ok")
+    metrics["failure"] = str(res.failure).split("\n", 1)[0] if res.failure else None
+    write_run_folder(out, sc, res.samples, path, metrics)
+
+    mine = {}
+    for p in read_record(out / "records" / "estimator.msgpack"):
+        try:
+            e = Estimate.decode(p)
+        except MessageError:
+            continue
+        mine.setdefault(e.tick, e)
+    recorded = _decode_all(rec.estimates, Estimate)
+    truth = _decode_all(rec.truth, GroundTruth)
+    statuses = _decode_all(rec.statuses, ControllerStatus)
+    compared = [k for k in mine if k in recorded]
+    identical = sum(same_message(mine[k], recorded[k]) for k in compared)
+    rows, ang, df = [], [], []
+    for k in sorted(mine):
+        e, t = mine[k], truth.get(k)
+        n_true = t.normal_w if t is not None else np.full(3, np.nan)
+        f_true = t.f_n if t is not None else np.nan
+        rows.append([k, *e.n_hat, *e.n_raw, e.f_n, e.mu_bar, int(e.valid), *n_true, f_true])
+        st = statuses.get(k)
+        if t is not None and t.in_contact and st is not None and st.phase == "trace":
+            c = float(np.clip(np.dot(e.n_hat, t.normal_w), -1.0, 1.0))
+            ang.append(np.degrees(np.arccos(c)))
+            df.append(e.f_n - t.f_n)
+    header = ("tick,n_hat_x,n_hat_y,n_hat_z,n_raw_x,n_raw_y,n_raw_z,f_n_hat,mu_hat,valid,"
+              "n_true_x,n_true_y,n_true_z,f_n_true")  # fmt: skip
+    np.savetxt(out / "estimates.csv", np.array(rows, dtype=float).reshape(-1, 14),
+               delimiter=",", header=header, comments="", fmt="%.10g")  # fmt: skip
+    figures: dict[str, Any] = {
+        "recording": str(run_dir),
+        "mode": sc.mode,
+        "states_replayed": len(rec.states),
+        "estimates": len(mine),
+        "compared_estimates": len(compared),
+        "identical_estimates": int(identical),
+        "estimator_normal_error_rms_deg": float(np.sqrt(np.mean(np.square(ang)))) if ang else None,
+        "estimator_normal_error_max_deg": float(np.max(ang)) if ang else None,
+        "estimator_force_error_rms_n": float(np.sqrt(np.mean(np.square(df)))) if df else None,
+        "failure": metrics["failure"],
+    }
+    (out / "replay.json").write_text(json.dumps(figures, indent=2) + "\n")
+    return figures
