@@ -26,7 +26,7 @@ Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 
 WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder")
-PATH_KINDS = ("line", "polyline", "sine", "csv")
+PATH_KINDS = ("line", "polyline", "sine", "raster", "csv")
 MODES = ("lockstep", "realtime")
 ESTIMATOR_METHODS = ("model", "fit", "friction", "tangent", "raw")
 NORMAL_SOURCES = ("estimate", "nominal", "fixed")
@@ -150,6 +150,11 @@ class PathConfig:
     amplitude: float = 0.01  # m, sine path: lateral amplitude
     wavelength: float = 0.06  # m, sine path
     file: str = ""  # csv path: x,y,z points on the surface, robot base frame
+    # raster (coverage) path: zig-zag lines over a rectangle of the part frame's xy, ``spacing``
+    # apart, along ``direction`` (rad; 0: lines along x), with turns rounded to spacing / 2
+    region: tuple[Vec2, Vec2] = ((-0.03, -0.02), (0.03, 0.02))
+    spacing: float = 0.01  # m
+    direction: float = 0.0  # rad
     speed: float = 0.015  # m/s along the path
     accel: float = 0.1  # m/s^2, bound on the along-path acceleration at both ends
     resolution: float = 0.0002  # m, arc-length spacing of the resampled path
@@ -165,6 +170,12 @@ class PathConfig:
             _check("path.points", len(self.points) >= 2, "polyline needs at least 2 points")
         if self.kind == "csv":
             _check("path.file", bool(self.file), "csv path needs path.file")
+        if self.kind == "raster":
+            _in_range("path.spacing", self.spacing, 5e-4, 0.5)
+            _in_range("path.direction", self.direction, -2 * math.pi, 2 * math.pi)
+            (x0, y0), (x1, y1) = self.region
+            _check("path.region", x1 > x0 and y1 > y0,
+                   f"[[x0, y0], [x1, y1]] with x1 > x0 and y1 > y0, got {self.region}")  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -96,6 +96,19 @@ def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
     ).read_text()
 
 
+def test_a_raster_covers_the_dome_crown_in_process() -> None:
+    """dome_raster (5 lines 8 mm apart, turned 0.3 rad, semicircle turns): measured 0.0108 mm,
+    0.0068 N, 0.061 deg, alignment 0.048 deg, coverage 1.0; bounds 3x."""
+    m = metrics(run_scenario("dome_raster", inprocess=True))
+    assert m["status"] == "ok" and m["no_contact_ticks"] == 0, m
+    assert m["coverage"] >= 0.98, m
+    assert m["lateral_error_rms_mm"] <= 3 * 0.0108, m
+    assert m["force_error_rms_n"] <= 3 * 0.0068, m
+    assert m["normal_error_rms_deg"] <= 3 * 0.061, m
+    assert m["alignment_rms_deg"] <= 3 * 0.048, m
+    assert m["trace_time_s"] > 14.0  # the whole raster (~0.23 m at 15 mm/s, slower in turns)
+
+
 @pytest.mark.parametrize("name", ["dome_arc", "cylinder_cross"])
 def test_fixed_normal_baseline_is_at_least_3x_worse(name: str) -> None:
     """The fixed normal puts the contact point r * |n - N| away from where the controller

@@ -125,3 +125,60 @@ def test_polyline_and_csv_paths(tmp_path: Path) -> None:
     f.write_text("0.55,0.0,0.2\n0.56,0.0,0.1\n")
     with pytest.raises(PathError, match="off the surface"):
         PlannerCore(_with_path(kind="csv", file=str(f)))
+
+
+def _raster(**kw: object) -> PathConfig:
+    return PathConfig(kind="raster", **kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("direction", [0.0, 0.3, math.pi / 2, -1.0])
+def test_raster_lines_are_parallel_spaced_alternating_and_inside(direction: float) -> None:
+    from services.planner.core import raster_corners, raster_xy
+
+    region = ((-0.03, -0.02), (0.03, 0.02))
+    cfg = _raster(region=region, spacing=0.008, direction=direction)
+    c = raster_corners(cfg)
+    u = np.array([math.cos(direction), math.sin(direction)])
+    w = np.array([-u[1], u[0]])
+    lines = c.reshape(-1, 2, 2)
+    assert len(lines) >= 3
+    for i, (a, b) in enumerate(lines):
+        d = (b - a) / np.linalg.norm(b - a)
+        assert np.allclose(d, u if i % 2 == 0 else -u, atol=1e-12)  # along u, alternating
+    across = np.array([a @ w for a, _ in lines])
+    assert np.allclose(np.diff(across), 0.008, atol=1e-12)  # spacing apart
+    xy = raster_xy(cfg)
+    (x0, y0), (x1, y1) = region
+    inside = (xy[:, 0] >= x0 - 1e-12) & (xy[:, 0] <= x1 + 1e-12)
+    inside &= (xy[:, 1] >= y0 - 1e-12) & (xy[:, 1] <= y1 + 1e-12)
+    assert inside.all()
+    # the turns: no kink sharper than a 4 mm (spacing / 2) radius
+    seg = np.diff(xy, axis=0)
+    ds = np.linalg.norm(seg, axis=1)
+    heading = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+    curvature = np.abs(np.diff(heading)) / (0.5 * (ds[1:] + ds[:-1]))
+    assert curvature.max() < 1 / 0.004 * 1.05
+    turned = np.sum(np.abs(np.diff(heading)))  # each turn a half circle, left and right
+    assert turned == pytest.approx(math.pi * (len(lines) - 1), rel=1e-3)
+
+
+def test_raster_region_and_spacing_are_validated() -> None:
+    from common.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="path.region"):
+        _raster(region=((0.03, 0.0), (-0.03, 0.02)))
+    with pytest.raises(ConfigError, match="path.spacing"):
+        _raster(spacing=0.0)
+    from services.planner.core import raster_corners
+
+    with pytest.raises(PathError, match="narrower"):
+        raster_corners(_raster(region=((-0.03, -0.001), (0.03, 0.001)), spacing=0.01))
+
+
+def test_dome_raster_is_planned_on_the_dome() -> None:
+    sc = load_scenario("dome_raster")
+    p = PlannerCore(sc).path
+    assert p.length > 0.2  # 5 lines of ~5 cm and 4 turns
+    for pt in p.points[::50]:
+        w = p.surface.to_wp(pt)
+        assert abs(w[2] - p.surface.height(w[0], w[1])) < 1e-9

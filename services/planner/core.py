@@ -33,6 +33,8 @@ def _xy_curve(cfg: PathConfig, surface: Surface) -> np.ndarray:
         corners = np.array([cfg.start, cfg.end], dtype=float)
     elif cfg.kind == "polyline":
         corners = np.array(cfg.points, dtype=float)
+    elif cfg.kind == "raster":
+        return raster_xy(cfg)
     elif cfg.kind == "sine":
         a, b = np.array(cfg.start, float), np.array(cfg.end, float)
         length = float(np.linalg.norm(b - a))
@@ -65,6 +67,100 @@ def _xy_curve(cfg: PathConfig, surface: Surface) -> np.ndarray:
         raise PathError(f"{cfg.kind} path is degenerate: fewer than 2 distinct points")
     dense = [corners[0]]
     for p0, p1 in zip(corners[:-1], corners[1:]):
+        n = max(int(np.linalg.norm(p1 - p0) / (cfg.resolution / 4)), 1)
+        t = np.linspace(0, 1, n + 1)[1:, None]
+        dense.extend(p0 + t * (p1 - p0))
+    return np.array(dense)
+
+
+def raster_corners(cfg: PathConfig) -> np.ndarray:
+    """The zig-zag's corners: lines along ``direction`` every ``spacing`` across the region
+    (clipped to it, ends inset by the turn radius spacing / 2 so the rounded turns stay
+    inside), alternately reversed, in the part frame's xy."""
+    (x0, y0), (x1, y1) = cfg.region
+    r = cfg.spacing / 2
+    u = np.array([math.cos(cfg.direction), math.sin(cfg.direction)])
+    w = np.array([-u[1], u[0]])
+    box = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    centre = box.mean(axis=0)
+    across = (box - centre) @ w
+    lo, hi = across.min() + r, across.max() - r  # the outer lines: r inside the region
+    if hi < lo - 1e-12:
+        raise PathError(
+            f"raster: region {cfg.region} is narrower across the lines than spacing {cfg.spacing} m"
+        )
+    n = int(math.floor((hi - lo) / cfg.spacing + 1e-9)) + 1
+    offsets = lo + (hi - lo - (n - 1) * cfg.spacing) / 2 + cfg.spacing * np.arange(n)
+    spans = []  # per line: a point of it, and its span along u inside the region
+    for c in offsets:
+        p = centre + c * w
+        t_lo, t_hi = -math.inf, math.inf
+        for k, (lo_b, hi_b) in enumerate(((x0, x1), (y0, y1))):
+            if abs(u[k]) < 1e-12:
+                if not lo_b - 1e-12 <= p[k] <= hi_b + 1e-12:
+                    t_lo, t_hi = 1.0, 0.0
+                continue
+            a, b = (lo_b - p[k]) / u[k], (hi_b - p[k]) / u[k]
+            t_lo, t_hi = max(t_lo, min(a, b)), min(t_hi, max(a, b))
+        if t_hi - t_lo - 2 * r >= MIN_LENGTH:  # a corner of a rotated region may be too short
+            spans.append([p, t_lo + r, t_hi - r])
+    # the two lines of each turn end where the shorter one does: the turn is then a
+    # semicircle of radius spacing / 2 inside the region
+    for i in range(len(spans) - 1):
+        side = 2 if i % 2 == 0 else 1  # even lines run to t_hi, odd ones back to t_lo
+        if side == 2:
+            spans[i][2] = spans[i + 1][2] = min(spans[i][2], spans[i + 1][2])
+        else:
+            spans[i][1] = spans[i + 1][1] = max(spans[i][1], spans[i + 1][1])
+    corners = []
+    for i, (p, t_lo, t_hi) in enumerate(spans):
+        if t_hi - t_lo < MIN_LENGTH:
+            raise PathError(f"raster: region {cfg.region} leaves a line under 1 mm at {p}")
+        seg = [p + t_lo * u, p + t_hi * u]
+        corners.extend(seg if i % 2 == 0 else seg[::-1])
+    if len(corners) < 2:
+        raise PathError(f"raster: no line of the region {cfg.region} is long enough to trace")
+    return np.array(corners)
+
+
+def fillet(corners: np.ndarray, radius: float, step: float) -> np.ndarray:
+    """A polyline with every corner rounded by a circular arc of ``radius`` (smaller where
+    the adjacent segments are short), sampled every ``step`` or finer."""
+    out = [corners[0]]
+    for i in range(1, len(corners) - 1):
+        p_prev, p, p_next = corners[i - 1], corners[i], corners[i + 1]
+        a, b = p - p_prev, p_next - p
+        la, lb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+        a, b = a / la, b / lb
+        turn = math.acos(max(-1.0, min(1.0, float(a @ b))))
+        if turn < 1e-6:
+            out.append(p)
+            continue
+        t = radius * math.tan(turn / 2)
+        t_max = 0.5 * min(la, lb)
+        rr = radius if t <= t_max else t_max / math.tan(turn / 2)
+        t = rr * math.tan(turn / 2)
+        start, end = p - t * a, p + t * b
+        normal = np.array([-a[1], a[0]]) * (1.0 if a[0] * b[1] - a[1] * b[0] > 0 else -1.0)
+        centre = start + rr * normal
+        v0, v1 = start - centre, end - centre
+        ang0, ang1 = math.atan2(v0[1], v0[0]), math.atan2(v1[1], v1[0])
+        sweep = (ang1 - ang0 + math.pi) % (2 * math.pi) - math.pi
+        k = max(int(abs(sweep) * rr / step), 4)
+        for s_ in np.linspace(0.0, 1.0, k + 1):
+            ang = ang0 + s_ * sweep
+            out.append(centre + rr * np.array([math.cos(ang), math.sin(ang)]))
+    out.append(corners[-1])
+    return np.array(out)
+
+
+def raster_xy(cfg: PathConfig) -> np.ndarray:
+    """Dense xy of a raster path: the zig-zag with its turns rounded to spacing / 2."""
+    rounded = fillet(raster_corners(cfg), cfg.spacing / 2, cfg.resolution / 4)
+    keep = np.r_[True, np.linalg.norm(np.diff(rounded, axis=0), axis=1) > 1e-12]
+    rounded = rounded[keep]
+    dense = [rounded[0]]
+    for p0, p1 in zip(rounded[:-1], rounded[1:]):
         n = max(int(np.linalg.norm(p1 - p0) / (cfg.resolution / 4)), 1)
         t = np.linspace(0, 1, n + 1)[1:, None]
         dense.extend(p0 + t * (p1 - p0))
