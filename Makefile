@@ -43,6 +43,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_dashboard.py
 	$(PY) benchmarks/bench_envelope.py
 	$(PY) benchmarks/bench_speed.py
+	$(PY) benchmarks/bench_faults.py
+	$(PY) benchmarks/bench_sweep.py --points 20
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -94,31 +94,28 @@ def angle_between_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 class Surface:
-    """The nominal surface of a workpiece, in the workpiece frame and in the base frame."""
+    """The nominal surface of a workpiece, in the workpiece frame and in the base frame: the
+    kind's :class:`~common.surfaces.Shape` (``common/surfaces``) placed by the pose."""
 
     def __init__(self, cfg: WorkpieceConfig) -> None:
+        from common.surfaces import make_shape
+
         self.cfg = cfg
         self.kind = cfg.kind
+        self.shape = make_shape(cfg)
         self.R_base_wp = rpy_to_matrix(cfg.rpy)
         self.p_base_wp = np.asarray(cfg.position, dtype=float)
+        # the shape's own methods, bound once (the estimator calls them every tick)
+        self.contains_xy = self.shape.contains_xy
+        self.height = self.shape.height
+        self.normal_wp = self.shape.normal_wp
+        self.closest_point_normal_wp = self.shape.closest_point_normal_wp
 
     # --- workpiece frame -------------------------------------------------------------------
-    def contains_xy(self, x: float, y: float) -> bool:
-        """Whether (x, y) of the workpiece frame lies on the top surface."""
-        c = self.cfg
-        if self.kind in ("plane", "sine"):
-            return abs(x) <= c.size[0] / 2 and abs(y) <= c.size[1] / 2
-        if self.kind == "dome":
-            r2 = x * x + y * y
-            return r2 < c.radius**2 and math.sqrt(c.radius**2 - r2) - c.radius >= -c.height
-        # cylinder: top half, along y
-        return abs(x) < c.radius * math.sin(math.radians(80.0)) and abs(y) <= c.length / 2
-
     def extent_base(self, n: int = 25) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) corners [m] of the base-frame box around the top surface, from an
         n x n grid of its points (any kind of surface)."""
-        c = self.cfg
-        half = max(c.size[0] / 2, c.size[1] / 2, c.radius, c.length / 2)
+        half = self.shape.half_extent()
         pts = [
             self.to_base(np.array([x, y, self.height(x, y)]))
             for x in np.linspace(-half, half, n)
@@ -127,32 +124,6 @@ class Surface:
         ]
         arr = np.array(pts) if pts else self.p_base_wp[None, :]
         return arr.min(axis=0), arr.max(axis=0)
-
-    def height(self, x: float, y: float) -> float:
-        """Surface z [m] at (x, y), workpiece frame."""
-        c = self.cfg
-        if self.kind == "plane":
-            return 0.0
-        if self.kind == "sine":
-            return c.amplitude * math.sin(2 * math.pi * x / c.wavelength)
-        if self.kind == "dome":
-            return math.sqrt(max(c.radius**2 - x * x - y * y, 0.0)) - c.radius
-        return math.sqrt(max(c.radius**2 - x * x, 0.0)) - c.radius
-
-    def normal_wp(self, x: float, y: float) -> np.ndarray:
-        """Outward unit normal at (x, y, height(x, y)), workpiece frame."""
-        c = self.cfg
-        if self.kind == "plane":
-            return np.array([0.0, 0.0, 1.0])
-        if self.kind == "sine":
-            k = 2 * math.pi / c.wavelength
-            dzdx = c.amplitude * k * math.cos(k * x)
-            n = np.array([-dzdx, 0.0, 1.0])
-        elif self.kind == "dome":
-            n = np.array([x, y, self.height(x, y) + c.radius])
-        else:
-            n = np.array([x, 0.0, self.height(x, y) + c.radius])
-        return n / np.linalg.norm(n)
 
     def project_wp(self, x: float, y: float) -> np.ndarray:
         """The surface point above/below (x, y) along the workpiece -z, workpiece frame."""
@@ -174,42 +145,6 @@ class Surface:
         """Outward unit normal [base frame] at the surface point nearest above/below p_base."""
         p = self.to_wp(p_base)
         return self.R_base_wp @ self.normal_wp(p[0], p[1])
-
-    def closest_point_normal_wp(self, p_wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closest surface point and its outward normal for a point near the surface (wp frame).
-
-        Exact for plane, dome and cylinder; for the sine surface a few Newton steps on the
-        squared distance along x.
-        """
-        c = self.cfg
-        x, y, z = (float(v) for v in p_wp)
-        if self.kind == "plane":
-            return np.array([x, y, 0.0]), np.array([0.0, 0.0, 1.0])
-        if self.kind == "dome":
-            d = np.array([x, y, z + c.radius])
-            n = d / np.linalg.norm(d)
-            return n * c.radius - np.array([0, 0, c.radius]), n
-        if self.kind == "cylinder":
-            d = np.array([x, 0.0, z + c.radius])
-            n = d / np.linalg.norm(d)
-            pt = n * c.radius - np.array([0, 0, c.radius])
-            pt[1] = y
-            return pt, n
-        k = 2 * math.pi / c.wavelength
-        a = c.amplitude
-        u = x
-        for _ in range(20):
-            f = a * math.sin(k * u)
-            fp = a * k * math.cos(k * u)
-            fpp = -a * k * k * math.sin(k * u)
-            g = (u - x) + (f - z) * fp
-            gp = 1 + fp * fp + (f - z) * fpp
-            step = g / gp
-            u -= step
-            if abs(step) < 1e-13:
-                break
-        pt = np.array([u, y, a * math.sin(k * u)])
-        return pt, self.normal_wp(u, y)
 
 
 def matrix_to_rpy(rot: np.ndarray) -> tuple[float, float, float]:

@@ -17,7 +17,6 @@ Entity tree (times are the simulation time of each message, timeline ``sim_time`
 from __future__ import annotations
 
 import logging
-import math
 import tomllib
 from pathlib import Path
 
@@ -60,16 +59,7 @@ def blueprint(look_at: tuple[float, float, float] = (0.55, 0.0, 0.1)) -> rrb.Blu
 
 def workpiece_mesh(surface: Surface, n: int = 60) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (base frame) and triangles of the nominal surface."""
-    c = surface.cfg
-    if c.kind in ("plane", "sine"):
-        xs = np.linspace(-c.size[0] / 2, c.size[0] / 2, n)
-        ys = np.linspace(-c.size[1] / 2, c.size[1] / 2, max(n // 3, 2))
-    elif c.kind == "dome":
-        rho = math.sqrt(c.radius**2 - (c.radius - c.height) ** 2)
-        xs = ys = np.linspace(-rho, rho, n)
-    else:
-        xs = np.linspace(-c.radius * 0.98, c.radius * 0.98, n)
-        ys = np.linspace(-c.length / 2, c.length / 2, max(n // 3, 2))
+    xs, ys = surface.shape.mesh_axes(n)
     grid = []
     for y in ys:
         for x in xs:

@@ -10,14 +10,13 @@ the probe axis with a spring and damper, like a real surface-finishing tool.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
-
 import numpy as np
 
 from common.config import ProbeConfig, RobotConfig, WorkpieceConfig
 from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
 from common.kinematics import ARM_JOINTS, FLANGE, build_model
+from common.surfaces import make_shape
+from common.surfaces.sine import MAX_FACET_LENGTH, Facet, sine_facets  # noqa: F401 (re-exported)
 
 # Contact tuning, measured (tests/test_robot_sim_core.py):
 # - |f_t|/|f_n| matches mu to 1e-3 for mu in {0.1, 0.3, 0.5} (impratio 0.3 capped mu = 0.5
@@ -28,7 +27,6 @@ from common.kinematics import ARM_JOINTS, FLANGE, build_model
 IMPRATIO = 1.0
 SOLREF = (0.004, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
-MAX_FACET_LENGTH = 0.0005  # m: corners on both sides of the contact patch average out
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
 
 
@@ -36,85 +34,14 @@ def _fmt(v: np.ndarray | list[float] | tuple[float, ...]) -> str:
     return " ".join(f"{float(x):.17g}" for x in v)
 
 
-@dataclass(frozen=True)
-class Facet:
-    """One flat piece of a tessellated surface, in the workpiece frame."""
-
-    center: np.ndarray  # box centre
-    quat: np.ndarray  # w x y z
-    half: np.ndarray  # half sizes
-
-
-def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
-    """Tangent boxes whose top faces are chords of z = A sin(2 pi x / L).
-
-    Breakpoints are placed so that the tangent's direction varies by at most
-    ``cfg.facet_deg`` within a facet, and facets are at most ``MAX_FACET_LENGTH`` long; a
-    chord's normal then deviates from the analytic normal by at most that much. MuJoCo
-    collides spheres with convex shapes only, and a
-    height field chattered (paper-notes), hence boxes.
-    """
-    a, lam = cfg.amplitude, cfg.wavelength
-    k = 2 * math.pi / lam
-    lx, ly = cfg.size
-    step = math.radians(cfg.facet_deg)
-    xs = [-lx / 2]
-    fine = np.linspace(-lx / 2, lx / 2, 200001)
-    theta = np.arctan(a * k * np.cos(k * fine))
-    lo = hi = theta[0]
-    for x, th in zip(fine[1:], theta[1:]):
-        lo, hi = min(lo, th), max(hi, th)
-        if hi - lo >= step or x - xs[-1] >= MAX_FACET_LENGTH:
-            xs.append(float(x))
-            lo = hi = th
-    if xs[-1] < lx / 2:
-        xs.append(lx / 2)
-    facets = []
-    ext = 5e-5  # overlap so neighbouring faces leave no seam
-    for x0, x1 in zip(xs[:-1], xs[1:]):
-        z0, z1 = a * math.sin(k * x0), a * math.sin(k * x1)
-        ang = math.atan2(z1 - z0, x1 - x0)
-        length = math.hypot(x1 - x0, z1 - z0)
-        normal = np.array([-math.sin(ang), 0.0, math.cos(ang)])
-        mid = np.array([(x0 + x1) / 2, 0.0, (z0 + z1) / 2])
-        center = mid - normal * thickness / 2
-        rot = rpy_to_matrix((0.0, -ang, 0.0))
-        facets.append(
-            Facet(
-                center,
-                matrix_to_quat_wxyz(rot),
-                np.array([length / 2 + ext, ly / 2, thickness / 2]),
-            )
-        )
-    return facets
-
-
 def workpiece_geoms(cfg: WorkpieceConfig) -> list[str]:
-    """MJCF ``<geom>`` elements of the workpiece in its own frame."""
+    """MJCF ``<geom>`` elements of the workpiece in its own frame (the kind's own, see
+    ``common/surfaces``)."""
     common = (
         f'contype="1" conaffinity="2" condim="3" friction="{cfg.friction:.17g} 0 0" '
         'rgba="0.75 0.7 0.6 1"'
     )
-    if cfg.kind == "plane":
-        lx, ly = cfg.size
-        return [
-            f'<geom name="wp0" type="box" size="{lx / 2} {ly / 2} 0.01" pos="0 0 -0.01" {common}/>'
-        ]
-    if cfg.kind == "dome":
-        r = cfg.radius
-        return [f'<geom name="wp0" type="sphere" size="{r}" pos="0 0 {-r}" {common}/>']
-    if cfg.kind == "cylinder":
-        r = cfg.radius
-        # capsule along y: its cylindrical part is exactly the cylinder for |y| <= length/2
-        return [
-            f'<geom name="wp0" type="capsule" size="{r} {cfg.length / 2}" pos="0 0 {-r}" '
-            f'quat="{_fmt(matrix_to_quat_wxyz(rpy_to_matrix((math.pi / 2, 0, 0))))}" {common}/>'
-        ]
-    return [
-        f'<geom name="wp{i}" type="box" size="{_fmt(f.half)}" pos="{_fmt(f.center)}" '
-        f'quat="{_fmt(f.quat)}" {common}/>'
-        for i, f in enumerate(sine_facets(cfg))
-    ]
+    return make_shape(cfg).mjcf_geoms(common)
 
 
 def build_mjcf(

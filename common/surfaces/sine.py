@@ -1,0 +1,119 @@
+"""A sine-wave surface z = amplitude sin(2 pi x / wavelength) over ``size`` = [lx, ly].
+
+MuJoCo collides spheres with convex shapes only, and a height field chattered
+(paper-notes), so the simulated part is a row of tangent boxes (:func:`sine_facets`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import WorkpieceConfig
+from common.surfaces.base import Shape, fmt
+
+MAX_FACET_LENGTH = 0.0005  # m: corners on both sides of the contact patch average out
+
+
+@dataclass(frozen=True)
+class Facet:
+    """One flat piece of a tessellated surface, in the workpiece frame."""
+
+    center: np.ndarray  # box centre
+    quat: np.ndarray  # w x y z
+    half: np.ndarray  # half sizes
+
+
+def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
+    """Tangent boxes whose top faces are chords of z = A sin(2 pi x / L).
+
+    Breakpoints are placed so that the tangent's direction varies by at most
+    ``cfg.facet_deg`` within a facet, and facets are at most ``MAX_FACET_LENGTH`` long; a
+    chord's normal then deviates from the analytic normal by at most that much.
+    """
+    from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
+
+    a, lam = cfg.amplitude, cfg.wavelength
+    k = 2 * math.pi / lam
+    lx, ly = cfg.size
+    step = math.radians(cfg.facet_deg)
+    xs = [-lx / 2]
+    fine = np.linspace(-lx / 2, lx / 2, 200001)
+    theta = np.arctan(a * k * np.cos(k * fine))
+    lo = hi = theta[0]
+    for x, th in zip(fine[1:], theta[1:]):
+        lo, hi = min(lo, th), max(hi, th)
+        if hi - lo >= step or x - xs[-1] >= MAX_FACET_LENGTH:
+            xs.append(float(x))
+            lo = hi = th
+    if xs[-1] < lx / 2:
+        xs.append(lx / 2)
+    facets = []
+    ext = 5e-5  # overlap so neighbouring faces leave no seam
+    for x0, x1 in zip(xs[:-1], xs[1:]):
+        z0, z1 = a * math.sin(k * x0), a * math.sin(k * x1)
+        ang = math.atan2(z1 - z0, x1 - x0)
+        length = math.hypot(x1 - x0, z1 - z0)
+        normal = np.array([-math.sin(ang), 0.0, math.cos(ang)])
+        mid = np.array([(x0 + x1) / 2, 0.0, (z0 + z1) / 2])
+        center = mid - normal * thickness / 2
+        rot = rpy_to_matrix((0.0, -ang, 0.0))
+        facets.append(
+            Facet(
+                center,
+                matrix_to_quat_wxyz(rot),
+                np.array([length / 2 + ext, ly / 2, thickness / 2]),
+            )
+        )
+    return facets
+
+
+class Sine(Shape):
+    def contains_xy(self, x: float, y: float) -> bool:
+        return abs(x) <= self.cfg.size[0] / 2 and abs(y) <= self.cfg.size[1] / 2
+
+    def height(self, x: float, y: float) -> float:
+        c = self.cfg
+        return c.amplitude * math.sin(2 * math.pi * x / c.wavelength)
+
+    def normal_wp(self, x: float, y: float) -> np.ndarray:
+        c = self.cfg
+        k = 2 * math.pi / c.wavelength
+        n = np.array([-c.amplitude * k * math.cos(k * x), 0.0, 1.0])
+        return n / np.linalg.norm(n)
+
+    def closest_point_normal_wp(self, p_wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A few Newton steps on the squared distance along x."""
+        c = self.cfg
+        x, y, z = (float(v) for v in p_wp)
+        k = 2 * math.pi / c.wavelength
+        a = c.amplitude
+        u = x
+        for _ in range(20):
+            f = a * math.sin(k * u)
+            fp = a * k * math.cos(k * u)
+            fpp = -a * k * k * math.sin(k * u)
+            g = (u - x) + (f - z) * fp
+            gp = 1 + fp * fp + (f - z) * fpp
+            step = g / gp
+            u -= step
+            if abs(step) < 1e-13:
+                break
+        return np.array([u, y, a * math.sin(k * u)]), self.normal_wp(u, y)
+
+    def half_extent(self) -> float:
+        return max(self.cfg.size[0], self.cfg.size[1]) / 2
+
+    def mjcf_geoms(self, attrs: str) -> list[str]:
+        return [
+            f'<geom name="wp{i}" type="box" size="{fmt(f.half)}" pos="{fmt(f.center)}" '
+            f'quat="{fmt(f.quat)}" {attrs}/>'
+            for i, f in enumerate(sine_facets(self.cfg))
+        ]
+
+    def mesh_axes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        c = self.cfg
+        xs = np.linspace(-c.size[0] / 2, c.size[0] / 2, n)
+        return xs, np.linspace(-c.size[1] / 2, c.size[1] / 2, max(n // 3, 2))

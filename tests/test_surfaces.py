@@ -1,0 +1,109 @@
+"""Every registered kind of surface gets every core test (common/surfaces)."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from common.config import WORKPIECE_KINDS, WorkpieceConfig
+from common.geometry import Surface
+from common.surfaces import REGISTRY, make_shape
+from dashboards.live import workpiece_mesh
+from services.robot_sim.model import workpiece_geoms
+
+KINDS = sorted(REGISTRY)
+
+
+def _cfg(kind: str) -> WorkpieceConfig:
+    return WorkpieceConfig(kind=kind, position=(0.5, 0.1, 0.2), rpy=(0.1, -0.2, 0.3))
+
+
+def _samples(surface: Surface, n: int = 15) -> list[tuple[float, float]]:
+    h = surface.shape.half_extent()
+    return [
+        (x, y)
+        for x in np.linspace(-0.9 * h, 0.9 * h, n)
+        for y in np.linspace(-0.9 * h, 0.9 * h, n)
+        if surface.contains_xy(x, y)
+    ]
+
+
+def test_the_registry_is_the_list_of_kinds() -> None:
+    assert set(REGISTRY) == set(WORKPIECE_KINDS)
+    with pytest.raises(Exception, match="workpiece.kind"):
+        WorkpieceConfig(kind="torus")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_normal_is_the_unit_normal_of_the_height_field(kind: str) -> None:
+    s = Surface(_cfg(kind))
+    pts = _samples(s)
+    assert len(pts) > 20
+    e = 1e-6
+    for x, y in pts:
+        n = s.normal_wp(x, y)
+        assert abs(np.linalg.norm(n) - 1) < 1e-12 and n[2] > 0
+        dzdx = (s.height(x + e, y) - s.height(x - e, y)) / (2 * e)
+        dzdy = (s.height(x, y + e) - s.height(x, y - e)) / (2 * e)
+        g = np.array([-dzdx, -dzdy, 1.0])
+        assert np.allclose(n, g / np.linalg.norm(g), atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_closest_point_recovers_a_point_offset_along_the_normal(kind: str) -> None:
+    s = Surface(_cfg(kind))
+    for x, y in _samples(s, 9):
+        p = np.array([x, y, s.height(x, y)])
+        n = s.normal_wp(x, y)
+        for d in (-0.002, 0.0, 0.003):
+            q, nq = s.closest_point_normal_wp(p + d * n)
+            assert np.allclose(q, p, atol=1e-9) and np.allclose(nq, n, atol=1e-9)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_mujoco_geoms_put_the_surface_where_the_model_says(kind: str) -> None:
+    """Rays cast down onto the compiled geoms hit the analytic height (sine: facets within
+    its facet tolerance)."""
+    cfg = WorkpieceConfig(kind=kind)
+    geoms = "\n".join(workpiece_geoms(cfg))
+    model = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{geoms}</worldbody></mujoco>")
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    s = Surface(cfg)
+    geomid = np.zeros(1, dtype=np.int32)
+    tol = 1e-9 if kind != "sine" else 2e-5
+    for x, y in _samples(s, 7):
+        dist = mujoco.mj_ray(
+            model, data, np.array([x, y, 0.5]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid
+        )
+        assert dist > 0, (kind, x, y)
+        assert abs((0.5 - dist) - s.height(x, y)) < tol, (kind, x, y)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_dashboard_mesh_and_extent_cover_the_surface(kind: str) -> None:
+    s = Surface(_cfg(kind))
+    verts, tris = workpiece_mesh(s, n=30)
+    assert len(tris) > 50 and tris.max() < len(verts)
+    lo, hi = s.extent_base()
+    for x, y in _samples(s, 9):
+        p = s.to_base(np.array([x, y, s.height(x, y)]))
+        assert np.all(p >= lo - 0.02) and np.all(p <= hi + 0.02)
+    # mesh vertices lie on the surface (base frame)
+    for v in verts[:: max(len(verts) // 40, 1)]:
+        w = s.to_wp(v)
+        if s.contains_xy(w[0], w[1]):
+            assert abs(w[2] - s.height(w[0], w[1])) < 1e-9
+
+
+def test_make_shape_refuses_unknown_kinds() -> None:
+    import dataclasses
+
+    cfg = dataclasses.replace(WorkpieceConfig(), kind="plane")
+    object.__setattr__(cfg, "kind", "torus")  # past validation, as a bad plugin would be
+    with pytest.raises(Exception, match="known: plane"):
+        make_shape(cfg)
+    assert math.isfinite(make_shape(WorkpieceConfig(kind="dome")).height(0.0, 0.0))
