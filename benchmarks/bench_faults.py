@@ -248,7 +248,14 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="one row per kind")
     ap.add_argument("--only", default=None, help="one case, e.g. 'kill controller'")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the run folders here")
+    ap.add_argument(
+        "--lockstep", action="store_true",
+        help="lockstep instead of real time: the clean run and the floods and rogues only "
+        "(kills and pauses stop a lockstep loop by design)",
+    )  # fmt: skip
     args = ap.parse_args()
+    if args.lockstep:
+        SCENARIO[-1] = "mode=lockstep"
     cases = [("clean", "-")]
     if args.quick:
         cases += [("kill", "controller"), ("pause", "estimator"), ("flood", "robot_command"),
@@ -257,6 +264,8 @@ def main() -> None:
         cases += [(k, s) for k in ("kill", "pause") for s in SERVICES]
         cases += [("flood", k) for k in FLOODS]
         cases += [("rogue", "none"), ("rogue", "estimator")]
+    if args.lockstep:
+        cases = [c for c in cases if c[0] not in ("kill", "pause")]
     if args.only:
         cases = [tuple(args.only.split())]  # type: ignore[list-item]
     from common.config import load_scenario
@@ -275,7 +284,8 @@ def main() -> None:
             rows.append(row)
             say(f"# {row['case']}: exit {row['exit']} in {row['wall_s']:.0f} s", flush=True)
     clean = rows[0]["metrics"]
-    say(f"\nplate_line, real time, f_des {f_des} N, path speed {v_path * 1e3:.0f} mm/s\n")
+    mode = "lockstep" if args.lockstep else "real time"
+    say(f"\nplate_line, {mode}, f_des {f_des} N, path speed {v_path * 1e3:.0f} mm/s\n")
     hdr = ("| case | exit | cause | reaction ms | peak F N (x f_des) | tip speed x path | "
            "bad counted | force RMS N | lateral RMS mm | no-contact |")  # fmt: skip
     say(hdr)

@@ -61,8 +61,6 @@ class SimNode(NodeBase):
                 self.session, self.keys.robot_command, JointVelocityCommand, self.track
             )  # fmt: skip
         )
-        if self.inbox is not None:
-            self.register_input(self.inbox)
         self.bad_messages[self.keys.phase] = RateLimitedLog(log, "robot_sim: dropped bad phases")
         # after the controller's terminal phase no more commands come: none is late then
         self.trace_over = False
@@ -81,6 +79,9 @@ class SimNode(NodeBase):
             if cfg.scenario.mode == "lockstep"
             else None
         )
+        for inp in (self.inbox, self.commands):
+            if inp is not None:
+                self.register_input(inp)
 
     # ---------------------------------------------------------------------------------------
     def _state(self):  # type: ignore[no-untyped-def]
