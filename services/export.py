@@ -136,15 +136,9 @@ def _marker(
 
 def robot_states(run: Path) -> list[RobotState]:
     """The robot's states from ``records/robot_sim.msgpack``, one per tick, in order."""
-    from services.launcher import read_record
+    from services.launcher import by_tick, read_record
 
-    out: dict[int, RobotState] = {}
-    for p in read_record(run / "records" / "robot_sim.msgpack"):
-        try:
-            s = RobotState.decode(p)
-        except ForcetraceError:
-            continue
-        out.setdefault(s.tick, s)
+    out = by_tick(read_record(run / "records" / "robot_sim.msgpack"), RobotState)
     return [out[k] for k in sorted(out)]
 
 
@@ -207,25 +201,12 @@ def export_mcap(run: Path, file: Path, every: int = 20, dt: float = 1e-3) -> dic
             if i % every == 0 and np.all(np.isfinite(cnt[i])) and np.all(np.isfinite(n_true[i])):
                 tip = cnt[i]
                 markers = [
-                    _marker(
-                        t,
-                        "normal_true",
-                        0,
-                        0,
-                        (0.1, 0.8, 0.1, 1.0),
-                        [tip, tip + 0.02 * n_true[i]],
-                        (0.001, 0.002, 0.003),
-                    ),  # fmt: skip
-                    _marker(
-                        t,
-                        "normal_estimated",
-                        1,
-                        0,
-                        (0.9, 0.1, 0.1, 1.0),
-                        [tip, tip + 0.02 * n_hat[i]],
-                        (0.001, 0.002, 0.003),
-                    ),  # fmt: skip
-                ]
+                    _marker(t, ns, mid, 0, color, [tip, tip + 0.02 * n], (0.001, 0.002, 0.003))
+                    for mid, (ns, color, n) in enumerate((
+                        ("normal_true", (0.1, 0.8, 0.1, 1.0), n_true[i]),
+                        ("normal_estimated", (0.9, 0.1, 0.1, 1.0), n_hat[i]),
+                    ))
+                ]  # fmt: skip
                 put("/normals", "visualization_msgs/msg/MarkerArray", {"markers": markers}, t)
         w.finish()
     return counts

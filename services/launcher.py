@@ -268,19 +268,21 @@ def read_record(path: Path) -> list[bytes]:
     return [p for p in data if isinstance(p, bytes)]
 
 
+def by_tick(payloads: list[bytes], cls: type, raw: bool = False) -> dict:
+    """The first message of each tick among ``payloads`` that decodes as ``cls`` (a record
+    mixes types; the others are skipped); ``raw``: its payload bytes instead."""
+    out: dict = {}
+    for p in payloads:
+        try:
+            m = cls.decode(p)
+        except MessageError:
+            continue
+        out.setdefault(m.tick, p if raw else m)
+    return out
+
+
 def assemble_samples(records: Path) -> Samples:
     """Rows for ticks present in truth, estimate and status, up to the first ``done``."""
-
-    def by_tick(payloads: list[bytes], cls):  # type: ignore[no-untyped-def]
-        out = {}
-        for p in payloads:
-            try:
-                m = cls.decode(p)
-            except MessageError:
-                continue
-            out.setdefault(m.tick, m)
-        return out
-
     truth = by_tick(read_record(records / "robot_sim.msgpack"), GroundTruth)
     est = by_tick(read_record(records / "estimator.msgpack"), Estimate)
     status = by_tick(read_record(records / "controller.msgpack"), ControllerStatus)

@@ -59,7 +59,7 @@ def test_web_viewer_shows_the_live_run(tmp_path: Path) -> None:
         url = f"http://127.0.0.1:{wport}/?url=" + quote(
             f"rerun+http://127.0.0.1:{gport}/proxy", safe=""
         )
-        res = subprocess.run(["node", "screenshot.js", url, str(shot), "25000"], cwd=BROWSER_DIR,
+        res = subprocess.run(["node", "screenshot.js", url, str(shot), "15000"], cwd=BROWSER_DIR,
                              capture_output=True, text=True, timeout=180)  # fmt: skip
         assert res.returncode == 0, res.stderr
     finally:

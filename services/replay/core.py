@@ -6,20 +6,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.errors import ConfigError, MessageError
+from common.errors import ConfigError
 from common.messages import ControllerStatus, Estimate, GroundTruth, Message, RobotState
 
 
 def _by_tick(payloads: list[bytes], cls: type[Message]) -> dict[int, bytes]:
     """The first payload of each tick that decodes as ``cls`` (raw bytes: replayed as is)."""
-    out: dict[int, bytes] = {}
-    for p in payloads:
-        try:
-            m = cls.decode(p)
-        except MessageError:
-            continue
-        out.setdefault(m.tick, p)
-    return out
+    from services.launcher import by_tick
+
+    return by_tick(payloads, cls, raw=True)
 
 
 @dataclass

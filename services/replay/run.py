@@ -60,7 +60,7 @@ def replay_run(
     the replay did not complete)."""
     from common.config import load_scenario
     from common.runfolder import compute_metrics, samples_columns, write_run_folder
-    from services.launcher import Launcher, read_record
+    from services.launcher import Launcher, by_tick, read_record
     from services.planner.core import PlannerCore
     from services.replay.core import Recording
 
@@ -82,13 +82,7 @@ def replay_run(
     metrics["failure"] = str(res.failure).split("\n", 1)[0] if res.failure else None
     write_run_folder(out, sc, res.samples, path, metrics)
 
-    mine = {}
-    for p in read_record(out / "records" / "estimator.msgpack"):
-        try:
-            e = Estimate.decode(p)
-        except MessageError:
-            continue
-        mine.setdefault(e.tick, e)
+    mine = by_tick(read_record(out / "records" / "estimator.msgpack"), Estimate)
     recorded = _decode_all(rec.estimates, Estimate)
     truth = _decode_all(rec.truth, GroundTruth)
     statuses = _decode_all(rec.statuses, ControllerStatus)

@@ -14,6 +14,12 @@ const { chromium } = require("playwright-core");
   });
   const page = await browser.newPage({ viewport: { width: 1400, height: 900 } });
   await page.goto(url, { waitUntil: "load", timeout: 60000 });
+  // the viewer's wasm bundle takes 5-40 s to start on a loaded 2-core machine: wait for it
+  // (up to 90 s), then WAIT_MS for the live data to arrive and render
+  await page.waitForFunction(
+    () => !document.body.innerText.includes("Loading Application Bundle"),
+    null, { timeout: 90000, polling: 500 },
+  ).catch(() => {});
   await page.waitForTimeout(Number(waitMs || 15000));
   await page.screenshot({ path: out });
   await browser.close();
