@@ -222,16 +222,17 @@ def measure(out: Path, t_fault: int | None, v_path: float) -> dict:
     left = [k for k in ticks if k in status and status[k].phase != "trace"]
     # or the robot's loop ended (the launcher stopped the run): its last tick
     last = [max(t_of)] if t_of and sim.get("ticks") else []
-    react_tick = min(stops[:1] + left[:1] + last, default=None)
-    if react_tick is not None and (m.get("status") != "ok"):
+    # or the tip slowed below 30 % of the path speed (the controller held the motion)
+    pos_all = np.array([truth[k].ball_pos_w for k in ticks]) if ticks else np.zeros((0, 3))
+    sp_all = np.linalg.norm(np.diff(pos_all, axis=0), axis=1) / 1e-3 if len(ticks) > 1 else []
+    # (within 1 s of the fault: the path's own end is seconds later)
+    slowed = [ticks[i + 1] for i, v in enumerate(sp_all[:1000]) if v < 0.3 * v_path][:1]
+    candidates = {"zero velocity": stops[:1], "left trace": left[:1], "motion held": slowed,
+                  "run stopped": last}  # fmt: skip
+    react_tick = min((k for ks in candidates.values() for k in ks), default=None)
+    if react_tick is not None and (m.get("status") != "ok" or slowed):
         row["react_ms"] = (t_of.get(react_tick, t_fault) - t_fault) * 1e-6
-        row["reaction"] = (
-            "zero velocity"
-            if stops[:1] == [react_tick]
-            else "left trace"
-            if left[:1] == [react_tick]
-            else "run stopped"
-        )
+        row["reaction"] = next(name for name, ks in candidates.items() if ks[:1] == [react_tick])
     # peak force and tip speed while the trace goes on (the retract after it is not a lurch)
     end = min(left[:1], default=ticks[-1] + 1 if ticks else k0)
     window = [k for k in ticks if k < end] or ticks[:1]

@@ -308,6 +308,10 @@ class ControllerConfig:
     # s: in contact, an estimate older than this (the estimator stalled or died) is a fault:
     # the probe retracts and the run ends, naming it (real time; lockstep waits instead)
     estimate_timeout: float = 0.05
+    # s: in the trace, an estimate older than this holds the motion along the path (the
+    # trajectory clock and the integrators stop, the force loop goes on along the last
+    # normal) until estimates come again; a stalled estimator stops the probe in place
+    estimate_hold: float = 0.02
     k_ee: float = 30.0  # 1/s, position feedback inside v_des (approach and trace)
     k_i: float = 60.0  # 1/s^2, integral precision term on the motion-projected error
     k_adm: float = 0.01  # (m/s)/N, admittance gain
@@ -351,6 +355,7 @@ class ControllerConfig:
             _non_negative(f"controller.{name}", getattr(self, name))
         _in_range("controller.k_adm", self.k_adm, 1e-5, 0.1)
         _in_range("controller.estimate_timeout", self.estimate_timeout, 0.005, 10.0)
+        _in_range("controller.estimate_hold", self.estimate_hold, 0.002, self.estimate_timeout)
         _in_range("controller.approach_offset", self.approach_offset, 0.0, 0.05)
         _in_range("controller.approach_tolerance", self.approach_tolerance, 1e-5, 0.01)
         _in_range("controller.retract_distance", self.retract_distance, 0.0, 0.2)

@@ -235,6 +235,41 @@ def test_a_stalled_estimator_ends_the_trace_named() -> None:
     assert 50 <= st.tick - frozen_at <= 53  # caught at the timeout, not later
 
 
+def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:
+    """An estimate older than controller.estimate_hold (20 ms) in the trace stops the motion
+    along the path (the tip slows to a standstill, the force loop goes on); when estimates
+    come again within estimate_timeout the trace resumes and completes, no contact lost."""
+    sc = load_scenario("plate_line")
+    planner = PlannerCore(sc)
+    ctl = ControllerCore.from_path(sc, planner.path.to_msg())
+    sim = SimCore(sc)
+    est = None
+    gap = None  # the ticks of a 40 ms gap in the estimates
+    speeds: dict[int, float] = {}
+    prev = None
+    for _ in range(40000):
+        st = sim.state()
+        cmd, status = ctl.step(st, est)
+        if status.phase in ("done", "failed"):
+            break
+        if status.phase == "trace" and gap is None and st.tick - ctl.trace_tick > 1500:
+            gap = (st.tick, st.tick + 40)
+        if gap is None or not gap[0] <= st.tick < gap[1]:
+            est = _estimate(st.tick, ctl.n0)
+        truth = sim.truth()
+        if prev is not None:
+            speeds[st.tick] = float(np.linalg.norm(truth.ball_pos_w - prev)) / sc.run.dt
+        prev = truth.ball_pos_w.copy()
+        assert status.phase != "trace" or truth.in_contact
+        sim.step(cmd.dq)
+    assert gap is not None and status.phase == "done", status.fault
+    v = sc.path.speed
+    assert speeds[gap[0] - 5] == pytest.approx(v, rel=0.1)  # tracing before the gap
+    # held from 20 ms into the gap: by its end the tip has slowed below 30 % of the path speed
+    assert min(speeds[k] for k in range(gap[0] + 30, gap[1] + 1)) < 0.3 * v
+    assert max(speeds[k] for k in range(gap[1], gap[1] + 400)) < 1.5 * v  # no lurch after
+
+
 def test_after_a_hold_the_trace_resumes_from_the_arm_without_a_lurch() -> None:
     """0.5 s of stale-command stop mid-trace (a paused service): the trajectory clock
     follows the arm, so the trace resumes from where the arm is: no contact lost, the tip

@@ -127,8 +127,12 @@ def test_replay_reproduces_the_estimators_samples_exactly(recorded: Path, tmp_pa
     fig = json.loads((out / "replay.json").read_text())
     n = len(robot_states(recorded))
     assert fig["states_replayed"] == n and fig["estimates"] == n
-    # every estimate the recorded run has (its estimator stopped before the last state's)
-    assert fig["identical_estimates"] == fig["compared_estimates"] >= n - 1
+    # every estimate the recorded run has (its estimator may stop before the last states')
+    from services.replay.core import Recording
+
+    recorded_estimates = len(Recording.from_run(recorded).estimates)
+    assert fig["identical_estimates"] == fig["compared_estimates"] == recorded_estimates
+    assert recorded_estimates >= n - 5
     original = json.loads((recorded / "metrics.json").read_text())
     assert fig["estimator_normal_error_rms_deg"] < 3 * original["normal_error_rms_deg"] + 0.1
     est = np.loadtxt(out / "estimates.csv", delimiter=",", skiprows=1)

@@ -205,6 +205,7 @@ class ControllerCore:
     _plan_error = ""
     _time_debt_ticks = 0.0  # trace ticks the trajectory clock was held back (arm behind)
     _robot_held = False
+    _estimate_held = False  # the motion is held for a late estimate (controller.estimate_hold)
     _last_tick = -1
 
     def _trajectory_setpoint(self, tick: int) -> Setpoint:
@@ -255,7 +256,10 @@ class ControllerCore:
         tick = state.tick
         # the robot held the arm (a stale-command stop): it did not execute our commands, so
         # neither the integrators nor the trajectory clock may run on meanwhile
-        self._robot_held = state.stale
+        # an estimate late by more than estimate_hold in the trace holds the motion too
+        age = (tick - (est.tick if est is not None else -1)) * self.dt
+        self._estimate_held = self.phase == "trace" and age > cfg.estimate_hold
+        self._robot_held = state.stale or self._estimate_held
         if sp is None and self.trajectory is not None and self.phase == "trace":
             sp = self._trajectory_setpoint(tick)
         q = state.q
@@ -282,7 +286,7 @@ class ControllerCore:
         in_trace = self.phase == "trace" and sp is not None
         self._update_feedforward(sp if in_trace else None)
         x_des = sp.x_des if in_trace else self.x0
-        v_path = sp.v_des if in_trace else np.zeros(3)
+        v_path = sp.v_des if in_trace and not self._estimate_held else np.zeros(3)
 
         dq_joint: np.ndarray | None = None  # a joint-space command (approach, tare)
         v_des = np.zeros(3)
