@@ -340,7 +340,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--log-level", default="WARNING")
     sw.set_defaults(func=cmd_sweep)
     rpl = sub.add_parser("replay", help="the estimator on a recorded run (through Zenoh)")
-    rpl.add_argument("run_dir", help="a distributed run folder")
+    rpl.add_argument("run_dir", help="a distributed run folder, or an MCAP from forcetrace export")
     rpl.add_argument("--out", default=None, help="folder (default runs/<name>-replay-<time>)")
     rpl.add_argument(
         "--realtime", action="store_true",

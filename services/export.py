@@ -17,6 +17,9 @@ topic                  schema                              from
 ``/errors/force``      ``std_msgs/msg/Float64``            each sample: f_n_true - f_des [N]
 ``/errors/lateral``    ``std_msgs/msg/Float64``            each sample: contact to path [mm]
 ``/errors/normal``     ``std_msgs/msg/Float64``            each sample: angle(n_hat, n_true) [deg]
+``/forcetrace/*``      ``forcetrace_msgs/msg/Packed``      robot_state, controller_status,
+                                                           truth, estimate as sent (msgpack):
+                                                           what ``forcetrace replay`` reads
 =====================  ==================================  ===============================
 """
 
@@ -81,6 +84,16 @@ SCHEMAS = {
         _DURATION,
     ),  # fmt: skip
     "std_msgs/msg/Float64": "float64 data\n",
+    # forcetrace's own messages as sent (msgpack, validated on decode), so a replay from the
+    # file feeds the estimator exactly what it saw; other tools may ignore these topics
+    "forcetrace_msgs/msg/Packed": "string type\nuint8[] data\n",
+}
+# topic -> (message type, record) of the packed forcetrace messages
+PACKED = {
+    "/forcetrace/robot_state": "RobotState",
+    "/forcetrace/controller_status": "ControllerStatus",
+    "/forcetrace/truth": "GroundTruth",
+    "/forcetrace/estimate": "Estimate",
 }
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 BASE_FRAME = "panda_link0"
@@ -185,6 +198,20 @@ def export_mcap(run: Path, file: Path, every: int = 20, dt: float = 1e-3) -> dic
                 "header": _header(t, BASE_FRAME),
                 "pose": {"position": _xyz(s.tip_pos_w), "orientation": quaternion(s.tip_rot_w)},
             }, t)  # fmt: skip
+        from services.replay.core import Recording
+
+        # the resolved scenario, so a replay of the file alone configures the estimator
+        w.add_metadata("forcetrace", {"scenario.toml": (run / "scenario.toml").read_text()})
+        rec = Recording.from_run(run)
+        for topic, payloads in (
+            ("/forcetrace/robot_state", rec.states),
+            ("/forcetrace/controller_status", rec.statuses),
+            ("/forcetrace/truth", rec.truth),
+            ("/forcetrace/estimate", rec.estimates),
+        ):
+            for k in sorted(payloads):
+                put(topic, "forcetrace_msgs/msg/Packed",
+                    {"type": PACKED[topic], "data": payloads[k]}, k * dt_ns)  # fmt: skip
         ticks = cols["tick"].astype(np.int64)
         cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)
         n_true = np.stack([cols["n_true_x"], cols["n_true_y"], cols["n_true_z"]], axis=1)

@@ -26,6 +26,10 @@ TOPICS = {
     "/errors/force": "std_msgs/msg/Float64",
     "/errors/lateral": "std_msgs/msg/Float64",
     "/errors/normal": "std_msgs/msg/Float64",
+    "/forcetrace/robot_state": "forcetrace_msgs/msg/Packed",
+    "/forcetrace/controller_status": "forcetrace_msgs/msg/Packed",
+    "/forcetrace/truth": "forcetrace_msgs/msg/Packed",
+    "/forcetrace/estimate": "forcetrace_msgs/msg/Packed",
 }
 
 
@@ -148,3 +152,34 @@ def test_replay_refuses_a_folder_without_records(tmp_path: Path) -> None:
     res = _cli("replay", str(tmp_path), "--out", str(tmp_path / "out"))
     assert res.returncode == 2
     assert "recording" in res.stderr and "records" in res.stderr
+
+
+@pytest.mark.integration
+def test_replay_from_the_exported_mcap_alone(recorded: Path, tmp_path: Path) -> None:
+    """The MCAP carries the scenario and forcetrace's own messages: replaying the file alone
+    reproduces every recorded estimate; a log of JointState/WrenchStamped only is refused."""
+    from mcap_ros2.writer import Writer
+
+    from services.export import SCHEMAS
+
+    mcap_file = tmp_path / "run.mcap"
+    assert _cli("export", str(recorded), "--mcap", str(mcap_file)).returncode == 0
+    out = tmp_path / "replay"
+    res = _cli("replay", str(mcap_file), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    fig = json.loads((out / "replay.json").read_text())
+    assert (
+        fig["identical_estimates"] == fig["compared_estimates"] >= len(robot_states(recorded)) - 5
+    )
+    foreign = tmp_path / "foreign.mcap"
+    with foreign.open("wb") as fh:
+        w = Writer(fh)
+        js = w.register_msgdef("sensor_msgs/msg/JointState", SCHEMAS["sensor_msgs/msg/JointState"])
+        for k in range(10):
+            w.write_message("/joint_states", js, {
+                "header": {"stamp": {"sec": 0, "nanosec": k}, "frame_id": ""}, "name": [],
+                "position": [0.0] * 7, "velocity": [0.0] * 7, "effort": [],
+            }, log_time=k)  # fmt: skip
+        w.finish()
+    res = _cli("replay", str(foreign), "--out", str(tmp_path / "r2"))
+    assert res.returncode == 2 and "controller status" in res.stderr, res.stderr

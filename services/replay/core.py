@@ -32,6 +32,47 @@ class Recording:
         return sorted(self.states)
 
     @classmethod
+    def load(cls, source: str | Path) -> Recording:
+        """A run folder, or an MCAP file written by ``forcetrace export``."""
+        p = Path(source)
+        if p.is_file() and p.suffix == ".mcap":
+            return cls.from_mcap(p)
+        return cls.from_run(p)
+
+    @classmethod
+    def from_mcap(cls, file: str | Path) -> Recording:
+        """The ``/forcetrace/*`` topics of an exported MCAP (forcetrace's messages as sent).
+        A log with only JointState and WrenchStamped is refused: the estimator also needs the
+        controller's status every tick (its tare offset, commanded contact velocity, phase)."""
+        from mcap.reader import make_reader
+        from mcap_ros2.decoder import DecoderFactory
+
+        from services.export import PACKED
+
+        kinds = {"RobotState": RobotState, "ControllerStatus": ControllerStatus,
+                 "GroundTruth": GroundTruth, "Estimate": Estimate}  # fmt: skip
+        got: dict[str, list[bytes]] = {t: [] for t in PACKED}
+        try:
+            with open(file, "rb") as fh:
+                reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+                for _s, channel, _m, msg in reader.iter_decoded_messages(topics=list(PACKED)):
+                    got[channel.topic].append(bytes(msg.data))
+        except Exception as exc:  # not an MCAP, or a broken one
+            raise ConfigError("recording", f"{file}: not a readable MCAP file ({exc})") from None
+        if not got["/forcetrace/robot_state"] or not got["/forcetrace/controller_status"]:
+            raise ConfigError(
+                "recording",
+                f"{file} has no /forcetrace/robot_state and /forcetrace/controller_status "
+                "topics (written by forcetrace export): a log of JointState and WrenchStamped "
+                "alone lacks the controller status the estimator needs every tick",
+            )
+        by = {t: _by_tick(got[t], kinds[PACKED[t]]) for t in PACKED}
+        return cls(
+            states=by["/forcetrace/robot_state"], statuses=by["/forcetrace/controller_status"],
+            truth=by["/forcetrace/truth"], estimates=by["/forcetrace/estimate"],
+        )  # fmt: skip
+
+    @classmethod
     def from_run(cls, folder: str | Path) -> Recording:
         from services.launcher import read_record
 

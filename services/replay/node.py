@@ -27,8 +27,10 @@ RESEND_S = 0.2  # lockstep: State(k) re-sent while no Estimate(k) came
 
 
 def add_flags(parser: argparse.ArgumentParser) -> list[str]:
-    parser.add_argument("--recording", required=True, metavar="RUN_DIR",
-                        help="a distributed run folder (its records/)")  # fmt: skip
+    parser.add_argument(
+        "--recording", required=True, metavar="RUN_DIR|FILE.mcap",
+        help="a distributed run folder, or an MCAP written by forcetrace export",
+    )  # fmt: skip
     return ["recording"]
 
 
@@ -37,7 +39,7 @@ class ReplayNode(NodeBase):
 
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
-        self.recording = Recording.from_run(cfg.options["recording"])
+        self.recording = Recording.load(cfg.options["recording"])
         self.pub_state = self.publisher(self.keys.robot_state)
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_truth = self.publisher(self.keys.sim_truth)

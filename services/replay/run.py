@@ -53,6 +53,16 @@ def _decode_all(payloads: dict[int, bytes], cls: type[Message]) -> dict[int, Any
     return out
 
 
+def _mcap_scenario(file: Path) -> str:
+    from mcap.reader import make_reader
+
+    with file.open("rb") as fh:
+        for meta in make_reader(fh).iter_metadata():
+            if meta.name == "forcetrace" and "scenario.toml" in meta.metadata:
+                return meta.metadata["scenario.toml"]
+    raise ConfigError("recording", f"{file}: no forcetrace scenario in its metadata")
+
+
 def replay_run(
     run_dir: Path, out: Path, realtime: bool = False, zargs: Any = None, log_level: str = "WARNING"
 ) -> dict[str, Any]:
@@ -64,10 +74,16 @@ def replay_run(
     from services.planner.core import PlannerCore
     from services.replay.core import Recording
 
-    scenario_file = run_dir / "scenario.toml"
-    if not scenario_file.is_file():
-        raise ConfigError("recording", f"{run_dir}: no scenario.toml (not a run folder)")
-    rec = Recording.from_run(run_dir)  # refused before anything starts
+    if run_dir.is_file():  # an MCAP from forcetrace export: the scenario is in its metadata
+        rec = Recording.from_mcap(run_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        scenario_file = out / "recorded-scenario.toml"
+        scenario_file.write_text(_mcap_scenario(run_dir))
+    else:
+        scenario_file = run_dir / "scenario.toml"
+        if not scenario_file.is_file():
+            raise ConfigError("recording", f"{run_dir}: no scenario.toml (not a run folder)")
+        rec = Recording.from_run(run_dir)  # refused before anything starts
     sc = load_scenario(str(scenario_file), [f"mode={'realtime' if realtime else 'lockstep'}"])
     path = PlannerCore(sc).path.to_msg()
     ns = f"forcetrace-replay/{uuid.uuid4().hex[:12]}"
