@@ -203,6 +203,17 @@ class Recorder:
                 records.mkdir(parents=True, exist_ok=True)
                 path.write_bytes(msgpack.packb(payloads))
 
+    def wait_for_last_estimate(self, timeout_s: float = 1.0) -> None:
+        """The controller's terminal phase ends the run, but the estimator (beside it, not
+        after it) may not have answered that tick's state yet: wait until its heartbeat says
+        it has (up to ``timeout_s``), so the run's last sample row is not lost."""
+        if "estimator" not in self.known or not self.phases:
+            return
+        last = self.phases[-1].tick
+        deadline = time.monotonic() + timeout_s
+        while self.heartbeats.get("estimator", -1) < last and time.monotonic() < deadline:
+            time.sleep(0.01)
+
     @property
     def controller_failure(self) -> str | None:
         """The controller's reason when it ended in ``failed``."""
@@ -480,6 +491,7 @@ class Launcher:
             started = False  # every service reported "running" (imports, model build done)
             while True:
                 if rec.done_event.wait(0.05):
+                    rec.wait_for_last_estimate()
                     break
                 if self._stop.is_set():
                     interrupted = True
