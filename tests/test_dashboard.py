@@ -59,9 +59,11 @@ def test_recording_holds_every_entity_with_consistent_counts(short_run: Path) ->
     for entity in ENTITIES:
         assert rows[entity] > 0, (entity, sorted(rows))
     m = json.loads((short_run / "metrics.json").read_text())
-    ticks = m["total_ticks"]
+    ticks = m["total_ticks"]  # the samples' ticks, up to the terminal phase
+    simulated = json.loads((short_run / "records" / "robot_sim.json").read_text())["ticks"]
+    assert ticks <= simulated <= ticks + 1500  # the robot ticks on until the run is stopped
     # robot transforms every 20th tick of the whole run (the dashboard joins a little late)
-    assert 0.8 * ticks / 20 <= rows["/world/robot/link1"] <= ticks / 20 + 2
+    assert 0.8 * ticks / 20 <= rows["/world/robot/link1"] <= simulated / 20 + 2
     cols = read_samples_csv(short_run / "samples.csv")
     contact = int(cols["in_contact"].sum())
     assert 0.8 * contact / 20 <= rows["/plots/path_error_mm"] <= contact / 20 + 2
