@@ -407,11 +407,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     )  # fmt: skip
     base = load_scenario(args.scenario, args.set)
     out = Path(args.out) if args.out else default_out(base.name, "-sweep")
-    for p in points:  # every point checked before anything runs (exit 2 naming the key)
-        load_scenario(args.scenario, [*args.set, *p.overrides()])
     executor = RayCluster(args.ray, args.workers) if args.ray else LocalPool(args.workers)
     _out(f"sweep of {base.name}: {len(points)} points -> {out}")
     bar = Progress(len(points))
+    # sweep() checks every point before anything runs (a bad key: exit 2, named)
     res = sweep(args.scenario, points, out, executor, base=args.set, rank=args.rank,
                 progress=bar.update)  # fmt: skip
     failed = sum(r["status"] != "ok" for r in res.rows)

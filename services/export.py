@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import ForcetraceError
+from common.geometry import matrix_to_quat_wxyz
 from common.messages import RobotState
 from common.runfolder import point_to_polyline, read_samples_csv
 
@@ -114,22 +115,9 @@ def _xyz(v: np.ndarray) -> dict[str, float]:
 
 
 def quaternion(r: np.ndarray) -> dict[str, float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix (Shepperd's method)."""
-    m = np.asarray(r, dtype=float)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-    else:
-        i = int(np.argmax(np.diag(m)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
-        q = [0.0, 0.0, 0.0, (m[k, j] - m[j, k]) / s]
-        q[i] = s / 4
-        q[j] = (m[j, i] + m[i, j]) / s
-        q[k] = (m[k, i] + m[i, k]) / s
-    q_arr = np.array(q) / np.linalg.norm(q)
-    return dict(zip("xyzw", (float(v) for v in q_arr), strict=True))
+    """The ROS (x, y, z, w) fields of a rotation matrix's unit quaternion."""
+    w, x, y, z = (float(v) for v in matrix_to_quat_wxyz(np.asarray(r, dtype=float)))
+    return {"x": x, "y": y, "z": z, "w": w}
 
 
 def _marker(

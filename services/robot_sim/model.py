@@ -16,6 +16,7 @@ from common.config import ProbeConfig, RobotConfig, WorkpieceConfig
 from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
 from common.kinematics import ARM_JOINTS, FLANGE, build_model
 from common.surfaces import make_shape
+from common.surfaces.base import fmt
 from common.surfaces.sine import MAX_FACET_LENGTH, Facet, sine_facets  # noqa: F401 (re-exported)
 
 # Contact tuning, measured (tests/test_robot_sim_core.py):
@@ -28,10 +29,6 @@ IMPRATIO = 1.0
 SOLREF = (0.004, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
-
-
-def _fmt(v: np.ndarray | list[float] | tuple[float, ...]) -> str:
-    return " ".join(f"{float(x):.17g}" for x in v)
 
 
 def workpiece_geoms(cfg: WorkpieceConfig) -> list[str]:
@@ -62,14 +59,14 @@ def build_mjcf(
         inertia = model.inertias[jid]
         body_name = name.replace("joint", "link")
         emit(
-            f'<body name="{body_name}" pos="{_fmt(placement.translation)}" '
-            f'quat="{_fmt(matrix_to_quat_wxyz(placement.rotation))}" gravcomp="1">'
+            f'<body name="{body_name}" pos="{fmt(placement.translation)}" '
+            f'quat="{fmt(matrix_to_quat_wxyz(placement.rotation))}" gravcomp="1">'
         )
         indent += 1
         I = inertia.inertia
         emit(
-            f'<inertial pos="{_fmt(inertia.lever)}" mass="{inertia.mass:.17g}" '
-            f'fullinertia="{_fmt([I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]])}"/>'
+            f'<inertial pos="{fmt(inertia.lever)}" mass="{inertia.mass:.17g}" '
+            f'fullinertia="{fmt([I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]])}"/>'
         )
         lo, hi = model.lowerPositionLimit[jid - 1], model.upperPositionLimit[jid - 1]
         emit(
@@ -84,8 +81,8 @@ def build_mjcf(
     flange = model.frames[model.getFrameId(FLANGE)].placement
     sensor_pos = flange.translation + flange.rotation @ np.array([0, 0, probe.sensor_offset])
     emit(
-        f'<body name="probe" pos="{_fmt(sensor_pos)}" '
-        f'quat="{_fmt(matrix_to_quat_wxyz(flange.rotation))}">'
+        f'<body name="probe" pos="{fmt(sensor_pos)}" '
+        f'quat="{fmt(matrix_to_quat_wxyz(flange.rotation))}">'
     )
     indent += 1
     emit(
@@ -118,7 +115,7 @@ def build_mjcf(
     arm = "\n".join(lines)
 
     wp_rot = rpy_to_matrix(workpiece.rpy)
-    wp_pose = f'pos="{_fmt(workpiece.position)}" quat="{_fmt(matrix_to_quat_wxyz(wp_rot))}"'
+    wp_pose = f'pos="{fmt(workpiece.position)}" quat="{fmt(matrix_to_quat_wxyz(wp_rot))}"'
     wp = "\n      ".join(workpiece_geoms(workpiece))
     actuators = "\n    ".join(
         f'<general name="servo{i}" joint="{name}" biastype="affine" gainprm="{robot.servo_kp}" '
@@ -131,7 +128,7 @@ def build_mjcf(
   <option timestep="{dt}" integrator="implicitfast" cone="elliptic" impratio="{IMPRATIO}"
           gravity="0 0 -9.81" solver="Newton" iterations="50" tolerance="1e-10"/>
   <default>
-    <geom solref="{_fmt(SOLREF)}" solimp="{_fmt(SOLIMP)}"/>
+    <geom solref="{fmt(SOLREF)}" solimp="{fmt(SOLIMP)}"/>
   </default>
   <worldbody>
     <body name="workpiece" {wp_pose}>
