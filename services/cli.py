@@ -444,6 +444,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if fig["failure"]:
         log.error("replay failed: %s", fig["failure"])
         return 1
+    if fig["interrupted"]:
+        log.warning("replay interrupted: %s holds what was replayed", out)
+        return 130
     return 0
 
 

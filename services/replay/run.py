@@ -130,6 +130,7 @@ def replay_run(
         "estimator_normal_error_max_deg": float(np.max(ang)) if ang else None,
         "estimator_force_error_rms_n": float(np.sqrt(np.mean(np.square(df)))) if df else None,
         "failure": metrics["failure"],
+        "interrupted": bool(res.interrupted),
     }
     (out / "replay.json").write_text(json.dumps(figures, indent=2) + "\n")
     return figures
