@@ -1,7 +1,9 @@
-"""Benchmark: simulator core steps/s in sliding contact per workpiece kind, and the
-robot_sim node's lockstep ticks/s against an echo client (node in its own process).
+"""Benchmark: simulator core steps/s in sliding contact per workpiece kind (and CAD meshes:
+the analytic dome tessellated into 50,000 and 313,000 triangles, with the contact proxy and
+with one convex prism per triangle), and the robot_sim node's lockstep ticks/s against an
+echo client (node in its own process).
 
-    .venv/bin/python benchmarks/bench_sim.py
+    .venv/bin/python benchmarks/bench_sim.py [--no-facets]
 """
 
 from __future__ import annotations
@@ -31,19 +33,25 @@ POINTS = {
 }
 
 
-def core_steps_per_s(kind: str, steps: int = 3000) -> float:
-    pr = Presser(scenario_for(kind, noise=0.03))
-    point, normal = pr.surface_point(*POINTS[kind])
+def core_steps_per_s(  # type: ignore[no-untyped-def]
+    kind: str, steps: int = 3000, scenario=None
+) -> float:
+    pr = Presser(scenario if scenario is not None else scenario_for(kind, noise=0.03))
+    x0, y0 = POINTS[kind]
+    point, normal = pr.surface_point(x0, y0)
     target = pr.place(point, normal)
     pr.hold(target, normal, 200)
-    v = np.array([0.015, 0.0, 0.0])
+    v = 0.015  # m/s along the part's x, the target following the surface
     sim_time = 0.0
     for i in range(steps):
+        point, normal = pr.surface_point(x0 + v * i * 1e-3, y0)
+        target = point + normal * (pr.r - 0.001)
         st = pr.sim.state()
         pr.kin.update(st.q)
         p, R = pr.kin.tip_pose()
         J = pr.kin.tip_jacobian()
-        e = np.concatenate([v + 20 * (target + v * i * 1e-3 - p), 5 * np.cross(R[:, 2], -normal)])
+        vel = pr.surface.R_base_wp @ np.array([v, 0.0, 0.0])
+        e = np.concatenate([vel + 20 * (target - p), 5 * np.cross(R[:, 2], -normal)])
         dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e)
         t0 = time.perf_counter()
         pr.sim.step(dq)
@@ -89,10 +97,43 @@ def node_lockstep_ticks_per_s(ticks: int = 3000) -> float:
         session.close()
 
 
+def mesh_dome(edge: float, collision: str, folder: Path) -> tuple[object, int]:
+    """scenario_for("dome") with the dome as a mesh of ``edge`` [m] (and its face count)."""
+    import dataclasses
+
+    from common import parts
+    from common.surfaces import make_shape
+
+    path = folder / f"dome_{edge * 1e5:.0f}.ply"
+    if not path.exists():
+        parts.write(path, *parts.tessellated_dome(0.15, 0.05, edge))
+    sc = scenario_for("dome", noise=0.03)
+    wp = dataclasses.replace(sc.workpiece, kind="mesh", file=str(path), collision=collision)
+    return sc.replace(workpiece=wp), make_shape(wp).mesh.n_faces
+
+
 def main() -> None:
+    import tempfile
+
+    POINTS["mesh"] = POINTS["dome"]
     sys.stdout.write("simulator core, sliding contact at 15 mm/s (step + state + truth):\n")
+    rates = {}
     for kind in ("plane", "sine", "dome", "cylinder"):
-        sys.stdout.write(f"  {kind:9s} {core_steps_per_s(kind):8.0f} steps/s\n")
+        rates[kind] = core_steps_per_s(kind)
+        sys.stdout.write(f"  {kind:9s} {rates[kind]:8.0f} steps/s\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = [(0.00125, "proxy"), (0.0005, "proxy")]
+        if "--no-facets" not in sys.argv:
+            runs.append((0.00125, "facets"))
+        for edge, collision in runs:
+            t0 = time.perf_counter()
+            sc, n = mesh_dome(edge, collision, Path(tmp))
+            rate = core_steps_per_s("mesh", 1500 if collision == "facets" else 3000, sc)
+            sys.stdout.write(
+                f"  dome as a mesh, {n:7d} triangles, {edge * 1e3:.2f} mm edges, {collision:6s}: "
+                f"{rate:8.0f} steps/s ({rates['dome'] / rate:.2f}x slower than the analytic "
+                f"dome; set-up {time.perf_counter() - t0:.1f} s)\n"
+            )
     rate = node_lockstep_ticks_per_s()
     sys.stdout.write(f"robot_sim node, lockstep vs an echo client: {rate:.0f} ticks/s\n")
 

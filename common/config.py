@@ -25,7 +25,9 @@ from common.errors import ConfigError
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 
-WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder")
+WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder", "mesh")
+MESH_UNITS = ("m", "mm")
+MESH_COLLISIONS = ("proxy", "facets")
 PATH_KINDS = ("line", "polyline", "sine", "raster", "csv")
 MODES = ("lockstep", "realtime")
 ESTIMATOR_METHODS = ("model", "fit", "friction", "tangent", "raw")
@@ -83,6 +85,9 @@ class WorkpieceConfig:
     height: float = 0.05  # m, dome: cap height
     length: float = 0.20  # m, cylinder
     facet_deg: float = 0.4  # deg, sine surface: max normal turn per facet of the MuJoCo model
+    file: str = ""  # mesh: STL, OBJ or PLY (relative: to the scenario file); the part frame
+    unit: str = "m"  # mesh: the file's length unit, "m" or "mm"
+    collision: str = "proxy"  # mesh: MuJoCo contact, "proxy" (tangent box) or "facets"
 
     def __post_init__(self) -> None:
         _choice("workpiece.kind", self.kind, WORKPIECE_KINDS)
@@ -95,6 +100,10 @@ class WorkpieceConfig:
         _positive("workpiece.height", self.height)
         _positive("workpiece.length", self.length)
         _in_range("workpiece.facet_deg", self.facet_deg, 0.05, 5.0)
+        _choice("workpiece.unit", self.unit, MESH_UNITS)
+        _choice("workpiece.collision", self.collision, MESH_COLLISIONS)
+        if self.kind == "mesh":
+            _check("workpiece.file", bool(self.file), "kind 'mesh' needs a file (STL, OBJ, PLY)")
         if self.kind == "dome":
             _check(
                 "workpiece.height",
@@ -124,6 +133,9 @@ class WorldConfig:
     height: float | None = None
     length: float | None = None
     facet_deg: float | None = None
+    file: str | None = None
+    unit: str | None = None
+    collision: str | None = None
 
     def overrides(self) -> dict[str, Any]:
         return {
@@ -320,6 +332,12 @@ class ControllerConfig:
     # nominal normal's rate fed forward) | "nullspace" (the paper's gradient, eq. 49)
     alignment: str = "task"
     k_align: float = 1.0  # 1/s, "task": gain on the tilt error (3 and 10 measured worse)
+    # rad/s^2, bound on the change of the fed-forward turn rate (a curvature step of the part,
+    # e.g. where a fillet meets a flat, asks for a step of the wrist's velocity otherwise)
+    align_accel: float = 5.0
+    # s, the fed-forward turn rate is the nominal normal's over this window of the trajectory
+    # centred on the setpoint (0: the last tick's change)
+    align_window: float = 0.3
     alpha: float = 1.0  # null-space alignment gain (eq. 39) in contact
     alpha_free: float = 10.0  # the same before contact (approach), where slip cannot occur
     k_posture: float = 0.5  # 1/s, null-space pull toward q0 (secondary to alignment)
@@ -347,6 +365,9 @@ class ControllerConfig:
     retract_distance: float = 0.02  # m
     compensate_deflection: bool = True  # use the probe's calibrated stiffness
     task_point: str = "contact"  # in contact: "contact" (no slip on alignment) | "ball"
+    # the force loop reads the surface's force less the tool's inertial force m a too
+    # (common/tool.py), as the estimator does
+    inertia: bool = True
 
     def __post_init__(self) -> None:
         for name in ("k_ee", "k_adm", "approach_speed", "seek_speed", "contact_force"):
@@ -362,6 +383,8 @@ class ControllerConfig:
         _choice("controller.task_point", self.task_point, ("contact", "ball"))
         _choice("controller.alignment", self.alignment, ("task", "nullspace"))
         _in_range("controller.k_align", self.k_align, 0.0, 200.0)
+        _in_range("controller.align_accel", self.align_accel, 0.01, 1000.0)
+        _in_range("controller.align_window", self.align_window, 0.0, 5.0)
         _in_range("controller.settle_tau", self.settle_tau, 0.0, 1.0)
         _in_range("controller.max_force", self.max_force, 0.0, 200.0)
         _in_range("controller.settle_tolerance", self.settle_tolerance, 0.01, 0.5)
@@ -385,7 +408,10 @@ class EstimatorConfig:
     residual_tau: float = 0.3  # s, "model": low-pass of the deviation from the nominal normal
     fit_memory: float = 3.0  # s, "fit": memory of the part's pose-error fit
     fit_position_sigma: float = 5e-5  # m, "fit": noise of one contact point's height
-    fit_normal_sigma: float = 0.05  # rad, "fit": noise of one force-based normal
+    # rad, "fit": noise of one force-based normal; wider than the white noise, since a
+    # normal error is mostly systematic over a trace (a mu estimate a little off, a sensor
+    # bias left): 0.05 let it steer the tangential shift where the part is nearly flat
+    fit_normal_sigma: float = 0.15
     window: int = 500  # m, number of past mu_k in the moving average
     weights: str = "uniform"  # "uniform" | "linear" (newest weighs most)
     v_eps: float = 0.002  # m/s, velocity threshold of Algorithm 1
@@ -398,6 +424,9 @@ class EstimatorConfig:
     warmup: float = 0.2  # s of moving mu samples before the normal is first updated
     # v_hat: "contact" (commanded slip of the contact point) | "v_des" | "measured"
     velocity: str = "measured"
+    # remove the tool's inertial force m a (its centre of mass's acceleration from the joint
+    # angles' kinematics) from the reading, not only its weight
+    inertia: bool = True
 
     def __post_init__(self) -> None:
         _choice("estimator.method", self.method, ESTIMATOR_METHODS)
@@ -585,7 +614,26 @@ def load_scenario(name_or_file: str, overrides: list[str] | None = None) -> Scen
     if scenario.path.kind == "csv" and not Path(scenario.path.file).is_absolute():
         absolute = str((path.parent / scenario.path.file).resolve())
         scenario = scenario.replace(path=dataclasses.replace(scenario.path, file=absolute))
+    for section in ("workpiece", "world"):
+        part = getattr(scenario, section)
+        if part.file and not Path(part.file).is_absolute():
+            absolute = str((path.parent / part.file).resolve())
+            scenario = scenario.replace(**{section: dataclasses.replace(part, file=absolute)})
+    check_parts(scenario)
     return scenario
+
+
+def check_parts(scenario: Scenario) -> None:
+    """Refuse, before anything starts, a mesh part whose file is missing or unreadable."""
+    from common.surfaces import make_shape
+
+    for key, part in (("workpiece", scenario.workpiece), ("world", scenario.world_workpiece)):
+        if part.kind != "mesh":
+            continue
+        try:
+            make_shape(part)
+        except ConfigError as exc:
+            raise ConfigError(exc.key.replace("workpiece.", key + ".", 1), exc.detail) from None
 
 
 def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:

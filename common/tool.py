@@ -44,22 +44,55 @@ class ToolModel:
         return np.concatenate([f_s, cross3(self.com_s, f_s)])
 
     def surface_force_w(
-        self, wrench_w: np.ndarray, R_ws: np.ndarray, offset_s: np.ndarray | None = None
-    ) -> np.ndarray:
-        """Force of the surface on the probe [N, world] from a reading (quasi-static).
+        self, wrench_w: np.ndarray, R_ws: np.ndarray, offset_s: np.ndarray | None = None,
+        com_acc_w: np.ndarray | None = None,
+    ) -> np.ndarray:  # fmt: skip
+        """Force of the surface on the probe [N, world] from a reading.
 
         ``wrench_w``: the reading turned into the world frame (``RobotState.wrench_w``);
-        ``offset_s``: the tared sensor offset (sensor frame; None: no correction).
+        ``offset_s``: the tared sensor offset (sensor frame; None: no correction);
+        ``com_acc_w``: the tool's centre-of-mass acceleration [m/s^2, world] (None:
+        quasi-static). The probe obeys m a = f_surface + m g - load, so while the wrist
+        turns the probe fast, the load carries m a that is not the surface's.
         """
         f = wrench_w[:3] - self.mass * GRAVITY_W
         if offset_s is not None:
             f = f - R_ws @ offset_s[:3]
+        if com_acc_w is not None:
+            f = f + self.mass * com_acc_w
         return f
+
+    def com_w(self, tip_pos_w: np.ndarray, R_ws: np.ndarray, length: float) -> np.ndarray:
+        """The tool's centre of mass [m, world] from the state's tip pose (the tip sits
+        ``length`` along the sensor's z)."""
+        return tip_pos_w + R_ws[:, 2] * (self.com_s[2] - length)
 
     @staticmethod
     def lever(normal_w: np.ndarray, radius: float) -> np.ndarray:
         """Ball centre -> contact point [m, world] for the outward surface normal ``normal_w``."""
         return -radius * np.asarray(normal_w, dtype=float)
+
+
+class ComAcceleration:
+    """The tool's centre-of-mass acceleration [m/s^2, world] from its positions at
+    consecutive ticks (second difference, from the joint angles' kinematics: the state's tip
+    pose), for :meth:`ToolModel.surface_force_w`. Zero until three consecutive ticks."""
+
+    def __init__(self, tool: ToolModel, length: float, dt: float) -> None:
+        self.tool, self.length, self.dt = tool, length, dt
+        self._hist: list[tuple[int, np.ndarray]] = []
+
+    def update(self, tick: int, tip_pos_w: np.ndarray, R_ws: np.ndarray) -> np.ndarray:
+        c = self.tool.com_w(np.asarray(tip_pos_w, dtype=float), R_ws, self.length)
+        if self._hist and self._hist[-1][0] != tick - 1:
+            self._hist.clear()  # a gap: the difference would span it
+        self._hist.append((tick, c))
+        if len(self._hist) > 3:
+            del self._hist[0]
+        if len(self._hist) < 3:
+            return np.zeros(3)
+        (_, c0), (_, c1), (_, c2) = self._hist
+        return (c2 - 2.0 * c1 + c0) / (self.dt * self.dt)
 
 
 class Tare:

@@ -59,25 +59,8 @@ def blueprint(look_at: tuple[float, float, float] = (0.55, 0.0, 0.1)) -> rrb.Blu
 
 def workpiece_mesh(surface: Surface, n: int = 60) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (base frame) and triangles of the nominal surface."""
-    xs, ys = surface.shape.mesh_axes(n)
-    grid = []
-    for y in ys:
-        for x in xs:
-            inside = surface.contains_xy(x, y)
-            z = surface.height(x, y) if inside else np.nan
-            grid.append((x, y, z))
-    pts = np.array(grid)
-    nx = len(xs)
-    tris = []
-    for j in range(len(ys) - 1):
-        for i in range(nx - 1):
-            a, b, c2, d = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
-            for tri in ((a, b, d), (a, d, c2)):
-                if not np.isnan(pts[list(tri), 2]).any():
-                    tris.append(tri)
-    pts[np.isnan(pts[:, 2]), 2] = 0.0
-    verts = pts @ surface.R_base_wp.T + surface.p_base_wp
-    return verts, np.array(tris, dtype=np.uint32)
+    pts, tris = surface.shape.display_mesh(n)
+    return pts @ surface.R_base_wp.T + surface.p_base_wp, tris
 
 
 class _Columns:

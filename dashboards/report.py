@@ -1,7 +1,8 @@
 """The run report: PNG plots (matplotlib) and report.md, from a run or compare folder.
 
 ``forcetrace report RUN_DIR`` (also run at the end of ``run`` and ``compare``):
-- ``plots/path_normals.png``: the 3-D trace with estimated vs true normals (cf. Fig. 7),
+- ``plots/path_normals.png``: the 3-D trace with estimated vs true normals (cf. Fig. 7), on
+  the nominal part around the path (any kind, CAD meshes included),
 - ``plots/errors.png``: lateral path error and normal force against time (cf. Fig. 8; a compare
   folder overlays the variants),
 - ``plots/normal_error.png``: the normal angle error,
@@ -74,10 +75,43 @@ class Run:
         return self.folder.name
 
 
+MAX_PART_TRIANGLES = 6000  # the report's part is drawn from at most this many triangles
+
+
+def part_patch(
+    scenario: dict[str, Any], lo: np.ndarray, hi: np.ndarray, margin: float = 0.01
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices [m, base frame] and triangles of the nominal part whose xy lies within
+    ``margin`` of the box lo..hi (the path's), or None when the part cannot be built here
+    (a mesh file missing on this machine)."""
+    from common.config import scenario_from_dict
+    from common.geometry import Surface
+
+    try:
+        sc = scenario_from_dict(scenario)
+        srf = Surface(sc.workpiece)
+    except (ForcetraceError, OSError, ValueError, TypeError):
+        return None
+    verts, tris = srf.shape.display_mesh(60)
+    vb = verts @ srf.R_base_wp.T + srf.p_base_wp
+    inside = np.all((vb[:, :2] >= lo[:2] - margin) & (vb[:, :2] <= hi[:2] + margin), axis=1)
+    tris = tris[inside[tris].all(axis=1)]
+    if len(tris) == 0:
+        return None
+    if len(tris) > MAX_PART_TRIANGLES:
+        tris = tris[:: int(np.ceil(len(tris) / MAX_PART_TRIANGLES))]
+    return vb, tris
+
+
 def _fig_path_normals(run: Run, out: Path) -> None:
     fig = plt.figure(figsize=(8, 6))
     ax = fig.add_subplot(projection="3d")
     p = run.path_points * 1e3
+    patch = part_patch(run.scenario, run.path_points.min(axis=0), run.path_points.max(axis=0))
+    if patch is not None:
+        v, tri = patch
+        ax.plot_trisurf(v[:, 0] * 1e3, v[:, 1] * 1e3, v[:, 2] * 1e3, triangles=tri,
+                        color="0.75", alpha=0.35, linewidth=0, shade=True)  # fmt: skip
     ax.plot(p[:, 0], p[:, 1], p[:, 2], "k--", lw=1, label="desired path")
     ok = ~np.isnan(run.cnt[:, 0])
     c = run.cnt[ok] * 1e3
@@ -96,7 +130,8 @@ def _fig_path_normals(run: Run, out: Path) -> None:
     ax.set_title(f"{run.scenario.get('name', '')}: trace with estimated vs true normals")
     ax.legend(loc="upper left", fontsize=8)
     try:
-        ax.set_box_aspect(np.ptp(np.vstack([p, c]), axis=0) + 1e-3)
+        shown = [p, c] + ([patch[0][np.unique(patch[1])] * 1e3] if patch is not None else [])
+        ax.set_box_aspect(np.ptp(np.vstack(shown), axis=0) + 1e-3)
     except ValueError:
         pass
     fig.tight_layout()

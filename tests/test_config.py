@@ -67,5 +67,5 @@ def test_bad_values_name_the_key(data: dict, key: str, text: str) -> None:
 
 
 def test_unknown_builtin_lists_the_builtins() -> None:
-    with pytest.raises(ConfigError, match="built-in: cylinder_cross, dome_arc"):
+    with pytest.raises(ConfigError, match="built-in: blade_line, cylinder_cross, dome_arc"):
         load_scenario("nope")

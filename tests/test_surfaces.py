@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import math
+import tempfile
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -15,10 +18,28 @@ from dashboards.live import workpiece_mesh
 from services.robot_sim.model import workpiece_geoms
 
 KINDS = sorted(REGISTRY)
+MESH_EDGE = 0.002  # m: kind "mesh" is the default dome tessellated at this edge length
+# a mesh's normal is its smoothed one, not its facets' (the facet angle here: 0.8 deg)
+NORMAL_TOL = {"mesh": 0.01}
+POINT_TOL = {"mesh": 5e-5}
 
 
-def _cfg(kind: str) -> WorkpieceConfig:
-    return WorkpieceConfig(kind=kind, position=(0.5, 0.1, 0.2), rpy=(0.1, -0.2, 0.3))
+@functools.cache
+def _mesh_file(collision: str = "proxy") -> str:
+    from common import parts
+
+    path = Path(tempfile.mkdtemp(prefix="forcetrace-surfaces-")) / "dome.ply"
+    edge = MESH_EDGE if collision == "proxy" else 0.006  # facets: one geom per triangle
+    parts.write(path, *parts.tessellated_dome(0.15, 0.05, edge))
+    return str(path)
+
+
+def _cfg(kind: str, **kw) -> WorkpieceConfig:  # type: ignore[no-untyped-def]
+    if kind == "mesh":
+        kw.setdefault("file", _mesh_file(kw.get("collision", "proxy")))
+    kw.setdefault("position", (0.5, 0.1, 0.2))
+    kw.setdefault("rpy", (0.1, -0.2, 0.3))
+    return WorkpieceConfig(kind=kind, **kw)
 
 
 def _samples(surface: Surface, n: int = 15) -> list[tuple[float, float]]:
@@ -49,7 +70,7 @@ def test_normal_is_the_unit_normal_of_the_height_field(kind: str) -> None:
         dzdx = (s.height(x + e, y) - s.height(x - e, y)) / (2 * e)
         dzdy = (s.height(x, y + e) - s.height(x, y - e)) / (2 * e)
         g = np.array([-dzdx, -dzdy, 1.0])
-        assert np.allclose(n, g / np.linalg.norm(g), atol=1e-6)
+        assert np.allclose(n, g / np.linalg.norm(g), atol=NORMAL_TOL.get(kind, 1e-6))
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -60,22 +81,27 @@ def test_closest_point_recovers_a_point_offset_along_the_normal(kind: str) -> No
         n = s.normal_wp(x, y)
         for d in (-0.002, 0.0, 0.003):
             q, nq = s.closest_point_normal_wp(p + d * n)
-            assert np.allclose(q, p, atol=1e-9) and np.allclose(nq, n, atol=1e-9)
+            assert np.allclose(q, p, atol=POINT_TOL.get(kind, 1e-9))
+            assert np.allclose(nq, n, atol=1e-3 if kind == "mesh" else 1e-9)
 
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_mujoco_geoms_put_the_surface_where_the_model_says(kind: str) -> None:
     """Rays cast down onto the compiled geoms hit the analytic height (sine: facets within
     its facet tolerance)."""
-    cfg = WorkpieceConfig(kind=kind)
+    cfg = _cfg(kind, position=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0), collision="facets")
     geoms = "\n".join(workpiece_geoms(cfg))
-    model = mujoco.MjModel.from_xml_string(f"<mujoco><worldbody>{geoms}</worldbody></mujoco>")
+    assets = "\n".join(make_shape(cfg).mjcf_assets())
+    model = mujoco.MjModel.from_xml_string(
+        f"<mujoco><asset>{assets}</asset><worldbody>{geoms}</worldbody></mujoco>"
+    )
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     s = Surface(cfg)
     geomid = np.zeros(1, dtype=np.int32)
     tol = 1e-9 if kind != "sine" else 2e-5
     for x, y in _samples(s, 7):
+        x, y = x + 1.234e-4, y + 0.987e-4  # off the mesh's vertices and edges
         dist = mujoco.mj_ray(
             model, data, np.array([x, y, 0.5]), np.array([0.0, 0.0, -1.0]), None, 1, -1, geomid
         )

@@ -13,6 +13,7 @@ from common.errors import ConfigError
 from common.surfaces.base import Shape
 from common.surfaces.cylinder import Cylinder
 from common.surfaces.dome import Dome
+from common.surfaces.mesh import Mesh
 from common.surfaces.plane import Plane
 from common.surfaces.sine import Sine
 
@@ -21,6 +22,7 @@ REGISTRY: dict[str, type[Shape]] = {
     "sine": Sine,
     "dome": Dome,
     "cylinder": Cylinder,
+    "mesh": Mesh,
 }
 
 

@@ -50,3 +50,44 @@ class Shape(ABC):
     def mesh_axes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Grid lines (xs, ys) the dashboard meshes the surface on (points off the surface
         are dropped)."""
+
+    # --- optional parts of the simulated model ---------------------------------------------
+    has_proxy: bool = False  # whether the simulator must place a contact proxy each tick
+
+    def mjcf_assets(self) -> list[str]:
+        """MuJoCo ``<asset>`` elements the geoms need (meshes)."""
+        return []
+
+    def mjcf_world_bodies(self, attrs: str) -> list[str]:
+        """MuJoCo bodies outside the part's own body (a mocap contact proxy)."""
+        return []
+
+    def contact_proxy(
+        self, ball_wp: np.ndarray, ball_radius: float
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(position, quaternion w x y z), part frame, of the contact proxy for a ball centred
+        at ``ball_wp``, or None to park it out of reach (kinds with ``has_proxy`` only)."""
+        return None
+
+    def display_mesh(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices (part frame) and triangles the dashboard and the report draw: the
+        surface over the :meth:`mesh_axes` grid (cells off the surface are left out)."""
+        xs, ys = self.mesh_axes(n)
+        nx = len(xs)
+        pts = np.zeros((len(ys) * nx, 3))
+        inside = np.zeros(len(pts), dtype=bool)
+        for j, y in enumerate(ys):
+            for i, x in enumerate(xs):
+                k = j * nx + i
+                pts[k, :2] = (x, y)
+                if self.contains_xy(x, y):
+                    inside[k] = True
+                    pts[k, 2] = self.height(x, y)
+        tris = []
+        for j in range(len(ys) - 1):
+            for i in range(nx - 1):
+                a, b, c, d = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
+                for tri in ((a, b, d), (a, d, c)):
+                    if inside[list(tri)].all():
+                        tris.append(tri)
+        return pts, np.array(tris, dtype=np.uint32).reshape(-1, 3)

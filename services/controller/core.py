@@ -55,7 +55,7 @@ from common.messages import (
     Setpoint,
     now_ns,
 )
-from common.tool import Tare, ToolModel
+from common.tool import ComAcceleration, Tare, ToolModel
 from common.trajectory import Trajectory
 
 MAX_TIP_SPEED = 0.1  # m/s, cap on the Cartesian command
@@ -120,6 +120,7 @@ class ControllerCore:
         self.dt = scenario.run.dt
         self.kin = ArmKinematics(scenario.probe)
         self.tool = ToolModel(scenario.probe)
+        self._com_acc = ComAcceleration(self.tool, scenario.probe.length, self.dt)
         self.surface = Surface(scenario.workpiece)  # the nominal part: all the controller knows
         self.radius = scenario.probe.radius
         self.k_probe = scenario.probe.stiffness
@@ -157,6 +158,7 @@ class ControllerCore:
         self._retract_normal = self.n0
         self._seek_from: np.ndarray | None = None
         self._omega_ff = np.zeros(3)  # rad/s, the nominal normal's turn rate (feed-forward)
+        self._traj_time: float | None = None  # s into the trajectory of this tick's setpoint
         self._n_nom_prev: np.ndarray | None = None
         self._eye = np.eye(3)
         self._eye6 = np.eye(6)
@@ -222,6 +224,7 @@ class ControllerCore:
         t = (tick - self.trace_tick) * self.dt
         if self._time_debt_ticks:
             t -= self._time_debt_ticks * self.dt
+        self._traj_time = t
         return self.trajectory.setpoint_at(tick, t)
 
     def prepare(self, q: np.ndarray) -> None:
@@ -269,7 +272,10 @@ class ControllerCore:
         Jv, Jw = J6[:3], J6[3:]
         a = R_tip[:, 2]  # probe axis n_ee, flange -> tip (world)
         tared = self.phase not in ("approach", "tare")
-        f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, self.offset_s)
+        acc = self._com_acc.update(tick, state.tip_pos_w, state.tip_rot_w)
+        f_s = self.tool.surface_force_w(
+            state.wrench_w, state.tip_rot_w, self.offset_s, acc if cfg.inertia else None
+        )
         # before the tare the reading holds the unknown offset: no deflection estimate
         deflection = (
             -float(np.dot(f_s, a)) / self.k_probe if (cfg.compensate_deflection and tared) else 0.0
@@ -331,13 +337,37 @@ class ControllerCore:
         return cmd, status
 
     def _update_feedforward(self, sp: Setpoint | None) -> None:
-        """omega_ff = n x dn/dt of the nominal normal along the path (zero out of the trace)."""
+        """omega_ff = n x dn/dt of the nominal normal along the path (zero out of the trace).
+
+        With the trajectory at hand, dn/dt is the central difference over
+        ``controller.align_window`` seconds of it: the turn rate averaged over the window,
+        exact on a steady turn, and a ramp that starts half a window early where the
+        part's curvature steps (a fillet meeting a flat: G1, not G2), so the wrist is not
+        asked for a velocity step."""
         if sp is None:
             self._omega_ff = np.zeros(3)
             self._n_nom_prev = None
+            self._traj_time = None
             return
-        if self._n_nom_prev is not None:
-            self._omega_ff = cross3(sp.n_nom, (sp.n_nom - self._n_nom_prev) / self.dt)
+        target: np.ndarray | None = None
+        half = 0.5 * self.cfg.align_window
+        if self.trajectory is not None and self._traj_time is not None and half > 0:
+            traj = self.trajectory
+            t0 = max(self._traj_time - half, 0.0)
+            t1 = min(self._traj_time + half, traj.duration)
+            if t1 > t0:
+                n0 = traj.sample(traj.profile.at(t0)[0])[2]
+                n1 = traj.sample(traj.profile.at(t1)[0])[2]
+                target = cross3(sp.n_nom, (n1 - n0) / (t1 - t0))
+        elif self._n_nom_prev is not None:
+            target = cross3(sp.n_nom, (sp.n_nom - self._n_nom_prev) / self.dt)
+        if target is not None:
+            # bounded angular acceleration: a curvature step (a fillet's tangent edges, G1
+            # but not G2) would otherwise ask the wrist for a velocity step
+            step = target - self._omega_ff
+            limit = self.cfg.align_accel * self.dt
+            norm = norm3(step)
+            self._omega_ff = target if norm <= limit else self._omega_ff + step * (limit / norm)
         self._n_nom_prev = np.asarray(sp.n_nom, dtype=float).copy()
 
     def _check_estimate_age(

@@ -43,7 +43,7 @@ from common.config import EstimatorConfig, ProbeConfig, WorkpieceConfig
 from common.errors import ConfigError
 from common.geometry import Surface, cross3, norm3, perpendicular_basis, skew
 from common.messages import ControllerStatus, Estimate, RobotState, now_ns
-from common.tool import ToolModel
+from common.tool import ComAcceleration, ToolModel
 
 
 class EstimatorCore:
@@ -55,6 +55,7 @@ class EstimatorCore:
         self.cfg = cfg
         self.dt = dt
         self.tool = ToolModel(probe)
+        self._com_acc = ComAcceleration(self.tool, probe.length, dt)
         self.radius = probe.radius
         self.surface = Surface(workpiece) if workpiece is not None else None
         if cfg.method == "fit" and self.surface is None:
@@ -106,7 +107,10 @@ class EstimatorCore:
     def update(self, state: RobotState, status: ControllerStatus | None) -> Estimate:
         cfg = self.cfg
         offset = status.wrench_offset_s if status is not None else None  # the controller's tare
-        f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, offset)
+        acc = self._com_acc.update(state.tick, state.tip_pos_w, state.tip_rot_w)
+        f_s = self.tool.surface_force_w(
+            state.wrench_w, state.tip_rot_w, offset, acc if self.cfg.inertia else None
+        )
         if status is not None:
             v_hat = {
                 "contact": status.v_contact,

@@ -15,7 +15,7 @@ import numpy as np
 
 from common.config import Scenario
 from common.errors import ConfigError
-from common.geometry import Surface
+from common.geometry import Surface, matrix_to_quat_wxyz
 from common.kinematics import ArmKinematics
 from common.messages import GroundTruth, RobotState, now_ns
 from common.tool import GRAVITY_W
@@ -84,6 +84,17 @@ class SimCore:
         self._probe_body = m.body("probe").id
         self._ball_geom = m.geom("ball").id
         self._wp_body = m.body("workpiece").id
+        # kinds whose contact is a proxy the simulator places each tick (common/surfaces)
+        self._shape = self.world_surface.shape
+        self._proxy_mocap = -1
+        self._wp_bodies = {self._wp_body}
+        if self._shape.has_proxy:
+            body = m.body("wp_proxy").id
+            self._proxy_mocap = int(m.body_mocapid[body])
+            self._wp_quat = matrix_to_quat_wxyz(self.world_surface.R_base_wp)
+            self._proxy_quat = np.zeros(4)
+            self._wp_bodies.add(body)
+        self._ball_radius = scenario.probe.radius
         self._ft_site = m.site("ft_site").id
         self._tip_site = m.site("tip_nominal").id
         self._ball_site = m.site("ball_center").id
@@ -107,6 +118,8 @@ class SimCore:
         self.dq_applied = np.zeros(7)
         self.last_clamped = False
         self.last_stale = False
+        mujoco.mj_forward(m, self.data)
+        self._place_proxy()
         mujoco.mj_forward(m, self.data)
         self.guard = ActuatorGuard(scenario, self.data.site_xpos[self._tip_site].copy())
         self.fault = ""  # why the robot stopped itself ("" while it has not)
@@ -171,9 +184,25 @@ class SimCore:
         # payload (probe) gravity compensation on the arm joints, like a configured tool load
         mujoco.mj_jacSubtreeCom(self.model, d, self._jacp, self._probe_body)
         d.qfrc_applied[:7] = -self._jacp[:, :7].T @ (self._tool_mass * GRAVITY_W)
+        self._place_proxy()
         mujoco.mj_step(self.model, d)
         self.tick += 1
         self.sensor.advance()
+
+    def _place_proxy(self) -> None:
+        """Put the part's contact proxy (if its kind has one) under the ball where it is now:
+        the collision of this step is computed at the current positions."""
+        if self._proxy_mocap < 0:
+            return
+        srf, d = self.world_surface, self.data
+        ball_wp = srf.to_wp(d.site_xpos[self._ball_site])
+        pose = self._shape.contact_proxy(ball_wp, self._ball_radius)
+        if pose is None:  # out of reach: park it well below the part
+            d.mocap_pos[self._proxy_mocap] = srf.to_base(np.array([0.0, 0.0, -1.0]))
+            return
+        d.mocap_pos[self._proxy_mocap] = srf.to_base(pose[0])
+        mujoco.mju_mulQuat(self._proxy_quat, self._wp_quat, pose[1])
+        d.mocap_quat[self._proxy_mocap] = self._proxy_quat
 
     # --- the robot's own limits (what a driver for a real arm does at its boundary) --------
     def _check_limits(self) -> None:
@@ -277,7 +306,7 @@ class SimCore:
             if self._ball_geom not in (g1, g2):
                 continue
             other = g2 if g1 == self._ball_geom else g1
-            if m.geom_bodyid[other] != self._wp_body:
+            if m.geom_bodyid[other] not in self._wp_bodies:
                 continue
             mujoco.mj_contactForce(m, d, i, self._f6)
             frame = c.frame.reshape(3, 3)

@@ -31,14 +31,17 @@ SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
 
 
-def workpiece_geoms(cfg: WorkpieceConfig) -> list[str]:
-    """MJCF ``<geom>`` elements of the workpiece in its own frame (the kind's own, see
-    ``common/surfaces``)."""
-    common = (
+def _contact_attrs(cfg: WorkpieceConfig) -> str:
+    return (
         f'contype="1" conaffinity="2" condim="3" friction="{cfg.friction:.17g} 0 0" '
         'rgba="0.75 0.7 0.6 1"'
     )
-    return make_shape(cfg).mjcf_geoms(common)
+
+
+def workpiece_geoms(cfg: WorkpieceConfig) -> list[str]:
+    """MJCF ``<geom>`` elements of the workpiece in its own frame (the kind's own, see
+    ``common/surfaces``)."""
+    return make_shape(cfg).mjcf_geoms(_contact_attrs(cfg))
 
 
 def build_mjcf(
@@ -116,7 +119,10 @@ def build_mjcf(
 
     wp_rot = rpy_to_matrix(workpiece.rpy)
     wp_pose = f'pos="{fmt(workpiece.position)}" quat="{fmt(matrix_to_quat_wxyz(wp_rot))}"'
-    wp = "\n      ".join(workpiece_geoms(workpiece))
+    shape = make_shape(workpiece)
+    wp = "\n      ".join(shape.mjcf_geoms(_contact_attrs(workpiece)))
+    extra = "\n    ".join(shape.mjcf_world_bodies(_contact_attrs(workpiece)))
+    assets = "\n    ".join(shape.mjcf_assets())
     actuators = "\n    ".join(
         f'<general name="servo{i}" joint="{name}" biastype="affine" gainprm="{robot.servo_kp}" '
         f'biasprm="0 {-robot.servo_kp} {-robot.servo_kd}" forcerange="{-tl} {tl}" '
@@ -130,10 +136,14 @@ def build_mjcf(
   <default>
     <geom solref="{fmt(SOLREF)}" solimp="{fmt(SOLIMP)}"/>
   </default>
+  <asset>
+    {assets}
+  </asset>
   <worldbody>
     <body name="workpiece" {wp_pose}>
       {wp}
     </body>
+    {extra}
 {arm}
   </worldbody>
   <actuator>
