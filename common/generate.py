@@ -20,7 +20,10 @@ import numpy as np
 from common.config import Scenario, scenario_from_dict
 from common.geometry import matrix_to_rpy, rpy_to_matrix
 
-KINDS = ("plane", "sine", "dome", "cylinder")
+KINDS = ("plane", "sine", "dome", "cylinder", "mesh")
+# kind "mesh": the example CAD parts (common/parts.py) and the half extents of the region of
+# their part frame's xy a path may start in
+MESH_PARTS = {"panel.stl": (0.1, 0.07), "blade.obj": (0.08, 0.012), "fillet.ply": (0.05, 0.03)}
 PATH_KINDS = ("line", "polyline", "sine")
 
 
@@ -48,6 +51,12 @@ def _part(rng: np.random.Generator) -> tuple[dict[str, Any], float, float]:
             slope = rng.uniform(0.1, 0.35)  # max dz/dx: the normal swings by up to ~20 deg
             wp["wavelength"] = round(wavelength, 4)
             wp["amplitude"] = round(slope * wavelength / (2 * math.pi), 5)
+    elif kind == "mesh":
+        from common.parts import PARTS_DIR
+
+        name = str(rng.choice(sorted(MESH_PARTS)))
+        wp["file"] = str(PARTS_DIR / name)
+        hx, hy = MESH_PARTS[name]
     elif kind == "dome":
         radius = rng.uniform(0.08, 0.3)
         height = rng.uniform(0.2, 0.6) * radius

@@ -42,7 +42,7 @@ def test_tessellated_dome_has_the_analytic_domes_heights_and_normals(tessellated
         q, n = mesh.closest_point_normal_wp(p)
         qa, na = dome.closest_point_normal_wp(p)
         worst_c = max(worst_c, angle_between_deg(n, na))
-        assert np.linalg.norm(q - qa) < 5e-5
+        assert np.linalg.norm(q - qa) < 1.5e-6  # m (measured 0.4 um)
     assert worst_h < 3e-6  # m (chord sag 0.2 um, measured 0.8 um)
     assert worst_n < 0.002  # deg (the bound: 0.2 deg)
     assert worst_c < 0.015  # deg

@@ -317,12 +317,21 @@ def test_generator_is_seeded_and_valid() -> None:
         assert sc.sensor.noise >= 0.05 and max(map(abs, sc.sensor.bias[:3])) <= 1.0
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+# the first four seeds (a dome, a plane and two on the fillet part): lateral [mm], force [N]
+# and normal [deg] error RMS, measured; the test allows 3x
+GENERATED_MEASURED = {
+    0: (0.0150, 0.0347, 0.196),
+    1: (0.0157, 0.0380, 0.179),
+    2: (0.0485, 0.0862, 0.773),
+    3: (0.0303, 0.0400, 0.554),
+}
+
+
+@pytest.mark.parametrize("seed", sorted(GENERATED_MEASURED))
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
-    The first four seeds; bounds ~3x the worst of them (lateral 0.088 mm, force 0.045 N,
-    normal 1.07 deg: seed 0 misses the 1 deg target, see the README). The benchmark runs 50
-    and reports every miss."""
+    Seed 2 misses the force target (0.086 N: 39 mm/s with 0.15 N noise over a fillet), see
+    the README. The benchmark runs 50 and reports every miss."""
     sc = random_scenario(seed)
     try:
         PlannerCore(sc)
@@ -331,6 +340,7 @@ def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     m, failure = _metrics(sc)
     assert failure is None, failure
     assert m["no_contact_ticks"] == 0 and m["coverage"] >= 0.98
-    assert m["lateral_error_rms_mm"] <= 0.25
-    assert m["force_error_rms_n"] <= 0.12
-    assert m["normal_error_rms_deg"] <= 3.0
+    lateral, force, normal = GENERATED_MEASURED[seed]
+    assert m["lateral_error_rms_mm"] <= 3 * lateral
+    assert m["force_error_rms_n"] <= 3 * force
+    assert m["normal_error_rms_deg"] <= 3 * normal

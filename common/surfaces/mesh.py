@@ -394,8 +394,14 @@ class Mesh(Shape):
         face, bary, dist = loc.closest(p)
         if dist > reach:
             return np.full(3, np.nan), np.array([0.0, 0.0, 1.0]), math.inf
-        q = m.point(face, bary)
+        qf = m.point(face, bary)
         n = m.smooth_normal(face, bary)
+        # where the smoothed normal through p meets the facet's plane: a sphere centred at p
+        # touches the smooth surface there (the facets alone would put it up to the facet
+        # sag's square root aside: ~10 um on a 0.5 mm tessellation), and it is where the
+        # contact proxy, that plane, touches the ball
+        dn = float((p - qf) @ n)
+        q = p - dn * n
         self._last = (key, q, n, dist)
         return q, n, dist
 

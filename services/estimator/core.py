@@ -301,7 +301,15 @@ class EstimatorCore:
                 self._b += wf * rows.T @ y
                 valid = True
             if state.tick % FIT_EVERY == 0 or not self.pose_error.any():
-                self.pose_error = np.linalg.solve(self._A + FIT_PRIOR, self._b)
+                x = np.linalg.solve(self._A + FIT_PRIOR, self._b)
+                if self.pose_error.any():  # toward the solve at a bounded rate
+                    step = x - self.pose_error
+                    for sl, limit in ((slice(0, 3), FIT_STEP_T), (slice(3, 6), FIT_STEP_W)):
+                        size = norm3(step[sl])
+                        if size > limit:
+                            step[sl] *= limit / size
+                    x = self.pose_error + step
+                self.pose_error = x
         t, w = self.pose_error[:3], self.pose_error[3:]
         shift = t + cross3(w, r_q)
         _, m_back = self._nominal(ball - shift)
@@ -314,6 +322,12 @@ class EstimatorCore:
 # sphere, rotations about its centre; on a plane, in-plane motions)
 FIT_EVERY = 10  # ticks between solves of the fit (and updates of the shape operator)
 FIT_PRIOR = np.diag([1 / 0.005**2] * 3 + [1 / 0.05**2] * 3)
+# the fit moves toward each solve by at most this much (per solve, every FIT_EVERY ticks: 10
+# mm/s and 0.1 rad/s): where the part's curvature steps (a fillet's edges) the linearised
+# rows disagree and one solve can swing by millimetres; a real pose error is still found in
+# a few tenths of a second
+FIT_STEP_T = 1e-4  # m
+FIT_STEP_W = 1e-3  # rad
 
 
 def _rotate(v: np.ndarray, w: np.ndarray) -> np.ndarray:
