@@ -39,6 +39,7 @@ format: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_sim.py
+	$(PY) benchmarks/bench_parts.py
 	$(PY) benchmarks/bench_loop.py
 	$(PY) benchmarks/bench_dashboard.py
 	$(PY) benchmarks/bench_envelope.py

@@ -154,3 +154,23 @@ def test_mesh_data_rejects_degenerate_faces_and_keeps_the_upward_ones() -> None:
     F = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 1], [0, 1, 4]])  # up, degenerate, down, wall
     m = MeshData(V * 0.01, F)
     assert m.n_faces == 1 and np.allclose(m.face_normals[0], [0, 0, 1])
+
+
+def test_the_report_draws_the_part_around_the_path() -> None:
+    from common.config import scenario_to_dict
+    from dashboards.report import part_patch
+
+    sc = load_scenario("fillet_cross")
+    data = scenario_to_dict(sc)
+    lo = np.array(sc.workpiece.position) + np.array([-0.04, -0.001, 0.0])
+    hi = np.array(sc.workpiece.position) + np.array([0.04, 0.001, 0.03])
+    verts, tris = part_patch(data, lo, hi)
+    used = verts[np.unique(tris)]
+    assert len(tris) > 100
+    assert np.all(used[:, 0] >= lo[0] - 0.0101) and np.all(used[:, 0] <= hi[0] + 0.0101)
+    # the part's surface, in the base frame: the fillet's ramp rises to the right
+    assert used[:, 2].max() - used[:, 2].min() == pytest.approx(
+        parts.fillet_height(0.05), abs=0.002
+    )
+    data["workpiece"]["file"] = "/nonexistent/part.stl"  # a run folder from another machine
+    assert part_patch(data, lo, hi) is None

@@ -9,10 +9,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from common import generate
 from common.config import (
     RobotConfig,
     Scenario,
@@ -304,8 +306,9 @@ def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
 def test_generator_is_seeded_and_valid() -> None:
     assert random_scenario_dict(7) == random_scenario_dict(7)
     assert random_scenario_dict(7) != random_scenario_dict(8)
-    kinds = {random_scenario(s).workpiece.kind for s in range(40)}
-    assert kinds == set(KINDS)
+    drawn = [random_scenario(s).workpiece for s in range(40)]
+    assert {w.kind for w in drawn} == set(generate.KINDS)
+    assert {Path(w.file).name for w in drawn if w.kind == "mesh"} == set(generate.MESH_PARTS)
     for s in range(40):
         sc = random_scenario(s)
         turn = angle_between_deg(

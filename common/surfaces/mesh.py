@@ -177,13 +177,6 @@ class MeshData:
         r = reach + self.face_radius[cand]
         return cand[np.einsum("ij,ij->i", d, d) <= r * r]
 
-    def closest_on(self, idx: np.ndarray, p: np.ndarray) -> tuple[int, np.ndarray, float]:
-        """Among faces ``idx``: the closest one to ``p``, the barycentric coordinates of the
-        closest point on it, and the distance [m] (vectorised; Ericson's regions)."""
-        bary, dist2 = _closest_barycentric(self.A[idx], self.B[idx], self.C[idx], p)
-        j = int(np.argmin(dist2))
-        return int(idx[j]), bary[j], math.sqrt(max(float(dist2[j]), 0.0))
-
 
 def _angle_weighted_normals(V: np.ndarray, F: np.ndarray, fn: np.ndarray) -> np.ndarray:
     """Vertex normals weighted by each face's corner angle (independent of how a smooth
@@ -199,53 +192,6 @@ def _angle_weighted_normals(V: np.ndarray, F: np.ndarray, fn: np.ndarray) -> np.
         ang = np.arccos(np.clip(cosang, -1.0, 1.0))
         np.add.at(out, F[:, k], fn * ang[:, None])
     return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
-def _closest_barycentric(
-    a: np.ndarray, b: np.ndarray, c: np.ndarray, p: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Barycentric coordinates (n, 3) of the point of each triangle closest to p, and the
-    squared distances (n,)."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1 = np.einsum("ij,ij->i", ab, ap)
-    d2 = np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3 = np.einsum("ij,ij->i", ab, bp)
-    d4 = np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5 = np.einsum("ij,ij->i", ab, cp)
-    d6 = np.einsum("ij,ij->i", ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    n = len(a)
-    v = np.zeros(n)
-    w = np.zeros(n)
-    done = np.zeros(n, dtype=bool)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # vertex regions
-        m = (d1 <= 0) & (d2 <= 0)
-        done |= m  # (v, w) = (0, 0): vertex a
-        m = ~done & (d3 >= 0) & (d4 <= d3)
-        v[m], done[m] = 1.0, True  # vertex b
-        m = ~done & (d6 >= 0) & (d5 <= d6)
-        w[m], done[m] = 1.0, True  # vertex c
-        # edge regions
-        m = ~done & (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        v[m], done[m] = (d1 / (d1 - d3))[m], True  # edge ab
-        m = ~done & (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        w[m], done[m] = (d2 / (d2 - d6))[m], True  # edge ac
-        m = ~done & (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
-        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        v[m], w[m], done[m] = (1.0 - t)[m], t[m], True  # edge bc
-        # the face
-        m = ~done
-        den = 1.0 / (va + vb + vc)
-        v[m], w[m] = (vb * den)[m], (vc * den)[m]
-    bary = np.stack([1.0 - v - w, v, w], axis=1)
-    q = a + ab * v[:, None] + ac * w[:, None]
-    dq = q - p
-    return bary, np.einsum("ij,ij->i", dq, dq)
 
 
 @functools.lru_cache(maxsize=8)
@@ -396,10 +342,10 @@ class Mesh(Shape):
             return np.full(3, np.nan), np.array([0.0, 0.0, 1.0]), math.inf
         qf = m.point(face, bary)
         n = m.smooth_normal(face, bary)
-        # where the smoothed normal through p meets the facet's plane: a sphere centred at p
-        # touches the smooth surface there (the facets alone would put it up to the facet
-        # sag's square root aside: ~10 um on a 0.5 mm tessellation), and it is where the
-        # contact proxy, that plane, touches the ball
+        # the foot of p on the plane through that point normal to the smoothed normal: a
+        # sphere centred at p touches the smooth surface there (the facet's own closest point
+        # lies up to the square root of the facet sag aside: ~10 um on a 0.5 mm
+        # tessellation), and it is where the contact proxy, that plane, touches the ball
         dn = float((p - qf) @ n)
         q = p - dn * n
         self._last = (key, q, n, dist)
