@@ -69,6 +69,11 @@ class MeshData:
         self.F = F
         self.face_normals = fn[keep]
         self.vertex_normals = _angle_weighted_normals(self.V, self.F, self.face_normals)
+        # per face, its corners' positions and smoothed normals: bary @ corners[f] gives the
+        # point and the (unnormalised) normal at once
+        self.corners = np.ascontiguousarray(
+            np.concatenate([self.V[self.F], self.vertex_normals[self.F]], axis=2)
+        )
         self.A = self.V[F[:, 0]]
         self.B = self.V[F[:, 1]]
         self.C = self.V[F[:, 2]]
@@ -239,37 +244,37 @@ class _Local:
         # one batched product gives every dot product a query needs: with d = p - A,
         # G d = (v, w, d.n, d.E0, d.E1, d.E2)
         self.G = np.ascontiguousarray(np.stack([M0, M1, mesh.face_normals[faces], E0, E1, E2], 1))
-        self.g00, self.g11, self.g22 = g00, g11, g22
-        self.inv0, self.inv1, self.inv2 = 1.0 / g00, 1.0 / g11, 1.0 / g22
-        self.e0e2 = np.einsum("ij,ij->i", E0, E2)
+        self.g00 = g00
+        self.gm = np.stack([g00, g11, g22])  # squared edge lengths: a->b, a->c, b->c
+        self.inv = 1.0 / self.gm
+        # d_b . E2 = d . E2 - E0 . E2 (d_b = p - B): the third edge's offset
+        self.off = np.stack([np.zeros_like(g00), np.zeros_like(g00), np.einsum("ij,ij->i", E0, E2)])
 
     def closest(self, p: np.ndarray) -> tuple[int, np.ndarray, float]:
-        """(face, barycentric coordinates, distance) of the point closest to ``p``."""
+        """(face, barycentric coordinates, distance) of the point closest to ``p``: the
+        projection where it falls inside a face, else the nearest point of its edges."""
         d = p - self.A
-        v, w, dn, de0, de1, de2 = np.einsum("kij,kj->ik", self.G, d)
+        r = np.einsum("kij,kj->ik", self.G, d)
+        v, w, dn = r[0], r[1], r[2]
         inside = (v >= 0.0) & (w >= 0.0) & (v + w <= 1.0)
-        d2 = np.where(inside, dn * dn, np.inf)
-        if not inside.all():  # the edges of the others (the closest point on a boundary)
-            dd = np.einsum("ij,ij->i", d, d)
-            t0 = np.minimum(np.maximum(de0 * self.inv0, 0.0), 1.0)
-            t1 = np.minimum(np.maximum(de1 * self.inv1, 0.0), 1.0)
-            dbe2 = de2 - self.e0e2
-            t2 = np.minimum(np.maximum(dbe2 * self.inv2, 0.0), 1.0)
-            e0 = dd - t0 * (2.0 * de0 - t0 * self.g00)
-            e1 = dd - t1 * (2.0 * de1 - t1 * self.g11)
-            e2 = (dd - 2.0 * de0 + self.g00) - t2 * (2.0 * dbe2 - t2 * self.g22)
-            d2 = np.minimum(d2, np.minimum(np.minimum(e0, e1), e2))
+        # each edge's nearest point at t in [0, 1] along it, and the squared distance to it
+        de = r[3:] - self.off
+        t = np.minimum(np.maximum(de * self.inv, 0.0), 1.0)
+        dd = np.einsum("ij,ij->i", d, d)
+        e = dd - t * (2.0 * de - t * self.gm)
+        e[2] += self.g00 - 2.0 * r[3]  # the third edge starts at B: |d_b|^2 = |d|^2 - ...
+        d2 = np.where(inside, dn * dn, e.min(axis=0))
         j = int(np.argmin(d2))
         if inside[j]:
             bary = np.array([1.0 - v[j] - w[j], v[j], w[j]])
         else:
-            best = min((e0[j], 0), (e1[j], 1), (e2[j], 2))[1]
-            if best == 0:
-                bary = np.array([1.0 - t0[j], t0[j], 0.0])
-            elif best == 1:
-                bary = np.array([1.0 - t1[j], 0.0, t1[j]])
-            else:
-                bary = np.array([0.0, 1.0 - t2[j], t2[j]])
+            k = int(np.argmin(e[:, j]))
+            tj = float(t[k, j])
+            bary = (
+                np.array([1.0 - tj, tj, 0.0]),
+                np.array([1.0 - tj, 0.0, tj]),
+                np.array([0.0, 1.0 - tj, tj]),
+            )[k]
         return int(self.faces[j]), bary, math.sqrt(max(float(d2[j]), 0.0))
 
 
@@ -340,8 +345,9 @@ class Mesh(Shape):
         face, bary, dist = loc.closest(p)
         if dist > reach:
             return np.full(3, np.nan), np.array([0.0, 0.0, 1.0]), math.inf
-        qf = m.point(face, bary)
-        n = m.smooth_normal(face, bary)
+        qn = bary @ m.corners[face]
+        qf, n = qn[:3], qn[3:]
+        n = n / math.sqrt(float(n @ n))
         # the foot of p on the plane through that point normal to the smoothed normal: a
         # sphere centred at p touches the smooth surface there (the facet's own closest point
         # lies up to the square root of the facet sag aside: ~10 um on a 0.5 mm
