@@ -169,7 +169,7 @@ class MeshData:
         x1, y1 = min(x1, self.nx - 1), min(y1, self.ny - 1)
         if x1 < x0 or y1 < y0:
             return self._cell_faces[:0]
-        if (x1 - x0 + 1) * (y1 - y0 + 1) > 256:  # a far query: every face
+        if (x1 - x0 + 1) * (y1 - y0 + 1) > 4096:  # a query far above a fine mesh: all
             cand = np.arange(len(self.F))
         else:
             st = self._cell_start
@@ -230,6 +230,7 @@ class _Local:
 
     def __init__(self, mesh: MeshData, centre: np.ndarray, reach: float, faces: np.ndarray):
         self.centre, self.reach, self.faces = centre, reach, faces
+        self.last_q: np.ndarray | None = None  # the last answer from this block (on the mesh)
         A, B, C = mesh.A[faces], mesh.B[faces], mesh.C[faces]
         self.A = A
         E0, E1, E2 = B - A, C - A, C - B
@@ -285,6 +286,7 @@ class Mesh(Shape):
         super().__init__(cfg)
         self.mesh = load_mesh(cfg)
         self._locals: list[_Local] = []  # most recent first
+        self._miss: tuple[np.ndarray, float] | None = None
         lo, hi = CACHE_SLACK
         self._slack = min(max(0.5 * self.mesh.edge_median, lo), hi)
         self._last: tuple[tuple[float, float, float], np.ndarray, np.ndarray, float] | None = None
@@ -311,20 +313,32 @@ class Mesh(Shape):
         inf when no face lies within ``reach`` [m].
 
         The faces that can hold the closest point lie within d of p, d the distance to the
-        previous answer (an upper bound); the faces within d + 2 s of where the set was made
-        serve every query within s of there whose bound grew by less than s (s:
-        ``CACHE_SLACK``; the probe moves < 0.1 mm a tick).
+        nearest of the last answers (an upper bound); the faces within d + 2 s of where a
+        block was made serve every query within s of there whose bound grew by less than s
+        (s: ``CACHE_SLACK``; the probe moves < 0.1 mm a tick). A query outside the mesh's
+        box by more than ``reach``, or near one that found nothing, is answered at once.
         """
         p = np.asarray(p_wp, dtype=float)
         key = (float(p[0]), float(p[1]), float(p[2]))
         last = self._last
         if last is not None and last[3] <= reach and last[0] == key:
             return last[1], last[2], last[3]
+        miss = self._miss  # nothing within miss[1] of miss[0]
+        if miss is not None:
+            dm = p - miss[0]
+            if math.sqrt(float(dm @ dm)) + reach < miss[1]:
+                return np.full(3, np.nan), np.array([0.0, 0.0, 1.0]), math.inf
         m = self.mesh
-        bound = reach
-        if last is not None:  # any point of the mesh bounds the distance: the last answer
-            dq = p - last[1]
-            bound = min(reach, math.sqrt(float(dq @ dq)))
+        outside = np.maximum(np.maximum(m.lo - p, p - m.hi), 0.0)  # to the mesh's box
+        gap = math.sqrt(float(outside @ outside))
+        if gap > reach:
+            self._miss = (p.copy(), gap)
+            return np.full(3, np.nan), np.array([0.0, 0.0, 1.0]), math.inf
+        bound = reach  # any point of the mesh bounds the distance: the blocks' last answers
+        for cand in self._locals:
+            if cand.last_q is not None:
+                dq = p - cand.last_q
+                bound = min(bound, math.sqrt(float(dq @ dq)))
         loc = None
         for cand in self._locals:  # callers alternate between a few places (the ball
             # centre, points on the surface): one block each
@@ -338,12 +352,14 @@ class Mesh(Shape):
                 break
         if loc is None:
             faces = m.faces_near(p, bound + 2 * self._slack)
-            if len(faces) == 0:
+            if len(faces) == 0:  # nothing within that: nor, for a while, near here
+                self._miss = (p.copy(), bound + 2 * self._slack)
                 return np.full(3, np.nan), np.array([0.0, 0.0, 1.0]), math.inf
             loc = _Local(m, p.copy(), bound, faces)
             self._locals = [loc, *self._locals[: MAX_LOCALS - 1]]
         face, bary, dist = loc.closest(p)
         if dist > reach:
+            self._miss = (p.copy(), dist)
             return np.full(3, np.nan), np.array([0.0, 0.0, 1.0]), math.inf
         qn = bary @ m.corners[face]
         qf, n = qn[:3], qn[3:]
@@ -354,6 +370,7 @@ class Mesh(Shape):
         # tessellation), and it is where the contact proxy, that plane, touches the ball
         dn = float((p - qf) @ n)
         q = p - dn * n
+        loc.last_q = qf
         self._last = (key, q, n, dist)
         return q, n, dist
 
@@ -372,7 +389,7 @@ class Mesh(Shape):
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """(position, quaternion w x y z), part frame, of the tangent box under the ball (its
         z axis the smoothed normal at the closest point), or None (park it)."""
-        q, n, dist = self.closest(ball_wp, ball_radius + PROXY_REACH)
+        q, n, dist = self.closest(ball_wp, ball_radius + PROXY_REACH)  # (a miss is kept)
         if not math.isfinite(dist):
             return None
         return q, quat_z_to(n)
