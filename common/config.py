@@ -334,10 +334,10 @@ class ControllerConfig:
     k_align: float = 1.0  # 1/s, "task": gain on the tilt error (3 and 10 measured worse)
     # rad/s^2, bound on the change of the fed-forward turn rate (a curvature step of the part,
     # e.g. where a fillet meets a flat, asks for a step of the wrist's velocity otherwise)
-    align_accel: float = 5.0
-    # s, the fed-forward turn rate is the nominal normal's over this window of the trajectory
-    # centred on the setpoint (0: the last tick's change)
-    align_window: float = 0.3
+    align_accel: float = 50.0
+    # m, the fed-forward turn rate is the nominal normal's over the time the path's top speed
+    # takes for this length, centred on the setpoint (0: the last tick's change)
+    align_window: float = 0.005
     alpha: float = 1.0  # null-space alignment gain (eq. 39) in contact
     alpha_free: float = 10.0  # the same before contact (approach), where slip cannot occur
     k_posture: float = 0.5  # 1/s, null-space pull toward q0 (secondary to alignment)
@@ -384,7 +384,7 @@ class ControllerConfig:
         _choice("controller.alignment", self.alignment, ("task", "nullspace"))
         _in_range("controller.k_align", self.k_align, 0.0, 200.0)
         _in_range("controller.align_accel", self.align_accel, 0.01, 1000.0)
-        _in_range("controller.align_window", self.align_window, 0.0, 5.0)
+        _in_range("controller.align_window", self.align_window, 0.0, 0.5)
         _in_range("controller.settle_tau", self.settle_tau, 0.0, 1.0)
         _in_range("controller.max_force", self.max_force, 0.0, 200.0)
         _in_range("controller.settle_tolerance", self.settle_tolerance, 0.01, 0.5)
@@ -411,7 +411,7 @@ class EstimatorConfig:
     # rad, "fit": noise of one force-based normal; wider than the white noise, since a
     # normal error is mostly systematic over a trace (a mu estimate a little off, a sensor
     # bias left): 0.05 let it steer the tangential shift where the part is nearly flat
-    fit_normal_sigma: float = 0.15
+    fit_normal_sigma: float = 0.1
     window: int = 500  # m, number of past mu_k in the moving average
     weights: str = "uniform"  # "uniform" | "linear" (newest weighs most)
     v_eps: float = 0.002  # m/s, velocity threshold of Algorithm 1

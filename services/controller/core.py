@@ -159,6 +159,7 @@ class ControllerCore:
         self._seek_from: np.ndarray | None = None
         self._omega_ff = np.zeros(3)  # rad/s, the nominal normal's turn rate (feed-forward)
         self._traj_time: float | None = None  # s into the trajectory of this tick's setpoint
+        self._align_half_t = 0.0  # s, half the feed-forward's window (set with the trajectory)
         self._n_nom_prev: np.ndarray | None = None
         self._eye = np.eye(3)
         self._eye6 = np.eye(6)
@@ -245,6 +246,9 @@ class ControllerCore:
         setpoint messages): ``step(state, est)``."""
         core = cls(scenario, path.points[0], path.start_normal, path.duration)
         core.trajectory = Trajectory(path, scenario.run.dt)
+        v_top = float(np.max(path.v)) if len(path.v) else 0.0
+        if v_top > 0:
+            core._align_half_t = 0.5 * scenario.controller.align_window / v_top
         return core
 
     trajectory: Trajectory | None = None
@@ -339,22 +343,22 @@ class ControllerCore:
     def _update_feedforward(self, sp: Setpoint | None) -> None:
         """omega_ff = n x dn/dt of the nominal normal along the path (zero out of the trace).
 
-        With the trajectory at hand, dn/dt is the central difference over
-        ``controller.align_window`` seconds of it: the turn rate averaged over the window,
-        exact on a steady turn, and a ramp that starts half a window early where the
-        part's curvature steps (a fillet meeting a flat: G1, not G2), so the wrist is not
-        asked for a velocity step."""
+        With the trajectory at hand, dn/dt is the central difference of its normal over the
+        time the path's top speed takes for ``controller.align_window`` metres (0.33 s for
+        5 mm at 15 mm/s, 50 ms at 100 mm/s): the turn averaged over the window, exact on a
+        steady turn, and a ramp that starts half a window early where the part's curvature
+        steps (a fillet meeting a flat: G1, not G2), so the wrist is not asked for a
+        velocity step."""
         if sp is None:
             self._omega_ff = np.zeros(3)
             self._n_nom_prev = None
             self._traj_time = None
             return
         target: np.ndarray | None = None
-        half = 0.5 * self.cfg.align_window
-        if self.trajectory is not None and self._traj_time is not None and half > 0:
-            traj = self.trajectory
-            t0 = max(self._traj_time - half, 0.0)
-            t1 = min(self._traj_time + half, traj.duration)
+        traj = self.trajectory
+        if traj is not None and self._traj_time is not None and self._align_half_t > 0:
+            t0 = max(self._traj_time - self._align_half_t, 0.0)
+            t1 = min(self._traj_time + self._align_half_t, traj.duration)
             if t1 > t0:
                 n0 = traj.sample(traj.profile.at(t0)[0])[2]
                 n1 = traj.sample(traj.profile.at(t1)[0])[2]
