@@ -35,6 +35,15 @@ KEYS = (
 )
 
 
+RMS_KEYS = (
+    "lateral_error_rms_mm",
+    "force_error_rms_n",
+    "normal_error_rms_deg",
+    "alignment_rms_deg",
+)
+MAX_KEYS = ("normal_error_max_deg", "force_error_max_n")
+
+
 def measure(name: str, overrides: list[str]) -> tuple[dict, float]:
     sc = load_scenario(name, overrides)
     t0 = time.perf_counter()
@@ -71,8 +80,12 @@ def main() -> None:
             mesh, wm = measure(name, ["workpiece.kind=mesh", f"workpiece.file={path}"])
             sys.stdout.write(row(f"{name}, analytic dome", ana, wa) + "\n")
             sys.stdout.write(row(f"{name}, dome as 313,640 triangles", mesh, wm) + "\n")
-            worst = max(abs(mesh[k] - ana[k]) / ana[k] for k, _, _ in KEYS[:5] if ana[k] > 0)
-            sys.stdout.write(f"|  {name}: largest relative difference {100 * worst:.1f} % |\n")
+            for label, keys in (("RMS", RMS_KEYS), ("max", MAX_KEYS)):
+                worst = max(abs(mesh[k] - ana[k]) / ana[k] for k in keys if ana[k] > 0)
+                sys.stdout.write(
+                    f"|  {name}: largest relative difference of the {label} metrics "
+                    f"{100 * worst:.1f} % |\n"
+                )
     sys.stdout.write("`*`: misses a target (lateral 0.1 mm, force 0.05 N, normal 1 deg, contact)\n")
 
 
