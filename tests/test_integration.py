@@ -23,7 +23,10 @@ ROOT = Path(__file__).resolve().parent.parent
 RUNS = (
     Path(os.environ.get("FORCETRACE_TEST_RUNS", "/tmp/forcetrace-test-runs")) / uuid.uuid4().hex[:8]
 )
-BUILTINS = ["plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross"]
+BUILTINS = [
+    "plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross",
+    "fillet_cross",  # a CAD mesh: every service loads the part itself
+]  # fmt: skip
 
 
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
@@ -69,6 +72,7 @@ MEASURED = {
     "sine_surface": (0.0088, 0.0149, 0.207, 0.124),
     "dome_arc": (0.0064, 0.0077, 0.071, 0.068),
     "cylinder_cross": (0.0085, 0.0103, 0.079, 0.082),
+    "fillet_cross": (0.0079, 0.0246, 0.156, 0.236),
 }
 
 
