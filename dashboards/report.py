@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,8 @@ from common.runfolder import (  # noqa: E402
     lateral_error,
     read_samples_csv,
 )
+
+log = logging.getLogger(__name__)
 
 METRIC_ROWS = (
     *SUMMARY_METRICS,
@@ -90,7 +93,8 @@ def part_patch(
     try:
         sc = scenario_from_dict(scenario)
         srf = Surface(sc.workpiece)
-    except (ForcetraceError, OSError, ValueError, TypeError):
+    except (ForcetraceError, OSError, ValueError, TypeError) as exc:
+        log.warning("report: the part is not drawn: %s", exc)
         return None
     verts, tris = srf.shape.display_mesh(60)
     vb = verts @ srf.R_base_wp.T + srf.p_base_wp

@@ -53,6 +53,7 @@ class Shape(ABC):
 
     # --- optional parts of the simulated model ---------------------------------------------
     has_proxy: bool = False  # whether the simulator must place a contact proxy each tick
+    PROXY_BODY = "wp_proxy"  # the mocap body of the proxy (mjcf_world_bodies names it so)
 
     def mjcf_assets(self) -> list[str]:
         """MuJoCo ``<asset>`` elements the geoms need (meshes)."""

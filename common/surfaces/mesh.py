@@ -150,12 +150,11 @@ class MeshData:
         j = int(np.argmax(z))
         return int(idx[j]), np.array([l0[j], l1[j], l2[j]])
 
-    def point(self, face: int, bary: np.ndarray) -> np.ndarray:
-        return bary @ self.V[self.F[face]]
-
-    def smooth_normal(self, face: int, bary: np.ndarray) -> np.ndarray:
-        n = bary @ self.vertex_normals[self.F[face]]
-        return n / math.sqrt(float(n @ n))
+    def point_normal(self, face: int, bary: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The point and the smoothed (unit) normal at barycentric ``bary`` of ``face``."""
+        qn = bary @ self.corners[face]
+        n = qn[3:]
+        return qn[:3], n / math.sqrt(float(n @ n))
 
     # --- closest point in 3-D ---------------------------------------------------------------
     def faces_near(self, p: np.ndarray, reach: float) -> np.ndarray:
@@ -299,13 +298,13 @@ class Mesh(Shape):
         hit = self.mesh.ray_down(x, y)
         if hit is None:
             return float("nan")
-        return float(self.mesh.point(*hit)[2])
+        return float(self.mesh.point_normal(*hit)[0][2])
 
     def normal_wp(self, x: float, y: float) -> np.ndarray:
         hit = self.mesh.ray_down(x, y)
         if hit is None:
             return np.array([0.0, 0.0, 1.0])
-        return self.mesh.smooth_normal(*hit)
+        return self.mesh.point_normal(*hit)[1]
 
     # --- in 3-D -----------------------------------------------------------------------------
     def closest(self, p_wp: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray, float]:
@@ -361,9 +360,7 @@ class Mesh(Shape):
         if dist > reach:
             self._miss = (p.copy(), dist)
             return np.full(3, np.nan), np.array([0.0, 0.0, 1.0]), math.inf
-        qn = bary @ m.corners[face]
-        qf, n = qn[:3], qn[3:]
-        n = n / math.sqrt(float(n @ n))
+        qf, n = m.point_normal(face, bary)
         # the foot of p on the plane through that point normal to the smoothed normal: a
         # sphere centred at p touches the smooth surface there (the facet's own closest point
         # lies up to the square root of the facet sag aside: ~10 um on a 0.5 mm
@@ -421,8 +418,8 @@ class Mesh(Shape):
             return []
         hx, hy, hz = PROXY_HALF
         return [
-            f'<body name="wp_proxy" mocap="true" pos="0 0 {-PARK_DEPTH}">'
-            f'<geom name="wp_proxy" type="box" size="{hx} {hy} {hz}" pos="0 0 {-hz}" '
+            f'<body name="{self.PROXY_BODY}" mocap="true" pos="0 0 {-PARK_DEPTH}">'
+            f'<geom name="{self.PROXY_BODY}" type="box" size="{hx} {hy} {hz}" pos="0 0 {-hz}" '
             f"{attrs}/></body>"
         ]
 

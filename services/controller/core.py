@@ -276,10 +276,8 @@ class ControllerCore:
         Jv, Jw = J6[:3], J6[3:]
         a = R_tip[:, 2]  # probe axis n_ee, flange -> tip (world)
         tared = self.phase not in ("approach", "tare")
-        acc = self._com_acc.update(tick, state.tip_pos_w, state.tip_rot_w)
-        f_s = self.tool.surface_force_w(
-            state.wrench_w, state.tip_rot_w, self.offset_s, acc if cfg.inertia else None
-        )
+        acc = self._com_acc.update(tick, state.tip_pos_w, state.tip_rot_w) if cfg.inertia else None
+        f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, self.offset_s, acc)
         # before the tare the reading holds the unknown offset: no deflection estimate
         deflection = (
             -float(np.dot(f_s, a)) / self.k_probe if (cfg.compensate_deflection and tared) else 0.0

@@ -107,10 +107,12 @@ class EstimatorCore:
     def update(self, state: RobotState, status: ControllerStatus | None) -> Estimate:
         cfg = self.cfg
         offset = status.wrench_offset_s if status is not None else None  # the controller's tare
-        acc = self._com_acc.update(state.tick, state.tip_pos_w, state.tip_rot_w)
-        f_s = self.tool.surface_force_w(
-            state.wrench_w, state.tip_rot_w, offset, acc if self.cfg.inertia else None
+        acc = (
+            self._com_acc.update(state.tick, state.tip_pos_w, state.tip_rot_w)
+            if cfg.inertia
+            else None
         )
+        f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, offset, acc)
         if status is not None:
             v_hat = {
                 "contact": status.v_contact,

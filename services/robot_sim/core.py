@@ -89,7 +89,7 @@ class SimCore:
         self._proxy_mocap = -1
         self._wp_bodies = {self._wp_body}
         if self._shape.has_proxy:
-            body = m.body("wp_proxy").id
+            body = m.body(self._shape.PROXY_BODY).id
             self._proxy_mocap = int(m.body_mocapid[body])
             self._wp_quat = matrix_to_quat_wxyz(self.world_surface.R_base_wp)
             self._proxy_quat = np.zeros(4)
