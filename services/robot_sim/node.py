@@ -95,12 +95,13 @@ class SimNode(NodeBase):
     def publish(self) -> None:
         tick = self.core.tick
         state = self._state().encode()
+        if self.record is not None:  # the state for export and replay, recorded before it is
+            self.record.append(state)  # sent: a stop meanwhile cannot lose one others saw
         self._t_put = time.time_ns()
         self.pub_state.put(state)
         self._truth = self.core.truth().encode()  # kept for the watchdog's re-sends
-        if self.record is not None:  # truth for the samples; the state: export and replay
+        if self.record is not None:  # the truth for the samples
             self.record.append(self._truth)
-            self.record.append(state)
         self.tele_state(tick, state)
         self.tele_truth(tick, self._truth)
         self.pub_truth.put(self._truth)
