@@ -87,7 +87,7 @@ class WorkpieceConfig:
     facet_deg: float = 0.4  # deg, sine surface: max normal turn per facet of the MuJoCo model
     file: str = ""  # mesh: STL, OBJ or PLY (relative: to the scenario file); the part frame
     unit: str = "m"  # mesh: the file's length unit, "m" or "mm"
-    collision: str = "proxy"  # mesh: MuJoCo contact, "proxy" (tangent box) or "facets"
+    collision: str = "proxy"  # mesh, sine: MuJoCo contact, "proxy" (tangent box) or "facets"
 
     def __post_init__(self) -> None:
         _choice("workpiece.kind", self.kind, WORKPIECE_KINDS)
@@ -169,12 +169,18 @@ class PathConfig:
     direction: float = 0.0  # rad
     speed: float = 0.015  # m/s along the path
     accel: float = 0.1  # m/s^2, bound on the along-path acceleration at both ends
+    # rad/s^2, bound on the probe's angular acceleration where it turns with the normal
+    # (the wrist swinging the probe around crests and inflections; 0: no bound). Measured
+    # (sine_surface asked for 100 mm/s): force error RMS 0.34 N unbounded, 0.095 N at 2,
+    # 0.053 N at 1 (trace 2.4 / 3.5 / 4.6 s)
+    turn_accel: float = 2.0
     resolution: float = 0.0002  # m, arc-length spacing of the resampled path
 
     def __post_init__(self) -> None:
         _choice("path.kind", self.kind, PATH_KINDS)
         _in_range("path.speed", self.speed, 1e-4, 0.2)
         _in_range("path.accel", self.accel, 1e-3, 10.0)
+        _in_range("path.turn_accel", self.turn_accel, 0.0, 1000.0)
         _in_range("path.resolution", self.resolution, 1e-5, 0.005)
         _positive("path.amplitude", self.amplitude)
         _positive("path.wavelength", self.wavelength)

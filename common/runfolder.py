@@ -260,6 +260,8 @@ def compute_metrics(
         coverage=_coverage(contact_pts, n_true, path, coverage_tol),
         mu_hat_final=float(mu[-1]),
         trace_time_s=float(n * dt),
+        planned_trace_time_s=float(path.duration),
+        planned_speed_peak_mm_s=float(np.max(path.v) * 1e3) if len(path.v) else 0.0,
         sim_time_s=float(len(cols["t"]) * dt),
     )
     if wall_s is not None and wall_s > 0:

@@ -38,13 +38,23 @@ class SpeedProfile:
         self.t = t
         self.length = float(s[-1])
         self.duration = float(t[-1])
-        self.curvature_limited = False
+        self.curvature_limited = False  # slower somewhere for the path's curvature (accel)
+        self.turn_limited = False  # slower somewhere for the probe's turn acceleration
         self._lists: tuple[list[float], list[float], list[float]] | None = None
 
     @classmethod
-    def plan(cls, s: np.ndarray, curvature: np.ndarray, speed: float, accel: float) -> SpeedProfile:
+    def plan(
+        cls, s: np.ndarray, curvature: np.ndarray, speed: float, accel: float,
+        v_cap: np.ndarray | None = None,
+    ) -> SpeedProfile:  # fmt: skip
+        """``v_cap`` [m/s]: a further bound per sample (the probe's turn acceleration)."""
         ds = np.diff(s)
-        v_max = np.minimum(speed, np.sqrt(accel / np.maximum(curvature, 1e-12)))
+        v_curv = np.sqrt(accel / np.maximum(curvature, 1e-12))
+        v_max = np.minimum(speed, v_curv)
+        prof_turn = False
+        if v_cap is not None:
+            prof_turn = bool(np.any(v_cap < v_max))
+            v_max = np.minimum(v_max, v_cap)
         v = v_max.copy()
         v[0] = v[-1] = 0.0
         for i in range(len(ds)):  # forward: accelerate at most at accel
@@ -53,7 +63,8 @@ class SpeedProfile:
             v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * accel * ds[i]))
         dt = 2 * ds / np.maximum(v[:-1] + v[1:], 1e-12)
         prof = cls(s, v, np.concatenate([[0.0], np.cumsum(dt)]))
-        prof.curvature_limited = bool(np.any(v_max < speed))
+        prof.curvature_limited = bool(np.any(v_curv < speed))
+        prof.turn_limited = prof_turn
         return prof
 
     def at(self, t: float) -> tuple[float, float]:

@@ -86,7 +86,9 @@ def execute_run(
     from services.planner.core import PlannerCore
 
     # a bad path is rejected here, before any process starts
-    planned = PlannerCore(scenario).path.to_msg()
+    planned_core = PlannerCore(scenario)
+    log.info("planner: %s", planned_core.path.speed_note)
+    planned = planned_core.path.to_msg()
     failure: str | None = None
     if inprocess:
         from services.inprocess import run_inprocess

@@ -55,8 +55,9 @@ def test_speed_profile_bounded_acceleration_and_duration() -> None:
 def test_speed_profile_slows_where_the_path_curves() -> None:
     """On a sine surface the crests bound the speed to sqrt(accel / kappa); a polyline corner
     is passed far slower than the cruise; every acceleration stays within path.accel."""
-    sc = load_scenario("sine_surface", ["path.speed=0.1"])
+    sc = load_scenario("sine_surface", ["path.speed=0.1", "path.turn_accel=0"])
     path = PlannerCore(sc, check_reach=False).path
+    assert not path.profile.turn_limited
     kappa_max = sc.workpiece.amplitude * (2 * math.pi / sc.workpiece.wavelength) ** 2
     v = path.profile.v
     assert path.profile.curvature_limited
@@ -182,3 +183,32 @@ def test_dome_raster_is_planned_on_the_dome() -> None:
     for pt in p.points[::50]:
         w = p.surface.to_wp(pt)
         assert abs(w[2] - p.surface.height(w[0], w[1])) < 1e-9
+
+
+def test_speed_profile_bounds_the_probes_turn_acceleration() -> None:
+    """path.turn_accel: where the normal's turn rate changes fastest along the path (a sine's
+    inflections) the speed is bounded so that v^2 beta <= turn_accel, beta the change of the
+    window-averaged turn per metre; beta matches the analytic sine's; the note says so; a
+    dome's arc (constant turn) is not slowed."""
+    sc = load_scenario("sine_surface", ["path.speed=0.1", "path.turn_accel=2"])
+    path = PlannerCore(sc, check_reach=False).path
+    a, lam = sc.workpiece.amplitude, sc.workpiece.wavelength
+    k = 2 * math.pi / lam
+    # analytic: the normal's angle theta(s) = atan(f'(x)); beta = |d^2 theta / ds^2|
+    x = np.linspace(-0.06, 0.06, 200001)
+    theta = np.arctan(a * k * np.cos(k * x))
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(a * np.sin(k * x))))])
+    beta_true = np.abs(np.gradient(np.gradient(theta, s), s))
+    inner = (path.s > 0.01) & (path.s < path.length - 0.01)  # clear of the path's ends
+    beta = path.turn_beta[inner]
+    # the 5 mm window averages a 80 mm wavelength: sinc(pi 5/80) = 0.994
+    assert beta.max() == pytest.approx(beta_true.max() * 0.994, rel=0.03)
+    v = path.profile.v
+    assert path.profile.turn_limited
+    assert np.all(v**2 * path.turn_beta <= 2.0 * (1 + 1e-9))
+    assert v.max() < 0.07  # the cruise never reaches 100 mm/s between the inflections
+    assert "path.turn_accel 2 rad/s^2" in path.speed_note
+    assert "planned peak" in path.speed_note
+    dome = PlannerCore(load_scenario("dome_arc", ["path.speed=0.1"]), check_reach=False).path
+    assert not dome.profile.turn_limited
+    assert dome.profile.v.max() == pytest.approx(0.1)

@@ -180,3 +180,54 @@ def test_the_robot_stops_when_the_tip_leaves_its_workspace_box() -> None:
     dq = sim.data.qvel[:7].copy()
     sim.step(_tip_velocity_command(sim, np.array([0.0, 0.08, 0.0])))
     assert np.abs(sim.data.qvel[:7]).max() <= np.abs(dq).max() + 1e-6  # not moving on
+
+
+def _slide_over_sine(collision: str, speed: float) -> tuple[int, float]:
+    """Drive the ball centre along the analytic sine (offset 1 mm into it along the normal,
+    probe along -n) over 60 mm at ``speed``, position control only: (ticks without contact,
+    std of the true normal force [N])."""
+    import dataclasses
+
+    sc = scenario_for("sine")
+    sc = dataclasses.replace(sc, workpiece=dataclasses.replace(sc.workpiece, collision=collision))
+    pr = Presser(sc)
+    dt = pr.sim.dt
+
+    def target(x: float) -> tuple[np.ndarray, np.ndarray]:
+        p, n = pr.surface_point(x, 0.0)
+        return p + n * (pr.r - 0.001), n
+
+    x0 = -0.03
+    t0, n0 = target(x0)
+    pr.place(*pr.surface_point(x0, 0.0))
+    pr.hold(t0, n0, 300)
+    lost, forces = 0, []
+    for i in range(int(0.06 / speed / dt)):
+        x = x0 + speed * i * dt
+        tgt, n = target(x)
+        v = (target(x + speed * dt)[0] - tgt) / dt
+        st = pr.sim.state()
+        pr.kin.update(st.q)
+        p, R = pr.kin.tip_pose()
+        J = pr.kin.tip_jacobian()
+        e = np.concatenate([v + 20 * (tgt - p), 5 * np.cross(R[:, 2], -n)])
+        pr.sim.step(J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e))
+        t = pr.sim.truth()
+        if t.in_contact:
+            forces.append(t.f_n)
+        else:
+            lost += 1
+    return lost, float(np.std(forces))
+
+
+def test_sine_proxy_keeps_contact_sliding_fast() -> None:
+    """The sine's default contact (a tangent proxy at the analytic closest point) keeps the
+    ball on the surface at 15 and 50 mm/s (measured: 0 ticks without contact, force std
+    0.029 / 0.132 N, the arm's servo lag with the wrist swinging); the chord facets lost
+    contact for 53 ticks at 50 mm/s (force std 0.54 N), why they are no longer the default."""
+    lost, std = _slide_over_sine("proxy", 0.015)
+    assert lost == 0 and std < 0.09
+    lost, std = _slide_over_sine("proxy", 0.05)
+    assert lost == 0 and std < 0.4
+    lost, std = _slide_over_sine("facets", 0.05)
+    assert lost > 10  # the reason: the light ball hops across short facets at speed

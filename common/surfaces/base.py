@@ -3,11 +3,16 @@ surface's top at the origin)."""
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 
 import numpy as np
 
 from common.config import WorkpieceConfig
+
+PROXY_HALF = (0.012, 0.012, 0.004)  # m, the tangent box's half sizes (ball radius <= 30 mm)
+PROXY_REACH = 0.012  # m beyond the ball radius: farther than this, the proxy is parked
+PARK_DEPTH = 1.0  # m below the part: where a parked proxy waits
 
 
 def fmt(v: np.ndarray | list[float] | tuple[float, ...]) -> str:
@@ -60,15 +65,31 @@ class Shape(ABC):
         return []
 
     def mjcf_world_bodies(self, attrs: str) -> list[str]:
-        """MuJoCo bodies outside the part's own body (a mocap contact proxy)."""
-        return []
+        """MuJoCo bodies outside the part's own body: the mocap contact proxy (a tangent box,
+        its top face at the body's origin) of a kind with ``has_proxy``."""
+        if not self.has_proxy:
+            return []
+        hx, hy, hz = PROXY_HALF
+        return [
+            f'<body name="{self.PROXY_BODY}" mocap="true" pos="0 0 {-PARK_DEPTH}">'
+            f'<geom name="{self.PROXY_BODY}" type="box" size="{hx} {hy} {hz}" pos="0 0 {-hz}" '
+            f"{attrs}/></body>"
+        ]
 
     def contact_proxy(
         self, ball_wp: np.ndarray, ball_radius: float
     ) -> tuple[np.ndarray, np.ndarray] | None:
         """(position, quaternion w x y z), part frame, of the contact proxy for a ball centred
-        at ``ball_wp``, or None to park it out of reach (kinds with ``has_proxy`` only)."""
-        return None
+        at ``ball_wp``: the tangent plane at the closest surface point, its normal the
+        surface's there; None (park it) beyond the part's edge or out of reach. A sphere on a
+        smooth surface touches it at one point, so the tangent plane is the exact local
+        contact geometry while concave radii exceed the ball's."""
+        q, n = self.closest_point_normal_wp(ball_wp)
+        if not self.contains_xy(float(q[0]), float(q[1])):
+            return None
+        if float(np.linalg.norm(np.asarray(ball_wp) - q)) > ball_radius + PROXY_REACH:
+            return None
+        return q, quat_z_to(n)
 
     def display_mesh(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Vertices (part frame) and triangles the dashboard and the report draw: the
@@ -92,3 +113,12 @@ class Shape(ABC):
                     if inside[list(tri)].all():
                         tris.append(tri)
         return pts, np.array(tris, dtype=np.uint32).reshape(-1, 3)
+
+
+def quat_z_to(n: np.ndarray) -> np.ndarray:
+    """The shortest rotation (w, x, y, z) that turns +z onto the unit vector ``n`` (the
+    traced side faces up: n_z > 0, far from the antipode)."""
+    nx, ny, nz = float(n[0]), float(n[1]), float(n[2])
+    w = 1.0 + nz
+    s = 1.0 / math.sqrt(w * w + nx * nx + ny * ny)
+    return np.array([w * s, -ny * s, nx * s, 0.0])

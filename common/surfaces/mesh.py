@@ -31,12 +31,9 @@ import numpy as np
 
 from common.config import WorkpieceConfig
 from common.errors import ConfigError
-from common.surfaces.base import Shape, fmt
+from common.surfaces.base import PROXY_REACH, Shape, fmt, quat_z_to
 
 UP_MIN_NZ = 0.02  # a face belongs to the traced side when its normal's z exceeds this
-PROXY_HALF = (0.012, 0.012, 0.004)  # m, the tangent box's half sizes (ball radius <= 30 mm)
-PROXY_REACH = 0.012  # m beyond the ball radius: farther than this, the proxy is parked
-PARK_DEPTH = 1.0  # m below the part: where a parked proxy waits
 CACHE_SLACK = (0.0003, 0.001)  # m the query may move before the local face set is rebuilt:
 # half a median edge within these bounds (a set of about a hundred faces)
 MAX_LOCALS = 4  # local face blocks kept per shape
@@ -413,16 +410,6 @@ class Mesh(Shape):
             for i in range(self.mesh.n_faces)
         ]
 
-    def mjcf_world_bodies(self, attrs: str) -> list[str]:
-        if self.cfg.collision != "proxy":
-            return []
-        hx, hy, hz = PROXY_HALF
-        return [
-            f'<body name="{self.PROXY_BODY}" mocap="true" pos="0 0 {-PARK_DEPTH}">'
-            f'<geom name="{self.PROXY_BODY}" type="box" size="{hx} {hy} {hz}" pos="0 0 {-hz}" '
-            f"{attrs}/></body>"
-        ]
-
     @property
     def has_proxy(self) -> bool:
         return self.cfg.collision == "proxy"
@@ -433,12 +420,3 @@ class Mesh(Shape):
 
     def display_mesh(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         return self.mesh.V.copy(), self.mesh.F.astype(np.uint32)
-
-
-def quat_z_to(n: np.ndarray) -> np.ndarray:
-    """The shortest rotation (w, x, y, z) that turns +z onto the unit vector ``n`` (the
-    traced side faces up: n_z > 0, far from the antipode)."""
-    nx, ny, nz = float(n[0]), float(n[1]), float(n[2])
-    w = 1.0 + nz
-    s = 1.0 / math.sqrt(w * w + nx * nx + ny * ny)
-    return np.array([w * s, -ny * s, nx * s, 0.0])

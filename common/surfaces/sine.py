@@ -1,7 +1,15 @@
 """A sine-wave surface z = amplitude sin(2 pi x / wavelength) over ``size`` = [lx, ly].
 
 MuJoCo collides spheres with convex shapes only, and a height field chattered
-(paper-notes), so the simulated part is a row of tangent boxes (:func:`sine_facets`).
+(paper-notes). Two contact models (``collision``):
+
+- ``"proxy"`` (default): a tangent box (mocap) placed each tick at the analytic surface's
+  point closest to the ball, its face normal the analytic normal: the exact local contact
+  geometry (the ball radius is far below the crests' radius of curvature).
+- ``"facets"``: a row of tangent boxes whose top faces are chords (:func:`sine_facets`).
+  At 50 mm/s and above the light ball, crossing two or three short facets at once, lost
+  contact for a tick every ~23 ms and then sank half a millimetre into a dozen facets'
+  edges (sine_surface at 50 mm/s: 82 ticks without contact, force error RMS 0.68 N).
 """
 
 from __future__ import annotations
@@ -106,7 +114,13 @@ class Sine(Shape):
     def half_extent(self) -> float:
         return max(self.cfg.size[0], self.cfg.size[1]) / 2
 
+    @property
+    def has_proxy(self) -> bool:
+        return self.cfg.collision == "proxy"
+
     def mjcf_geoms(self, attrs: str) -> list[str]:
+        if self.has_proxy:
+            return []
         return [
             f'<geom name="wp{i}" type="box" size="{fmt(f.half)}" pos="{fmt(f.center)}" '
             f'quat="{fmt(f.quat)}" {attrs}/>'

@@ -189,6 +189,26 @@ def _read_csv(path: Path) -> np.ndarray:
     return np.array(rows)
 
 
+def turn_accel_per_speed2(normals: np.ndarray, s: np.ndarray, window: float) -> np.ndarray:
+    """beta(s) [rad/m^2]: the probe's angular acceleration per squared path speed where it
+    follows the normal along the path, as the controller feeds it forward: the turn rate is
+    v (n x dn/ds), averaged over ``window`` metres of path (controller.align_window), so its
+    change over that window, per metre, times v^2 is the wrist's angular acceleration. A
+    curvature step (a fillet meeting a flat) gives a finite beta: the window ramps it."""
+    k = np.cross(normals, np.gradient(normals, s, axis=0))  # rad/m, the turn per metre
+    ds = float(s[1] - s[0]) if len(s) > 1 else 1.0
+    h = max(int(round(0.5 * max(window, ds) / ds)), 1)
+    if len(s) <= 2 * h:
+        return np.zeros(len(s))
+    # the turn averaged over the window centred at each sample, then its change per metre
+    c = np.concatenate([np.zeros((1, 3)), np.cumsum(k, axis=0)])
+    idx = np.arange(len(s))
+    lo, hi = np.clip(idx - h, 0, len(s) - 1), np.clip(idx + h, 0, len(s) - 1)
+    k_avg = (c[hi + 1] - c[lo]) / (hi - lo + 1)[:, None]
+    beta = np.linalg.norm(np.gradient(k_avg, s, axis=0), axis=1)
+    return beta
+
+
 class PlannedPath:
     """A path resampled by arc length on the nominal surface, base frame."""
 
@@ -214,9 +234,40 @@ class PlannedPath:
         self.tangents = path_tangents(self.points, self.s)
         dtan = np.gradient(self.tangents, self.s, axis=0)
         self.curvature = np.linalg.norm(dtan, axis=1)  # 1/m
-        self.profile = SpeedProfile.plan(self.s, self.curvature, cfg.speed, cfg.accel)
+        self.turn_beta = turn_accel_per_speed2(
+            self.normals, self.s, scenario.controller.align_window
+        )  # rad/m^2: the probe's turn acceleration at speed v is beta v^2
+        v_turn = (
+            np.sqrt(cfg.turn_accel / np.maximum(self.turn_beta, 1e-12))
+            if cfg.turn_accel > 0
+            else None
+        )
+        self.profile = SpeedProfile.plan(self.s, self.curvature, cfg.speed, cfg.accel, v_turn)
+        self.speed_note = self._speed_note(cfg, v_turn)
         self.duration = self.profile.duration
         self.resolution = float(self.s[1] - self.s[0])
+
+    def _speed_note(self, cfg: PathConfig, v_turn: np.ndarray | None) -> str:
+        """What the timing law did to ``path.speed``, in words (the planner logs it)."""
+        prof = self.profile
+        v_peak = float(np.max(prof.v))
+        limits = []
+        if prof.curvature_limited:
+            v_c = float(np.min(np.sqrt(cfg.accel / np.maximum(self.curvature, 1e-12))))
+            limits.append(
+                f"down to {v_c * 1e3:.1f} mm/s where the path curves (path.accel {cfg.accel:g} "
+                "m/s^2)"
+            )
+        if prof.turn_limited and v_turn is not None:
+            limits.append(
+                f"down to {float(np.min(v_turn)) * 1e3:.1f} mm/s where the probe turns fastest "
+                f"(path.turn_accel {cfg.turn_accel:g} rad/s^2)"
+            )
+        head = (
+            f"path.speed {cfg.speed * 1e3:.1f} mm/s, planned peak {v_peak * 1e3:.1f} mm/s, "
+            f"trace {prof.duration:.2f} s"
+        )
+        return head + ("; slowed " + "; ".join(limits) if limits else "")
 
     def check_reach(self, scenario: Scenario) -> None:
         """Limit-aware IK (several starts) at the stand-off pose and at points along the

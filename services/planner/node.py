@@ -38,6 +38,7 @@ class PlannerNode(NodeBase):
             len(self.core.path.s), self.core.path.length, self.core.path.duration,
             cfg.scenario.path.speed, len(self.path_chunks),
         )  # fmt: skip
+        log.info("timing law: %s", self.core.path.speed_note)
 
     def _on_query(self, query: zenoh.Query) -> None:
         for chunk in self.path_chunks:
