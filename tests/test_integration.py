@@ -69,7 +69,7 @@ def metrics(out: Path) -> dict:
 MEASURED = {
     "plate_line": (0.0066, 0.0066, 0.091, 0.076),
     "plate_sine_path": (0.0041, 0.0055, 0.052, 0.032),
-    "sine_surface": (0.0088, 0.0149, 0.207, 0.124),
+    "sine_surface": (0.0067, 0.0107, 0.104, 0.115),
     "dome_arc": (0.0064, 0.0077, 0.071, 0.068),
     "cylinder_cross": (0.0085, 0.0103, 0.079, 0.082),
     "fillet_cross": (0.0079, 0.0246, 0.156, 0.236),
@@ -111,6 +111,22 @@ def test_a_raster_covers_the_dome_crown_in_process() -> None:
     assert m["normal_error_rms_deg"] <= 3 * 0.052, m
     assert m["alignment_rms_deg"] <= 3 * 0.065, m
     assert m["trace_time_s"] > 14.0  # the whole raster (~0.23 m at 15 mm/s, slower in turns)
+
+
+def test_a_sine_surface_asked_for_100_mm_s_keeps_contact_in_process() -> None:
+    """sine_surface at path.speed 0.1: the timing law bounds the probe's turn acceleration
+    (path.turn_accel 2 rad/s^2), so the trace takes 3.5 s instead of 2.4 s. Measured: no tick
+    without contact, force error RMS 0.0952 N (0.34 N and 3 ticks without contact unbounded;
+    0.76 N and 78 ticks with the old chord facets), lateral 0.0067 mm, normal 0.226 deg,
+    alignment max 0.36 deg; bounds 3x, capped at issue 9's targets (0.1 N at 100 mm/s)."""
+    m = metrics(run_scenario("sine_surface", "path.speed=0.1", inprocess=True))
+    assert m["status"] == "ok" and m["no_contact_ticks"] == 0, m
+    assert m["force_error_rms_n"] <= 0.1, m
+    assert m["lateral_error_rms_mm"] <= 3 * 0.0067, m
+    assert m["normal_error_rms_deg"] <= 3 * 0.226, m
+    assert m["alignment_max_deg"] <= 3 * 0.36, m
+    assert 3.0 < m["trace_time_s"] < 4.5, m  # slowed by the turn bound, not to a crawl
+    assert 45.0 < m["planned_speed_peak_mm_s"] < 70.0, m
 
 
 # The example CAD parts (common/parts.py), in-process: measured lateral [mm], force [N] and
