@@ -99,7 +99,6 @@ def node_lockstep_ticks_per_s(ticks: int = 3000) -> float:
 
 def mesh_dome(edge: float, collision: str, folder: Path) -> tuple[object, int]:
     """scenario_for("dome") with the dome as a mesh of ``edge`` [m] (and its face count)."""
-    import dataclasses
 
     from common import parts
     from common.surfaces import make_shape
@@ -108,7 +107,7 @@ def mesh_dome(edge: float, collision: str, folder: Path) -> tuple[object, int]:
     if not path.exists():
         parts.write(path, *parts.tessellated_dome(0.15, 0.05, edge))
     sc = scenario_for("dome", noise=0.03)
-    wp = dataclasses.replace(sc.workpiece, kind="mesh", file=str(path), collision=collision)
+    wp = sc.workpiece.replace(kind="mesh", file=str(path), collision=collision)
     return sc.replace(workpiece=wp), make_shape(wp).mesh.n_faces
 
 

@@ -11,6 +11,7 @@ raises :class:`ConfigError` naming the dotted key and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import tomllib
 import types
@@ -22,12 +23,12 @@ from typing import Any
 
 from common.errors import ConfigError
 
+log = logging.getLogger(__name__)
+
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 
-WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder", "mesh")
-MESH_UNITS = ("m", "mm")
-MESH_COLLISIONS = ("proxy", "facets")
+WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder", "mesh")  # == common.surfaces.REGISTRY
 PATH_KINDS = ("line", "polyline", "sine", "raster", "csv")
 MODES = ("lockstep", "realtime")
 ESTIMATOR_METHODS = ("model", "fit", "friction", "tangent", "raw")
@@ -71,84 +72,133 @@ def _choice(key: str, value: str, choices: tuple[str, ...]) -> None:
 
 
 @dataclass(frozen=True)
+class PartParams:
+    """A kind's own ``[workpiece]`` keys: each kind's module (``common/surfaces``) defines a
+    frozen subclass, validated in its ``__post_init__`` with errors naming
+    ``workpiece.<key>``, and names it as its Shape's ``Params``."""
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+
+PART_KEYS = ("kind", "position", "rpy", "friction")  # the keys every kind has
+
+
+def part_params_class(kind: str, prefix: str = "workpiece.") -> type[PartParams]:
+    """The ``Params`` class of the registered kind ``kind`` (ConfigError naming the kind)."""
+    from common.surfaces import REGISTRY
+
+    try:
+        return REGISTRY[kind].Params
+    except KeyError:
+        raise ConfigError(
+            prefix + "kind", f"unknown kind {kind!r}; known: {', '.join(REGISTRY)}"
+        ) from None
+
+
+@dataclass(frozen=True)
 class WorkpieceConfig:
-    """The workpiece: surface kind, pose in the robot base frame and Coulomb friction."""
+    """The workpiece: its kind, pose in the robot base frame, Coulomb friction, and the kind's
+    own keys (``params``, the kind's :class:`PartParams`; None: its defaults).
+
+    In TOML all are keys of one ``[workpiece]`` table; :meth:`make` and :meth:`replace` take
+    them the same way, flat (``WorkpieceConfig.make(kind="sine", amplitude=0.004)``).
+    """
 
     kind: str = "dome"
     position: Vec3 = (0.55, 0.0, 0.10)  # m, origin of the workpiece frame in the base frame
     rpy: Vec3 = (0.0, 0.0, 0.0)  # rad
     friction: float = 0.3
-    size: Vec2 = (0.20, 0.20)  # m, plane and sine: [lx, ly]
-    amplitude: float = 0.004  # m, sine surface
-    wavelength: float = 0.08  # m, sine surface
-    radius: float = 0.15  # m, dome and cylinder
-    height: float = 0.05  # m, dome: cap height
-    length: float = 0.20  # m, cylinder
-    facet_deg: float = 0.4  # deg, sine surface: max normal turn per facet of the MuJoCo model
-    file: str = ""  # mesh: STL, OBJ or PLY (relative: to the scenario file); the part frame
-    unit: str = "m"  # mesh: the file's length unit, "m" or "mm"
-    collision: str = "proxy"  # mesh, sine: MuJoCo contact, "proxy" (tangent box) or "facets"
+    params: PartParams | None = None
 
     def __post_init__(self) -> None:
-        _choice("workpiece.kind", self.kind, WORKPIECE_KINDS)
+        cls = part_params_class(self.kind)
         _in_range("workpiece.friction", self.friction, 0.0, 2.0)
-        for i, v in enumerate(self.size):
-            _positive(f"workpiece.size[{i}]", v)
-        _positive("workpiece.amplitude", self.amplitude)
-        _positive("workpiece.wavelength", self.wavelength)
-        _positive("workpiece.radius", self.radius)
-        _positive("workpiece.height", self.height)
-        _positive("workpiece.length", self.length)
-        _in_range("workpiece.facet_deg", self.facet_deg, 0.05, 5.0)
-        _choice("workpiece.unit", self.unit, MESH_UNITS)
-        _choice("workpiece.collision", self.collision, MESH_COLLISIONS)
-        if self.kind == "mesh":
-            _check("workpiece.file", bool(self.file), "kind 'mesh' needs a file (STL, OBJ, PLY)")
-        if self.kind == "dome":
-            _check(
-                "workpiece.height",
-                self.height <= self.radius,
-                f"must be <= workpiece.radius ({self.radius}), got {self.height}",
-            )
         for i, v in enumerate(self.rpy):
             _in_range(f"workpiece.rpy[{i}]", v, -math.pi, math.pi)
+        if self.params is None:
+            object.__setattr__(self, "params", cls())
+        elif type(self.params) is not cls:
+            raise ConfigError(
+                "workpiece.kind",
+                f"kind {self.kind!r} takes {cls.__name__}, got {type(self.params).__name__}",
+            )
+
+    @classmethod
+    def make(cls, prefix: str = "workpiece.", **flat: Any) -> WorkpieceConfig:
+        """From flat keys as in the ``[workpiece]`` table (TOML values: lists for vectors);
+        a key the kind does not have is refused, naming it and the kind's keys."""
+        kind = flat.get("kind", "dome")
+        if not isinstance(kind, str):
+            raise ConfigError(prefix + "kind", f"must be a string, got {kind!r}")
+        pcls = part_params_class(kind, prefix)
+        own = pcls.keys()
+        bad = sorted(k for k in flat if k not in PART_KEYS and k not in own)
+        if bad:
+            mine = ", ".join(own) or "none"
+            raise ConfigError(
+                prefix + bad[0],
+                f"not a key of kind {kind!r} (its own keys: {mine}; every kind's: "
+                f"{', '.join(PART_KEYS)})",
+            )
+        hints = typing.get_type_hints(cls)
+        phints = typing.get_type_hints(pcls)
+        common = {k: _convert(prefix + k, v, hints[k]) for k, v in flat.items() if k in PART_KEYS}
+        params = {k: _convert(prefix + k, v, phints[k]) for k, v in flat.items() if k in own}
+        try:
+            return cls(**common, params=pcls(**params))
+        except ConfigError as exc:
+            if prefix == "workpiece.":
+                raise
+            raise ConfigError(exc.key.replace("workpiece.", prefix, 1), exc.detail) from None
+
+    def flat(self) -> dict[str, Any]:
+        """Every key as in the ``[workpiece]`` table (the inverse of :meth:`make`)."""
+        out: dict[str, Any] = {k: getattr(self, k) for k in PART_KEYS}
+        assert self.params is not None
+        out.update({k: getattr(self.params, k) for k in self.params.keys()})
+        return out
+
+    def replace(self, prefix: str = "workpiece.", **flat: Any) -> WorkpieceConfig:
+        """This part with the given flat keys replaced; another ``kind`` keeps the keys it
+        shares with this one (e.g. a plane's ``size`` for a sine) and the rest default."""
+        data = self.flat()
+        kind = flat.get("kind", self.kind)
+        if kind != self.kind:
+            keep = set(PART_KEYS) | set(part_params_class(kind, prefix).keys())
+            data = {k: v for k, v in data.items() if k in keep}
+        data.update(flat)
+        return WorkpieceConfig.make(prefix, **data)
 
 
 @dataclass(frozen=True)
 class WorldConfig:
     """The part as it really is (robot_sim only): any ``[workpiece]`` key, overriding it.
 
-    Absent keys equal the nominal ones. The planner and the controller never see this; the
-    simulator builds its contact geometry and the ground truth from the merged part.
+    Absent keys equal the nominal ones (``overrides``: the ``[world]`` table as given, checked
+    when merged: a key neither every kind's nor the merged kind's is refused naming
+    ``world.<key>``). The planner and the controller never see this; the simulator builds
+    its contact geometry and the ground truth from the merged part.
     """
 
-    kind: str | None = None
-    position: Vec3 | None = None
-    rpy: Vec3 | None = None
-    friction: float | None = None
-    size: Vec2 | None = None
-    amplitude: float | None = None
-    wavelength: float | None = None
-    radius: float | None = None
-    height: float | None = None
-    length: float | None = None
-    facet_deg: float | None = None
-    file: str | None = None
-    unit: str | None = None
-    collision: str | None = None
+    overrides: tuple[tuple[str, Any], ...] = ()
 
-    def overrides(self) -> dict[str, Any]:
-        return {
-            f.name: v for f in dataclasses.fields(self) if (v := getattr(self, f.name)) is not None
-        }
+    @classmethod
+    def make(cls, **keys: Any) -> WorldConfig:
+        def frozen(v: Any) -> Any:
+            return tuple(frozen(x) for x in v) if isinstance(v, list | tuple) else v
+
+        return cls(tuple((k, frozen(v)) for k, v in keys.items()))
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return dict(self.overrides).get(key, default)
 
     def apply(self, nominal: WorkpieceConfig) -> WorkpieceConfig:
         """The simulated part: the nominal one with these keys replaced (errors: ``world.X``)."""
-        try:
-            return dataclasses.replace(nominal, **self.overrides())
-        except ConfigError as exc:
-            key = exc.key.replace("workpiece.", "world.", 1)
-            raise ConfigError(key, exc.detail) from None
+        if not self.overrides:
+            return nominal
+        return nominal.replace("world.", **dict(self.overrides))
 
 
 @dataclass(frozen=True)
@@ -513,6 +563,10 @@ def _convert(key: str, value: Any, tp: Any) -> Any:
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(key, f"must be a table, got {type(value).__name__}")
+        if tp is WorkpieceConfig:  # one flat table: the common keys and the kind's own
+            return WorkpieceConfig.make(key + ".", **value)
+        if tp is WorldConfig:  # checked against the merged kind by Scenario
+            return WorldConfig.make(**value)
         return _build(tp, value, key + ".")
     if tp is bool:
         if not isinstance(value, bool):
@@ -616,26 +670,49 @@ def load_scenario(name_or_file: str, overrides: list[str] | None = None) -> Scen
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"not valid TOML: {exc}") from exc
     apply_overrides(data, overrides or [])
+    _drop_other_kinds_keys(data, overrides or [])
     scenario = scenario_from_dict(data, base_dir=str(path.parent.resolve()))
     if scenario.path.kind == "csv" and not Path(scenario.path.file).is_absolute():
         absolute = str((path.parent / scenario.path.file).resolve())
         scenario = scenario.replace(path=dataclasses.replace(scenario.path, file=absolute))
-    for section in ("workpiece", "world"):
-        part = getattr(scenario, section)
-        if part.file and not Path(part.file).is_absolute():
-            absolute = str((path.parent / part.file).resolve())
-            scenario = scenario.replace(**{section: dataclasses.replace(part, file=absolute)})
+    wp_file = getattr(scenario.workpiece.params, "file", "")
+    if wp_file and not Path(wp_file).is_absolute():
+        absolute = str((path.parent / wp_file).resolve())
+        scenario = scenario.replace(workpiece=scenario.workpiece.replace(file=absolute))
+    world_file = scenario.world.get("file")
+    if isinstance(world_file, str) and world_file and not Path(world_file).is_absolute():
+        absolute = str((path.parent / world_file).resolve())
+        keys = {**dict(scenario.world.overrides), "file": absolute}
+        scenario = scenario.replace(world=WorldConfig.make(**keys))
     check_parts(scenario)
     return scenario
 
 
+def _drop_other_kinds_keys(data: dict[str, Any], overrides: list[str]) -> None:
+    """A ``--set workpiece.kind=...`` (or ``world.kind``) turns the file's part into another
+    kind: the file's keys the new kind does not have are dropped (logged), so a dome
+    scenario can be run on a mesh; a key set by an override itself is still checked."""
+    given = {o.partition("=")[0].strip() for o in overrides}
+    for section in ("workpiece", "world"):
+        table = data.get(section)
+        if f"{section}.kind" not in given or not isinstance(table, dict):
+            continue
+        try:
+            own = set(part_params_class(str(table["kind"]), section + ".").keys())
+        except ConfigError:
+            continue  # refused when the table is built, naming the kind
+        for key in [k for k in table if k not in PART_KEYS and k not in own]:
+            if f"{section}.{key}" not in given:
+                log.info("%s.%s dropped: kind %r has no such key", section, key, table["kind"])
+                del table[key]
+
+
 def check_parts(scenario: Scenario) -> None:
-    """Refuse, before anything starts, a mesh part whose file is missing or unreadable."""
+    """Refuse, before anything starts, a part its kind cannot build (a mesh file missing,
+    unreadable or without an upward face)."""
     from common.surfaces import make_shape
 
     for key, part in (("workpiece", scenario.workpiece), ("world", scenario.world_workpiece)):
-        if part.kind != "mesh":
-            continue
         try:
             make_shape(part)
         except ConfigError as exc:
@@ -646,6 +723,10 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
     """Every key with its resolved value (the inverse of :func:`scenario_from_dict`)."""
 
     def conv(obj: Any) -> Any:
+        if isinstance(obj, WorkpieceConfig):
+            return {k: conv(v) for k, v in obj.flat().items()}
+        if isinstance(obj, WorldConfig):
+            return {k: conv(v) for k, v in obj.overrides}
         if dataclasses.is_dataclass(obj):
             return {
                 f.name: conv(getattr(obj, f.name))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from common.config import Scenario, SensorConfig, WorkpieceConfig
@@ -15,11 +13,11 @@ from services.robot_sim.core import SimCore
 def scenario_for(
     kind: str, friction: float = 0.3, rpy=(0.0, 0.0, 0.0), noise: float = 0.0
 ) -> Scenario:
-    wp = WorkpieceConfig(kind=kind, friction=friction, rpy=rpy)
+    wp = WorkpieceConfig.make(kind=kind, friction=friction, rpy=rpy)
     if kind == "sine":
-        wp = dataclasses.replace(wp, size=(0.16, 0.08))
+        wp = wp.replace(size=(0.16, 0.08))
     if kind == "cylinder":
-        wp = dataclasses.replace(wp, radius=0.12)
+        wp = wp.replace(radius=0.12)
     return Scenario(workpiece=wp, sensor=SensorConfig(noise=noise, torque_noise=0.0))
 
 

@@ -7,6 +7,9 @@ from pathlib import Path
 import pytest
 
 from common.config import (
+    PART_KEYS,
+    WORKPIECE_KINDS,
+    PartParams,
     builtin_scenarios,
     load_scenario,
     scenario_from_dict,
@@ -44,9 +47,16 @@ def test_overrides_and_round_trip(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     "data, key, text",
     [
-        ({"workpiece": {"kidn": "plane"}}, "workpiece.kidn", "unknown key; allowed here"),
+        ({"workpiece": {"kidn": "plane"}}, "workpiece.kidn",
+         r"not a key of kind 'dome' \(its own keys: radius, height; every kind's: kind,"),
+        ({"workpiece": {"kind": "sine", "radius": 0.1}}, "workpiece.radius",
+         "not a key of kind 'sine' .its own keys: size, amplitude, wavelength, collision"),
+        ({"world": {"amplitude": 0.01}}, "world.amplitude", "not a key of kind 'dome'"),
+        ({"world": {"kind": "sine", "amplitude": -1.0}}, "world.amplitude", "must be > 0"),
+        ({"workpiece": {"kind": "sine", "collision": "hull"}}, "workpiece.collision",
+         "must be one of 'proxy', 'facets'"),
         ({"colour": 1}, "colour", "unknown key"),
-        ({"workpiece": {"kind": "torus"}}, "workpiece.kind", "must be one of 'plane'"),
+        ({"workpiece": {"kind": "torus"}}, "workpiece.kind", "unknown kind 'torus'; known: plane"),
         ({"workpiece": {"friction": "high"}}, "workpiece.friction", "must be a number"),
         ({"workpiece": {"friction": 3.0}}, "workpiece.friction", r"must be in \[0.0, 2.0\]"),
         ({"workpiece": {"position": [0.5, 0.0]}}, "workpiece.position", "must have 3 elements"),
@@ -69,3 +79,35 @@ def test_bad_values_name_the_key(data: dict, key: str, text: str) -> None:
 def test_unknown_builtin_lists_the_builtins() -> None:
     with pytest.raises(ConfigError, match="built-in: blade_line, cylinder_cross, dome_arc"):
         load_scenario("nope")
+
+
+def test_each_kind_owns_its_keys() -> None:
+    """A kind's keys are its Shape's Params (one dataclass per kind, in its module); a part
+    of another kind keeps the keys both share; switching the kind by an override drops the
+    file's keys the new kind lacks (logged), but a key the override itself sets is checked."""
+    from common.surfaces import REGISTRY
+    from common.surfaces.dome import DomeParams
+    from common.surfaces.sine import SineParams
+
+    assert set(REGISTRY) == set(WORKPIECE_KINDS)
+    for kind, shape in REGISTRY.items():
+        assert shape.Params is not PartParams, kind  # every kind has keys of its own
+        assert not set(shape.Params.keys()) & set(PART_KEYS), kind
+    dome = load_scenario("dome_arc").workpiece
+    assert dome.params == DomeParams(radius=0.15, height=0.05)
+    assert dome.flat() == {"kind": "dome", "position": (0.55, 0.0, 0.1), "rpy": (0.0, 0.0, 0.0),
+                           "friction": 0.3, "radius": 0.15, "height": 0.05}  # fmt: skip
+    plate = load_scenario("plate_line").workpiece
+    sine = plate.replace(kind="sine", amplitude=0.002)
+    assert sine.params == SineParams(size=plate.params.size, amplitude=0.002)  # size kept
+    assert sine.position == plate.position and sine.friction == plate.friction
+    # a dome scenario switched to a cylinder: radius is shared, height dropped
+    sc = load_scenario("dome_arc", ["workpiece.kind=cylinder"])
+    assert sc.workpiece.params.radius == 0.15 and not hasattr(sc.workpiece.params, "height")
+    with pytest.raises(ConfigError, match="not a key of kind 'cylinder'") as info:
+        load_scenario("dome_arc", ["workpiece.kind=cylinder", "workpiece.height=0.01"])
+    assert info.value.key == "workpiece.height"
+    # [world] of another kind than the nominal part: the real part is a sine
+    real = load_scenario("plate_line", ["world.kind=sine", "world.amplitude=0.003"])
+    assert real.workpiece.kind == "plane"
+    assert real.world_workpiece.params == SineParams(size=(0.2, 0.2), amplitude=0.003)

@@ -7,7 +7,6 @@ analytic dome's normal to 0.0005 deg over xy and 0.0044 deg at closest points; r
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import subprocess
 import sys
@@ -26,7 +25,7 @@ from tests.helpers import Presser
 
 
 def _dome(path: str, **kw) -> WorkpieceConfig:  # type: ignore[no-untyped-def]
-    return WorkpieceConfig(kind="mesh", file=path, **kw)
+    return WorkpieceConfig.make(kind="mesh", file=path, **kw)
 
 
 def test_tessellated_dome_has_the_analytic_domes_heights_and_normals(tessellated_dome) -> None:
@@ -56,7 +55,7 @@ def test_units_relative_files_and_refusals(tmp_path: Path) -> None:
         "[path]\nstart = [-0.02, 0.0]\nend = [0.02, 0.0]\n"
     )
     sc = load_scenario(str(tmp_path / "s.toml"))
-    assert Path(sc.workpiece.file).is_absolute()
+    assert Path(sc.workpiece.params.file).is_absolute()
     s = Surface(sc.workpiece)
     assert s.height(0.03, 0.0) == pytest.approx(math.sqrt(0.15**2 - 0.03**2) - 0.15, abs=3e-5)
     with pytest.raises(ConfigError, match="workpiece.file"):
@@ -113,7 +112,7 @@ def test_the_contact_proxy_gives_mujoco_the_smoothed_normal(tessellated_dome) ->
     wp = _dome(tessellated_dome(0.001), rpy=(0.1, -0.15, 0.4))
     sc = Scenario(workpiece=wp, sensor=SensorConfig(noise=0.0, torque_noise=0.0))
     pr = Presser(sc)
-    dome = Surface(dataclasses.replace(wp, kind="dome", file=""))
+    dome = Surface(wp.replace(kind="dome"))
     worst = worst_mj = 0.0
     for xy in [(0.0, 0.0), (0.04, 0.02), (-0.05, -0.03)]:
         point, normal = pr.surface_point(*xy)

@@ -58,7 +58,8 @@ def test_speed_profile_slows_where_the_path_curves() -> None:
     sc = load_scenario("sine_surface", ["path.speed=0.1", "path.turn_accel=0"])
     path = PlannerCore(sc, check_reach=False).path
     assert not path.profile.turn_limited
-    kappa_max = sc.workpiece.amplitude * (2 * math.pi / sc.workpiece.wavelength) ** 2
+    p = sc.workpiece.params
+    kappa_max = p.amplitude * (2 * math.pi / p.wavelength) ** 2
     v = path.profile.v
     assert path.profile.curvature_limited
     assert v.max() <= 0.1 + 1e-12
@@ -102,9 +103,7 @@ def test_rejections() -> None:
     with pytest.raises(PathError, match="degenerate"):
         PlannerCore(_with_path(end=(-0.06, 0.0)))
     far = load_scenario("plate_line")
-    far = dataclasses.replace(
-        far, workpiece=dataclasses.replace(far.workpiece, position=(1.2, 0.0, 0.1))
-    )
+    far = dataclasses.replace(far, workpiece=far.workpiece.replace(position=(1.2, 0.0, 0.1)))
     with pytest.raises(PathError, match="out of the arm's reach"):
         PlannerCore(far)
     dome = Scenario(workpiece=WorkpieceConfig(kind="dome"), path=PathConfig(start=(-0.2, 0.0)))
@@ -192,7 +191,7 @@ def test_speed_profile_bounds_the_probes_turn_acceleration() -> None:
     dome's arc (constant turn) is not slowed."""
     sc = load_scenario("sine_surface", ["path.speed=0.1", "path.turn_accel=2"])
     path = PlannerCore(sc, check_reach=False).path
-    a, lam = sc.workpiece.amplitude, sc.workpiece.wavelength
+    a, lam = sc.workpiece.params.amplitude, sc.workpiece.params.wavelength
     k = 2 * math.pi / lam
     # analytic: the normal's angle theta(s) = atan(f'(x)); beta = |d^2 theta / ds^2|
     x = np.linspace(-0.06, 0.06, 200001)

@@ -47,14 +47,14 @@ def test_world_overrides_only_what_it_names() -> None:
     sc = load_scenario("dome_arc", ["world.position=[0.551, 0.0, 0.102]", "world.friction=0.5"])
     w = sc.world_workpiece
     assert w.position == (0.551, 0.0, 0.102) and w.friction == 0.5
-    assert (w.kind, w.radius, w.rpy) == (sc.workpiece.kind, sc.workpiece.radius, sc.workpiece.rpy)
+    assert (w.kind, w.params, w.rpy) == (sc.workpiece.kind, sc.workpiece.params, sc.workpiece.rpy)
     assert sc.workpiece.position == (0.55, 0.0, 0.10)  # the nominal part is untouched
     assert load_scenario("dome_arc").world_workpiece == load_scenario("dome_arc").workpiece
     with pytest.raises(ConfigError, match=r"world\.height"):
         load_scenario("dome_arc", ["world.height=0.5"])
     with pytest.raises(ConfigError, match=r"world\.kind"):
         load_scenario("dome_arc", ["world.kind='torus'"])
-    with pytest.raises(ConfigError, match=r"world\.colour.*allowed here"):
+    with pytest.raises(ConfigError, match=r"world\.colour: not a key of kind .dome."):
         load_scenario("dome_arc", ["world.colour=1"])
 
 
@@ -120,7 +120,7 @@ def test_ground_truth_is_the_analytic_contact_of_the_world_part(kind: str) -> No
     """Truth is good to 0.1 deg on every kind, on the facets of the sine model too, and it
     comes from [world], not from [workpiece]."""
     base = scenario_for(kind)
-    world = WorldConfig(position=(0.5515, 0.001, 0.1012), rpy=(0.02, -0.015, 0.01))
+    world = WorldConfig.make(position=(0.5515, 0.001, 0.1012), rpy=(0.02, -0.015, 0.01))
     sc = dataclasses.replace(base, world=world)
     pr = Presser(sc)
     pr.surface = Surface(sc.world_workpiece)  # press on the real part
@@ -308,7 +308,7 @@ def test_generator_is_seeded_and_valid() -> None:
     assert random_scenario_dict(7) != random_scenario_dict(8)
     drawn = [random_scenario(s).workpiece for s in range(40)]
     assert {w.kind for w in drawn} == set(generate.KINDS)
-    assert {Path(w.file).name for w in drawn if w.kind == "mesh"} == set(generate.MESH_PARTS)
+    assert {Path(w.params.file).name for w in drawn if w.kind == "mesh"} == set(generate.MESH_PARTS)
     for s in range(40):
         sc = random_scenario(s)
         turn = angle_between_deg(

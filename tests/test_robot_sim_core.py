@@ -186,10 +186,8 @@ def _slide_over_sine(collision: str, speed: float) -> tuple[int, float]:
     """Drive the ball centre along the analytic sine (offset 1 mm into it along the normal,
     probe along -n) over 60 mm at ``speed``, position control only: (ticks without contact,
     std of the true normal force [N])."""
-    import dataclasses
-
     sc = scenario_for("sine")
-    sc = dataclasses.replace(sc, workpiece=dataclasses.replace(sc.workpiece, collision=collision))
+    sc = sc.replace(workpiece=sc.workpiece.replace(collision=collision))
     pr = Presser(sc)
     dt = pr.sim.dt
 

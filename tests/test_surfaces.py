@@ -39,7 +39,7 @@ def _cfg(kind: str, **kw) -> WorkpieceConfig:  # type: ignore[no-untyped-def]
         kw.setdefault("file", _mesh_file(kw.get("collision", "proxy")))
     kw.setdefault("position", (0.5, 0.1, 0.2))
     kw.setdefault("rpy", (0.1, -0.2, 0.3))
-    return WorkpieceConfig(kind=kind, **kw)
+    return WorkpieceConfig.make(kind=kind, **kw)
 
 
 def _samples(surface: Surface, n: int = 15) -> list[tuple[float, float]]:
@@ -89,7 +89,8 @@ def test_closest_point_recovers_a_point_offset_along_the_normal(kind: str) -> No
 def test_mujoco_geoms_put_the_surface_where_the_model_says(kind: str) -> None:
     """Rays cast down onto the compiled geoms hit the analytic height (sine: facets within
     its facet tolerance)."""
-    cfg = _cfg(kind, position=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0), collision="facets")
+    facets = {"collision": "facets"} if "collision" in REGISTRY[kind].Params.keys() else {}
+    cfg = _cfg(kind, position=(0.0, 0.0, 0.0), rpy=(0.0, 0.0, 0.0), **facets)
     geoms = "\n".join(workpiece_geoms(cfg))
     assets = "\n".join(make_shape(cfg).mjcf_assets())
     model = mujoco.MjModel.from_xml_string(
@@ -126,9 +127,8 @@ def test_dashboard_mesh_and_extent_cover_the_surface(kind: str) -> None:
 
 
 def test_make_shape_refuses_unknown_kinds() -> None:
-    import dataclasses
 
-    cfg = dataclasses.replace(WorkpieceConfig(), kind="plane")
+    cfg = WorkpieceConfig().replace(kind="plane")
     object.__setattr__(cfg, "kind", "torus")  # past validation, as a bad plugin would be
     with pytest.raises(Exception, match="known: plane"):
         make_shape(cfg)

@@ -8,8 +8,9 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from common.config import WorkpieceConfig
+from common.config import PartParams, WorkpieceConfig
 
+COLLISIONS = ("proxy", "facets")  # MuJoCo contact of the kinds that offer both
 PROXY_HALF = (0.012, 0.012, 0.004)  # m, the tangent box's half sizes (ball radius <= 30 mm)
 PROXY_REACH = 0.012  # m beyond the ball radius: farther than this, the proxy is parked
 PARK_DEPTH = 1.0  # m below the part: where a parked proxy waits
@@ -21,10 +22,14 @@ def fmt(v: np.ndarray | list[float] | tuple[float, ...]) -> str:
 
 
 class Shape(ABC):
-    """One kind of surface with its parameters (``cfg``)."""
+    """One kind of surface: ``cfg`` the whole part, ``p`` its kind's own keys (``Params``)."""
+
+    Params: type[PartParams] = PartParams  # the kind's keys of the [workpiece] table
 
     def __init__(self, cfg: WorkpieceConfig) -> None:
         self.cfg = cfg
+        assert isinstance(cfg.params, self.Params), (type(cfg.params), self.Params)
+        self.p = cfg.params
 
     @abstractmethod
     def contains_xy(self, x: float, y: float) -> bool:

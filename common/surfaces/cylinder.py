@@ -3,10 +3,22 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
+from common.config import PartParams, _positive
 from common.surfaces.base import Shape, fmt
+
+
+@dataclass(frozen=True)
+class CylinderParams(PartParams):
+    radius: float = 0.15  # m
+    length: float = 0.20  # m, along the part frame's y
+
+    def __post_init__(self) -> None:
+        _positive("workpiece.radius", self.radius)
+        _positive("workpiece.length", self.length)
 
 
 def _quat_x90() -> np.ndarray:
@@ -16,19 +28,22 @@ def _quat_x90() -> np.ndarray:
 
 
 class Cylinder(Shape):
+    Params = CylinderParams
+    p: CylinderParams
+
     def contains_xy(self, x: float, y: float) -> bool:
-        c = self.cfg
+        c = self.p
         return abs(x) < c.radius * math.sin(math.radians(80.0)) and abs(y) <= c.length / 2
 
     def height(self, x: float, y: float) -> float:
-        return math.sqrt(max(self.cfg.radius**2 - x * x, 0.0)) - self.cfg.radius
+        return math.sqrt(max(self.p.radius**2 - x * x, 0.0)) - self.p.radius
 
     def normal_wp(self, x: float, y: float) -> np.ndarray:
-        n = np.array([x, 0.0, self.height(x, y) + self.cfg.radius])
+        n = np.array([x, 0.0, self.height(x, y) + self.p.radius])
         return n / np.linalg.norm(n)
 
     def closest_point_normal_wp(self, p_wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r = self.cfg.radius
+        r = self.p.radius
         x, y, z = (float(v) for v in p_wp)
         d = np.array([x, 0.0, z + r])
         n = d / np.linalg.norm(d)
@@ -37,10 +52,10 @@ class Cylinder(Shape):
         return pt, n
 
     def half_extent(self) -> float:
-        return max(self.cfg.radius, self.cfg.length / 2)
+        return max(self.p.radius, self.p.length / 2)
 
     def mjcf_geoms(self, attrs: str) -> list[str]:
-        r, half = self.cfg.radius, self.cfg.length / 2
+        r, half = self.p.radius, self.p.length / 2
         # a capsule along y: its cylindrical part is exactly the cylinder for |y| <= length/2
         return [
             f'<geom name="wp0" type="capsule" size="{r} {half}" pos="0 0 {-r}" '
@@ -48,6 +63,6 @@ class Cylinder(Shape):
         ]
 
     def mesh_axes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        c = self.cfg
+        c = self.p
         xs = np.linspace(-c.radius * 0.98, c.radius * 0.98, n)
         return xs, np.linspace(-c.length / 2, c.length / 2, max(n // 3, 2))

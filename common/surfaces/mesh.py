@@ -25,13 +25,16 @@ from __future__ import annotations
 import functools
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from common.config import WorkpieceConfig
+from common.config import PartParams, WorkpieceConfig, _check, _choice
 from common.errors import ConfigError
-from common.surfaces.base import PROXY_REACH, Shape, fmt, quat_z_to
+from common.surfaces.base import COLLISIONS, PROXY_REACH, Shape, fmt, quat_z_to
+
+MESH_UNITS = ("m", "mm")
 
 UP_MIN_NZ = 0.02  # a face belongs to the traced side when its normal's z exceeds this
 CACHE_SLACK = (0.0003, 0.001)  # m the query may move before the local face set is rebuilt:
@@ -209,7 +212,19 @@ def _load(path: str, unit: str, mtime_ns: int) -> MeshData:
     return MeshData(np.asarray(mesh.vertices) * scale, np.asarray(mesh.faces), source=path)
 
 
-def load_mesh(cfg: WorkpieceConfig) -> MeshData:
+@dataclass(frozen=True)
+class MeshParams(PartParams):
+    file: str = ""  # STL, OBJ or PLY (relative: to the scenario file); its frame: the part's
+    unit: str = "m"  # the file's length unit, "m" or "mm"
+    collision: str = "proxy"  # MuJoCo contact: "proxy" (tangent box) or "facets" (prisms)
+
+    def __post_init__(self) -> None:
+        _check("workpiece.file", bool(self.file), "kind 'mesh' needs a file (STL, OBJ, PLY)")
+        _choice("workpiece.unit", self.unit, MESH_UNITS)
+        _choice("workpiece.collision", self.collision, COLLISIONS)
+
+
+def load_mesh(cfg: MeshParams) -> MeshData:
     """The mesh of ``cfg.file`` (cached per file, unit and modification time)."""
     path = cfg.file
     if not path:
@@ -278,9 +293,12 @@ class _Local:
 class Mesh(Shape):
     """``kind = "mesh"``: the part of ``workpiece.file``."""
 
+    Params = MeshParams
+    p: MeshParams
+
     def __init__(self, cfg: WorkpieceConfig) -> None:
         super().__init__(cfg)
-        self.mesh = load_mesh(cfg)
+        self.mesh = load_mesh(self.p)
         self._locals: list[_Local] = []  # most recent first
         self._miss: tuple[np.ndarray, float] | None = None
         lo, hi = CACHE_SLACK
@@ -393,7 +411,7 @@ class Mesh(Shape):
         return float(max(np.abs(m.lo[:2]).max(), np.abs(m.hi[:2]).max()))
 
     def mjcf_assets(self) -> list[str]:
-        if self.cfg.collision != "facets":
+        if self.p.collision != "facets":
             return []
         m, out = self.mesh, []
         for i in range(m.n_faces):
@@ -403,7 +421,7 @@ class Mesh(Shape):
         return out
 
     def mjcf_geoms(self, attrs: str) -> list[str]:
-        if self.cfg.collision != "facets":
+        if self.p.collision != "facets":
             return []
         return [
             f'<geom name="wp{i}" type="mesh" mesh="wpf{i}" {attrs}/>'
@@ -412,7 +430,7 @@ class Mesh(Shape):
 
     @property
     def has_proxy(self) -> bool:
-        return self.cfg.collision == "proxy"
+        return self.p.collision == "proxy"
 
     def mesh_axes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         m = self.mesh

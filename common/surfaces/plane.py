@@ -2,14 +2,29 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from common.config import PartParams, Vec2, _positive
 from common.surfaces.base import Shape
 
 
+@dataclass(frozen=True)
+class PlaneParams(PartParams):
+    size: Vec2 = (0.20, 0.20)  # m, [lx, ly]
+
+    def __post_init__(self) -> None:
+        for i, v in enumerate(self.size):
+            _positive(f"workpiece.size[{i}]", v)
+
+
 class Plane(Shape):
+    Params = PlaneParams
+    p: PlaneParams
+
     def contains_xy(self, x: float, y: float) -> bool:
-        return abs(x) <= self.cfg.size[0] / 2 and abs(y) <= self.cfg.size[1] / 2
+        return abs(x) <= self.p.size[0] / 2 and abs(y) <= self.p.size[1] / 2
 
     def height(self, x: float, y: float) -> float:
         return 0.0
@@ -21,15 +36,15 @@ class Plane(Shape):
         return np.array([float(p_wp[0]), float(p_wp[1]), 0.0]), np.array([0.0, 0.0, 1.0])
 
     def half_extent(self) -> float:
-        return max(self.cfg.size[0], self.cfg.size[1]) / 2
+        return max(self.p.size[0], self.p.size[1]) / 2
 
     def mjcf_geoms(self, attrs: str) -> list[str]:
-        lx, ly = self.cfg.size
+        lx, ly = self.p.size
         return [
             f'<geom name="wp0" type="box" size="{lx / 2} {ly / 2} 0.01" pos="0 0 -0.01" {attrs}/>'
         ]
 
     def mesh_axes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        c = self.cfg
+        c = self.p
         xs = np.linspace(-c.size[0] / 2, c.size[0] / 2, n)
         return xs, np.linspace(-c.size[1] / 2, c.size[1] / 2, max(n // 3, 2))

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import WorkpieceConfig
-from common.surfaces.base import Shape, fmt
+from common.config import PartParams, Vec2, _choice, _in_range, _positive
+from common.surfaces.base import COLLISIONS, Shape, fmt
 
 MAX_FACET_LENGTH = 0.0005  # m: corners on both sides of the contact patch average out
 
@@ -34,7 +34,24 @@ class Facet:
     half: np.ndarray  # half sizes
 
 
-def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
+@dataclass(frozen=True)
+class SineParams(PartParams):
+    size: Vec2 = (0.20, 0.20)  # m, [lx, ly]
+    amplitude: float = 0.004  # m
+    wavelength: float = 0.08  # m, along the part frame's x
+    collision: str = "proxy"  # MuJoCo contact: "proxy" (tangent box) or "facets" (chords)
+    facet_deg: float = 0.4  # deg, "facets": max normal turn per facet
+
+    def __post_init__(self) -> None:
+        for i, v in enumerate(self.size):
+            _positive(f"workpiece.size[{i}]", v)
+        _positive("workpiece.amplitude", self.amplitude)
+        _positive("workpiece.wavelength", self.wavelength)
+        _choice("workpiece.collision", self.collision, COLLISIONS)
+        _in_range("workpiece.facet_deg", self.facet_deg, 0.05, 5.0)
+
+
+def sine_facets(cfg: SineParams, thickness: float = 0.01) -> list[Facet]:
     """Tangent boxes whose top faces are chords of z = A sin(2 pi x / L).
 
     Breakpoints are placed so that the tangent's direction varies by at most
@@ -79,22 +96,25 @@ def sine_facets(cfg: WorkpieceConfig, thickness: float = 0.01) -> list[Facet]:
 
 
 class Sine(Shape):
+    Params = SineParams
+    p: SineParams
+
     def contains_xy(self, x: float, y: float) -> bool:
-        return abs(x) <= self.cfg.size[0] / 2 and abs(y) <= self.cfg.size[1] / 2
+        return abs(x) <= self.p.size[0] / 2 and abs(y) <= self.p.size[1] / 2
 
     def height(self, x: float, y: float) -> float:
-        c = self.cfg
+        c = self.p
         return c.amplitude * math.sin(2 * math.pi * x / c.wavelength)
 
     def normal_wp(self, x: float, y: float) -> np.ndarray:
-        c = self.cfg
+        c = self.p
         k = 2 * math.pi / c.wavelength
         n = np.array([-c.amplitude * k * math.cos(k * x), 0.0, 1.0])
         return n / np.linalg.norm(n)
 
     def closest_point_normal_wp(self, p_wp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A few Newton steps on the squared distance along x."""
-        c = self.cfg
+        c = self.p
         x, y, z = (float(v) for v in p_wp)
         k = 2 * math.pi / c.wavelength
         a = c.amplitude
@@ -112,11 +132,11 @@ class Sine(Shape):
         return np.array([u, y, a * math.sin(k * u)]), self.normal_wp(u, y)
 
     def half_extent(self) -> float:
-        return max(self.cfg.size[0], self.cfg.size[1]) / 2
+        return max(self.p.size[0], self.p.size[1]) / 2
 
     @property
     def has_proxy(self) -> bool:
-        return self.cfg.collision == "proxy"
+        return self.p.collision == "proxy"
 
     def mjcf_geoms(self, attrs: str) -> list[str]:
         if self.has_proxy:
@@ -124,10 +144,10 @@ class Sine(Shape):
         return [
             f'<geom name="wp{i}" type="box" size="{fmt(f.half)}" pos="{fmt(f.center)}" '
             f'quat="{fmt(f.quat)}" {attrs}/>'
-            for i, f in enumerate(sine_facets(self.cfg))
+            for i, f in enumerate(sine_facets(self.p))
         ]
 
     def mesh_axes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
-        c = self.cfg
+        c = self.p
         xs = np.linspace(-c.size[0] / 2, c.size[0] / 2, n)
         return xs, np.linspace(-c.size[1] / 2, c.size[1] / 2, max(n // 3, 2))
