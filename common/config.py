@@ -28,7 +28,6 @@ log = logging.getLogger(__name__)
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 
-WORKPIECE_KINDS = ("plane", "sine", "dome", "cylinder", "mesh")  # == common.surfaces.REGISTRY
 PATH_KINDS = ("line", "polyline", "sine", "raster", "csv")
 MODES = ("lockstep", "realtime")
 ESTIMATOR_METHODS = ("model", "fit", "friction", "tangent", "raw")

@@ -20,7 +20,7 @@ import numpy as np
 from common.config import Scenario, scenario_from_dict
 from common.geometry import matrix_to_rpy, rpy_to_matrix
 
-KINDS = ("plane", "sine", "dome", "cylinder", "mesh")
+KINDS = ("plane", "sine", "dome", "cylinder", "mesh")  # the kinds it knows how to draw
 # kind "mesh": the example CAD parts (common/parts.py) and the half extents of the region of
 # their part frame's xy a path may start in
 MESH_PARTS = {"panel.stl": (0.1, 0.07), "blade.obj": (0.08, 0.012), "fillet.ply": (0.05, 0.03)}

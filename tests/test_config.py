@@ -8,7 +8,6 @@ import pytest
 
 from common.config import (
     PART_KEYS,
-    WORKPIECE_KINDS,
     PartParams,
     builtin_scenarios,
     load_scenario,
@@ -89,7 +88,7 @@ def test_each_kind_owns_its_keys() -> None:
     from common.surfaces.dome import DomeParams
     from common.surfaces.sine import SineParams
 
-    assert set(REGISTRY) == set(WORKPIECE_KINDS)
+    assert set(REGISTRY) == {"plane", "sine", "dome", "cylinder", "mesh"}
     for kind, shape in REGISTRY.items():
         assert shape.Params is not PartParams, kind  # every kind has keys of its own
         assert not set(shape.Params.keys()) & set(PART_KEYS), kind

@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from common.config import WORKPIECE_KINDS, WorkpieceConfig
+from common.config import WorkpieceConfig
 from common.geometry import Surface
 from common.surfaces import REGISTRY, make_shape
 from dashboards.live import workpiece_mesh
@@ -53,9 +53,10 @@ def _samples(surface: Surface, n: int = 15) -> list[tuple[float, float]]:
 
 
 def test_the_registry_is_the_list_of_kinds() -> None:
-    assert set(REGISTRY) == set(WORKPIECE_KINDS)
-    with pytest.raises(Exception, match="workpiece.kind"):
+    """The registry is the one list: the config refuses any other kind, naming them all."""
+    with pytest.raises(Exception, match="workpiece.kind") as info:
         WorkpieceConfig(kind="torus")
+    assert f"known: {', '.join(REGISTRY)}" in str(info.value)
 
 
 @pytest.mark.parametrize("kind", KINDS)
