@@ -348,6 +348,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--realtime", action="store_true",
         help="the recording's 1 kHz pace (default: as fast as the estimator answers)",
     )  # fmt: skip
+    rpl.add_argument(
+        "--scenario", default=None,
+        help="the probe and nominal part (required for another tool's MCAP of JointState + "
+        "WrenchStamped; default: the recording's own scenario)",
+    )  # fmt: skip
+    rpl.add_argument("--joint-topic", default="", help="its JointState topic (default: the one)")
+    rpl.add_argument("--wrench-topic", default="", help="its WrenchStamped topic")
     rpl.add_argument("--log-level", default="INFO")
     rpl.add_argument("--service-log-level", default="WARNING")
     add_zenoh_args(rpl)
@@ -430,7 +437,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     name = run.resolve().name
     out = Path(args.out) if args.out else default_out(name, "-replay")
     fig = replay_run(run, out, realtime=args.realtime, zargs=zenoh_args_from(args),
-                     log_level=args.service_log_level)  # fmt: skip
+                     log_level=args.service_log_level, scenario=args.scenario,
+                     joint_topic=args.joint_topic, wrench_topic=args.wrench_topic)  # fmt: skip
     _out(
         f"replayed {fig['states_replayed']} states: {fig['estimates']} estimates, "
         f"{fig['identical_estimates']} of {fig['compared_estimates']} identical to the recorded"

@@ -183,3 +183,76 @@ def test_replay_from_the_exported_mcap_alone(recorded: Path, tmp_path: Path) -> 
         w.finish()
     res = _cli("replay", str(foreign), "--out", str(tmp_path / "r2"))
     assert res.returncode == 2 and "controller status" in res.stderr, res.stderr
+
+
+def _foreign_log(run: Path, file: Path, wrench_every: int = 2) -> int:
+    """Another tool's log of ``run``: only JointState (joints in another order, by name) and
+    WrenchStamped (every ``wrench_every`` ticks: a 500 Hz sensor), epoch stamps; the other
+    topics are not written. Returns the number of joint states."""
+    from mcap_ros2.writer import Writer
+
+    from services.export import JOINTS, SCHEMAS
+
+    states = robot_states(run)
+    t0 = 1_765_000_000 * 10**9
+    order = [6, 0, 5, 1, 4, 2, 3]
+    with file.open("wb") as fh:
+        w = Writer(fh)
+        js = w.register_msgdef("sensor_msgs/msg/JointState", SCHEMAS["sensor_msgs/msg/JointState"])
+        ws = w.register_msgdef(
+            "geometry_msgs/msg/WrenchStamped", SCHEMAS["geometry_msgs/msg/WrenchStamped"]
+        )
+        for s in states:
+            t = t0 + s.tick * 10**6
+            stamp = {"sec": t // 10**9, "nanosec": t % 10**9}
+            w.write_message("/franka/joint_states", js, {
+                "header": {"stamp": stamp, "frame_id": ""}, "name": [JOINTS[i] for i in order],
+                "position": [float(s.q[i]) for i in order],
+                "velocity": [float(s.dq[i]) for i in order], "effort": [],
+            }, log_time=t)  # fmt: skip
+            if s.tick % wrench_every == 0:
+                f = [float(v) for v in s.wrench_s]
+                w.write_message("/ft", ws, {
+                    "header": {"stamp": stamp, "frame_id": "ft"},
+                    "wrench": {"force": dict(zip("xyz", f[:3], strict=True)),
+                               "torque": dict(zip("xyz", f[3:], strict=True))},
+                }, log_time=t)  # fmt: skip
+        w.finish()
+    return len(states)
+
+
+@pytest.mark.integration
+def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: Path) -> None:
+    """A log of JointState + WrenchStamped only (joints renamed in another order, a 500 Hz
+    sensor, epoch stamps), with the scenario it was recorded with: the controller status is
+    derived from the log (services/replay/foreign.py) and the estimator, its own process,
+    traces the normal as well as it did live. Measured against the recorded truth over the
+    recorded trace: normal error RMS 0.1305 deg (the live estimator: 0.1328, max 0.23 vs
+    0.24); bounds 3x. Without --scenario it is refused, naming what it lacks."""
+    from common.messages import ControllerStatus, GroundTruth
+    from services.replay.core import Recording
+    from services.replay.run import _decode_all
+
+    log = tmp_path / "foreign.mcap"
+    n = _foreign_log(recorded, log)
+    res = _cli("replay", str(log), "--out", str(tmp_path / "refused"))
+    assert res.returncode == 2 and "--scenario" in res.stderr, res.stderr
+    out = tmp_path / "replay"
+    res = _cli("replay", str(log), "--scenario", str(recorded / "scenario.toml"), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    fig = json.loads((out / "replay.json").read_text())
+    assert fig["derived_status"] is True and fig["failure"] is None
+    assert n - 2 <= fig["states_replayed"] == fig["estimates"] <= n
+    rec = Recording.from_run(recorded)
+    truth = _decode_all(rec.truth, GroundTruth)
+    statuses = _decode_all(rec.statuses, ControllerStatus)
+    est = np.loadtxt(out / "estimates.csv", delimiter=",", skiprows=1)
+    ang = []
+    for row in est:  # the log starts at the run's tick 0: the ticks are the run's
+        k = int(row[0])
+        t, st = truth.get(k), statuses.get(k)
+        if t is not None and st is not None and st.phase == "trace" and t.in_contact:
+            ang.append(np.degrees(np.arccos(np.clip(row[1:4] @ t.normal_w, -1.0, 1.0))))
+    assert len(ang) > 1000
+    assert np.sqrt(np.mean(np.square(ang))) <= 3 * 0.1305
+    assert np.max(ang) <= 3 * 0.23

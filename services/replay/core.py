@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from common.config import Scenario
 from common.errors import ConfigError
 from common.messages import ControllerStatus, Estimate, GroundTruth, Message, RobotState
 
@@ -32,18 +33,53 @@ class Recording:
         return sorted(self.states)
 
     @classmethod
-    def load(cls, source: str | Path) -> Recording:
-        """A run folder, or an MCAP file written by ``forcetrace export``."""
+    def load(
+        cls, source: str | Path, scenario: Scenario | None = None, joint_topic: str = "",
+        wrench_topic: str = "",
+    ) -> Recording:  # fmt: skip
+        """A run folder, or an MCAP file (``forcetrace export``'s, or another tool's log of
+        JointState + WrenchStamped with ``scenario``)."""
         p = Path(source)
         if p.is_file() and p.suffix == ".mcap":
-            return cls.from_mcap(p)
+            return cls.from_mcap(p, scenario, joint_topic, wrench_topic)
         return cls.from_run(p)
 
+    @staticmethod
+    def is_foreign(file: str | Path) -> bool:
+        """Whether an MCAP lacks forcetrace's own topics (another tool's log)."""
+        from mcap.reader import make_reader
+
+        from services.export import PACKED
+
+        try:
+            with open(file, "rb") as fh:
+                summary = make_reader(fh).get_summary()
+        except Exception:
+            return False  # refused, named, by from_mcap
+        topics = {ch.topic for ch in summary.channels.values()} if summary else set()
+        return not {"/forcetrace/robot_state", "/forcetrace/controller_status"} <= topics & set(
+            PACKED
+        )
+
     @classmethod
-    def from_mcap(cls, file: str | Path) -> Recording:
+    def from_mcap(
+        cls, file: str | Path, scenario: Scenario | None = None, joint_topic: str = "",
+        wrench_topic: str = "",
+    ) -> Recording:  # fmt: skip
         """The ``/forcetrace/*`` topics of an exported MCAP (forcetrace's messages as sent).
-        A log with only JointState and WrenchStamped is refused: the estimator also needs the
-        controller's status every tick (its tare offset, commanded contact velocity, phase)."""
+        A log with only JointState and WrenchStamped needs ``scenario`` (the probe and the
+        nominal part): the controller status the estimator needs every tick is then derived
+        from the log (:mod:`services.replay.foreign`); without it, it is refused."""
+        if cls.is_foreign(file) and scenario is not None:
+            from services.replay.foreign import derive, read_streams
+
+            states, statuses = derive(
+                scenario, read_streams(Path(file), joint_topic or None, wrench_topic or None)
+            )
+            return cls(
+                states={s.tick: s.encode() for s in states},
+                statuses={s.tick: s.encode() for s in statuses},
+            )
         from mcap.reader import make_reader
         from mcap_ros2.decoder import DecoderFactory
 
@@ -63,8 +99,9 @@ class Recording:
             raise ConfigError(
                 "recording",
                 f"{file} has no /forcetrace/robot_state and /forcetrace/controller_status "
-                "topics (written by forcetrace export): a log of JointState and WrenchStamped "
-                "alone lacks the controller status the estimator needs every tick",
+                "topics (written by forcetrace export); a log of JointState and WrenchStamped "
+                "alone lacks the controller status the estimator needs every tick: give "
+                "--scenario (the probe and the nominal part) to derive it from the log",
             )
         by = {t: _by_tick(got[t], kinds[PACKED[t]]) for t in PACKED}
         return cls(

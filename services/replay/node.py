@@ -31,7 +31,9 @@ def add_flags(parser: argparse.ArgumentParser) -> list[str]:
         "--recording", required=True, metavar="RUN_DIR|FILE.mcap",
         help="a distributed run folder, or an MCAP written by forcetrace export",
     )  # fmt: skip
-    return ["recording"]
+    parser.add_argument("--joint-topic", default="", help="another tool's log: its JointState")
+    parser.add_argument("--wrench-topic", default="", help="another tool's log: its wrench")
+    return ["recording", "joint_topic", "wrench_topic"]
 
 
 class ReplayNode(NodeBase):
@@ -39,7 +41,11 @@ class ReplayNode(NodeBase):
 
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
-        self.recording = Recording.load(cfg.options["recording"])
+        opts = cfg.options
+        self.recording = Recording.load(
+            opts["recording"], cfg.scenario, opts.get("joint_topic", ""),
+            opts.get("wrench_topic", ""),
+        )  # fmt: skip
         self.pub_state = self.publisher(self.keys.robot_state)
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_truth = self.publisher(self.keys.sim_truth)

@@ -64,32 +64,53 @@ def _mcap_scenario(file: Path) -> str:
 
 
 def replay_run(
-    run_dir: Path, out: Path, realtime: bool = False, zargs: Any = None, log_level: str = "WARNING"
-) -> dict[str, Any]:
+    run_dir: Path, out: Path, realtime: bool = False, zargs: Any = None,
+    log_level: str = "WARNING", scenario: str | None = None, joint_topic: str = "",
+    wrench_topic: str = "",
+) -> dict[str, Any]:  # fmt: skip
     """Replay ``run_dir`` into ``out``; returns ``replay.json``'s figures (``failure`` set when
-    the replay did not complete)."""
-    from common.config import load_scenario
+    the replay did not complete). ``scenario`` (a file or built-in name) configures the
+    estimator instead of the recording's own, and is required for another tool's MCAP
+    (JointState + WrenchStamped: the controller status is then derived from the log)."""
+    from common.config import load_scenario, resolve_scenario_path
     from common.runfolder import compute_metrics, samples_columns, write_run_folder
     from services.launcher import Launcher, by_tick, read_record
     from services.planner.core import PlannerCore
     from services.replay.core import Recording
 
-    if run_dir.is_file():  # an MCAP from forcetrace export: the scenario is in its metadata
-        rec = Recording.from_mcap(run_dir)
+    foreign = False
+    if run_dir.is_file():  # an MCAP: forcetrace export's carries the scenario in its metadata
         out.mkdir(parents=True, exist_ok=True)
-        scenario_file = out / "recorded-scenario.toml"
-        scenario_file.write_text(_mcap_scenario(run_dir))
+        foreign = Recording.is_foreign(run_dir)
+        if scenario is not None:
+            scenario_file = resolve_scenario_path(scenario)
+        elif foreign:
+            raise ConfigError(
+                "recording", f"{run_dir} is another tool's log (no /forcetrace topics): the "
+                "controller status the estimator needs every tick is derived from it given "
+                "--scenario (the probe and the nominal part it was recorded with)",
+            )  # fmt: skip
+        else:
+            scenario_file = out / "recorded-scenario.toml"
+            scenario_file.write_text(_mcap_scenario(run_dir))
+        sc0 = load_scenario(str(scenario_file))
+        rec = Recording.from_mcap(run_dir, sc0 if foreign else None, joint_topic, wrench_topic)
     else:
         scenario_file = run_dir / "scenario.toml"
         if not scenario_file.is_file():
             raise ConfigError("recording", f"{run_dir}: no scenario.toml (not a run folder)")
         rec = Recording.from_run(run_dir)  # refused before anything starts
+        if scenario is not None:
+            scenario_file = resolve_scenario_path(scenario)
     sc = load_scenario(str(scenario_file), [f"mode={'realtime' if realtime else 'lockstep'}"])
     path = PlannerCore(sc).path.to_msg()
     ns = f"forcetrace-replay/{uuid.uuid4().hex[:12]}"
     launcher = Launcher(
         sc, out, ns, zargs, services=("estimator", "replay"), log_level=log_level,
-        extra_args={"replay": ["--recording", str(run_dir.resolve())]},
+        extra_args={"replay": [
+            "--recording", str(run_dir.resolve()), "--joint-topic", joint_topic,
+            "--wrench-topic", wrench_topic,
+        ]},
     )  # fmt: skip
     res = launcher.run(planned_path=path)
     metrics = compute_metrics(samples_columns(res.samples), path, sc.run.dt, res.wall_s, None)
@@ -121,6 +142,7 @@ def replay_run(
                delimiter=",", header=header, comments="", fmt="%.10g")  # fmt: skip
     figures: dict[str, Any] = {
         "recording": str(run_dir),
+        "derived_status": foreign,  # another tool's log: the status derived from it
         "mode": sc.mode,
         "states_replayed": len(rec.states),
         "estimates": len(mine),
