@@ -353,6 +353,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the probe and nominal part (required for another tool's MCAP of JointState + "
         "WrenchStamped; default: the recording's own scenario)",
     )  # fmt: skip
+    rpl.add_argument(
+        "--controller", action="store_true",
+        help="also the controller's core, open loop, on the recorded states and the replayed "
+        "estimates (its statuses and commands against the recorded ones)",
+    )  # fmt: skip
     rpl.add_argument("--joint-topic", default="", help="its JointState topic (default: the one)")
     rpl.add_argument("--wrench-topic", default="", help="its WrenchStamped topic")
     rpl.add_argument("--log-level", default="INFO")
@@ -438,7 +443,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_out(name, "-replay")
     fig = replay_run(run, out, realtime=args.realtime, zargs=zenoh_args_from(args),
                      log_level=args.service_log_level, scenario=args.scenario,
-                     joint_topic=args.joint_topic, wrench_topic=args.wrench_topic)  # fmt: skip
+                     joint_topic=args.joint_topic, wrench_topic=args.wrench_topic,
+                     controller=args.controller)  # fmt: skip
     _out(
         f"replayed {fig['states_replayed']} states: {fig['estimates']} estimates, "
         f"{fig['identical_estimates']} of {fig['compared_estimates']} identical to the recorded"
@@ -449,6 +455,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
             f"{fig['estimator_normal_error_rms_deg']:.3f} deg (max "
             f"{fig['estimator_normal_error_max_deg']:.3f}), normal-force error RMS "
             f"{fig['estimator_force_error_rms_n']:.4f} N"
+        )
+    if "controller_compared_statuses" in fig:
+        _out(
+            f"controller open loop: {fig['controller_identical_statuses']} of "
+            f"{fig['controller_compared_statuses']} statuses identical to the recorded, "
+            f"{fig['controller_commands_as_applied']} of {fig['controller_commands']} commands "
+            "as the robot applied them"
         )
     _out(f"replay folder: {out}")
     if fig["failure"]:

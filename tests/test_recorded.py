@@ -124,16 +124,24 @@ def test_exported_mcap_reads_back_with_every_topic_count_stamp_and_value(
 def test_replay_reproduces_the_estimators_samples_exactly(recorded: Path, tmp_path: Path) -> None:
     """Lockstep replay: the estimator, its own process, fed the recorded State(k) and
     Status(k-1) through Zenoh, gives the recorded Estimate(k) in every field but the wall
-    clock, for every tick; its errors against the recorded truth are written."""
+    clock, for every tick; its errors against the recorded truth are written; with
+    --controller the controller's core runs open loop on the same states and estimates."""
     out = tmp_path / "replay"
-    res = _cli("replay", str(recorded), "--out", str(out))
+    res = _cli("replay", str(recorded), "--out", str(out), "--controller")
     assert res.returncode == 0, res.stderr
     fig = json.loads((out / "replay.json").read_text())
     n = len(robot_states(recorded))
-    assert fig["states_replayed"] == n and fig["estimates"] == n
-    # every estimate the recorded run has (its estimator may stop before the last states')
+    # the controller's core open loop on the same states and the replayed estimates: every
+    # status as recorded and every command as the robot applied it (measured: 5,372 of 5,372)
     from services.replay.core import Recording
 
+    n_status = len(Recording.from_run(recorded).statuses)
+    assert n_status > 5000  # the whole run up to its "done"
+    assert fig["controller_identical_statuses"] == fig["controller_compared_statuses"] == n_status
+    assert fig["controller_commands_as_applied"] == fig["controller_commands"] == n_status
+    assert fig["controller_final_phase"] == "done"
+    assert fig["states_replayed"] == n and fig["estimates"] == n
+    # every estimate the recorded run has (its estimator may stop before the last states')
     recorded_estimates = len(Recording.from_run(recorded).estimates)
     assert fig["identical_estimates"] == fig["compared_estimates"] == recorded_estimates
     assert recorded_estimates >= n - 5

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError, MessageError
-from common.messages import ControllerStatus, Estimate, GroundTruth, Message
+from common.messages import ControllerStatus, Estimate, GroundTruth, Message, RobotState
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +53,48 @@ def _decode_all(payloads: dict[int, bytes], cls: type[Message]) -> dict[int, Any
     return out
 
 
+def controller_open_loop(
+    sc: Any,
+    path: Any,
+    states: dict[int, RobotState],
+    estimates: dict[int, Estimate],
+    recorded: dict[int, ControllerStatus],
+) -> dict[str, Any]:
+    """The controller's core, open loop, on the recorded states and the replayed estimator's
+    estimates (Estimate(k-1) for State(k), as in lockstep): its statuses against the recorded
+    ones (every field but the wall clock), its commands against the ones the robot applied
+    (State(k+1).dq_applied: the command of tick k after the robot's own clamp and delay)."""
+    from services.controller.core import ControllerCore
+
+    ctl = ControllerCore.from_path(sc, path)
+    compared = identical = matched = n_cmd = 0
+    dq_err: list[float] = []
+    first_diff: int | None = None
+    for k in sorted(states):
+        cmd, status = ctl.step(states[k], estimates.get(k - 1))
+        if k in recorded:
+            compared += 1
+            if same_message(status, recorded[k]):
+                identical += 1
+            elif first_diff is None:
+                first_diff = k
+        nxt = states.get(k + 1)
+        if nxt is not None:
+            n_cmd += 1
+            err = float(np.max(np.abs(cmd.dq - nxt.dq_applied)))
+            dq_err.append(err)
+            matched += err == 0.0
+    return {
+        "controller_compared_statuses": compared,
+        "controller_identical_statuses": identical,
+        "controller_first_differing_tick": first_diff,
+        "controller_commands": n_cmd,
+        "controller_commands_as_applied": matched,
+        "controller_command_error_max_rad_s": float(np.max(dq_err)) if dq_err else None,
+        "controller_final_phase": ctl.phase,
+    }
+
+
 def _mcap_scenario(file: Path) -> str:
     from mcap.reader import make_reader
 
@@ -66,12 +108,14 @@ def _mcap_scenario(file: Path) -> str:
 def replay_run(
     run_dir: Path, out: Path, realtime: bool = False, zargs: Any = None,
     log_level: str = "WARNING", scenario: str | None = None, joint_topic: str = "",
-    wrench_topic: str = "",
+    wrench_topic: str = "", controller: bool = False,
 ) -> dict[str, Any]:  # fmt: skip
     """Replay ``run_dir`` into ``out``; returns ``replay.json``'s figures (``failure`` set when
     the replay did not complete). ``scenario`` (a file or built-in name) configures the
     estimator instead of the recording's own, and is required for another tool's MCAP
-    (JointState + WrenchStamped: the controller status is then derived from the log)."""
+    (JointState + WrenchStamped: the controller status is then derived from the log).
+    ``controller``: the controller's core open loop too (:func:`controller_open_loop`; a
+    forcetrace recording only: another tool's log has no controller to compare with)."""
     from common.config import load_scenario, resolve_scenario_path
     from common.runfolder import compute_metrics, samples_columns, write_run_folder
     from services.launcher import Launcher, by_tick, read_record
@@ -154,5 +198,13 @@ def replay_run(
         "failure": metrics["failure"],
         "interrupted": bool(res.interrupted),
     }
+    if controller:
+        if foreign:
+            raise ConfigError(
+                "--controller", "another tool's log has no controller status to compare with"
+            )
+        figures.update(
+            controller_open_loop(sc, path, _decode_all(rec.states, RobotState), mine, statuses)
+        )
     (out / "replay.json").write_text(json.dumps(figures, indent=2) + "\n")
     return figures
