@@ -229,6 +229,36 @@ def _foreign_log(run: Path, file: Path, wrench_every: int = 2) -> int:
     return len(states)
 
 
+def _rosbag2(run: Path, folder: Path) -> None:
+    """The same log as a rosbag2 folder (sqlite3 storage, joints in order, a 500 Hz sensor),
+    written with rosbags as ``ros2 bag record`` would."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from services.export import JOINTS
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    T = store.types
+    JS, WS = T["sensor_msgs/msg/JointState"], T["geometry_msgs/msg/WrenchStamped"]
+    Header, Time = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
+    Wrench, Vec = T["geometry_msgs/msg/Wrench"], T["geometry_msgs/msg/Vector3"]
+    t0 = 1_765_000_000 * 10**9
+    with Writer(folder, version=8) as w:
+        cj = w.add_connection("/joint_states", JS.__msgtype__, typestore=store)
+        cw = w.add_connection("/wrench", WS.__msgtype__, typestore=store)
+        for s in robot_states(run):
+            t = t0 + s.tick * 10**6
+            h = Header(stamp=Time(sec=t // 10**9, nanosec=t % 10**9), frame_id="")
+            js = JS(header=h, name=list(JOINTS), position=np.asarray(s.q, dtype=np.float64),
+                    velocity=np.asarray(s.dq, dtype=np.float64), effort=np.zeros(0))  # fmt: skip
+            w.write(cj, t, store.serialize_cdr(js, JS.__msgtype__))
+            if s.tick % 2 == 0:
+                f = [float(v) for v in s.wrench_s]
+                ws = WS(header=h, wrench=Wrench(force=Vec(x=f[0], y=f[1], z=f[2]),
+                                                torque=Vec(x=f[3], y=f[4], z=f[5])))  # fmt: skip
+                w.write(cw, t, store.serialize_cdr(ws, WS.__msgtype__))
+
+
 @pytest.mark.integration
 def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: Path) -> None:
     """A log of JointState + WrenchStamped only (joints renamed in another order, a 500 Hz
@@ -236,7 +266,8 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
     derived from the log (services/replay/foreign.py) and the estimator, its own process,
     traces the normal as well as it did live. Measured against the recorded truth over the
     recorded trace: normal error RMS 0.1305 deg (the live estimator: 0.1328, max 0.23 vs
-    0.24); bounds 3x. Without --scenario it is refused, naming what it lacks."""
+    0.24); bounds 3x. Without --scenario it is refused, naming what it lacks. The same log
+    as a rosbag2 folder (sqlite3 storage) gives the same estimates to the byte."""
     from common.messages import ControllerStatus, GroundTruth
     from services.replay.core import Recording
     from services.replay.run import _decode_all
@@ -264,3 +295,12 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
     assert len(ang) > 1000
     assert np.sqrt(np.mean(np.square(ang))) <= 3 * 0.1305
     assert np.max(ang) <= 3 * 0.23
+    # the same log as a rosbag2 folder (sqlite3): the same estimates, to the byte
+    bag = tmp_path / "bag"
+    _rosbag2(recorded, bag)
+    res = _cli("replay", str(bag), "--scenario", str(recorded / "scenario.toml"),
+               "--out", str(tmp_path / "bag-replay"))  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "bag-replay" / "estimates.csv").read_bytes() == (
+        out / "estimates.csv"
+    ).read_bytes()

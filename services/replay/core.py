@@ -39,18 +39,24 @@ class Recording:
     ) -> Recording:  # fmt: skip
         """A run folder, or an MCAP file (``forcetrace export``'s, or another tool's log of
         JointState + WrenchStamped with ``scenario``)."""
+        from services.replay.foreign import is_rosbag2
+
         p = Path(source)
-        if p.is_file() and p.suffix == ".mcap":
+        if (p.is_file() and p.suffix == ".mcap") or is_rosbag2(p):
             return cls.from_mcap(p, scenario, joint_topic, wrench_topic)
         return cls.from_run(p)
 
     @staticmethod
     def is_foreign(file: str | Path) -> bool:
-        """Whether an MCAP lacks forcetrace's own topics (another tool's log)."""
+        """Whether an MCAP lacks forcetrace's own topics (another tool's log; a rosbag2
+        folder always is)."""
         from mcap.reader import make_reader
 
         from services.export import PACKED
+        from services.replay.foreign import is_rosbag2
 
+        if is_rosbag2(file):
+            return True
         try:
             with open(file, "rb") as fh:
                 summary = make_reader(fh).get_summary()
@@ -67,7 +73,8 @@ class Recording:
         wrench_topic: str = "",
     ) -> Recording:  # fmt: skip
         """The ``/forcetrace/*`` topics of an exported MCAP (forcetrace's messages as sent).
-        A log with only JointState and WrenchStamped needs ``scenario`` (the probe and the
+        A log with only JointState and WrenchStamped (an MCAP, or a rosbag2 folder of either
+        storage) needs ``scenario`` (the probe and the
         nominal part): the controller status the estimator needs every tick is then derived
         from the log (:mod:`services.replay.foreign`); without it, it is refused."""
         if cls.is_foreign(file) and scenario is not None:

@@ -58,12 +58,13 @@ def _t_ns(msg: Any, log_time: int) -> int:
     return int(log_time)
 
 
-def read_streams(
-    file: Path, joint_topic: str | None = None, wrench_topic: str | None = None
-) -> dict[str, np.ndarray]:
-    """Joint and wrench samples of an MCAP: ``t_q`` [s], ``q`` (n x 7) [rad], ``dq`` (n x 7
-    or empty), ``t_w`` [s], ``w`` (m x 6) [N, N m] (the sensor frame). The topics are found
-    by schema when not named; ConfigError names what is missing."""
+def is_rosbag2(path: str | Path) -> bool:
+    """Whether ``path`` is a rosbag2 folder (its metadata.yaml; sqlite3 or MCAP storage)."""
+    return Path(path).is_dir() and (Path(path) / "metadata.yaml").is_file()
+
+
+def _mcap_source(file: Path) -> tuple[dict[str, list[str]], Any]:
+    """(topics by schema name, a function yielding (topic, log_time_ns, message) of topics)."""
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -79,6 +80,47 @@ def read_streams(
         schema = summary.schemas.get(ch.schema_id)
         if schema is not None:
             by_schema.setdefault(schema.name, []).append(ch.topic)
+
+    def messages(topics: list[str]) -> Any:
+        with file.open("rb") as fh:
+            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+            for _s, ch, m, msg in reader.iter_decoded_messages(topics=topics):
+                yield ch.topic, m.log_time, msg
+
+    return by_schema, messages
+
+
+def _rosbag2_source(folder: Path) -> tuple[dict[str, list[str]], Any]:
+    """The same for a rosbag2 folder, read with ``rosbags`` (sqlite3 or MCAP storage; the
+    messages' types from the bag or ROS 2 Humble's)."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    try:
+        with Reader(folder) as reader:
+            by_schema: dict[str, list[str]] = {}
+            for c in reader.connections:
+                by_schema.setdefault(c.msgtype, []).append(c.topic)
+    except Exception as exc:
+        raise ConfigError("recording", f"{folder}: not a readable rosbag2 ({exc})") from None
+    store = get_typestore(Stores.ROS2_HUMBLE)
+
+    def messages(topics: list[str]) -> Any:
+        with Reader(folder) as reader:
+            conns = [c for c in reader.connections if c.topic in topics]
+            for c, t_ns, raw in reader.messages(connections=conns):
+                yield c.topic, t_ns, store.deserialize_cdr(raw, c.msgtype)
+
+    return by_schema, messages
+
+
+def read_streams(
+    file: Path, joint_topic: str | None = None, wrench_topic: str | None = None
+) -> dict[str, np.ndarray]:
+    """Joint and wrench samples of an MCAP file or a rosbag2 folder: ``t_q`` [s], ``q``
+    (n x 7) [rad], ``dq`` (n x 7 or empty), ``t_w`` [s], ``w`` (m x 6) [N, N m] (the sensor
+    frame). The topics are found by type when not named; ConfigError names what is missing."""
+    by_schema, messages = _rosbag2_source(file) if is_rosbag2(file) else _mcap_source(file)
 
     def pick(given: str | None, schema: str, flag: str) -> str:
         topics = sorted(by_schema.get(schema, []))
@@ -96,29 +138,27 @@ def read_streams(
     wt = pick(wrench_topic, WRENCH_SCHEMA, "--wrench-topic")
     tq, q, dq, tw, w = [], [], [], [], []
     order: list[int] | None = None
-    with file.open("rb") as fh:
-        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-        for _s, ch, m, msg in reader.iter_decoded_messages(topics=[jt, wt]):
-            if ch.topic == jt:
-                names = list(msg.name)
-                if order is None:
-                    missing = [j for j in PANDA_JOINTS if j not in names]
-                    if missing and len(names) == 7:
-                        order = list(range(7))  # unnamed or renamed: taken in order
-                    elif missing:
-                        raise ConfigError("recording", f"{jt}: no {', '.join(missing)} in {names}")
-                    else:
-                        order = [names.index(j) for j in PANDA_JOINTS]
-                pos = list(msg.position)
-                tq.append(_t_ns(msg, m.log_time) * 1e-9)
-                q.append([pos[i] for i in order])
-                vel = list(msg.velocity)
-                if len(vel) == len(pos):
-                    dq.append([vel[i] for i in order])
-            else:
-                f, t = msg.wrench.force, msg.wrench.torque
-                tw.append(_t_ns(msg, m.log_time) * 1e-9)
-                w.append([f.x, f.y, f.z, t.x, t.y, t.z])
+    for topic, log_time, msg in messages([jt, wt]):
+        if topic == jt:
+            names = list(msg.name)
+            if order is None:
+                missing = [j for j in PANDA_JOINTS if j not in names]
+                if missing and len(names) == 7:
+                    order = list(range(7))  # unnamed or renamed: taken in order
+                elif missing:
+                    raise ConfigError("recording", f"{jt}: no {', '.join(missing)} in {names}")
+                else:
+                    order = [names.index(j) for j in PANDA_JOINTS]
+            pos = list(msg.position)
+            tq.append(_t_ns(msg, log_time) * 1e-9)
+            q.append([pos[i] for i in order])
+            vel = list(msg.velocity)
+            if len(vel) == len(pos):
+                dq.append([vel[i] for i in order])
+        else:
+            f, t = msg.wrench.force, msg.wrench.torque
+            tw.append(_t_ns(msg, log_time) * 1e-9)
+            w.append([f.x, f.y, f.z, t.x, t.y, t.z])
     if len(tq) < 2 or len(tw) < 2:
         raise ConfigError(
             "recording", f"{file}: {len(tq)} joint states on {jt}, {len(tw)} wrenches on {wt}"

@@ -121,9 +121,11 @@ def replay_run(
     from services.launcher import Launcher, by_tick, read_record
     from services.planner.core import PlannerCore
     from services.replay.core import Recording
+    from services.replay.foreign import is_rosbag2
 
     foreign = False
-    if run_dir.is_file():  # an MCAP: forcetrace export's carries the scenario in its metadata
+    if run_dir.is_file() or is_rosbag2(run_dir):  # an MCAP (forcetrace export's carries the
+        # scenario in its metadata) or a rosbag2 folder
         out.mkdir(parents=True, exist_ok=True)
         foreign = Recording.is_foreign(run_dir)
         if scenario is not None:
