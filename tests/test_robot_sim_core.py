@@ -218,11 +218,47 @@ def _slide_over_sine(collision: str, speed: float) -> tuple[int, float]:
     return lost, float(np.std(forces))
 
 
+def _slide_on_plate(mu: float, speed: float) -> tuple[int, float]:
+    """As :func:`_slide_over_sine`, on a plate."""
+    sc = scenario_for("plane", friction=mu)
+    pr = Presser(sc)
+    dt = pr.sim.dt
+    p0, n = pr.surface_point(-0.03, 0.0)
+    start = p0 + n * (pr.r - 0.001)
+    pr.place(p0, n)
+    pr.hold(start, n, 300)
+    v = np.array([speed, 0.0, 0.0])
+    lost, forces = 0, []
+    for i in range(int(0.06 / speed / dt)):
+        tgt = start + v * (i * dt)
+        st = pr.sim.state()
+        pr.kin.update(st.q)
+        p, R = pr.kin.tip_pose()
+        J = pr.kin.tip_jacobian()
+        e = np.concatenate([v + 20 * (tgt - p), 5 * np.cross(R[:, 2], -n)])
+        pr.sim.step(J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e))
+        t = pr.sim.truth()
+        if t.in_contact:
+            forces.append(t.f_n)
+        else:
+            lost += 1
+    return lost, float(np.std(forces))
+
+
+def test_high_friction_fast_slide_does_not_chatter() -> None:
+    """mu 0.5 at 100 mm/s on a plate, position control only: the contact time constant of
+    6 ms keeps the ball on the plate (measured: 1 tick without contact over 60 mm, force std
+    0.184 N; with 4 ms 28 ticks and 0.48 N, a friction-driven limit cycle every ~26 ms)."""
+    lost, std = _slide_on_plate(0.5, 0.1)
+    assert lost <= 3 and std < 0.55
+
+
 def test_sine_proxy_keeps_contact_sliding_fast() -> None:
     """The sine's default contact (a tangent proxy at the analytic closest point) keeps the
     ball on the surface at 15 and 50 mm/s (measured: 0 ticks without contact, force std
     0.029 / 0.132 N, the arm's servo lag with the wrist swinging); the chord facets lost
-    contact for 53 ticks at 50 mm/s (force std 0.54 N), why they are no longer the default."""
+    contact for 53 ticks at 50 mm/s (force std 0.54 N), why they are no longer the default.
+    (Figures with the 4 ms contact time constant; with 6 ms: 0.022 / 0.107 N, facets 37.)"""
     lost, std = _slide_over_sine("proxy", 0.015)
     assert lost == 0 and std < 0.09
     lost, std = _slide_over_sine("proxy", 0.05)

@@ -24,9 +24,13 @@ from common.surfaces.sine import MAX_FACET_LENGTH, Facet, sine_facets  # noqa: F
 #   near 0.34 with this softer time constant);
 # - a harder solimp (0.99) made the 10 g ball chatter at 100 Hz while sliding, and a time
 #   constant of 2 ms let it hop across the sine surface's facets (several contacts at once
-#   stiffen the contact); 4 ms does neither. Penetration is then ~0.1 mm at 2 N.
+#   stiffen the contact); 4 ms does neither;
+# - at 4 ms the ball sliding at 100 mm/s with mu 0.5 dropped contact for a tick every ~26 ms
+#   (a friction-driven limit cycle: 28 ticks over 60 mm under pure position control, force
+#   std 0.48 N; closed loop 18-19 ticks on plate, dome and cylinder), 6 ms does not (1 tick,
+#   0.18 N; closed loop 0). The series compliance is the probe tip's 2000 N/m either way.
 IMPRATIO = 1.0
-SOLREF = (0.004, 1.0)
+SOLREF = (0.006, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
 
