@@ -67,12 +67,12 @@ def metrics(out: Path) -> dict:
 # alignment RMS [deg]: the probe axis against the true normal), in-process
 # = distributed to the bit; the test allows 3x (README "Results").
 MEASURED = {
-    "plate_line": (0.0066, 0.0066, 0.091, 0.076),
-    "plate_sine_path": (0.0041, 0.0055, 0.052, 0.032),
-    "sine_surface": (0.0067, 0.0107, 0.104, 0.115),
-    "dome_arc": (0.0064, 0.0077, 0.071, 0.068),
-    "cylinder_cross": (0.0085, 0.0103, 0.079, 0.082),
-    "fillet_cross": (0.0079, 0.0246, 0.156, 0.236),
+    "plate_line": (0.0067, 0.0061, 0.088, 0.074),
+    "plate_sine_path": (0.0042, 0.0052, 0.037, 0.019),
+    "sine_surface": (0.0066, 0.0106, 0.108, 0.110),
+    "dome_arc": (0.0065, 0.0073, 0.070, 0.074),
+    "cylinder_cross": (0.0084, 0.0101, 0.086, 0.094),
+    "fillet_cross": (0.0077, 0.0243, 0.271, 0.241),
 }
 
 
@@ -101,29 +101,29 @@ def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
 
 
 def test_a_raster_covers_the_dome_crown_in_process() -> None:
-    """dome_raster (5 lines 8 mm apart, turned 0.3 rad, semicircle turns): measured 0.0080 mm,
-    0.0069 N, 0.052 deg, alignment 0.065 deg, coverage 1.0; bounds 3x."""
+    """dome_raster (5 lines 8 mm apart, turned 0.3 rad, semicircle turns): measured 0.0079 mm,
+    0.0066 N, 0.047 deg, alignment 0.066 deg, coverage 1.0; bounds 3x."""
     m = metrics(run_scenario("dome_raster", inprocess=True))
     assert m["status"] == "ok" and m["no_contact_ticks"] == 0, m
     assert m["coverage"] >= 0.98, m
-    assert m["lateral_error_rms_mm"] <= 3 * 0.0080, m
-    assert m["force_error_rms_n"] <= 3 * 0.0069, m
-    assert m["normal_error_rms_deg"] <= 3 * 0.052, m
-    assert m["alignment_rms_deg"] <= 3 * 0.065, m
+    assert m["lateral_error_rms_mm"] <= 3 * 0.0079, m
+    assert m["force_error_rms_n"] <= 3 * 0.0066, m
+    assert m["normal_error_rms_deg"] <= 3 * 0.047, m
+    assert m["alignment_rms_deg"] <= 3 * 0.066, m
     assert m["trace_time_s"] > 14.0  # the whole raster (~0.23 m at 15 mm/s, slower in turns)
 
 
 def test_a_sine_surface_asked_for_100_mm_s_keeps_contact_in_process() -> None:
     """sine_surface at path.speed 0.1: the timing law bounds the probe's turn acceleration
     (path.turn_accel 2 rad/s^2), so the trace takes 3.5 s instead of 2.4 s. Measured: no tick
-    without contact, force error RMS 0.0952 N (0.34 N and 3 ticks without contact unbounded;
-    0.76 N and 78 ticks with the old chord facets), lateral 0.0067 mm, normal 0.226 deg,
+    without contact, force error RMS 0.0928 N (0.34 N and 3 ticks without contact unbounded;
+    0.76 N and 78 ticks with the old chord facets), lateral 0.0069 mm, normal 0.198 deg,
     alignment max 0.36 deg; bounds 3x, capped at issue 9's targets (0.1 N at 100 mm/s)."""
     m = metrics(run_scenario("sine_surface", "path.speed=0.1", inprocess=True))
     assert m["status"] == "ok" and m["no_contact_ticks"] == 0, m
     assert m["force_error_rms_n"] <= 0.1, m
-    assert m["lateral_error_rms_mm"] <= 3 * 0.0067, m
-    assert m["normal_error_rms_deg"] <= 3 * 0.226, m
+    assert m["lateral_error_rms_mm"] <= 3 * 0.0069, m
+    assert m["normal_error_rms_deg"] <= 3 * 0.198, m
     assert m["alignment_max_deg"] <= 3 * 0.36, m
     assert 3.0 < m["trace_time_s"] < 4.5, m  # slowed by the turn bound, not to a crawl
     assert 45.0 < m["planned_speed_peak_mm_s"] < 70.0, m
@@ -133,9 +133,9 @@ def test_a_sine_surface_asked_for_100_mm_s_keeps_contact_in_process() -> None:
 # normal [deg] error RMS, normal error max [deg]; bounds 3x (the issue's targets: 0.1 mm,
 # 0.05 N, 1 deg, no tick without contact, coverage >= 0.98)
 PARTS_MEASURED = {
-    "blade_line": (0.0101, 0.0056, 0.118, 0.39),
-    "fillet_cross": (0.0079, 0.0246, 0.156, 1.26),
-    "panel_raster": (0.0047, 0.0051, 0.035, 0.28),
+    "blade_line": (0.0086, 0.0054, 0.096, 0.51),
+    "fillet_cross": (0.0077, 0.0243, 0.271, 2.09),
+    "panel_raster": (0.0046, 0.0048, 0.021, 0.16),
 }
 
 
@@ -153,10 +153,10 @@ def test_example_cad_parts_meet_the_targets(name: str) -> None:
 
 def test_a_tessellated_dome_traces_like_the_analytic_one(tessellated_dome) -> None:
     """dome_arc on the dome tessellated at 0.5 mm (313,640 triangles) against the analytic
-    dome, same seed: every RMS metric within 10 % (measured: lateral 0.0066 vs 0.0064 mm,
-    force 0.0076 vs 0.0077 N, normal 0.075 vs 0.071 deg, alignment 0.071 vs 0.068 deg): the
+    dome, same seed: every RMS metric within 10 % (measured: lateral 0.0067 vs 0.0065 mm,
+    force 0.0072 vs 0.0073 N, normal 0.074 vs 0.070 deg, alignment 0.076 vs 0.074 deg): the
     mesh pipeline adds no error of its own. (The single worst sample, normal max, differs by
-    18 %: 0.34 vs 0.29 deg.)"""
+    1.7 %: 0.155 vs 0.156 deg.)"""
     part = f"workpiece.file={tessellated_dome(0.0005)}"
     mesh = metrics(run_scenario("dome_arc", "workpiece.kind=mesh", part, inprocess=True))
     ana = metrics(run_scenario("dome_arc", inprocess=True))

@@ -323,19 +323,19 @@ def test_generator_is_seeded_and_valid() -> None:
 # the first four seeds (a dome, a plane and two on the fillet part): lateral [mm], force [N]
 # and normal [deg] error RMS, measured; the test allows 3x
 GENERATED_MEASURED = {
-    0: (0.0152, 0.0346, 0.159),
-    1: (0.0150, 0.0382, 0.174),
-    2: (0.0902, 0.1829, 1.408),
-    3: (0.0288, 0.0401, 0.519),
+    0: (0.0146, 0.0347, 0.160),
+    1: (0.0155, 0.0378, 0.193),
+    2: (0.0449, 0.0785, 0.566),
+    3: (0.0248, 0.0401, 0.524),
 }
 
 
 @pytest.mark.parametrize("seed", sorted(GENERATED_MEASURED))
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
-    Seed 2 misses the force and normal targets (0.18 N, 1.4 deg: 39 mm/s across the fillet;
-    the planner does not yet slow for the turn's change there), see the README. The
-    benchmark runs 50 and reports every miss."""
+    Seed 2 misses the force target (0.079 N: 39 mm/s across the fillet, slowed by the turn
+    bound; 0.18 N and 1.4 deg before it), see the README. The benchmark runs 50 and reports
+    every miss."""
     sc = random_scenario(seed)
     try:
         PlannerCore(sc)
