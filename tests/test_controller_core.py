@@ -145,7 +145,8 @@ def test_tilt_basis_is_orthonormal_and_normal_to_the_axis() -> None:
 
 def test_force_step_response_rise_time_and_overshoot() -> None:
     """The press on a plate, from the contact to the settled force: the normal force rises
-    to 90 % of 2 N in 0.076 s and overshoots by 15 % (bounds ~3x those)."""
+    to 90 % of 2 N in 0.082 s, overshoots by 16 % and is 0.021 N short of 2 N when the trace
+    starts (0.076 s, 15 % with the earlier 4 ms contact time constant; bounds ~3x those)."""
     sc = load_scenario("plate_line", ["sensor.noise=0.0", "sensor.torque_noise=0.0"])
     ctl, planner = _controller(sc)
     sim = SimCore(sc)
@@ -163,9 +164,9 @@ def test_force_step_response_rise_time_and_overshoot() -> None:
     step = f[start:]
     rise = int(np.argmax(step >= 0.9 * 2.0)) * sc.run.dt
     overshoot = (step.max() - 2.0) / 2.0
-    assert 0.0 < rise < 0.25  # measured 0.076 s
-    assert overshoot < 0.45  # measured 0.149
-    assert abs(step[-100:].mean() - 2.0) < 0.02
+    assert 0.0 < rise < 0.25  # measured 0.082 s
+    assert overshoot < 0.45  # measured 0.162
+    assert abs(step[-100:].mean() - 2.0) < 0.06  # measured 0.021
 
 
 def test_sensor_noise_is_unknown_to_the_core() -> None:
