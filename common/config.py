@@ -220,8 +220,8 @@ class PathConfig:
     accel: float = 0.1  # m/s^2, bound on the along-path acceleration at both ends
     # rad/s^2, bound on the probe's angular acceleration where it turns with the normal
     # (the wrist swinging the probe around crests and inflections; 0: no bound). Measured
-    # (sine_surface asked for 100 mm/s): force error RMS 0.34 N unbounded, 0.095 N at 2,
-    # 0.053 N at 1 (trace 2.4 / 3.5 / 4.6 s)
+    # (sine_surface asked for 100 mm/s, 4 ms contact): force error RMS 0.34 N unbounded,
+    # 0.095 N at 2, 0.053 N at 1 (trace 2.4 / 3.5 / 4.6 s); 0.093 N at 2 with 6 ms
     turn_accel: float = 2.0
     resolution: float = 0.0002  # m, arc-length spacing of the resampled path
 

@@ -182,12 +182,10 @@ def test_the_robot_stops_when_the_tip_leaves_its_workspace_box() -> None:
     assert np.abs(sim.data.qvel[:7]).max() <= np.abs(dq).max() + 1e-6  # not moving on
 
 
-def _slide_over_sine(collision: str, speed: float) -> tuple[int, float]:
-    """Drive the ball centre along the analytic sine (offset 1 mm into it along the normal,
-    probe along -n) over 60 mm at ``speed``, position control only: (ticks without contact,
-    std of the true normal force [N])."""
-    sc = scenario_for("sine")
-    sc = sc.replace(workpiece=sc.workpiece.replace(collision=collision))
+def _slide(sc: Scenario, speed: float) -> tuple[int, float]:
+    """Drive the ball centre along the surface at y = 0 (offset 1 mm into it along the
+    normal, probe along -n) over 60 mm from x = -30 mm at ``speed``, position control only:
+    (ticks without contact, std of the true normal force [N])."""
     pr = Presser(sc)
     dt = pr.sim.dt
 
@@ -218,31 +216,13 @@ def _slide_over_sine(collision: str, speed: float) -> tuple[int, float]:
     return lost, float(np.std(forces))
 
 
+def _slide_over_sine(collision: str, speed: float) -> tuple[int, float]:
+    sc = scenario_for("sine")
+    return _slide(sc.replace(workpiece=sc.workpiece.replace(collision=collision)), speed)
+
+
 def _slide_on_plate(mu: float, speed: float) -> tuple[int, float]:
-    """As :func:`_slide_over_sine`, on a plate."""
-    sc = scenario_for("plane", friction=mu)
-    pr = Presser(sc)
-    dt = pr.sim.dt
-    p0, n = pr.surface_point(-0.03, 0.0)
-    start = p0 + n * (pr.r - 0.001)
-    pr.place(p0, n)
-    pr.hold(start, n, 300)
-    v = np.array([speed, 0.0, 0.0])
-    lost, forces = 0, []
-    for i in range(int(0.06 / speed / dt)):
-        tgt = start + v * (i * dt)
-        st = pr.sim.state()
-        pr.kin.update(st.q)
-        p, R = pr.kin.tip_pose()
-        J = pr.kin.tip_jacobian()
-        e = np.concatenate([v + 20 * (tgt - p), 5 * np.cross(R[:, 2], -n)])
-        pr.sim.step(J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e))
-        t = pr.sim.truth()
-        if t.in_contact:
-            forces.append(t.f_n)
-        else:
-            lost += 1
-    return lost, float(np.std(forces))
+    return _slide(scenario_for("plane", friction=mu), speed)
 
 
 def test_high_friction_fast_slide_does_not_chatter() -> None:

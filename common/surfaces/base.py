@@ -62,7 +62,12 @@ class Shape(ABC):
         are dropped)."""
 
     # --- optional parts of the simulated model ---------------------------------------------
-    has_proxy: bool = False  # whether the simulator must place a contact proxy each tick
+    @property
+    def has_proxy(self) -> bool:
+        """Whether the simulator places a contact proxy each tick: the kinds with a
+        ``collision`` key (sine, mesh) offer it as "proxy", the primitives collide as geoms."""
+        return getattr(self.p, "collision", None) == "proxy"
+
     PROXY_BODY = "wp_proxy"  # the mocap body of the proxy (mjcf_world_bodies names it so)
 
     def mjcf_assets(self) -> list[str]:

@@ -428,10 +428,6 @@ class Mesh(Shape):
             for i in range(self.mesh.n_faces)
         ]
 
-    @property
-    def has_proxy(self) -> bool:
-        return self.p.collision == "proxy"
-
     def mesh_axes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         m = self.mesh
         return np.linspace(m.lo[0], m.hi[0], n), np.linspace(m.lo[1], m.hi[1], n)

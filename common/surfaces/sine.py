@@ -134,10 +134,6 @@ class Sine(Shape):
     def half_extent(self) -> float:
         return max(self.p.size[0], self.p.size[1]) / 2
 
-    @property
-    def has_proxy(self) -> bool:
-        return self.p.collision == "proxy"
-
     def mjcf_geoms(self, attrs: str) -> list[str]:
         if self.has_proxy:
             return []

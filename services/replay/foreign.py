@@ -212,8 +212,7 @@ def derive(sc: Scenario, streams: dict[str, np.ndarray]) -> tuple[list[RobotStat
     states: list[RobotState] = []
     tips, rots, sensors = [], [], []
     for k in range(n):
-        kin.update(q[k])
-        p, R = kin.tip_pose()
+        p, R = kin.forward(q[k])  # frame placements only: no Jacobians needed here
         R_ws = kin.sensor_rotation()
         ws = wrench_s[k]
         states.append(RobotState(
@@ -252,7 +251,7 @@ def derive(sc: Scenario, streams: dict[str, np.ndarray]) -> tuple[list[RobotStat
         f = tool.surface_force_w(states[k].wrench_w, rots[k], offset, None)
         a = rots[k][:, 2]
         ball = tips[k] + (float(np.dot(f, a)) / k_probe) * a  # deflection -f.a / k along -a
-        q_wp, m_wp = surface.closest_point_normal_wp(surface.to_wp(ball))
+        _, m_wp = surface.closest_point_normal_wp(surface.to_wp(ball))
         m = surface.R_base_wp @ m_wp
         cnt.append(ball - r * m)
         normals.append(m)
