@@ -138,7 +138,9 @@ def test_replay_reproduces_the_estimators_samples_exactly(recorded: Path, tmp_pa
     n_status = len(Recording.from_run(recorded).statuses)
     assert n_status > 5000  # the whole run up to its "done"
     assert fig["controller_identical_statuses"] == fig["controller_compared_statuses"] == n_status
-    assert fig["controller_commands_as_applied"] == fig["controller_commands"] == n_status
+    # every command against the next state's dq_applied: the last status may have no next
+    # state recorded (the run stops robot_sim and the controller in either order)
+    assert fig["controller_commands_as_applied"] == fig["controller_commands"] >= n_status - 1
     assert fig["controller_final_phase"] == "done"
     assert fig["states_replayed"] == n and fig["estimates"] == n
     # every estimate the recorded run has (its estimator may stop before the last states')
