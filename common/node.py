@@ -224,16 +224,38 @@ class NodeBase:
                 os.kill(os.getpid(), signal.SIGTERM)
 
     last_tick = -1  # newest tick this node has handled (heartbeats report it)
+    # lockstep: what this node published for ``last_tick`` (publisher, payload), re-sent by
+    # the heartbeat thread while the loop stands still (see start_heartbeat)
+    resend: tuple[tuple[zenoh.Publisher, bytes], ...] = ()
+    resent = 0  # how many times ``resend`` went out again (the summary's "resent")
     exit_code = 0  # returned when a stop request ends the node (non-zero: a failure)
     summary: dict[str, int | float | str] | None = None  # saved beside the record
 
     def start_heartbeat(self, period_s: float = 0.25) -> None:
-        """Publish ``{ns}/heartbeat/<service>`` = last tick handled, a few times a second."""
+        """Publish ``{ns}/heartbeat/<service>`` = last tick handled, a few times a second.
+
+        Lockstep: a node whose ``last_tick`` did not move since the previous beat publishes
+        its outputs for that tick (``resend``) again. Each node waits for the others'
+        previous tick, so a message lost once (sent before the link to a peer was up: at
+        tick 0 nothing waits, so the first messages go out as soon as the state comes)
+        would otherwise stall the loop for good; every receiver takes a repeated tick
+        idempotently."""
         pub = self.publisher(self.keys.heartbeat(self.service))
+        lockstep = self.cfg.scenario.mode == "lockstep"
 
         def beat() -> None:
+            seen = -1
             while not self.stop_event.wait(period_s):
                 self.flush_record()
+                tick, payloads = self.last_tick, self.resend
+                if lockstep and tick >= 0 and tick == seen:
+                    try:
+                        for out, payload in payloads:
+                            out.put(payload)
+                    except Exception:  # session closing
+                        return
+                    self.resent += bool(payloads)
+                seen = tick
                 try:
                     pub.put(
                         msgpack.packb(
@@ -277,11 +299,13 @@ class NodeBase:
         statuses: Any,
         compute: Callable[[Any, Any], bytes],
         publish: Callable[[int, bytes, bool], None],
+        out: zenoh.Publisher | None = None,
     ) -> None:
         """The estimator's and planner's loop: for each new state tick k, ``compute(state(k),
         status(k-1))`` (lockstep waits for that status; real time takes the newest) and
         ``publish(k, payload, repeat)``; a re-sent state gets the same payload again
-        (``repeat`` True), so a re-send never updates a filter twice."""
+        (``repeat`` True), so a re-send never updates a filter twice. ``out``: the publisher
+        ``publish`` puts on, for the heartbeat's re-sends while the loop stands still."""
         lockstep = self.cfg.scenario.mode == "lockstep"
         cached = b""
         clock = time.time_ns
@@ -302,6 +326,8 @@ class NodeBase:
             t_done = clock()
             publish(k, cached, False)
             timing.add(k, t_state, t_status, t_done, clock())
+            if out is not None:
+                self.resend = ((out, cached),)
             self.last_tick = k
 
     def telemetry_publisher(self, topic: str):  # type: ignore[no-untyped-def]
@@ -372,7 +398,7 @@ class NodeBase:
         os.replace(path + ".tmp", path)
         with contextlib.suppress(OSError):
             os.remove(path + ".part")
-        summary = {**(self.summary or {}), "inputs": self.input_counts()}
+        summary = {**(self.summary or {}), "inputs": self.input_counts(), "resent": self.resent}
         with open(os.path.join(self.cfg.record_dir, f"{self.service}.json"), "w") as fh:
             json.dump(summary, fh)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import threading
 import time
@@ -13,8 +14,9 @@ import pytest
 import zenoh
 
 from common.config import RunConfig, load_scenario
+from common.errors import NodeStop
 from common.keys import Keys
-from common.messages import JointVelocityCommand, RobotState, now_ns
+from common.messages import Estimate, JointVelocityCommand, RobotState, now_ns
 from common.node import NodeConfig
 from common.transport import ZenohArgs, free_port, open_session
 from services.robot_sim.node import SimNode
@@ -192,3 +194,65 @@ def test_realtime_a_hold_longer_than_max_hold_ends_the_run(namespace: str) -> No
         assert node.raised and "robot.max_hold = 0.2 s" in str(node.raised[0])
         assert time.monotonic() - t_stop < 2.0
         assert node.stale_events >= 1 and node.core.state().stale
+
+
+def test_lockstep_a_lost_estimate_is_sent_again_while_the_loop_stands_still(
+    namespace: str,
+) -> None:
+    """Estimate(0) goes out before anyone listens (lost, as when the link to a peer came up
+    after tick 0, a stall CI once hit); State(1) then waits for Status(0), and the
+    estimator's heartbeat re-sends Estimate(0) (the controller's wait for it would
+    otherwise never end). Status(0) then brings Estimate(1), and only one of each."""
+    from services.estimator.node import EstimatorNode
+    from tests.test_estimator_core import state_with_force, status
+
+    server, client = sessions()
+    keys = Keys(namespace)
+    node = EstimatorNode(node_config(namespace, "lockstep", 1.0), server)
+    pub_state = client.declare_publisher(keys.robot_state)
+    pub_status = client.declare_publisher(keys.controller_status)
+
+    def run() -> None:
+        with contextlib.suppress(NodeStop):
+            node.run()
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    estimates = None
+    try:
+        time.sleep(0.3)  # the subscriptions reach the other session
+        f = np.array([0.0, 0.0, -2.0])
+        pub_state.put(state_with_force(0, f).encode())
+        deadline = time.monotonic() + 5
+        while node.last_tick < 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert node.last_tick == 0  # Estimate(0) went out to nobody
+        estimates = client.declare_subscriber(keys.estimate, zenoh.handlers.FifoChannel(64))
+        time.sleep(0.3)
+        t0 = time.monotonic()
+        pub_state.put(state_with_force(1, f).encode())
+        while (got := estimates.try_recv()) is None and time.monotonic() < t0 + 3:
+            time.sleep(0.005)
+        waited = time.monotonic() - t0
+        assert got is not None, "Estimate(0) never came again: the loop would stall"
+        first = Estimate.decode(got.payload.to_bytes())
+        assert first.tick == 0 and node.last_tick == 0
+        assert 0.05 < waited < 1.5  # one to two heartbeats (0.25 s)
+        assert node.resent >= 1
+        pub_status.put(status(0, np.zeros(3)).encode())
+        deadline = time.monotonic() + 5
+        while node.last_tick < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert node.last_tick == 1
+        time.sleep(0.1)
+        ticks = []
+        while (s := estimates.try_recv()) is not None:
+            ticks.append(Estimate.decode(s.payload.to_bytes()).tick)
+        assert 1 in ticks and ticks.count(1) == 1
+    finally:
+        node.stop_event.set()
+        if estimates is not None:
+            estimates.undeclare()
+        node.close()
+        client.close()
+        server.close()

@@ -87,6 +87,7 @@ class ControllerNode(NodeBase):
             t_out = clock()
             cached = (status.encode(), cmd_bytes)
             self.pub_status.put(cached[0])
+            self.resend = ((self.pub_cmd, cmd_bytes), (self.pub_status, cached[0]))
             self.timing.add(k, t_state, t_est, t_done, t_out)
             self.telemetry(k, cached[0])
             if self.record is not None:

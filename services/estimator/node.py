@@ -41,7 +41,7 @@ class EstimatorNode(NodeBase):
                     self.record.append(payload)
 
         try:
-            self.follow_states(self.states, self.statuses, compute, publish)
+            self.follow_states(self.states, self.statuses, compute, publish, self.pub)
         finally:
             log.info("estimator stops at tick %d: %d updates rejected by the gate",
                      self.last_tick, self.core.rejected)  # fmt: skip
