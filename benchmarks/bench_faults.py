@@ -134,9 +134,10 @@ def run_case(kind: str, target: str, auth: str, tmp: Path) -> dict:
             info["error"] = "no trace phase seen"
             return
         time.sleep(1.0)
+        # the processes are looked up before the fault's stamp (a scan of /proc takes ms)
+        pids = pids_of(ns, target) if kind in ("kill", "pause") else []
         t_fault.append(time.time_ns())
         if kind in ("kill", "pause"):
-            pids = pids_of(ns, target)
             if not pids:
                 info["error"] = f"no process for {target}"
             for p in pids:
@@ -176,6 +177,30 @@ def run_case(kind: str, target: str, auth: str, tmp: Path) -> dict:
     return row
 
 
+def link_gaps(rec: Path) -> dict:
+    """Over the run's second half (the trace): the oldest estimate the controller took
+    [ticks] (the newest the estimator had published when the controller drained it) and the
+    longest gap between the commands' arrivals at the robot [ms]: what
+    ``controller.estimate_hold`` (10 ms) and ``robot.command_timeout`` (15 ms) must clear."""
+    from common.node import load_timing
+
+    c, e, r = (load_timing(rec, s) for s in ("controller", "estimator", "robot_sim"))
+    if c is None or e is None or r is None or len(c["tick"]) < 100:
+        return {}
+    order = np.argsort(e["out"])
+    e_out, e_tick = e["out"][order], np.maximum.accumulate(e["tick"][order])
+    idx = np.searchsorted(e_out, c["estimate_in"], side="right") - 1
+    half = c["tick"] > c["tick"].max() // 2
+    ok = (idx >= 0) & half
+    age = c["tick"][ok] - e_tick[idx[ok]]
+    arrivals = np.sort(r["command_in"][(r["command_in"] > 0) & (r["tick"] > r["tick"].max() // 2)])
+    gaps = np.diff(arrivals) * 1e-6
+    return {
+        "estimate_age_max_ticks": int(age.max()) if age.size else None,
+        "command_gap_max_ms": float(gaps.max()) if gaps.size else None,
+    }
+
+
 def measure(out: Path, t_fault: int | None, v_path: float) -> dict:
     m = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
     row: dict = {"metrics": m, "cause": (m.get("failure") or "")[:90]}
@@ -202,6 +227,7 @@ def measure(out: Path, t_fault: int | None, v_path: float) -> dict:
         except (ValueError, KeyError, TypeError):
             pass
     row["counted"] = counted
+    row.update(link_gaps(rec))
     if t_fault is None or not truth or not (rec / "robot_sim.timing.npz").exists():
         return row
     timing = np.load(rec / "robot_sim.timing.npz")
@@ -315,7 +341,9 @@ def main() -> None:
         )
     say(
         f"\nclean run: force RMS {clean.get('force_error_rms_n')}, lateral RMS "
-        f"{clean.get('lateral_error_rms_mm')}, late commands {clean.get('late_commands')}"
+        f"{clean.get('lateral_error_rms_mm')}, late commands {clean.get('late_commands')}, "
+        f"oldest estimate taken {rows[0].get('estimate_age_max_ticks')} ticks, longest gap "
+        f"between commands {rows[0].get('command_gap_max_ms', float('nan')):.2f} ms"
     )
 
 

@@ -319,7 +319,7 @@ class RobotConfig:
     name: str = "panda"
     # rad; default: probe tip 5 cm above the default workpiece origin, pointing down
     q0: tuple[float, ...] = (0.0, 0.2362, 0.0, -2.2163, 0.0, 2.4525, 0.785)
-    command_timeout: float = 0.02  # s, a command older than this is replaced by zero velocity
+    command_timeout: float = 0.015  # s, a command older than this is replaced by zero velocity
     servo_kp: float = 3000.0  # N m/rad, joint servo tracking the integrated velocity command
     servo_kd: float = 120.0  # N m s/rad
     armature: float = 0.1  # kg m^2, reflected rotor inertia per joint
@@ -378,7 +378,7 @@ class ControllerConfig:
     # s: in the trace, an estimate older than this holds the motion along the path (the
     # trajectory clock and the integrators stop, the force loop goes on along the last
     # normal) until estimates come again; a stalled estimator stops the probe in place
-    estimate_hold: float = 0.02
+    estimate_hold: float = 0.01
     k_ee: float = 30.0  # 1/s, position feedback inside v_des (approach and trace)
     k_i: float = 60.0  # 1/s^2, integral precision term on the motion-projected error
     k_adm: float = 0.01  # (m/s)/N, admittance gain

@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=Message)
 CHANNEL_CAPACITY = 4096
-RING_CAPACITY = 64
+RING_CAPACITY = 1024
 
 
 class _Input(Generic[M]):

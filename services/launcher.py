@@ -17,6 +17,7 @@ import ctypes
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -121,6 +122,9 @@ class Recorder:
 
     phases: list[PhaseChange] = field(default_factory=list)
     done_event: threading.Event = field(default_factory=threading.Event)
+    # set with done_event and when a service's liveliness token goes (its process died: its
+    # links closed), so the supervisor looks at once instead of at its next 50 ms poll
+    wake: threading.Event = field(default_factory=threading.Event)
     heartbeats: dict[str, int] = field(default_factory=dict)
     beat_time: dict[str, float] = field(default_factory=dict)  # last heartbeat (monotonic)
     tick_time: dict[str, float] = field(default_factory=dict)  # when its tick last moved
@@ -147,6 +151,11 @@ class Recorder:
             self.phases.append(msg)
             if msg.phase in TERMINAL_PHASES:
                 self.done_event.set()
+                self.wake.set()
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.wake.set()
 
         def on_path(sample: zenoh.Sample) -> None:  # chunks (common.bulk)
             try:
@@ -181,6 +190,7 @@ class Recorder:
             session.declare_subscriber(keys.phase, on_phase),
             session.declare_subscriber(keys.path, on_path),
             session.declare_subscriber(keys.heartbeat_all, on_heartbeat),
+            session.liveliness().declare_subscriber(keys.alive_all, on_token),
         ]
         for service in remote:
             key = REMOTE_RECORDED.get(service)
@@ -490,7 +500,13 @@ class Launcher:
             t_spawn = time.monotonic()
             started = False  # every service reported "running" (imports, model build done)
             while True:
-                if rec.done_event.wait(0.05):
+                if rec.wake.wait(0.05) and not rec.done_event.is_set():
+                    rec.wake.clear()  # a token went: the process is reaped within moments
+                    for _ in range(20):
+                        if any(p.poll() is not None for p in self.procs.values()):
+                            break
+                        time.sleep(0.001)
+                if rec.done_event.is_set():
                     rec.wait_for_last_estimate()
                     break
                 if self._stop.is_set():
@@ -513,10 +529,17 @@ class Launcher:
                             reason = f"{reason}: {own} (heartbeats: {rec.describe(self.services)})"
                         culprit = name
                         starved = bool(own) and "without a" in own and "command" in own
+                        lost = re.search(r"the (\w+)'s session closed", own or "")
                         if name == "robot_sim" and starved and "controller" in self.services:
                             # the robot stopped for want of commands: the controller is why
                             culprit = "controller"
                             reason = f"sent no commands the robot could use; robot_sim {reason}"
+                        elif name == "robot_sim" and lost and lost.group(1) in self.services:
+                            # the robot stopped because a peer's session closed: that peer
+                            culprit = lost.group(1)
+                            code_of = self.procs[culprit].poll() if culprit in self.procs else None
+                            how = f"exited with code {code_of}" if code_of is not None else "gone"
+                            reason = f"{how} (its session closed); robot_sim {reason}"
                         log_of = self.logs.get(culprit) or self.logs[name]
                         failure = RunFailed(culprit, reason, tail(log_of))
                         break

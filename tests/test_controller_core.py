@@ -237,7 +237,7 @@ def test_a_stalled_estimator_ends_the_trace_named() -> None:
 
 
 def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:
-    """An estimate older than controller.estimate_hold (20 ms) in the trace stops the motion
+    """An estimate older than controller.estimate_hold (10 ms) in the trace stops the motion
     along the path (the tip slows to a standstill, the force loop goes on); when estimates
     come again within estimate_timeout the trace resumes and completes, no contact lost."""
     sc = load_scenario("plate_line")
@@ -266,8 +266,11 @@ def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:
     assert gap is not None and status.phase == "done", status.fault
     v = sc.path.speed
     assert speeds[gap[0] - 5] == pytest.approx(v, rel=0.1)  # tracing before the gap
-    # held from 20 ms into the gap: by its end the tip has slowed below 30 % of the path speed
-    assert min(speeds[k] for k in range(gap[0] + 30, gap[1] + 1)) < 0.3 * v
+    # held from 10 ms into the gap: the tip below 30 % of the path speed 17 ms into it
+    # (measured; issue 10's target: stopped within 20 ms) and staying there
+    slow = next(k for k in range(gap[0], gap[1]) if speeds[k] < 0.3 * v) - gap[0]
+    assert 10 <= slow <= 20
+    assert max(speeds[k] for k in range(gap[0] + slow, gap[1] + 1)) < 0.3 * v
     assert max(speeds[k] for k in range(gap[1], gap[1] + 400)) < 1.5 * v  # no lurch after
 
 

@@ -22,8 +22,8 @@ from common.transport import ZenohArgs, free_port, open_session
 from services.robot_sim.node import SimNode
 
 
-def sessions() -> tuple[zenoh.Session, zenoh.Session]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+def sessions(endpoint: str | None = None) -> tuple[zenoh.Session, zenoh.Session]:
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
     server = open_session(ZenohArgs(listen=(endpoint,)))
     client = open_session(ZenohArgs(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)))
     return server, client
@@ -48,12 +48,12 @@ def command(tick: int, dq: np.ndarray) -> bytes:
 @contextmanager
 def rig(
     namespace: str, mode: str, max_time: float, handler: object, spin: float = 0.0,
-    max_late: int = 100_000, max_hold: float = 3600.0,
+    max_late: int = 100_000, max_hold: float = 3600.0, endpoint: str | None = None,
 ):  # fmt: skip
-    """A SimNode on its own session in a thread, and a client publishing commands and
-    receiving states; everything undeclared and closed afterwards. What ``node.run``
-    raised is in ``node.raised``."""
-    server, client = sessions()
+    """A SimNode on its own session (listening on ``endpoint``) in a thread, and a client
+    publishing commands and receiving states; everything undeclared and closed afterwards.
+    What ``node.run`` raised is in ``node.raised``."""
+    server, client = sessions(endpoint)
     keys = Keys(namespace)
     node = SimNode(node_config(namespace, mode, max_time, spin, max_late, max_hold), server)
     states = client.declare_subscriber(keys.robot_state, handler)
@@ -136,7 +136,7 @@ def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
             seen.append(node.core.state())
         assert max(st.dq[0] for st in seen) > 0.2  # it moved on the commands
         assert any(not st.stale for st in seen)
-        time.sleep(0.25)  # >> 20 ms without commands
+        time.sleep(0.25)  # >> 15 ms (robot.command_timeout) without commands
         st1 = node.core.state()
         time.sleep(0.1)
         st2 = node.core.state()
@@ -181,7 +181,7 @@ def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str
 
 def test_realtime_a_hold_longer_than_max_hold_ends_the_run(namespace: str) -> None:
     """No command at all for robot.max_hold: the arm is already stopped (stale-command stop
-    after 20 ms); after max_hold the run ends, exit 1, naming the limit."""
+    after 15 ms); after max_hold the run ends, exit 1, naming the limit."""
     with rig(namespace, "realtime", 10.0, None, max_hold=0.2) as (node, pub, _, thread):
         dq = np.array([0.2, 0, 0, 0, 0, 0, 0])
         t_end = time.monotonic() + 0.3
@@ -256,3 +256,39 @@ def test_lockstep_a_lost_estimate_is_sent_again_while_the_loop_stands_still(
         node.close()
         client.close()
         server.close()
+
+
+def test_realtime_a_loop_peer_whose_session_closes_stops_the_arm_at_once(namespace: str) -> None:
+    """A killed controller's links close and its liveliness token goes: the robot stops the
+    arm on its next tick, before the 15 ms command timeout, and ends the run naming it. A
+    viewer's token going (a dashboard) changes nothing."""
+    keys = Keys(namespace)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with rig(namespace, "realtime", 10.0, None, endpoint=endpoint) as (node, pub, _, thread):
+        peer = open_session(ZenohArgs(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)))
+        viewer = open_session(ZenohArgs(connect=(endpoint,), listen=("tcp/127.0.0.1:0",)))
+        try:
+            token = peer.liveliness().declare_token(keys.alive("controller"))
+            viewer.liveliness().declare_token(keys.alive("dashboard"))
+            dq = np.array([0.1, 0, 0, 0, 0, 0, 0])
+            deadline = time.monotonic() + 5
+            while "controller" not in node.peers_seen and time.monotonic() < deadline:
+                pub.put(command(node.core.tick, dq))
+                time.sleep(0.001)
+            assert "controller" in node.peers_seen
+            viewer.close()
+            for _ in range(200):  # 0.2 s: the viewer's going stops nothing
+                pub.put(command(node.core.tick, dq))
+                time.sleep(0.001)
+            assert thread.is_alive() and not node.peer_lost
+            pub.put(command(node.core.tick, dq))
+            k_close = node.core.tick
+            token.undeclare()  # as a closing session does
+            thread.join(timeout=5)
+            assert not thread.is_alive()
+            assert node.raised and "controller's session closed" in str(node.raised[0])
+            assert node.core.state().stale and abs(node.core.state().dq_applied[0]) < 1e-9
+            # stopped within the command timeout (15 ticks) of the token's going
+            assert node.stale_starts and node.stale_starts[-1] - k_close < 15
+        finally:
+            peer.close()

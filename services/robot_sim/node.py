@@ -30,6 +30,10 @@ from services.robot_sim.core import SimCore
 log = logging.getLogger(__name__)
 
 RESEND_S = 0.2
+# the services whose session closing stops the arm at once in real time (their liveliness
+# token goes when their links close: a killed process; a pause keeps it, the command and
+# estimate timeouts catch that); a dashboard or any viewer may come and go
+LOOP_PEERS = ("controller", "estimator", "planner")
 
 
 class SimNode(NodeBase):
@@ -66,6 +70,12 @@ class SimNode(NodeBase):
         self.trace_over = False
         sub = self.session.declare_subscriber(self.keys.phase, self._on_phase)
         self.track(sub.undeclare)
+        self.peers_seen: set[str] = set()
+        self.peer_lost = ""  # a loop peer whose liveliness token went (real time: stop)
+        tokens = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, self._on_token, history=True
+        )
+        self.track(tokens.undeclare)
         self._t_put = 0
         # lockstep: a FIFO, every command in order (real time: an inbox stamping arrivals)
         self.commands = (
@@ -208,6 +218,15 @@ class SimNode(NodeBase):
         if msg.phase in TERMINAL_PHASES:
             self.trace_over = True
 
+    def _on_token(self, sample: zenoh.Sample) -> None:  # on a Zenoh thread: note it only
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        if name not in LOOP_PEERS:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.peers_seen.add(name)
+        elif name in self.peers_seen and not self.trace_over and not self.peer_lost:
+            self.peer_lost = name
+
     def _stamp_late(self, tick: int, t_arr: int) -> None:
         rows = self.timing.rows
         if 0 <= tick < len(rows) and rows[tick][0] == tick and rows[tick][2] == 0:
@@ -265,6 +284,16 @@ class SimNode(NodeBase):
             blind = fresh is None and late
             if blind:
                 late_run += 1
+            if self.peer_lost and not self.trace_over:
+                self.core.step(np.zeros(7), stale=True)  # stop the arm where it is
+                self.publish()
+                self.stale_starts.append(k)
+                self.failure = (
+                    f"robot: the {self.peer_lost}'s session closed (its liveliness token went) "
+                    f"at tick {k}: arm stopped"
+                )
+                log.error("%s", self.failure)
+                raise ServiceError(self.failure)
             if late_run >= max_late or gap >= max_late:
                 self.core.step(np.zeros(7), stale=True)  # stop the arm where it is
                 self.publish()
