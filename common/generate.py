@@ -117,7 +117,7 @@ def realistic_cell(rng: np.random.Generator, workpiece: dict[str, Any]) -> dict[
     turn = _rotation_about(_unit(rng), math.radians(rng.uniform(0.0, 2.0)))
     R_world = turn @ rpy_to_matrix(workpiece["rpy"])
     world = {
-        "position": [round(p + o, 6) for p, o in zip(workpiece["position"], offset)],
+        "position": [round(float(p + o), 6) for p, o in zip(workpiece["position"], offset)],
         "rpy": [round(v, 6) for v in matrix_to_rpy(R_world)],
         "friction": round(rng.uniform(0.1, 0.6), 3),
     }

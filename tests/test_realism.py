@@ -21,6 +21,7 @@ from common.config import (
     SensorConfig,
     WorldConfig,
     load_scenario,
+    scenario_to_toml,
 )
 from common.errors import ConfigError, KinematicsError, PathError
 from common.generate import random_scenario, random_scenario_dict
@@ -318,6 +319,18 @@ def test_generator_is_seeded_and_valid() -> None:
         offset = np.subtract(sc.world_workpiece.position, sc.workpiece.position)
         assert np.linalg.norm(offset) <= 0.003 + 1e-6
         assert sc.sensor.noise >= 0.05 and max(map(abs, sc.sensor.bias[:3])) <= 1.0
+
+
+def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
+    """What ``forcetrace generate`` writes loads back as the same scenario (it once wrote
+    ``np.float64(...)`` into [world], which no TOML reader takes), and so does the
+    scenario.toml the launcher writes for the services."""
+    for s in range(40):
+        sc = random_scenario(s)
+        path = tmp_path / f"{s}.toml"
+        path.write_text(scenario_to_toml(sc))
+        loaded = load_scenario(str(path))
+        assert loaded == dataclasses.replace(sc, base_dir=loaded.base_dir), s
 
 
 # the first four seeds (a dome, a plane and two on the fillet part): lateral [mm], force [N]
