@@ -414,6 +414,10 @@ class ControllerConfig:
     max_force: float = 0.0
     tare: bool = True  # measure the sensor offset at the stand-off point (probe in the air)
     tare_time: float = 0.3  # s held still at the stand-off point: half settling, half averaging
+    # N: the averaging goes on past tare_time until the force offset's standard error is
+    # below this (a noisy sensor: 0.15 N at 250 Hz needs ~0.9 s), up to tare_time_max [s]
+    tare_tolerance: float = 0.01
+    tare_time_max: float = 2.0
     seek_distance: float = 0.03  # m beyond the stand-off point searched before giving up
     approach_time_max: float = 30.0  # s
     press_time_max: float = 5.0  # s for the filtered force to settle
@@ -446,6 +450,8 @@ class ControllerConfig:
         _in_range("controller.max_force", self.max_force, 0.0, 200.0)
         _in_range("controller.settle_tolerance", self.settle_tolerance, 0.01, 0.5)
         _in_range("controller.tare_time", self.tare_time, 0.01, 5.0)
+        _in_range("controller.tare_tolerance", self.tare_tolerance, 1e-4, 1.0)
+        _in_range("controller.tare_time_max", self.tare_time_max, 0.01, 30.0)
         _in_range("controller.seek_distance", self.seek_distance, 0.001, 0.2)
         for name in ("approach_time_max", "press_time_max", "retract_time_max"):
             _in_range(f"controller.{name}", getattr(self, name), 0.1, 600.0)

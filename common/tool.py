@@ -103,17 +103,37 @@ class Tare:
     sensor's noise as seen at this sample rate; used for noise-aware thresholds).
     """
 
+    BATCH = 20  # readings per batch mean (20 ms at 1 kHz: longer than a sensor's sample hold)
+
     def __init__(self, tool: ToolModel) -> None:
         self.tool = tool
         self._sum = np.zeros(6)
         self._sum2 = np.zeros(3)
         self.count = 0
+        self._batch = np.zeros(3)
+        self._batch_means: list[np.ndarray] = []
 
     def add(self, wrench_s: np.ndarray, R_ws: np.ndarray) -> None:
         r = np.asarray(wrench_s, dtype=float) - self.tool.weight_load_s(R_ws)
         self._sum += r
         self._sum2 += r[:3] * r[:3]
         self.count += 1
+        self._batch += r[:3]
+        if self.count % self.BATCH == 0:
+            self._batch_means.append(self._batch / self.BATCH)
+            self._batch = np.zeros(3)
+
+    @property
+    def standard_error(self) -> float:
+        """How far the force offset may still be off [N]: the largest per-axis standard
+        error of the mean, from the spread of the batch means (batches of ``BATCH``
+        readings, so a sensor's sample hold, which repeats each reading for several ticks,
+        does not count as independent readings); inf with fewer than 5 batches."""
+        nb = len(self._batch_means)
+        if nb < 5:
+            return math.inf
+        b = np.array(self._batch_means)
+        return float(np.max(b.std(axis=0, ddof=1)) / math.sqrt(nb))
 
     @property
     def offset_s(self) -> np.ndarray:

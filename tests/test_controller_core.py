@@ -307,3 +307,38 @@ def test_after_a_hold_the_trace_resumes_from_the_arm_without_a_lurch() -> None:
     speed = np.linalg.norm(b[10:] - b[:-10], axis=1) / (10 * sc.run.dt)
     assert speed.max() <= 1.5 * sc.path.speed, speed.max()
     assert ctl._time_debt_ticks > 300  # the clock waited for the arm most of the hold
+
+
+@pytest.mark.parametrize("noise, rate", [(0.0, 1000.0), (0.05, 1000.0), (0.15, 250.0)])
+def test_the_tare_averages_until_the_offset_is_known_to_its_tolerance(
+    noise: float, rate: float
+) -> None:
+    """The tare goes on past controller.tare_time (0.3 s) until the offset's standard error
+    is within controller.tare_tolerance (0.01 N): an ideal sensor stops at 0.3 s, a noisy
+    one at 250 Hz (each reading held 4 ticks) averages ~1 s; the offset is then known to
+    the tolerance (0.15 N at 250 Hz over the fixed 0.15 s: ~0.025 N per axis)."""
+    bias = (0.7, -0.9, 0.4, 0.02, -0.01, 0.03)
+    sc = load_scenario(
+        "plate_line", [f"sensor.bias={list(bias)}", f"sensor.noise={noise}", f"sensor.rate={rate}"]
+    )
+    ctl, planner = _controller(sc)
+    sim = SimCore(sc)
+    start = end = None
+    for _ in range(12000):
+        st = sim.state()
+        cmd, status = ctl.step(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, -1))
+        if status.phase == "tare" and start is None:
+            start = st.tick
+        if status.phase == "seek":
+            end = st.tick
+            break
+        sim.step(cmd.dq)
+    assert start is not None and end is not None
+    took = (end - start) * sc.run.dt
+    err = float(np.max(np.abs(ctl.offset_s[:3] - np.array(bias[:3]))))
+    # measured: 0.300 s / 0.0001 N; 0.300 s / 0.0085 N; 1.169 s / 0.0124 N
+    if noise < 0.1:
+        assert took == pytest.approx(0.3, abs=0.002)
+        assert err <= (0.001 if noise == 0.0 else 0.025)
+    else:
+        assert 0.6 <= took <= 2.0 and err <= 0.03

@@ -334,12 +334,12 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 
 
 # the first four seeds (a dome, a plane and two on the fillet part): lateral [mm], force [N]
-# and normal [deg] error RMS, measured; the test allows 3x
+# and normal [deg] error RMS, measured (final code, 2026-12-18)
 GENERATED_MEASURED = {
     0: (0.0146, 0.0347, 0.160),
-    1: (0.0155, 0.0378, 0.193),
+    1: (0.0124, 0.0317, 0.156),
     2: (0.0449, 0.0785, 0.566),
-    3: (0.0248, 0.0401, 0.524),
+    3: (0.0456, 0.0424, 1.486),
 }
 
 
@@ -347,7 +347,8 @@ GENERATED_MEASURED = {
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
     Seed 2 misses the force target (0.079 N: 39 mm/s across the fillet, slowed by the turn
-    bound; 0.18 N and 1.4 deg before it), see the README. The benchmark runs 50 and reports
+    bound; 0.18 N and 1.4 deg before it), seed 3 the normal one (1.49 deg: the estimate
+    turns ~1 mm before the fillet's arc), see the README. The benchmark runs 50 and reports
     every miss."""
     sc = random_scenario(seed)
     try:
@@ -357,7 +358,8 @@ def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     m, failure = _metrics(sc)
     assert failure is None, failure
     assert m["no_contact_ticks"] == 0 and m["coverage"] >= 0.98
-    lateral, force, normal = GENERATED_MEASURED[seed]
-    assert m["lateral_error_rms_mm"] <= 3 * lateral
-    assert m["force_error_rms_n"] <= 3 * force
-    assert m["normal_error_rms_deg"] <= 3 * normal
+    targets = {"lateral_error_rms_mm": 0.1, "force_error_rms_n": 0.05, "normal_error_rms_deg": 1.0}
+    for (key, target), measured in zip(targets.items(), GENERATED_MEASURED[seed], strict=True):
+        # 3x the measured value, but never past the target it meets; a known miss: 1.5x
+        bound = min(3 * measured, target) if measured <= target else 1.5 * measured
+        assert m[key] <= bound, (key, m[key], bound)

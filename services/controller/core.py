@@ -489,12 +489,15 @@ class ControllerCore:
         return None, v_des
 
     def _tare_step(self, tick: int, q: np.ndarray, state: RobotState) -> np.ndarray:
-        """Hold still; average the readings of the second half of ``tare_time``."""
+        """Hold still; average the readings from half ``tare_time`` on, until ``tare_time``
+        and until the offset's standard error is within ``tare_tolerance`` (a noisy or
+        slow sensor averages longer), at most until ``tare_time_max``."""
         cfg = self.cfg
         t = self._elapsed(tick)
         if t >= 0.5 * cfg.tare_time:
             self._tare.add(state.wrench_s, state.tip_rot_w)
-        if t >= cfg.tare_time and self._tare.count > 0:
+        settled = self._tare.standard_error <= cfg.tare_tolerance or t >= cfg.tare_time_max
+        if t >= cfg.tare_time and self._tare.count > 0 and settled:
             self.offset_s = self._tare.offset_s
             self.force_noise = self._tare.force_noise
             self._enter("seek", tick)
