@@ -28,6 +28,7 @@ log = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
 CHANNEL_CAPACITY = 4096
 RING_CAPACITY = 1024
+DRAIN_DECODE = 64  # payloads a real-time drain decodes at most (the newest)
 
 
 class _Input(Generic[M]):
@@ -112,13 +113,23 @@ class Channel(_Input[M]):
         sample = self._sub.try_recv()
         return None if sample is None else self._decode(sample)
 
+    overwritten = 0  # payloads a drain skipped undecoded (more than DRAIN_DECODE queued)
+
     def drain(self) -> M | None:
-        """Consume everything queued; return the newest message (or the last one seen)."""
-        while True:
-            sample = self._sub.try_recv()
-            if sample is None:
-                return self.latest
+        """Consume everything queued; return the newest message (or the last one seen).
+        Only the newest DRAIN_DECODE payloads are decoded: under a flood or an overloaded
+        machine the older ones are skipped and counted (``overwritten``), so a backlog costs
+        no more CPU than a ring of that size, yet every payload is accounted for (the ring
+        holds RING_CAPACITY: Zenoh overwrites uncounted only beyond that)."""
+        pending = []
+        while (sample := self._sub.try_recv()) is not None:
+            pending.append(sample)
+        if len(pending) > DRAIN_DECODE:
+            self.overwritten += len(pending) - DRAIN_DECODE
+            pending = pending[-DRAIN_DECODE:]
+        for sample in pending:
             self._decode(sample)
+        return self.latest
 
     def wait_tick(self, tick: int) -> M:
         """Block until a message with ``tick`` (or a newer one) arrives; older ones are skipped."""

@@ -332,8 +332,10 @@ def test_realtime_run_keeps_the_clock() -> None:
         assert m["late_ticks"] > 0, m
     assert m["path_error_rms_mm"] <= 0.5
     assert m["no_contact_ticks"] == 0
-    # the robot's view of its link: every tick's command in time or counted late
-    assert 0 <= m["late_commands"] < m["total_ticks"], m
+    # the robot's view of its link: every tick's command in time or counted late (of the
+    # robot's own ticks: the samples keep only the ticks the controller answered)
+    sim_ticks = json.loads((out / "records" / "robot_sim.json").read_text())["ticks"]
+    assert 0 <= m["late_commands"] < sim_ticks, (m, sim_ticks)
     assert 0 <= m["late_burst_max"] < 100, m  # robot.max_late ends the run at 100
     assert 0 < m["latency_p50_us"] <= m["latency_p99_us"] <= m["latency_max_us"], m
     assert m["ahead_commands"] == 0 and m["dropped_commands"] == 0, m

@@ -292,3 +292,35 @@ def test_realtime_a_loop_peer_whose_session_closes_stops_the_arm_at_once(namespa
             assert node.stale_starts and node.stale_starts[-1] - k_close < 15
         finally:
             peer.close()
+
+
+def test_a_real_time_drain_accounts_for_every_payload_of_a_backlog(namespace: str) -> None:
+    """300 payloads queued between two drains (a flood, an overloaded machine): the newest
+    64 are decoded (the bad ones dropped and counted), the older ones skipped undecoded and
+    counted as overwritten, and the newest valid message is what the drain returns."""
+    from common.join import DRAIN_DECODE, Channel
+    from tests.test_estimator_core import state_with_force
+
+    server, client = sessions()
+    keys = Keys(namespace)
+    undo: list = []
+    ch = Channel(server, keys.robot_state, RobotState, undo.append, ring=True)
+    pub = client.declare_publisher(keys.robot_state)
+    try:
+        time.sleep(0.3)
+        f = np.array([0.0, 0.0, -2.0])
+        for i in range(299):
+            pub.put(state_with_force(i, f).encode() if i % 3 == 0 else b"\x00bad")
+        pub.put(state_with_force(299, f).encode())
+        time.sleep(0.5)
+        newest = ch.drain()
+        assert newest is not None and newest.tick == 299
+        assert ch.overwritten == 300 - DRAIN_DECODE
+        bad_in_newest = sum(1 for i in range(300 - DRAIN_DECODE, 299) if i % 3 != 0)
+        assert ch.dropped == bad_in_newest
+    finally:
+        pub.undeclare()
+        for u in undo:
+            u()
+        client.close()
+        server.close()
