@@ -149,4 +149,18 @@ def test_linear_weights_favour_recent_samples() -> None:
         mu = 0.1 if k < 50 else 0.5
         core.update(state_with_force(k, 2 * n - mu * 2 * np.array([1.0, 0, 0])),
                     status(k - 1, [0.015, 0, 0]))  # fmt: skip
-    assert core._window_mean() > 0.3  # the uniform mean would be 0.3
+    assert core.window_mean() > 0.3  # the uniform mean would be 0.3
+
+
+def test_every_configured_method_is_a_registered_class() -> None:
+    """estimator.method names a class of the registry (the config validates the names
+    without importing services); each is built by name, none by an if/elif chain."""
+    from common.config import ESTIMATOR_METHODS
+    from services.estimator.methods import METHODS, NormalMethod
+
+    assert set(METHODS) == set(ESTIMATOR_METHODS)
+    for name, cls in METHODS.items():
+        assert issubclass(cls, NormalMethod) and cls.name == name
+        if name != "fit":
+            core = EstimatorCore(EstimatorConfig(method=name), PROBE, 1e-3)
+            assert type(core.method) is cls
