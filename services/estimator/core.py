@@ -47,7 +47,7 @@ from common.config import EstimatorConfig, ProbeConfig, WorkpieceConfig
 from common.geometry import norm3
 from common.messages import ControllerStatus, Estimate, RobotState, now_ns
 from common.tool import ComAcceleration, ToolModel
-from services.estimator.methods import NormalMethod, make_method
+from services.estimator.methods import NormalMethod, Tick, make_method
 
 
 class EstimatorCore:
@@ -119,10 +119,11 @@ class EstimatorCore:
         moving = speed > cfg.v_eps
         in_trace = phase == "trace"
         loaded = float(norm3(f_s)) > cfg.f_min
-        f_n_vec = self.method.normal_force(f_s, v_hat, speed, moving, in_trace, loaded)
+        t = Tick(state, status, phase, f_s, v_hat, speed, moving, in_trace, loaded)
+        f_n_vec = self.method.normal_force(t)
         f_n_norm = float(norm3(f_n_vec))
         n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.n_hat.copy()
-        return self.method.update(state, status, f_s, n_raw, f_n_norm, moving, loaded, in_trace)
+        return self.method.update(t, n_raw, f_n_norm)
 
     def hold_reference(self, status: ControllerStatus | None) -> None:
         """Outside the trace the estimate is the controller's reference normal N."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import numpy as np
 
@@ -29,6 +29,20 @@ if TYPE_CHECKING:
     from services.estimator.core import EstimatorCore
 
 METHODS: dict[str, type[NormalMethod]] = {}
+
+
+class Tick(NamedTuple):
+    """One tick's inputs to a method, as the core derived them."""
+
+    state: RobotState
+    status: ControllerStatus | None  # the controller's of the previous tick (None at first)
+    phase: str  # the status's phase ("approach" without one)
+    f_s: np.ndarray  # N, world: the contact force (tared, the tool's weight removed)
+    v_hat: np.ndarray  # m/s, world: the slip velocity Algorithm 1 uses
+    speed: float  # ||v_hat||
+    moving: bool  # speed > estimator.v_eps
+    in_trace: bool
+    loaded: bool  # ||f_s|| > estimator.f_min
 
 
 def register(name: str):  # type: ignore[no-untyped-def]
@@ -63,22 +77,17 @@ class NormalMethod(ABC):
         self.cfg: EstimatorConfig = core.cfg
 
     @abstractmethod
-    def normal_force(
-        self, f_s: np.ndarray, v_hat: np.ndarray, speed: float, moving: bool,
-        in_trace: bool, loaded: bool,
-    ) -> np.ndarray:  # fmt: skip
+    def normal_force(self, t: Tick) -> np.ndarray:
         """The force vector [N, world] whose direction is the raw normal this tick."""
 
-    def update(
-        self, state: RobotState, status: ControllerStatus | None, f_s: np.ndarray,
-        n_raw: np.ndarray, f_n: float, moving: bool, loaded: bool, in_trace: bool,
-    ) -> Estimate:  # fmt: skip
+    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
         """Algorithm 1's estimate: the raw normal low-passed (``filter``), updated in the
         trace while moving with a valid force once mu is learnt, an outlier dropped."""
         core, cfg = self.core, self.cfg
         valid = False
-        if not in_trace:
-            core.hold_reference(status)
+        loaded, moving = t.loaded, t.moving
+        if not t.in_trace:
+            core.hold_reference(t.status)
             core.s1 = core.n_hat.copy()
             core.s2 = core.n_hat.copy()
         elif not loaded or min(core.count, cfg.window) < core.warmup:
@@ -97,7 +106,7 @@ class NormalMethod(ABC):
             valid = True
         else:
             core.rejected += 1  # an outlier (impact, edge): dropped
-        return core.estimate(state, n_raw, f_s, f_n, valid)
+        return core.estimate(t.state, n_raw, t.f_s, f_n, valid)
 
     holds_when_static: ClassVar[bool] = True  # at rest the estimate is held (step 6)
 
@@ -106,20 +115,18 @@ class NormalMethod(ABC):
 class Algorithm1(NormalMethod):
     """Algorithm 1 as written: the friction force -mu_bar ||f_perp|| v/||v|| removed."""
 
-    def normal_force(
-        self, f_s: np.ndarray, v_hat: np.ndarray, speed: float, moving: bool,
-        in_trace: bool, loaded: bool,
-    ) -> np.ndarray:  # fmt: skip
-        if not moving:
+    def normal_force(self, t: Tick) -> np.ndarray:
+        f_s = t.f_s
+        if not t.moving:
             return f_s  # step 6; the gate in update keeps it from tilting the estimate
         core = self.core
         core.mu_bar = core.window_mean()
-        u = v_hat / speed
+        u = t.v_hat / t.speed
         f_v = float(np.dot(f_s, u))
         f_perp = f_s - f_v * u
         f_perp_norm = float(norm3(f_perp))
         f_tau = -core.mu_bar * f_perp_norm * u
-        if in_trace and loaded and f_perp_norm > 1e-9:
+        if t.in_trace and t.loaded and f_perp_norm > 1e-9:
             core.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
             core.push(core.mu_k)
         return f_s - f_tau
@@ -131,21 +138,19 @@ class Tangent(NormalMethod):
 
     needs_mu = False
 
-    def normal_force(
-        self, f_s: np.ndarray, v_hat: np.ndarray, speed: float, moving: bool,
-        in_trace: bool, loaded: bool,
-    ) -> np.ndarray:  # fmt: skip
-        if not moving:
+    def normal_force(self, t: Tick) -> np.ndarray:
+        f_s = t.f_s
+        if not t.moving:
             return f_s
         # The contact point's velocity lies in the tangent plane and Coulomb friction acts
         # along it: the force with its component along the slip removed is normal to the
         # surface whatever mu is (and whatever bias is left along the slip).
         core = self.core
-        u = v_hat / speed
+        u = t.v_hat / t.speed
         f_v = float(np.dot(f_s, u))
         f_n_vec = f_s - f_v * u
         f_perp_norm = float(norm3(f_n_vec))
-        if in_trace and loaded and f_perp_norm > 1e-9:
+        if t.in_trace and t.loaded and f_perp_norm > 1e-9:
             core.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
             core.push(core.mu_k)
             core.mu_bar = core.window_mean()
@@ -159,11 +164,8 @@ class Raw(NormalMethod):
     needs_mu = False
     holds_when_static = False
 
-    def normal_force(
-        self, f_s: np.ndarray, v_hat: np.ndarray, speed: float, moving: bool,
-        in_trace: bool, loaded: bool,
-    ) -> np.ndarray:  # fmt: skip
-        return f_s
+    def normal_force(self, t: Tick) -> np.ndarray:
+        return t.f_s
 
 
 @register("model")
@@ -186,12 +188,10 @@ class ModelResidual(Algorithm1):
         tau = self.cfg.residual_tau
         self._alpha_dev = core.dt / (tau + core.dt) if tau > 0 else 1.0
 
-    def update(
-        self, state: RobotState, status: ControllerStatus | None, f_s: np.ndarray,
-        n_raw: np.ndarray, f_n: float, moving: bool, loaded: bool, in_trace: bool,
-    ) -> Estimate:  # fmt: skip
+    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
         core, cfg = self.core, self.cfg
-        phase = status.phase if status is not None else "approach"
+        state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
+        loaded, moving = t.loaded, t.moving
         n_nom = status.n_nom if status is not None else core.n_hat
         valid = False
         if phase == "press" and loaded:
@@ -262,12 +262,10 @@ class PoseFit(Algorithm1):
         q_wp, m_wp = srf.closest_point_normal_wp(srf.to_wp(p))
         return srf.to_base(q_wp), srf.R_base_wp @ m_wp
 
-    def update(
-        self, state: RobotState, status: ControllerStatus | None, f_s: np.ndarray,
-        n_raw: np.ndarray, f_n: float, moving: bool, loaded: bool, in_trace: bool,
-    ) -> Estimate:  # fmt: skip
+    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
         core, cfg = self.core, self.cfg
-        phase = status.phase if status is not None else "approach"
+        state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
+        loaded, moving = t.loaded, t.moving
         valid = False
         if status is None or phase not in ("press", "trace", "retract"):
             self._A[:] = 0.0
