@@ -1,9 +1,10 @@
 """robot_sim node: the simulated robot behind the robot interface (Zenoh I/O and the clock).
 
 Lockstep: tick k+1 is simulated only after the command for tick k arrived. While waiting,
-state k is re-published every ``RESEND_S`` (a peer that joined late still gets it; peers treat
-a repeated tick idempotently). No command for ``run.lockstep_timeout`` ends the node with an
-error: simulated time stands still meanwhile, so the arm never moves on an old command.
+state k is re-published by the heartbeat thread (``NodeBase.resend``: a peer that joined
+late still gets it; peers treat a repeated tick idempotently). No command for
+``run.lockstep_timeout`` ends the node with an error: simulated time stands still
+meanwhile, so the arm never moves on an old command.
 
 Real-time: ticks at ``run.dt`` by the wall clock; the newest command wins; a command older
 than ``robot.command_timeout`` is replaced by zero velocity (logged once per episode); ticks
@@ -29,7 +30,7 @@ from services.robot_sim.core import SimCore
 
 log = logging.getLogger(__name__)
 
-RESEND_S = 0.2
+WATCHDOG_S = 0.2  # lockstep: how often the watchdog looks for progress
 # the services whose session closing stops the arm at once in real time (their liveliness
 # token goes when their links close: a killed process; a pause keeps it, the command and
 # estimate timeouts catch that); a dashboard or any viewer may come and go
@@ -50,7 +51,6 @@ class SimNode(NodeBase):
         self.late_ticks = 0
         self.stale_events = 0
         self.max_ticks = int(round(cfg.scenario.run.max_time / cfg.scenario.run.dt))
-        self._truth = b""
         self.failure = ""  # why robot_sim ended the run (saved in its summary)
         # per tick: state(k) published, command(k) received [ns]: the State -> Command latency
         self.timing = Timing(("state_out", "command_in", "late"))
@@ -109,12 +109,13 @@ class SimNode(NodeBase):
             self.record.append(state)  # sent: a stop meanwhile cannot lose one others saw
         self._t_put = time.time_ns()
         self.pub_state.put(state)
-        self._truth = self.core.truth().encode()  # kept for the watchdog's re-sends
+        truth = self.core.truth().encode()
         if self.record is not None:  # the truth for the samples
-            self.record.append(self._truth)
+            self.record.append(truth)
         self.tele_state(tick, state)
-        self.tele_truth(tick, self._truth)
-        self.pub_truth.put(self._truth)
+        self.tele_truth(tick, truth)
+        self.pub_truth.put(truth)
+        self.resend = ((self.pub_state, state), (self.pub_truth, truth))
         self.last_tick = tick
 
     def run(self) -> int:
@@ -142,12 +143,11 @@ class SimNode(NodeBase):
             )  # fmt: skip
 
     def run_lockstep(self) -> int:
-        """Block on the command channel; a watchdog thread re-sends and times out."""
+        """Block on the command channel; a watchdog thread times out."""
         commands = self.commands
         assert commands is not None
         timeout = self.cfg.scenario.run.lockstep_timeout
         self._progress = time.monotonic()
-        self._payload_lock = threading.Lock()
         self._failure: str | None = None
         watchdog = threading.Thread(target=self._lockstep_watchdog, args=(timeout,), daemon=True)
         self.publish()
@@ -164,11 +164,10 @@ class SimNode(NodeBase):
             t_cmd = time.time_ns()
             if self.core.tick == 0:
                 self._loop_t0 = time.monotonic()  # lockstep time runs from the first command
-            with self._payload_lock:
-                self.timing.add(self.core.tick, self._t_put, t_cmd, 0)
-                self.core.step(cmd.dq)
-                self.publish()
-                self._progress = time.monotonic()
+            self.timing.add(self.core.tick, self._t_put, t_cmd, 0)
+            self.core.step(cmd.dq)
+            self.publish()
+            self._progress = time.monotonic()
             self._check_stopped()
         self.dropped = commands.dropped
         if self._failure:
@@ -193,9 +192,9 @@ class SimNode(NodeBase):
         return 0
 
     def _lockstep_watchdog(self, timeout: float) -> None:
-        """Re-send the current state every RESEND_S while no command comes (a late joiner
-        still gets it); after ``timeout`` s end the node with an error."""
-        while not self.stop_event.wait(RESEND_S):
+        """No command for ``timeout`` s: end the node with an error (the state is re-sent
+        meanwhile by the heartbeat thread, as every node's last outputs are)."""
+        while not self.stop_event.wait(WATCHDOG_S):
             idle = time.monotonic() - self._progress
             if idle > timeout:
                 self._failure = f"lockstep: no command for tick {self.core.tick} within {timeout} s"
@@ -204,10 +203,6 @@ class SimNode(NodeBase):
                 self.stop_event.set()
                 os.kill(os.getpid(), signal.SIGTERM)
                 return
-            if idle > RESEND_S:
-                with self._payload_lock:
-                    self.pub_state.put(self._state().encode())
-                    self.pub_truth.put(self._truth)
 
     def _on_phase(self, sample: zenoh.Sample) -> None:
         try:
