@@ -339,11 +339,13 @@ def main() -> None:
             f"{g('force_error_rms_n', '.4f')} | {g('lateral_error_rms_mm', '.4f')} | "
             f"{g('no_contact_ticks', 'd')} |"
         )
+    gap = rows[0].get("command_gap_max_ms")
+    age = rows[0].get("estimate_age_max_ticks")
     say(
         f"\nclean run: force RMS {clean.get('force_error_rms_n')}, lateral RMS "
         f"{clean.get('lateral_error_rms_mm')}, late commands {clean.get('late_commands')}, "
-        f"oldest estimate taken {rows[0].get('estimate_age_max_ticks')} ticks, longest gap "
-        f"between commands {rows[0].get('command_gap_max_ms', float('nan')):.2f} ms"
+        f"oldest estimate taken {'n/a (no timing)' if age is None else f'{age} ticks'}, "
+        f"longest gap between commands {'n/a (no timing)' if gap is None else f'{gap:.2f} ms'}"
     )
 
 

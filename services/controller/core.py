@@ -496,8 +496,11 @@ class ControllerCore:
         t = self._elapsed(tick)
         if t >= 0.5 * cfg.tare_time:
             self._tare.add(state.wrench_s, state.tip_rot_w)
-        settled = self._tare.standard_error <= cfg.tare_tolerance or t >= cfg.tare_time_max
-        if t >= cfg.tare_time and self._tare.count > 0 and settled:
+        if (
+            t >= cfg.tare_time
+            and self._tare.count > 0
+            and (t >= cfg.tare_time_max or self._tare.standard_error <= cfg.tare_tolerance)
+        ):
             self.offset_s = self._tare.offset_s
             self.force_noise = self._tare.force_noise
             self._enter("seek", tick)
