@@ -41,6 +41,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_sim.py
 	$(PY) benchmarks/bench_parts.py
 	$(PY) benchmarks/bench_loop.py
+	$(PY) benchmarks/bench_floor.py
 	$(PY) benchmarks/bench_dashboard.py
 	$(PY) benchmarks/bench_envelope.py
 	$(PY) benchmarks/bench_speed.py

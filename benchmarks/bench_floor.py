@@ -1,0 +1,511 @@
+"""Benchmark: the floor of the per-tick chain on this machine, without forcetrace's code.
+
+The services' loop (issue 8) is State(k) -> controller -> Command(k) -> robot steps, with the
+estimator beside it (State(k) and Status(k-1) in, Estimate(k) out, the controller waiting for
+Estimate(k-1) in lockstep). This script runs that exact message pattern between separate
+Python processes over Zenoh with the services' transport settings (peer mesh on loopback,
+low-latency transport, no QoS, the same payload sizes, the controller pinned to a CPU of
+its own as the launcher does), but each process's work is a busy loop of a given length
+instead of MuJoCo, Pinocchio and msgpack. With the work set to what the services' cores
+take in-process (measured here first, in the same run: ``--measure``), it gives the best a
+Python-and-Zenoh loop of this shape can do on this machine; with zero work, the cost of the
+messages and wake-ups alone.
+
+    .venv/bin/python benchmarks/bench_floor.py            # ~2 min
+    .venv/bin/python benchmarks/bench_floor.py --ticks 20000
+
+Prints, per variant, the lockstep tick time and real-time factor, and in real time (1 kHz by
+the wall clock, the command due before the next tick) the State -> Command latency p50/p99
+and the share of late commands, next to the targets (RTF >= 2; p99 <= 500 us, <= 10 late
+ticks per 10^5).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import deque
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import zenoh  # noqa: E402
+
+from common.transport import ZenohArgs, free_port, make_config  # noqa: E402
+
+STATE_BYTES, COMMAND_BYTES, STATUS_BYTES, ESTIMATE_BYTES = 589, 140, 900, 260
+SPIN_S = 0.002  # the services' run.spin_wait (lockstep receivers on the chain)
+
+
+def out(*parts: str) -> None:
+    sys.stdout.write("".join(parts) + "\n")
+    sys.stdout.flush()
+
+
+def busy(us: float) -> None:
+    """Burn ``us`` microseconds of CPU (stands for a core's compute)."""
+    if us <= 0:
+        return
+    t_end = time.perf_counter_ns() + int(us * 1e3)
+    while time.perf_counter_ns() < t_end:
+        pass
+
+
+def recv_spin(sub, spin_s: float):  # type: ignore[no-untyped-def]
+    """Poll for ``spin_s`` (yielding), then block: the services' Channel.recv."""
+    t_end = time.perf_counter() + spin_s
+    while time.perf_counter() < t_end:
+        s = sub.try_recv()
+        if s is not None:
+            return s
+        os.sched_yield()
+    return sub.recv()
+
+
+def mesh_up(session, ns: str, role: str, roles: list[str]) -> None:  # type: ignore[no-untyped-def]
+    """Return once this process has heard every other role over its direct link (so the
+    links are up, and the subscriptions declared before them have arrived); keep saying hello
+    a while longer so the others hear this one too."""
+    pub = session.declare_publisher(f"{ns}/hello/{role}")
+    sub = session.declare_subscriber(f"{ns}/hello/*", zenoh.handlers.FifoChannel(1024))
+    want = set(roles) - {role}
+    seen: set[str] = set()
+    t_all = None
+    while t_all is None or time.monotonic() - t_all < 0.2:
+        pub.put(b"1")
+        time.sleep(0.01)
+        while (s := sub.try_recv()) is not None:
+            seen.add(str(s.key_expr).rsplit("/", 1)[-1])
+        if t_all is None and want <= seen:
+            t_all = time.monotonic()
+
+
+def announce(ready, sub) -> object:  # type: ignore[no-untyped-def]
+    """Say 'ready' every 20 ms until the first state arrives (a put before the link is up is
+    lost); return that first sample."""
+    while True:
+        ready.put(b"1")
+        t_end = time.monotonic() + 0.02
+        while time.monotonic() < t_end:
+            s = sub.try_recv()
+            if s is not None:
+                return s
+            time.sleep(0.001)
+
+
+def tick_of(sample) -> int:  # type: ignore[no-untyped-def]
+    return int.from_bytes(sample.payload.to_bytes()[:8], "little")
+
+
+def payload(tick: int, size: int) -> bytes:
+    return tick.to_bytes(8, "little") + bytes(size - 8)
+
+
+def recv_exact(sock, n: int) -> bytes:  # type: ignore[no-untyped-def]
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = sock.recv(n - len(buf))
+        if not chunk:
+            raise ConnectionError("closed")
+        buf += chunk
+    return bytes(buf)
+
+
+def socket_main(role: str, spec: dict) -> None:
+    """The same pattern (2 processes) over one plain TCP connection, no Zenoh: what the OS
+    and Python alone cost on this machine."""
+    import socket
+    import threading
+
+    port, n, work = spec["ports"]["sim"], spec["ticks"], spec["work"]
+    realtime = spec["mode"] == "realtime"
+    if role == "sock-ctl":
+        if spec["pin"]:
+            os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+        for _ in range(500):
+            try:
+                sock = socket.create_connection(("127.0.0.1", port))
+                break
+            except OSError:
+                time.sleep(0.01)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        for _ in range(n):
+            k = int.from_bytes(recv_exact(sock, STATE_BYTES)[:8], "little")
+            busy(work["ctl"])
+            sock.sendall(payload(k, COMMAND_BYTES))
+        sock.close()
+        return
+    if spec["pin"]:
+        cpus = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, set(cpus[:-1]) or set(cpus))
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.1", port))
+    srv.listen(1)
+    sock, _ = srv.accept()
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    lat, late, got, puts = [], 0, {}, {}
+    t0 = time.perf_counter()
+    if not realtime:
+        for k in range(n):
+            t_put = time.time_ns()
+            sock.sendall(payload(k, STATE_BYTES))
+            recv_exact(sock, COMMAND_BYTES)
+            lat.append(time.time_ns() - t_put)
+            busy(work["sim"])
+    else:
+
+        def reader() -> None:
+            try:
+                for _ in range(n):
+                    k = int.from_bytes(recv_exact(sock, COMMAND_BYTES)[:8], "little")
+                    got[k] = time.time_ns()
+            except (ConnectionError, OSError):
+                pass
+
+        th = threading.Thread(target=reader, daemon=True)
+        th.start()
+        next_t = time.monotonic()
+        for k in range(n):
+            while time.monotonic() < next_t - 2e-4:
+                time.sleep(max(next_t - 2e-4 - time.monotonic(), 0))
+            while time.monotonic() < next_t:
+                os.sched_yield()
+            if k > 0 and (k - 1) not in got:
+                late += 1
+            busy(work["sim"])
+            puts[k] = time.time_ns()
+            sock.sendall(payload(k, STATE_BYTES))
+            next_t += 1e-3
+        th.join(timeout=1.0)
+        lat = [got[k] - puts[k] for k in puts if k in got]
+    wall = time.perf_counter() - t0
+    lat.sort()
+    result = {
+        "tick_us": 1e6 * wall / n, "p50_us": lat[len(lat) // 2] / 1e3,
+        "p99_us": lat[int(0.99 * len(lat))] / 1e3, "late": late, "ticks": n,
+    }  # fmt: skip
+    Path(spec["out"]).write_text(json.dumps(result))
+    sock.close()
+
+
+def role_main(role: str, spec: dict) -> None:
+    if role.startswith("sock-"):
+        socket_main(role, spec)
+        return
+    ports = spec["ports"]
+    others = [f"tcp/127.0.0.1:{p}" for r, p in ports.items() if r != role]
+    args = ZenohArgs(listen=(f"tcp/127.0.0.1:{ports[role]}",), connect=tuple(others))
+    if role == "est" and spec["est_cpu"].endswith("nice"):
+        os.setpriority(os.PRIO_PROCESS, 0, 19)
+    if (role == "ctl" or (role == "est" and spec["est_cpu"].startswith("ctl"))) and spec["pin"]:
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+    elif spec["pin"]:
+        cpus = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, set(cpus[:-1]) or set(cpus))
+    session = zenoh.open(make_config(args))
+    ns = spec["ns"]
+    work = spec["work"]
+    n = spec["ticks"]
+    realtime = spec["mode"] == "realtime"
+    with_est = spec["estimator"]
+    ready = session.declare_publisher(f"{ns}/ready/{role}")
+    roles = ["sim", "ctl", "est"] if with_est else ["sim", "ctl"]
+    if role == "sim":
+        pub = session.declare_publisher(f"{ns}/state", express=True)
+        arrivals: deque = deque()
+        if realtime:
+            sub = session.declare_subscriber(
+                f"{ns}/command", lambda s: arrivals.append((time.time_ns(), tick_of(s)))
+            )
+        else:
+            sub = session.declare_subscriber(f"{ns}/command", zenoh.handlers.FifoChannel(4096))
+        peers = session.declare_subscriber(f"{ns}/ready/*", zenoh.handlers.FifoChannel(64))
+        mesh_up(session, ns, role, roles)
+        want = {"ctl", "est"} if with_est else {"ctl"}
+        seen: set[str] = set()
+        while seen != want:  # every peer's subscriptions are up
+            s = peers.recv()
+            seen.add(str(s.key_expr).rsplit("/", 1)[-1])
+        time.sleep(0.5)
+        lat, late = [], 0
+        t0 = time.perf_counter()
+        if not realtime:
+            for k in range(n):
+                t_put = time.time_ns()
+                pub.put(payload(k, STATE_BYTES))
+                busy(work["sim_after"])  # the truth, the record: after the state went out
+                while True:
+                    s = recv_spin(sub, SPIN_S)
+                    if tick_of(s) == k:
+                        break
+                lat.append(time.time_ns() - t_put)
+                busy(work["sim"])  # the step and the next state
+        else:
+            next_t = time.monotonic()
+            puts: dict[int, int] = {}
+            got: dict[int, int] = {}
+            for k in range(n):
+                while time.monotonic() < next_t - 2e-4:
+                    time.sleep(max(next_t - 2e-4 - time.monotonic(), 0))
+                while time.monotonic() < next_t:
+                    os.sched_yield()
+                while arrivals:
+                    t_arr, kk = arrivals.popleft()
+                    got[kk] = t_arr
+                if k > 0 and (k - 1) not in got:
+                    late += 1
+                busy(work["sim"])
+                puts[k] = time.time_ns()
+                pub.put(payload(k, STATE_BYTES))
+                busy(work["sim_after"])
+                next_t += 1e-3
+            time.sleep(0.05)
+            while arrivals:
+                t_arr, kk = arrivals.popleft()
+                got[kk] = t_arr
+            lat = [got[k] - puts[k] for k in puts if k in got]
+        wall = time.perf_counter() - t0
+        lat.sort()
+        result = {
+            "tick_us": 1e6 * wall / n,
+            "p50_us": lat[len(lat) // 2] / 1e3,
+            "p99_us": lat[int(0.99 * len(lat))] / 1e3,
+            "late": late,
+            "ticks": n,
+        }
+        Path(spec["out"]).write_text(json.dumps(result))
+        session.close()
+        return
+    if role == "ctl":
+        sub = session.declare_subscriber(f"{ns}/state", zenoh.handlers.RingChannel(16))
+        est = session.declare_subscriber(f"{ns}/estimate", zenoh.handlers.RingChannel(16))
+        pub_cmd = session.declare_publisher(f"{ns}/command", express=True)
+        pub_status = session.declare_publisher(f"{ns}/status", express=True)
+        spin = SPIN_S  # also in real time: the floor, with the controller on its own CPU
+        est_tick = -1
+        mesh_up(session, ns, role, roles)
+        first = announce(ready, sub)
+        while True:
+            s, first = (first, None) if first is not None else (recv_spin(sub, spin), None)
+            k = tick_of(s)
+            if with_est and not realtime and k > 0:
+                while est_tick < k - 1:  # (est "after": Estimate(k-1) from Status(k-1))
+                    est_tick = max(est_tick, tick_of(recv_spin(est, 0.0)))
+            busy(work["ctl"])
+            pub_cmd.put(payload(k, COMMAND_BYTES))
+            busy(work["ctl_after"])  # the status's encoding, the record
+            pub_status.put(payload(k, STATUS_BYTES))
+            if k == n - 1:
+                break
+        time.sleep(0.3)
+        session.close()
+        return
+    if role == "est" and spec["estimator"] == "after":
+        # fed by the controller's status only (it would carry the state's readings)
+        status = session.declare_subscriber(f"{ns}/status", zenoh.handlers.RingChannel(16))
+        pub = session.declare_publisher(f"{ns}/estimate", express=True)
+        mesh_up(session, ns, role, roles)
+        first = announce(ready, status)
+        while True:
+            s, first = (first, None) if first is not None else (status.recv(), None)
+            k = tick_of(s)
+            busy(work["est"])
+            pub.put(payload(k, ESTIMATE_BYTES))
+            if k == n - 1:
+                break
+        time.sleep(0.3)
+        session.close()
+        return
+    if role == "est":
+        sub = session.declare_subscriber(f"{ns}/state", zenoh.handlers.RingChannel(16))
+        status = session.declare_subscriber(f"{ns}/status", zenoh.handlers.RingChannel(16))
+        pub = session.declare_publisher(f"{ns}/estimate", express=True)
+        st_tick = -1
+        mesh_up(session, ns, role, roles)
+        first = announce(ready, sub)
+        while True:
+            s, first = (first, None) if first is not None else (sub.recv(), None)
+            k = tick_of(s)
+            if not realtime and k > 0:
+                while st_tick < k - 1:
+                    st_tick = max(st_tick, tick_of(status.recv()))
+            busy(work["est"])
+            pub.put(payload(k, ESTIMATE_BYTES))
+            if k == n - 1:
+                break
+        time.sleep(0.3)
+        session.close()
+
+
+def run_variant(
+    mode: str, work: dict, estimator: bool | str, ticks: int, pin: bool = True, est_cpu: str = ""
+) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = {
+            "ports": {r: free_port() for r in ("sim", "ctl", "est")},
+            "ns": f"floor/{os.getpid()}/{time.time_ns()}",
+            "work": work, "ticks": ticks, "mode": mode, "estimator": estimator,
+            "pin": pin, "out": str(Path(tmp) / "out.json"), "est_cpu": est_cpu,
+        }  # fmt: skip
+        if estimator is False or estimator == "socket":
+            del spec["ports"]["est"]
+        sock = estimator == "socket"
+        roles = ["sock-ctl"] if sock else ["ctl", "est"] if estimator else ["ctl"]
+        procs = [
+            subprocess.Popen([sys.executable, __file__, "--role", r, "--spec", json.dumps(spec)])
+            for r in roles
+        ]
+        sim = subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                "--role",
+                "sock-sim" if sock else "sim",
+                "--spec",
+                json.dumps(spec),
+            ]
+        )
+        try:
+            rc = sim.wait(timeout=60 + ticks * 0.005)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            rc = -1
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        if rc != 0:
+            raise SystemExit(f"bench_floor: the sim process failed (rc {rc})")
+        return json.loads(Path(spec["out"]).read_text())
+
+
+def measure_cores() -> dict:
+    """The services' cores in-process on dome_arc: median us per tick (ControllerCore.step,
+    EstimatorCore.update, SimCore.step + state/truth encoding)."""
+    import numpy as np
+
+    from common.config import load_scenario
+    from services.cli import execute_run
+    from services.controller.core import ControllerCore
+    from services.estimator.core import EstimatorCore
+    from services.robot_sim.core import SimCore
+
+    ts: dict[str, list[int]] = {"ctl": [], "est": [], "sim": []}
+
+    def wrap(cls: type, name: str, key: str) -> None:
+        f = getattr(cls, name)
+
+        def g(*a, **k):  # type: ignore[no-untyped-def]
+            t0 = time.perf_counter_ns()
+            r = f(*a, **k)
+            ts[key].append(time.perf_counter_ns() - t0)
+            return r
+
+        g.__wrapped__ = f  # type: ignore[attr-defined]
+        setattr(cls, name, g)
+
+    wrap(ControllerCore, "step", "ctl")
+    wrap(EstimatorCore, "update", "est")
+    wrap(SimCore, "step", "sim")
+    with tempfile.TemporaryDirectory() as tmp:
+        m = execute_run(load_scenario("dome_arc"), Path(tmp) / "r", inprocess=True).metrics
+    for cls, name in ((ControllerCore, "step"), (EstimatorCore, "update"), (SimCore, "step")):
+        setattr(cls, name, getattr(cls, name).__wrapped__)
+    out = {k: float(np.median(v)) / 1e3 for k, v in ts.items()}
+    out["rtf"] = float(m["realtime_factor"])
+    return out
+
+
+def services(reps: int) -> tuple[float, float, float, float]:
+    """The services themselves on dome_arc (no dashboard, as the floor has none): lockstep
+    real-time factor; real time p50, p99 [us] and late commands per 10^5 ticks."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_loop import distributed
+
+    ls = [distributed("dome_arc", [], {}) for _ in range(reps)]
+    rt = [distributed("dome_arc", ["mode=realtime"], {}) for _ in range(reps)]
+    late = sum(m["late_commands"] for m in rt) / sum(m["total_ticks"] for m in rt) * 1e5
+    return (
+        statistics.median(m["realtime_factor"] for m in ls),
+        statistics.median(m["latency_p50_us"] for m in rt),
+        statistics.median(m["latency_p99_us"] for m in rt),
+        late,
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--role", default=None)
+    ap.add_argument("--spec", default=None)
+    ap.add_argument("--ticks", type=int, default=10000)
+    ap.add_argument("--reps", type=int, default=2)
+    args = ap.parse_args()
+    if args.role:
+        role_main(args.role, json.loads(args.spec))
+        return
+    cores = measure_cores()
+    # message handling around each core, measured separately (encode/decode ~7-14 us each)
+    codec = 25.0
+    work_real = {
+        "sim": cores["sim"] + codec, "sim_after": 10.0, "ctl": cores["ctl"] + codec,
+        "ctl_after": 15.0, "est": cores["est"] + codec,
+    }  # fmt: skip
+    zero = dict.fromkeys(work_real, 0.0)
+    rtf_ip = cores.pop("rtf")
+    out(
+        "in-process medians on dome_arc [us]: "
+        + ", ".join(f"{k} {v:.0f}" for k, v in cores.items())
+        + f"; in-process chain (sim + controller + estimator) {sum(cores.values()):.0f} us a "
+        f"tick; in-process real-time factor {rtf_ip:.2f} (50 % of it: {rtf_ip / 2:.2f})"
+    )
+    variants = [
+        ("2 processes, one plain TCP socket (no Zenoh), no work", zero, "socket"),
+        ("2 processes, no work", zero, False),
+        ("2 processes, the cores' work", work_real, False),
+        ("3 processes (estimator beside), no work", zero, True),
+        ("3 processes (estimator beside), the cores' work", work_real, True),
+        ("3 processes, estimator at nice 19", work_real, True, "nice"),
+        (
+            "3 processes, estimator on Status(k) only, on the controller's CPU",
+            work_real,
+            "after",
+            "ctl",
+        ),
+    ]
+    out()
+    out("| variant | lockstep tick [us] | lockstep RTF | real time p50 [us] | p99 [us] | "
+          "late per 10^5 |")  # fmt: skip
+    out("|---|---|---|---|---|---|")
+    for name, work, est, *cpu in variants:
+        ec = cpu[0] if cpu else ""
+        ls = [run_variant("lockstep", work, est, args.ticks, est_cpu=ec) for _ in range(args.reps)]
+        rt = [run_variant("realtime", work, est, args.ticks, est_cpu=ec) for _ in range(args.reps)]
+        tick = statistics.median(r["tick_us"] for r in ls)
+        late = sum(r["late"] for r in rt) / sum(r["ticks"] for r in rt) * 1e5
+        out(
+            f"| {name} | {tick:.0f} | {1000 / tick:.2f} | "
+            f"{statistics.median(r['p50_us'] for r in rt):.0f} | "
+            f"{statistics.median(r['p99_us'] for r in rt):.0f} | {late:.0f} |",
+        )
+    rtf, p50, p99, late = services(args.reps)
+    out(
+        f"| the services (forcetrace run dome_arc, no dashboard) | {1000 / rtf:.0f} | "
+        f"{rtf:.2f} | {p50:.0f} | {p99:.0f} | {late:.0f} |"
+    )
+    out(
+        "\ntargets: lockstep RTF >= 2 and >= 50 % of in-process; real time p99 <= 500 us, "
+        "<= 10 late per 10^5"
+    )
+
+
+if __name__ == "__main__":
+    main()
