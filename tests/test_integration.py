@@ -336,7 +336,11 @@ def test_realtime_run_keeps_the_clock() -> None:
     # robot's own ticks: the samples keep only the ticks the controller answered)
     sim_ticks = json.loads((out / "records" / "robot_sim.json").read_text())["ticks"]
     assert 0 <= m["late_commands"] < sim_ticks, (m, sim_ticks)
-    assert 0 <= m["late_burst_max"] < 100, m  # robot.max_late ends the run at 100
+    # a burst of late commands (each one tick late) is a delay the robot rides out; only a
+    # run of robot.max_late ticks with no new command at all stops it (not a timing bound:
+    # bursts of 36-1,005 ticks were seen on this machine on a slow day, the run still ok)
+    assert 0 <= m["late_burst_max"] <= m["late_commands"], m
+    assert m["status"] == "ok", m
     assert 0 < m["latency_p50_us"] <= m["latency_p99_us"] <= m["latency_max_us"], m
     assert m["ahead_commands"] == 0 and m["dropped_commands"] == 0, m
 
