@@ -164,20 +164,28 @@ def sweeps(base: dict[str, Any], quick: bool) -> list[tuple[str, list[str]]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--random", type=int, default=50, help="random scenarios (seeds 0..N-1)")
+    ap.add_argument(
+        "--first-seed", type=int, default=0,
+        help="random seeds from this one on (50 and up were never looked at while tuning)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--random-only", action="store_true", help="only the random scenarios (no built-ins)"
+    )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a third of the sweeps, 6 random")
     args = ap.parse_args()
     n_random = 6 if args.quick else args.random
     jobs: list[tuple[str, dict[str, Any], list[str]]] = []
-    for i, name in enumerate(BUILTINS + REAL):
+    builtins = [] if args.random_only else BUILTINS + REAL
+    for i, name in enumerate(builtins):
         data = realistic(name, 100 + i)
         for variant, ov in VARIANTS.items():
             jobs.append((f"{name} / {variant}", data, ov))
     base = _load("dome_real")
-    for label, ov in sweeps(base, args.quick):
+    for label, ov in [] if args.random_only else sweeps(base, args.quick):
         for variant in ("estimate", "nominal", "fixed"):
             jobs.append((f"dome_real {label} / {variant}", base, [*ov, *VARIANTS[variant]]))
-    for seed in range(n_random):
+    for seed in range(args.first_seed, args.first_seed + n_random):
         data = random_scenario_dict(seed)
         jobs.append((f"random {seed} ({data['workpiece']['kind']}, {data['path']['kind']})",
                      data, VARIANTS["estimate"]))  # fmt: skip
@@ -185,11 +193,19 @@ def main() -> None:
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows = list(pool.map(run_one, jobs, chunksize=1))
     wall = time.perf_counter() - t0
-    n_b = len(BUILTINS + REAL) * len(VARIANTS)
+    n_b = len(builtins) * len(VARIANTS)
     n_s = len(rows) - n_b - n_random
     sys.stdout.write(table(rows[:n_b], "Built-in scenarios under a realistic cell") + "\n")
     sys.stdout.write(table(rows[n_b : n_b + n_s], "One factor at a time (dome_real)") + "\n")
     rnd = rows[n_b + n_s :]
+    # the random ones that miss, one line each (the table above has them all)
+    for r in rnd:
+        if not within_targets(r):
+            why = r.get("refused") or r.get("failure") or ", ".join(
+                f"{k} {r[k]:.4g}" for k, t in TARGETS.items()
+                if isinstance(r.get(k), float) and r[k] > t
+            )  # fmt: skip
+            sys.stdout.write(f"miss: {r['label']}: {why}\n")
     sys.stdout.write(table(rnd, f"{n_random} random scenarios (estimate)") + "\n")
     refused = sum(1 for r in rnd if r.get("refused"))
     failed = sum(1 for r in rnd if r.get("failure"))
@@ -204,7 +220,7 @@ def main() -> None:
         + f", contact lost {lost}\n"
     )
     # the nominal baseline where the part is turned >= 2 deg: dome_real and plate_real
-    for name in REAL:
+    for name in [n for n in REAL if n in builtins]:
         est = next(r for r in rows if r["label"] == f"{name} / estimate")
         nom = next(r for r in rows if r["label"] == f"{name} / nominal")
         ratios = [
