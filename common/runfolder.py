@@ -283,6 +283,18 @@ def write_run_folder(
     (out / "metrics.json").write_text(text + "\n")
 
 
+def write_refused_folder(out: Path, reason: str, scenario: Scenario | None = None) -> None:
+    """The run folder of a run refused before anything started (exit 2): ``metrics.json``
+    with ``status`` "refused" and the reason, and the scenario when it loaded (a path out of
+    reach, a bad credentials directory); no samples. Batch tools read every run the same way."""
+    out.mkdir(parents=True, exist_ok=True)
+    if scenario is not None:
+        (out / "scenario.toml").write_text(scenario_to_toml(scenario))
+    metrics = {"status": "refused", "failure": reason.split("\n", 1)[0], "exit_code": 2}
+    text = json.dumps(metrics, indent=2, sort_keys=True, allow_nan=False)
+    (out / "metrics.json").write_text(text + "\n")
+
+
 def json_safe(obj: Any) -> Any:
     """NaN and Inf become null (metrics.json is strict JSON: no NaN literals)."""
     if isinstance(obj, float) and not math.isfinite(obj):

@@ -30,6 +30,7 @@ from common.runfolder import (
     compute_metrics,
     format_metric,
     samples_columns,
+    write_refused_folder,
     write_run_folder,
 )
 from common.security import SERVICE_ROLES
@@ -165,13 +166,24 @@ def _summary(m: dict[str, Any]) -> str:
 
 # --------------------------------------------------------------------------------------------
 def cmd_run(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario, args.set)
+    try:
+        scenario = load_scenario(args.scenario, args.set)
+    except ConfigError as exc:  # refused before anything starts: exit 2, the folder says why
+        out = Path(args.out) if args.out else default_out(Path(args.scenario).stem)
+        write_refused_folder(out, str(exc))
+        _out(f"run folder: {out}")
+        raise
     out = Path(args.out) if args.out else default_out(scenario.name)
-    outcome = execute_run(
-        scenario, out, inprocess=args.inprocess, namespace=args.namespace,
-        zargs=zenoh_args_from(args), log_level=args.service_log_level,
-        dashboard=_dashboard_flags(args, out), remote=tuple(args.remote),
-    )  # fmt: skip
+    try:
+        outcome = execute_run(
+            scenario, out, inprocess=args.inprocess, namespace=args.namespace,
+            zargs=zenoh_args_from(args), log_level=args.service_log_level,
+            dashboard=_dashboard_flags(args, out), remote=tuple(args.remote),
+        )  # fmt: skip
+    except (ConfigError, PathError) as exc:  # a path out of reach, bad credentials
+        write_refused_folder(out, str(exc), scenario)
+        _out(f"run folder: {out}")
+        raise
     _finish_report(out, args)
     _out(f"{scenario.name}: {_summary(outcome.metrics)}")
     _out(f"run folder: {out}")

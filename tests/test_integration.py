@@ -202,11 +202,28 @@ def test_bad_scenario_exits_2_naming_the_key(tmp_path: Path) -> None:
     res = cli("run", str(bad), "--out", str(tmp_path / "out"))
     assert res.returncode == 2
     assert "workpiece.friction" in res.stderr and "must be in [0.0, 2.0]" in res.stderr
-    assert not (tmp_path / "out").exists()  # nothing started
+    # nothing started, but the run folder says so and why (valid JSON), and nothing else
+    m = metrics(tmp_path / "out")
+    assert m["status"] == "refused" and m["exit_code"] == 2, m
+    assert "workpiece.friction" in m["failure"], m
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["metrics.json"]
     res = cli("run", "plate_line", "--set", "path.spede=0.01", "--out", str(tmp_path / "o2"))
     assert res.returncode == 2 and "path.spede" in res.stderr
+    assert "path.spede" in metrics(tmp_path / "o2")["failure"]
     res = cli("run", "plate_line", "--set", "path.end=[0.5, 0.0]", "--out", str(tmp_path / "o3"))
     assert res.returncode == 2 and "off the plane surface" in res.stderr
+    assert "off the plane surface" in metrics(tmp_path / "o3")["failure"]
+    # a path the arm cannot reach is refused by the planner: the scenario is kept with it
+    res = cli(
+        "run", "plate_line", "--set", "workpiece.position=[0.95, 0.0, 0.10]",
+        "--out", str(tmp_path / "o4"),
+    )  # fmt: skip
+    assert res.returncode == 2 and "out of the arm's reach" in res.stderr, res.stderr
+    m = metrics(tmp_path / "o4")
+    assert m["status"] == "refused" and "out of the arm's reach" in m["failure"], m
+    assert (tmp_path / "o4" / "scenario.toml").exists() and not (
+        tmp_path / "o4" / "samples.csv"
+    ).exists()
 
 
 def _procs_with(marker: str) -> list[int]:
