@@ -32,7 +32,8 @@ from typing import Any
 import numpy as np
 
 from common.config import load_scenario
-from common.errors import ConfigError, ForcetraceError
+from common.errors import ConfigError, ForcetraceError, PathError
+from common.runfolder import write_refused_folder
 
 log = logging.getLogger(__name__)
 
@@ -142,12 +143,16 @@ def run_point(scenario: str, base: list[str], point: Point, out: str | None) -> 
     row: dict[str, Any] = {"index": point.index, **{f"set:{k}": v for k, v in point.values.items()}}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(out) if out else Path(tmp) / "run"
+        sc = None
         try:
             sc = load_scenario(scenario, [*base, *point.overrides()])
             outcome = execute_run(sc, folder, inprocess=True)
             row["metrics"] = outcome.metrics
             row["status"] = outcome.metrics.get("status", "failed")
             row["error"] = outcome.metrics.get("failure") or ""
+        except (ConfigError, PathError) as exc:  # refused before it starts, as `run` does
+            write_refused_folder(folder, str(exc), sc)
+            row.update(status="refused", error=str(exc).split("\n", 1)[0], metrics={})
         except ForcetraceError as exc:
             row.update(status="failed", error=str(exc).split("\n", 1)[0], metrics={})
         except Exception as exc:  # a bug in a point must not end the sweep

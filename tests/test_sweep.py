@@ -112,3 +112,20 @@ def test_a_local_pool_and_a_local_ray_instance_give_identical_rows(tmp_path: Pat
     ).read_bytes()
     assert len(_rows(tmp_path / "pool")) == 4
     assert (tmp_path / "ray" / "runs" / "0003" / "samples.csv").is_file()  # sent back by Ray
+
+
+def test_a_refused_point_is_a_row_with_its_reason_and_its_folder(tmp_path: Path) -> None:
+    import json
+
+    from services.sweep import Point, run_point
+
+    # a value the scenario refuses (below the force range), and a part out of the arm's
+    # reach (the planner refuses it): neither runs, each says why, as `forcetrace run` does
+    bad = run_point("plate_line", [], Point(0, {"task.force": 0.01}), str(tmp_path / "a"))
+    assert bad["status"] == "refused" and "task.force" in bad["error"], bad
+    far = ["workpiece.position=[0.95, 0.0, 0.10]"]
+    out = run_point("plate_line", far, Point(1, {"task.force": 2.0}), str(tmp_path / "b"))
+    assert out["status"] == "refused" and "out of the arm's reach" in out["error"], out
+    m = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert m["status"] == "refused" and m["exit_code"] == 2
+    assert (tmp_path / "b" / "scenario.toml").is_file()
