@@ -210,9 +210,21 @@ def _metrics_table(runs: list[Run]) -> str:
     return "\n".join(lines)
 
 
+def _refused(folder: Path) -> str | None:
+    """The reason of a run refused before it started (its metrics.json says so), else None."""
+    try:
+        m = json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return str(m.get("failure")) if isinstance(m, dict) and m.get("status") == "refused" else None
+
+
 def write_report(folder: Path, compare: bool = False) -> Path:
     """Write plots/ and report.md into ``folder`` (a run or a compare folder)."""
     folder = Path(folder)
+    refused = _refused(folder)
+    if refused is not None:
+        raise ForcetraceError(f"{folder}: the run was refused before it started ({refused})")
     if (folder / "samples.csv").is_file():
         runs = [Run(folder)]
     else:

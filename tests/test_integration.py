@@ -221,9 +221,10 @@ def test_bad_scenario_exits_2_naming_the_key(tmp_path: Path) -> None:
     assert res.returncode == 2 and "out of the arm's reach" in res.stderr, res.stderr
     m = metrics(tmp_path / "o4")
     assert m["status"] == "refused" and "out of the arm's reach" in m["failure"], m
-    assert (tmp_path / "o4" / "scenario.toml").exists() and not (
-        tmp_path / "o4" / "samples.csv"
-    ).exists()
+    assert (tmp_path / "o4" / "scenario.toml").exists()
+    assert not (tmp_path / "o4" / "samples.csv").exists()
+    res = cli("report", str(tmp_path / "o4"))  # a report names the refusal instead
+    assert res.returncode == 1 and "refused before it started" in res.stderr, res.stderr
 
 
 def _procs_with(marker: str) -> list[int]:
