@@ -366,6 +366,19 @@ class RobotConfig:
                f"must be an integer in [1, 100000], got {self.max_late!r}")  # fmt: skip
         _check_joint_limits(self.q0)
 
+    def force_limit(self, task_force: float) -> float:
+        """The robot's own contact force limit [N] for a task pressing ``task_force``:
+        ``max_force``, or (0: auto) above the controller's own limit, max(3 f, f + 5) + 3 N;
+        never above ``force_cap``."""
+        auto = max(3.0 * task_force, task_force + 5.0) + 3.0
+        return min(self.max_force or auto, self.force_cap)
+
+
+# The first contact (seek -> press) peaks at up to this multiple of task.force (measured on
+# plate_line: 1.17 at 3 N, 1.19 at 10 N, 1.38 at 20 N, 1.37 at 30 N, 1.30 at 38 N): a force
+# whose peak would reach the robot's limit is refused before the run, not failed at contact.
+CONTACT_PEAK = 1.4
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -551,6 +564,15 @@ class Scenario:
         _choice("mode", self.mode, MODES)
         _in_range("seed", self.seed, 0, 2**32 - 1)
         self.world.apply(self.workpiece)  # a bad merged part is refused when loading
+        f = self.task.force
+        limit = self.robot.force_limit(f)
+        _check(
+            "task.force", CONTACT_PEAK * f <= limit,
+            f"{f:g} N leaves too little margin below the robot's force limit {limit:g} N "
+            f"(robot.max_force, robot.force_cap): the first contact peaks at up to "
+            f"{CONTACT_PEAK:g} x task.force; at most {limit / CONTACT_PEAK:.1f} N, or raise "
+            "robot.force_cap (and robot.max_force if set)",
+        )  # fmt: skip
 
     @property
     def world_workpiece(self) -> WorkpieceConfig:

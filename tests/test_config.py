@@ -110,3 +110,15 @@ def test_each_kind_owns_its_keys() -> None:
     real = load_scenario("plate_line", ["world.kind=sine", "world.amplitude=0.003"])
     assert real.workpiece.kind == "plane"
     assert real.world_workpiece.params == SineParams(size=(0.2, 0.2), amplitude=0.003)
+
+
+def test_a_force_whose_contact_peak_would_reach_the_robots_limit_is_refused() -> None:
+    # the first contact peaks at up to 1.4 x task.force (38 N against the 50 N cap measured
+    # 49.2 N; 42 N and 45 N tripped the robot's limit at contact): refused before the run
+    with pytest.raises(ConfigError, match=r"task\.force.*at most 35\.7 N.*robot\.force_cap"):
+        load_scenario("plate_line", ["task.force=38"])
+    assert load_scenario("plate_line", ["task.force=35"]).task.force == 35.0
+    # a higher cap admits it; an explicit low robot.max_force bounds it
+    assert load_scenario("plate_line", ["task.force=45", "robot.force_cap=80"]).task.force == 45
+    with pytest.raises(ConfigError, match="task.force"):
+        load_scenario("plate_line", ["task.force=3", "robot.max_force=4"])

@@ -38,9 +38,8 @@ class ActuatorGuard:
     box; ``check`` returns why a limit is exceeded ("" while none is)."""
 
     def __init__(self, scenario: Scenario, tip_start_w: np.ndarray) -> None:
-        rc, f = scenario.robot, scenario.task.force
-        auto = max(3.0 * f, f + 5.0) + 3.0  # above the controller's own limit
-        self.max_force = min(rc.max_force or auto, rc.force_cap)
+        rc = scenario.robot
+        self.max_force = rc.force_limit(scenario.task.force)  # above the controller's own
         lo, hi = Surface(scenario.workpiece).extent_base()
         lo, hi = np.minimum(lo, tip_start_w), np.maximum(hi, tip_start_w)
         self.box_lo = lo - rc.workspace_margin
