@@ -378,6 +378,7 @@ class RobotConfig:
 # plate_line: 1.17 at 3 N, 1.19 at 10 N, 1.38 at 20 N, 1.37 at 30 N, 1.30 at 38 N): a force
 # whose peak would reach the robot's limit is refused before the run, not failed at contact.
 CONTACT_PEAK = 1.4
+AUTO_MAX_TIME_BASE = 60.0  # s: run.max_time = 0 gives this plus the trace's own limit
 
 
 @dataclass(frozen=True)
@@ -526,7 +527,10 @@ class EstimatorConfig:
 @dataclass(frozen=True)
 class RunConfig:
     dt: float = 0.001  # s, control and simulation period
-    max_time: float = 60.0  # s of simulated time before the run is cut
+    # s of simulated time before the run is cut; 0 (the default): 60 s for the approach, tare,
+    # seek, press and retract plus the trace's own limit (1.2 x its planned duration +
+    # controller.trace_time_margin), so a long path is never cut by a fixed default
+    max_time: float = 0.0
     lockstep_timeout: float = 10.0  # s of wall time a lockstep peer may stay silent
     # s the per-tick chain's receivers in lockstep (the controller's state input, robot_sim's
     # command input) poll (yielding the CPU) before they block; 0: block at once. A
@@ -537,7 +541,8 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         _in_range("run.dt", self.dt, 1e-4, 0.01)
-        _in_range("run.max_time", self.max_time, 0.001, 3600.0)
+        _check("run.max_time", self.max_time == 0.0 or 0.001 <= self.max_time <= 86400.0,
+               f"must be 0 (auto) or in [0.001, 86400.0] s, got {self.max_time}")  # fmt: skip
         _in_range("run.lockstep_timeout", self.lockstep_timeout, 0.1, 600.0)
         _in_range("run.spin_wait", self.spin_wait, 0.0, 0.1)
 
@@ -581,6 +586,20 @@ class Scenario:
 
     def replace(self, **changes: Any) -> Scenario:
         return dataclasses.replace(self, **changes)
+
+    def max_time_for(self, trace_s: float) -> float:
+        """``run.max_time`` [s], or its automatic value for a trace planned to take
+        ``trace_s`` (see RunConfig.max_time)."""
+        if self.run.max_time > 0.0:
+            return self.run.max_time
+        return AUTO_MAX_TIME_BASE + 1.2 * trace_s + self.controller.trace_time_margin
+
+    def resolved(self, trace_s: float) -> Scenario:
+        """This scenario with ``run.max_time`` resolved for a trace of ``trace_s``."""
+        if self.run.max_time > 0.0:
+            return self
+        run = dataclasses.replace(self.run, max_time=round(self.max_time_for(trace_s), 3))
+        return dataclasses.replace(self, run=run)
 
 
 # --------------------------------------------------------------------------------------------

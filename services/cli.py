@@ -88,6 +88,7 @@ def execute_run(
 
     # a bad path is rejected here, before any process starts
     planned_core = PlannerCore(scenario)
+    scenario = scenario.resolved(planned_core.path.duration)  # run.max_time = 0: from the plan
     log.info("planner: %s", planned_core.path.speed_note)
     planned = planned_core.path.to_msg()
     failure: str | None = None

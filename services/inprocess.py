@@ -47,6 +47,7 @@ def run_failure(status: ControllerStatus | None, max_time: float) -> str | None:
 
 def run_inprocess(scenario: Scenario) -> RunResult:
     planner = PlannerCore(scenario)
+    scenario = scenario.resolved(planner.path.duration)  # run.max_time = 0: from the plan
     path = planner.path.to_msg()
     sim = SimCore(scenario)
     est = EstimatorCore(scenario.estimator, scenario.probe, scenario.run.dt, scenario.workpiece)

@@ -122,3 +122,21 @@ def test_a_force_whose_contact_peak_would_reach_the_robots_limit_is_refused() ->
     assert load_scenario("plate_line", ["task.force=45", "robot.force_cap=80"]).task.force == 45
     with pytest.raises(ConfigError, match="task.force"):
         load_scenario("plate_line", ["task.force=3", "robot.max_force=4"])
+
+
+def test_run_max_time_is_automatic_unless_set() -> None:
+    from services.planner.core import PlannerCore
+
+    # the default (0) gives 60 s for the other phases plus the trace's own limit, so a slow
+    # or long path is not cut by a fixed default (dome_arc at 2 mm/s: ~55 s of trace, which
+    # the old fixed 60 s cut at 92 % coverage; with this it completes, README)
+    sc = load_scenario("dome_arc", ["path.speed=0.002"])
+    assert sc.run.max_time == 0.0
+    trace = PlannerCore(sc).path.duration
+    assert trace > 50.0
+    got = sc.resolved(trace).run.max_time
+    assert got == pytest.approx(60.0 + 1.2 * trace + sc.controller.trace_time_margin, abs=1e-3)
+    explicit = load_scenario("dome_arc", ["path.speed=0.002", "run.max_time=4"])
+    assert explicit.resolved(trace).run.max_time == 4.0  # set by the user: kept, cut there
+    with pytest.raises(ConfigError, match="run.max_time"):
+        load_scenario("dome_arc", ["run.max_time=-1"])

@@ -50,7 +50,13 @@ class SimNode(NodeBase):
         self.dropped = 0
         self.late_ticks = 0
         self.stale_events = 0
-        self.max_ticks = int(round(cfg.scenario.run.max_time / cfg.scenario.run.dt))
+        sc = cfg.scenario
+        if sc.run.max_time == 0.0:  # auto, and not resolved by a launcher: from the plan
+            from services.planner.core import PlannerCore
+
+            sc = sc.resolved(PlannerCore(sc).path.duration)
+        self.max_time = sc.run.max_time
+        self.max_ticks = int(round(self.max_time / sc.run.dt))
         self.failure = ""  # why robot_sim ended the run (saved in its summary)
         # per tick: state(k) published, command(k) received [ns]: the State -> Command latency
         self.timing = Timing(("state_out", "command_in", "late"))
@@ -184,10 +190,7 @@ class SimNode(NodeBase):
     def _end_of_time(self) -> int:
         """The loop left: if run.max_time was reached, that is a failure of the run."""
         if self.core.tick >= self.max_ticks and not self.stop_event.is_set():
-            self.failure = (
-                f"run.max_time ({self.cfg.scenario.run.max_time:g} s) reached before the trace "
-                "was done"
-            )
+            self.failure = f"run.max_time ({self.max_time:g} s) reached before the trace was done"
             raise ServiceError(self.failure)
         return 0
 
