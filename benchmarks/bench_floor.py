@@ -108,6 +108,32 @@ def payload(tick: int, size: int) -> bytes:
     return tick.to_bytes(8, "little") + bytes(size - 8)
 
 
+def pin_cpu(own_cpu: bool) -> None:
+    """The controller's CPU (the last one) for ``own_cpu``, the others otherwise, as the
+    launcher's default affinity; set before the session opens, so Zenoh's threads follow."""
+    cpus = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpus[-1]} if own_cpu else (set(cpus[:-1]) or set(cpus)))
+
+
+def wait_tick(next_t: float) -> None:
+    """Sleep to 0.2 ms before ``next_t`` (monotonic), then poll: robot_sim's wait_until."""
+    while time.monotonic() < next_t - 2e-4:
+        time.sleep(max(next_t - 2e-4 - time.monotonic(), 0))
+    while time.monotonic() < next_t:
+        os.sched_yield()
+
+
+def write_result(spec: dict, lat_ns: list[int], wall_s: float, late: int) -> None:
+    """The sim side's figures: tick time, State -> Command latency p50/p99, late commands."""
+    n = spec["ticks"]
+    lat = sorted(lat_ns)
+    result = {
+        "tick_us": 1e6 * wall_s / n, "p50_us": lat[len(lat) // 2] / 1e3,
+        "p99_us": lat[int(0.99 * len(lat))] / 1e3, "late": late, "ticks": n,
+    }  # fmt: skip
+    Path(spec["out"]).write_text(json.dumps(result))
+
+
 def recv_exact(sock, n: int) -> bytes:  # type: ignore[no-untyped-def]
     buf = bytearray()
     while len(buf) < n:
@@ -126,9 +152,9 @@ def socket_main(role: str, spec: dict) -> None:
 
     port, n, work = spec["ports"]["sim"], spec["ticks"], spec["work"]
     realtime = spec["mode"] == "realtime"
+    if spec["pin"]:
+        pin_cpu(role == "sock-ctl")
     if role == "sock-ctl":
-        if spec["pin"]:
-            os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
         for _ in range(500):
             try:
                 sock = socket.create_connection(("127.0.0.1", port))
@@ -142,9 +168,6 @@ def socket_main(role: str, spec: dict) -> None:
             sock.sendall(payload(k, COMMAND_BYTES))
         sock.close()
         return
-    if spec["pin"]:
-        cpus = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, set(cpus[:-1]) or set(cpus))
     srv = socket.socket()
     srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     srv.bind(("127.0.0.1", port))
@@ -174,10 +197,7 @@ def socket_main(role: str, spec: dict) -> None:
         th.start()
         next_t = time.monotonic()
         for k in range(n):
-            while time.monotonic() < next_t - 2e-4:
-                time.sleep(max(next_t - 2e-4 - time.monotonic(), 0))
-            while time.monotonic() < next_t:
-                os.sched_yield()
+            wait_tick(next_t)
             if k > 0 and (k - 1) not in got:
                 late += 1
             busy(work["sim"])
@@ -186,13 +206,7 @@ def socket_main(role: str, spec: dict) -> None:
             next_t += 1e-3
         th.join(timeout=1.0)
         lat = [got[k] - puts[k] for k in puts if k in got]
-    wall = time.perf_counter() - t0
-    lat.sort()
-    result = {
-        "tick_us": 1e6 * wall / n, "p50_us": lat[len(lat) // 2] / 1e3,
-        "p99_us": lat[int(0.99 * len(lat))] / 1e3, "late": late, "ticks": n,
-    }  # fmt: skip
-    Path(spec["out"]).write_text(json.dumps(result))
+    write_result(spec, lat, time.perf_counter() - t0, late)
     sock.close()
 
 
@@ -205,11 +219,8 @@ def role_main(role: str, spec: dict) -> None:
     args = ZenohArgs(listen=(f"tcp/127.0.0.1:{ports[role]}",), connect=tuple(others))
     if role == "est" and spec["est_cpu"].endswith("nice"):
         os.setpriority(os.PRIO_PROCESS, 0, 19)
-    if (role == "ctl" or (role == "est" and spec["est_cpu"].startswith("ctl"))) and spec["pin"]:
-        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
-    elif spec["pin"]:
-        cpus = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, set(cpus[:-1]) or set(cpus))
+    if spec["pin"]:
+        pin_cpu(role == "ctl" or (role == "est" and spec["est_cpu"].startswith("ctl")))
     session = zenoh.open(make_config(args))
     ns = spec["ns"]
     work = spec["work"]
@@ -253,10 +264,7 @@ def role_main(role: str, spec: dict) -> None:
             puts: dict[int, int] = {}
             got: dict[int, int] = {}
             for k in range(n):
-                while time.monotonic() < next_t - 2e-4:
-                    time.sleep(max(next_t - 2e-4 - time.monotonic(), 0))
-                while time.monotonic() < next_t:
-                    os.sched_yield()
+                wait_tick(next_t)
                 while arrivals:
                     t_arr, kk = arrivals.popleft()
                     got[kk] = t_arr
@@ -272,16 +280,7 @@ def role_main(role: str, spec: dict) -> None:
                 t_arr, kk = arrivals.popleft()
                 got[kk] = t_arr
             lat = [got[k] - puts[k] for k in puts if k in got]
-        wall = time.perf_counter() - t0
-        lat.sort()
-        result = {
-            "tick_us": 1e6 * wall / n,
-            "p50_us": lat[len(lat) // 2] / 1e3,
-            "p99_us": lat[int(0.99 * len(lat))] / 1e3,
-            "late": late,
-            "ticks": n,
-        }
-        Path(spec["out"]).write_text(json.dumps(result))
+        write_result(spec, lat, time.perf_counter() - t0, late)
         session.close()
         return
     if role == "ctl":
@@ -308,25 +307,16 @@ def role_main(role: str, spec: dict) -> None:
         time.sleep(0.3)
         session.close()
         return
-    if role == "est" and spec["estimator"] == "after":
-        # fed by the controller's status only (it would carry the state's readings)
-        status = session.declare_subscriber(f"{ns}/status", zenoh.handlers.RingChannel(16))
-        pub = session.declare_publisher(f"{ns}/estimate", express=True)
-        mesh_up(session, ns, role, roles)
-        first = announce(ready, status)
-        while True:
-            s, first = (first, None) if first is not None else (status.recv(), None)
-            k = tick_of(s)
-            busy(work["est"])
-            pub.put(payload(k, ESTIMATE_BYTES))
-            if k == n - 1:
-                break
-        time.sleep(0.3)
-        session.close()
-        return
     if role == "est":
-        sub = session.declare_subscriber(f"{ns}/state", zenoh.handlers.RingChannel(16))
+        # "after": fed by the controller's Status(k) only (it would carry the state's
+        # readings); otherwise State(k), with Status(k-1) awaited in lockstep
+        after = spec["estimator"] == "after"
         status = session.declare_subscriber(f"{ns}/status", zenoh.handlers.RingChannel(16))
+        sub = (
+            status
+            if after
+            else session.declare_subscriber(f"{ns}/state", zenoh.handlers.RingChannel(16))
+        )
         pub = session.declare_publisher(f"{ns}/estimate", express=True)
         st_tick = -1
         mesh_up(session, ns, role, roles)
@@ -334,7 +324,7 @@ def role_main(role: str, spec: dict) -> None:
         while True:
             s, first = (first, None) if first is not None else (sub.recv(), None)
             k = tick_of(s)
-            if not realtime and k > 0:
+            if not after and not realtime and k > 0:
                 while st_tick < k - 1:
                     st_tick = max(st_tick, tick_of(status.recv()))
             busy(work["est"])

@@ -587,19 +587,13 @@ class Scenario:
     def replace(self, **changes: Any) -> Scenario:
         return dataclasses.replace(self, **changes)
 
-    def max_time_for(self, trace_s: float) -> float:
-        """``run.max_time`` [s], or its automatic value for a trace planned to take
-        ``trace_s`` (see RunConfig.max_time)."""
-        if self.run.max_time > 0.0:
-            return self.run.max_time
-        return AUTO_MAX_TIME_BASE + 1.2 * trace_s + self.controller.trace_time_margin
-
     def resolved(self, trace_s: float) -> Scenario:
-        """This scenario with ``run.max_time`` resolved for a trace of ``trace_s``."""
+        """This scenario with ``run.max_time`` = 0 (auto) resolved for a trace planned to take
+        ``trace_s`` (see RunConfig.max_time); a value the user set is kept."""
         if self.run.max_time > 0.0:
             return self
-        run = dataclasses.replace(self.run, max_time=round(self.max_time_for(trace_s), 3))
-        return dataclasses.replace(self, run=run)
+        auto = AUTO_MAX_TIME_BASE + 1.2 * trace_s + self.controller.trace_time_margin
+        return dataclasses.replace(self, run=dataclasses.replace(self.run, max_time=round(auto, 3)))
 
 
 # --------------------------------------------------------------------------------------------

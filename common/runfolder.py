@@ -279,6 +279,11 @@ def write_run_folder(
     (out / "scenario.toml").write_text(scenario_to_toml(scenario))
     samples.write_csv(out / "samples.csv")
     np.savez(out / "path.npz", points=path.points, normals=path.normals, s=path.s)
+    write_metrics(out, metrics)
+
+
+def write_metrics(out: Path, metrics: dict[str, Any]) -> None:
+    """``metrics.json``: strict JSON (NaN and Inf as null), keys sorted."""
     text = json.dumps(json_safe(metrics), indent=2, sort_keys=True, allow_nan=False)
     (out / "metrics.json").write_text(text + "\n")
 
@@ -290,9 +295,7 @@ def write_refused_folder(out: Path, reason: str, scenario: Scenario | None = Non
     out.mkdir(parents=True, exist_ok=True)
     if scenario is not None:
         (out / "scenario.toml").write_text(scenario_to_toml(scenario))
-    metrics = {"status": "refused", "failure": reason.split("\n", 1)[0], "exit_code": 2}
-    text = json.dumps(metrics, indent=2, sort_keys=True, allow_nan=False)
-    (out / "metrics.json").write_text(text + "\n")
+    write_metrics(out, {"status": "refused", "failure": reason.split("\n", 1)[0], "exit_code": 2})
 
 
 def json_safe(obj: Any) -> Any:

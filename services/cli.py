@@ -86,8 +86,12 @@ def execute_run(
     """Run one scenario (distributed unless ``inprocess``) and write its run folder."""
     from services.planner.core import PlannerCore
 
-    # a bad path is rejected here, before any process starts
-    planned_core = PlannerCore(scenario)
+    # a bad path is rejected here, before any process starts (exit 2: the folder says why)
+    try:
+        planned_core = PlannerCore(scenario)
+    except PathError as exc:
+        write_refused_folder(out, str(exc), scenario)
+        raise
     scenario = scenario.resolved(planned_core.path.duration)  # run.max_time = 0: from the plan
     log.info("planner: %s", planned_core.path.speed_note)
     planned = planned_core.path.to_msg()
@@ -115,6 +119,9 @@ def execute_run(
             previous[sig] = signal.signal(sig, on_signal)
         try:
             res = launcher.run(planned)
+        except ConfigError as exc:  # bad credentials: refused before any process starts
+            write_refused_folder(out, str(exc), scenario)
+            raise
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
@@ -181,8 +188,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             zargs=zenoh_args_from(args), log_level=args.service_log_level,
             dashboard=_dashboard_flags(args, out), remote=tuple(args.remote),
         )  # fmt: skip
-    except (ConfigError, PathError) as exc:  # a path out of reach, bad credentials
-        write_refused_folder(out, str(exc), scenario)
+    except (ConfigError, PathError):  # refused (execute_run wrote the folder): say where
         _out(f"run folder: {out}")
         raise
     _finish_report(out, args)

@@ -151,7 +151,8 @@ def run_point(scenario: str, base: list[str], point: Point, out: str | None) -> 
             row["status"] = outcome.metrics.get("status", "failed")
             row["error"] = outcome.metrics.get("failure") or ""
         except (ConfigError, PathError) as exc:  # refused before it starts, as `run` does
-            write_refused_folder(folder, str(exc), sc)
+            if sc is None:  # the scenario itself (execute_run writes the folder otherwise)
+                write_refused_folder(folder, str(exc))
             row.update(status="refused", error=str(exc).split("\n", 1)[0], metrics={})
         except ForcetraceError as exc:
             row.update(status="failed", error=str(exc).split("\n", 1)[0], metrics={})
