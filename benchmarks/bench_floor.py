@@ -419,17 +419,15 @@ def services(reps: int) -> tuple[float, float, float, float]:
     """The services themselves on dome_arc (no dashboard, as the floor has none): lockstep
     real-time factor; real time p50, p99 [us] and late commands per 10^5 ticks."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from bench_loop import distributed
+    from bench_loop import distributed, med
 
     ls = [distributed("dome_arc", [], {}) for _ in range(reps)]
     rt = [distributed("dome_arc", ["mode=realtime"], {}) for _ in range(reps)]
+    bad = [f"{m.get('mode')}: {m.get('failure')}" for m in ls + rt if m.get("status") != "ok"]
+    if bad:  # a failed run's figures are not the services' speed: name it, print no number
+        raise SystemExit("bench_floor: a run of the services failed: " + "; ".join(bad))
     late = sum(m["late_commands"] for m in rt) / sum(m["total_ticks"] for m in rt) * 1e5
-    return (
-        statistics.median(m["realtime_factor"] for m in ls),
-        statistics.median(m["latency_p50_us"] for m in rt),
-        statistics.median(m["latency_p99_us"] for m in rt),
-        late,
-    )
+    return (med(ls, "realtime_factor"), med(rt, "latency_p50_us"), med(rt, "latency_p99_us"), late)
 
 
 def main() -> None:
