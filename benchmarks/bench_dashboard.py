@@ -37,7 +37,8 @@ import numpy as np  # noqa: E402
 
 from common.config import load_scenario  # noqa: E402
 from common.messages import GroundTruth  # noqa: E402
-from services.launcher import Launcher, read_record  # noqa: E402
+from common.records import read_record  # noqa: E402
+from forcetrace.launcher import Launcher  # noqa: E402
 
 SETTLE_S = 0.15  # s dropped at the start of each window (the switch itself)
 WARMUP_S = 6.0  # s of loop dropped at the start (the dashboard's imports and first frames)

@@ -71,7 +71,7 @@ def realistic(name: str, seed: int) -> dict[str, Any]:
 def run_one(job: tuple[str, dict[str, Any], list[str]]) -> dict[str, Any]:
     """One in-process run: its metrics, or why it was refused or failed."""
     from common.runfolder import compute_metrics, samples_columns
-    from services.inprocess import run_inprocess
+    from forcetrace.inprocess import run_inprocess
     from services.planner.core import PlannerCore
 
     label, data, overrides = job

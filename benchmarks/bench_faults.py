@@ -51,9 +51,9 @@ from common.messages import (  # noqa: E402
     JointVelocityCommand,
     PhaseChange,
 )
+from common.records import read_record  # noqa: E402
 from common.security import Secrets  # noqa: E402
 from common.transport import ZenohArgs, free_port, open_session  # noqa: E402
-from services.launcher import read_record  # noqa: E402
 from tests.test_security_run import Rogue  # noqa: E402
 
 SERVICES = ("controller", "estimator", "robot_sim", "planner")
@@ -106,7 +106,7 @@ def run_case(kind: str, target: str, auth: str, tmp: Path) -> dict:
     ns = f"bench-faults/{uuid.uuid4().hex[:8]}"
     ep = f"tcp/127.0.0.1:{free_port()}"
     out = tmp / f"{kind}-{target}".replace("/", "_")
-    cmd = [sys.executable, "-m", "services.cli", "run", *SCENARIO, "--out", str(out),
+    cmd = [sys.executable, "-m", "forcetrace", "run", *SCENARIO, "--out", str(out),
            "--namespace", ns, "--no-report", "--no-dashboard", "--auth", auth,
            "--listen", ep]  # fmt: skip
     env = dict(os.environ, RERUN_ANALYTICS="0")

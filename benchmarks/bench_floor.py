@@ -384,7 +384,7 @@ def measure_cores() -> dict:
     import numpy as np
 
     from common.config import load_scenario
-    from services.cli import execute_run
+    from forcetrace.run import execute_run
     from services.controller.core import ControllerCore
     from services.estimator.core import EstimatorCore
     from services.robot_sim.core import SimCore

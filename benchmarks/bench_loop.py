@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 from common.config import load_scenario  # noqa: E402
 from common.latency import format_budget, node_budget  # noqa: E402
 from common.runfolder import SUMMARY_METRICS, format_metric  # noqa: E402
-from services.cli import execute_run  # noqa: E402
+from forcetrace.run import execute_run  # noqa: E402
 
 BUILTINS = ["plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross"]
 

@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 from common import parts  # noqa: E402
 from common.config import load_scenario  # noqa: E402
 from common.runfolder import compute_metrics, samples_columns  # noqa: E402
-from services.inprocess import run_inprocess  # noqa: E402
+from forcetrace.inprocess import run_inprocess  # noqa: E402
 
 KEYS = (
     ("lateral_error_rms_mm", "lateral RMS [mm]", 0.1),

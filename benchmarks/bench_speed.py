@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from common.config import load_scenario  # noqa: E402
-from services.cli import execute_run  # noqa: E402
+from forcetrace.run import execute_run  # noqa: E402
 
 SCENARIOS = ["plate_line", "plate_sine_path", "sine_surface", "dome_arc", "cylinder_cross"]
 SPEEDS = [0.015, 0.05, 0.1]  # m/s

@@ -53,7 +53,7 @@ def main() -> None:
                 [
                     py,
                     "-m",
-                    "services.cli",
+                    "forcetrace",
                     "run",
                     args.scenario,
                     "--inprocess",
@@ -65,7 +65,7 @@ def main() -> None:
             for i in range(args.single)
         ]
         t1 = statistics.median(singles)
-        cmd = [py, "-m", "services.cli", "sweep", args.scenario, "--out", f"{tmp}/sweep",
+        cmd = [py, "-m", "forcetrace", "sweep", args.scenario, "--out", f"{tmp}/sweep",
                "--random", str(args.points), "--seed", "1"]  # fmt: skip
         for r in RANGES:
             cmd += ["--range", r]

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.errors import KinematicsError
-from common.geometry import Surface
 from common.kinematics import ArmKinematics
+from common.surfaces import Surface
 
 JOINT_SPEED_SHARE = 0.5  # of each joint's velocity limit, at the approach's peak
 CLEARANCE_VIA = 0.05  # m up the normal from the stand-off point: the via point

@@ -24,33 +24,24 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
+from common.surfaces import REGISTRY, make_shape
+from common.validate import (
+    PartParams,
+    Vec2,
+    Vec3,
+    _check,
+    _choice,
+    _in_range,
+    _non_negative,
+    _positive,
+)
 
 log = logging.getLogger(__name__)
-
-Vec2 = tuple[float, float]
-Vec3 = tuple[float, float, float]
 
 PATH_KINDS = ("line", "polyline", "sine", "raster", "csv")
 MODES = ("lockstep", "realtime")
 ESTIMATOR_METHODS = ("model", "fit", "friction", "tangent", "raw")
 NORMAL_SOURCES = ("estimate", "nominal", "fixed")
-
-
-def _check(key: str, ok: bool, message: str) -> None:
-    if not ok:
-        raise ConfigError(key, message)
-
-
-def _positive(key: str, value: float) -> None:
-    _check(key, math.isfinite(value) and value > 0.0, f"must be > 0, got {value!r}")
-
-
-def _non_negative(key: str, value: float) -> None:
-    _check(key, math.isfinite(value) and value >= 0.0, f"must be >= 0, got {value!r}")
-
-
-def _in_range(key: str, value: float, lo: float, hi: float) -> None:
-    _check(key, lo <= value <= hi, f"must be in [{lo}, {hi}], got {value!r}")
 
 
 # The Panda's joint position limits [rad] (example-robot-data URDF; checked against the
@@ -68,28 +59,11 @@ def _check_joint_limits(q0: tuple[float, ...]) -> None:
         )
 
 
-def _choice(key: str, value: str, choices: tuple[str, ...]) -> None:
-    _check(key, value in choices, f"must be one of {', '.join(map(repr, choices))}, got {value!r}")
-
-
-@dataclass(frozen=True)
-class PartParams:
-    """A kind's own ``[workpiece]`` keys: each kind's module (``common/surfaces``) defines a
-    frozen subclass, validated in its ``__post_init__`` with errors naming
-    ``workpiece.<key>``, and names it as its Shape's ``Params``."""
-
-    @classmethod
-    def keys(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(cls))
-
-
 PART_KEYS = ("kind", "position", "rpy", "friction")  # the keys every kind has
 
 
 def part_params_class(kind: str, prefix: str = "workpiece.") -> type[PartParams]:
     """The ``Params`` class of the registered kind ``kind`` (ConfigError naming the kind)."""
-    from common.surfaces import REGISTRY
-
     try:
         return REGISTRY[kind].Params
     except KeyError:
@@ -752,8 +726,6 @@ def _drop_other_kinds_keys(data: dict[str, Any], overrides: list[str]) -> None:
 def check_parts(scenario: Scenario) -> None:
     """Refuse, before anything starts, a part its kind cannot build (a mesh file missing,
     unreadable or without an upward face)."""
-    from common.surfaces import make_shape
-
     for key, part in (("workpiece", scenario.workpiece), ("world", scenario.world_workpiece)):
         try:
             make_shape(part)

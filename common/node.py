@@ -478,7 +478,7 @@ def tune_process(service: str) -> None:
 
 def pin_process(service: str) -> None:
     """Pin this process to the CPUs ``FORCETRACE_AFFINITY`` (``service:cpu+cpu,...``) gives
-    ``service`` (the launcher sets a default: services.launcher.default_affinity)."""
+    ``service`` (the launcher sets a default: forcetrace.launcher.default_affinity)."""
     spec = os.environ.get("FORCETRACE_AFFINITY", "")
     for item in filter(None, spec.split(",")):
         name, _, cpus = item.partition(":")
@@ -506,3 +506,17 @@ def serve(node: NodeBase) -> int:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         node.save_record()
         node.close()
+
+
+SLEEP_MARGIN_S = float(os.environ.get("FORCETRACE_SLEEP_MARGIN", "2e-4"))  # s polled before a tick
+
+
+def wait_until(t_mono: float) -> None:
+    """Sleep until ``time.monotonic()`` reaches ``t_mono``, the last SLEEP_MARGIN_S polled
+    (yielding the CPU): a sleep overshoots by 50-250 us on this kind of VM (p50-p99,
+    measured), a poll by ~0-100 us."""
+    delay = t_mono - time.monotonic() - SLEEP_MARGIN_S
+    if delay > 0:
+        time.sleep(delay)
+    while time.monotonic() < t_mono:
+        os.sched_yield()

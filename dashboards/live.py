@@ -26,10 +26,11 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from common.config import Scenario
-from common.geometry import Surface, angle_between_deg
+from common.geometry import angle_between_deg
 from common.kinematics import ArmKinematics, panda_description_dir
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
 from common.runfolder import lateral_error
+from common.surfaces import Surface
 
 log = logging.getLogger(__name__)
 

@@ -88,7 +88,7 @@ def part_patch(
     ``margin`` of the box lo..hi (the path's), or None when the part cannot be built here
     (a mesh file missing on this machine)."""
     from common.config import scenario_from_dict
-    from common.geometry import Surface
+    from common.surfaces import Surface
 
     try:
         sc = scenario_from_dict(scenario)

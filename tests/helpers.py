@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import Scenario, SensorConfig, WorkpieceConfig
-from common.geometry import Surface
 from common.kinematics import ArmKinematics
+from common.surfaces import Surface
 from services.robot_sim.core import SimCore
 
 

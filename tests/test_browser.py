@@ -39,7 +39,7 @@ def test_web_viewer_shows_the_live_run(tmp_path: Path) -> None:
     env = dict(os.environ, RERUN_ANALYTICS="0")
     auth = str(Secrets.create(tmp_path / "secrets").directory)
     run = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(tmp_path / "run"),
+        [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(tmp_path / "run"),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen", f"tcp/127.0.0.1:{zport}",
          "--auth", auth,
          # as the demo: real time (no polling receivers: the browser needs the CPU), ~60 s

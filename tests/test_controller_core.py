@@ -10,9 +10,10 @@ import pytest
 from common.approach import plan_approach
 from common.config import Scenario, SensorConfig, load_scenario
 from common.errors import KinematicsError
-from common.geometry import Surface, angle_between_deg, perpendicular_basis
+from common.geometry import angle_between_deg, perpendicular_basis
 from common.kinematics import ArmKinematics
 from common.messages import Estimate, RobotState, now_ns
+from common.surfaces import Surface
 from services.controller.core import ControllerCore
 from services.planner.core import PlannerCore
 from services.robot_sim.core import SimCore
@@ -201,7 +202,7 @@ def test_estimate_of_the_previous_tick_drives_the_same_trace() -> None:
     """The controller takes Estimate(k-1) (the estimator runs beside it): a whole in-process
     dome_arc run completes with the accuracy of the integration bar (3x measured)."""
     from common.runfolder import compute_metrics, samples_columns
-    from services.inprocess import run_inprocess
+    from forcetrace.inprocess import run_inprocess
 
     sc = load_scenario("dome_arc")
     res = run_inprocess(sc)

@@ -92,7 +92,7 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
     ns = f"ft-dk/{uuid.uuid4().hex}"
     out = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(out),
+        [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(out),
          "--namespace", ns, "--no-report", *SHORT],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -119,7 +119,7 @@ def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
     out = tmp_path / "run"
     auth = str(Secrets.create(tmp_path / "secrets").directory)  # the run's and the dashboard's
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(out),
+        [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(out),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen",
          f"tcp/127.0.0.1:{port}", "--auth", auth],  # still running when the dashboard joins
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

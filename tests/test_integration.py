@@ -32,7 +32,7 @@ BUILTINS = [
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, RERUN_ANALYTICS="0")
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, env=env, capture_output=True,
+        [sys.executable, "-m", "forcetrace", *args], cwd=ROOT, env=env, capture_output=True,
         text=True, timeout=timeout,
     )  # fmt: skip
 
@@ -236,7 +236,7 @@ def _procs_with(marker: str) -> list[int]:
             cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
-        if marker in cmd and "-m services." in cmd and "services.cli" not in cmd:
+        if marker in cmd and "-m services." in cmd and "forcetrace" not in cmd:
             pids.append(int(entry.name))
     return pids
 
@@ -245,7 +245,7 @@ def _start(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen[str], str, Pat
     ns = f"ft-sup/{uuid.uuid4().hex}"
     out = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "run", "dome_arc", "--out", str(out), "--no-report",
+        [sys.executable, "-m", "forcetrace", "run", "dome_arc", "--out", str(out), "--no-report",
          "--namespace", ns, *extra],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(os.environ, RERUN_ANALYTICS="0"),

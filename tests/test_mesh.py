@@ -18,8 +18,8 @@ import pytest
 from common import parts
 from common.config import Scenario, SensorConfig, WorkpieceConfig, load_scenario
 from common.errors import ConfigError
-from common.geometry import Surface, angle_between_deg
-from common.surfaces import make_shape
+from common.geometry import angle_between_deg
+from common.surfaces import Surface, make_shape
 from common.surfaces.mesh import MeshData
 from tests.helpers import Presser
 
@@ -75,7 +75,7 @@ def test_units_relative_files_and_refusals(tmp_path: Path) -> None:
         make_shape(_dome(str(tmp_path / "junk.stl")))
     # the CLI refuses it before anything starts: exit 2, the key named
     r = subprocess.run(
-        [sys.executable, "-m", "services.cli", "run", str(tmp_path / "s.toml"), "--inprocess",
+        [sys.executable, "-m", "forcetrace", "run", str(tmp_path / "s.toml"), "--inprocess",
          "--set", "workpiece.file=nope.stl", "--out", str(tmp_path / "run")],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip

@@ -133,7 +133,7 @@ def _raster(**kw: object) -> PathConfig:
 
 @pytest.mark.parametrize("direction", [0.0, 0.3, math.pi / 2, -1.0])
 def test_raster_lines_are_parallel_spaced_alternating_and_inside(direction: float) -> None:
-    from services.planner.core import raster_corners, raster_xy
+    from common.paths import raster_corners, raster_xy
 
     region = ((-0.03, -0.02), (0.03, 0.02))
     cfg = _raster(region=region, spacing=0.008, direction=direction)
@@ -169,7 +169,7 @@ def test_raster_region_and_spacing_are_validated() -> None:
         _raster(region=((0.03, 0.0), (-0.03, 0.02)))
     with pytest.raises(ConfigError, match="path.spacing"):
         _raster(spacing=0.0)
-    from services.planner.core import raster_corners
+    from common.paths import raster_corners
 
     with pytest.raises(PathError, match="narrower"):
         raster_corners(_raster(region=((-0.03, -0.001), (0.03, 0.001)), spacing=0.01))

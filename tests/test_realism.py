@@ -25,11 +25,12 @@ from common.config import (
 )
 from common.errors import ConfigError, KinematicsError, PathError
 from common.generate import random_scenario, random_scenario_dict
-from common.geometry import Surface, angle_between_deg, matrix_to_rpy, rpy_to_matrix
+from common.geometry import angle_between_deg, matrix_to_rpy, rpy_to_matrix
 from common.kinematics import ArmKinematics
 from common.runfolder import compute_metrics, lateral_error, samples_columns
+from common.surfaces import Surface
 from common.tool import Tare, ToolModel
-from services.inprocess import run_inprocess
+from forcetrace.inprocess import run_inprocess
 from services.planner.core import PlannerCore
 from services.robot_sim.core import SimCore
 from services.robot_sim.devices import CommandPath, FTSensorModel

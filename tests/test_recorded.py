@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from common.runfolder import read_samples_csv
-from services.export import SCHEMAS, quaternion, robot_states
+from forcetrace.export import SCHEMAS, quaternion, robot_states
 
 ROOT = Path(__file__).resolve().parent.parent
 TOPICS = {
@@ -62,7 +62,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, RERUN_ANALYTICS="0")
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, env=env, capture_output=True,
+        [sys.executable, "-m", "forcetrace", *args], cwd=ROOT, env=env, capture_output=True,
         text=True, timeout=300,
     )  # fmt: skip
 
@@ -170,7 +170,7 @@ def test_replay_from_the_exported_mcap_alone(recorded: Path, tmp_path: Path) -> 
     reproduces every recorded estimate; a log of JointState/WrenchStamped only is refused."""
     from mcap_ros2.writer import Writer
 
-    from services.export import SCHEMAS
+    from forcetrace.export import SCHEMAS
 
     mcap_file = tmp_path / "run.mcap"
     assert _cli("export", str(recorded), "--mcap", str(mcap_file)).returncode == 0
@@ -201,7 +201,7 @@ def _foreign_log(run: Path, file: Path, wrench_every: int = 2) -> int:
     topics are not written. Returns the number of joint states."""
     from mcap_ros2.writer import Writer
 
-    from services.export import JOINTS, SCHEMAS
+    from forcetrace.export import JOINTS, SCHEMAS
 
     states = robot_states(run)
     t0 = 1_765_000_000 * 10**9
@@ -237,7 +237,7 @@ def _rosbag2(run: Path, folder: Path) -> None:
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from services.export import JOINTS
+    from forcetrace.export import JOINTS
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     T = store.types
@@ -271,8 +271,8 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
     0.24); bounds 3x. Without --scenario it is refused, naming what it lacks. The same log
     as a rosbag2 folder (sqlite3 storage) gives the same estimates to the byte."""
     from common.messages import ControllerStatus, GroundTruth
+    from forcetrace.replay import _decode_all
     from services.replay.core import Recording
-    from services.replay.run import _decode_all
 
     log = tmp_path / "foreign.mcap"
     n = _foreign_log(recorded, log)

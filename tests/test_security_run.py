@@ -35,7 +35,7 @@ ACCURACY = (
 def _cli(*args: str, timeout: float = 300) -> subprocess.Popen[str]:
     env = dict(os.environ, RERUN_ANALYTICS="0")
     return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, env=env,
+        [sys.executable, "-m", "forcetrace", *args], cwd=ROOT, env=env,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 
@@ -203,7 +203,7 @@ def test_two_hosts_through_a_tls_router(two_hosts, tmp_path: Path) -> None:  # t
     ns = f"ft-2h/{uuid.uuid4().hex}"
     router_ep = f"tls/{IP_A}:7447"
     out = tmp_path / "run"
-    router = _in(host_a, "-m", "services.cli", "router", "--auth", auth, "--namespace", ns,
+    router = _in(host_a, "-m", "forcetrace", "router", "--auth", auth, "--namespace", ns,
                  "--listen", router_ep)  # fmt: skip
     procs = [router]
     try:
@@ -211,7 +211,7 @@ def test_two_hosts_through_a_tls_router(two_hosts, tmp_path: Path) -> None:  # t
         ctl = _in(host_a, "-m", "services.controller", "--scenario", "plate_line", *SHORT,
                   "--namespace", ns, "--auth", auth, "--connect", router_ep)  # fmt: skip
         procs.append(ctl)
-        run = _in(host_b, "-m", "services.cli", "run", "plate_line", "--out", str(out),
+        run = _in(host_b, "-m", "forcetrace", "run", "plate_line", "--out", str(out),
                   "--namespace", ns, "--no-report", "--no-dashboard", "--auth", auth,
                   "--connect", router_ep, "--remote", "controller", *SHORT)  # fmt: skip
         procs.append(run)
@@ -243,7 +243,7 @@ def test_two_hosts_through_a_tls_router(two_hosts, tmp_path: Path) -> None:  # t
     assert other[0] == 1 and other[1] > 100 and other[2] > 1000, other
     ref = tmp_path / "ref"
     res = subprocess.run(
-        [sys.executable, "-m", "services.cli", "run", "plate_line", "--out", str(ref),
+        [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(ref),
          "--inprocess", "--no-report", *SHORT], cwd=ROOT, capture_output=True, text=True,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr

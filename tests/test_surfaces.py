@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 from common.config import WorkpieceConfig
-from common.geometry import Surface
-from common.surfaces import REGISTRY, make_shape
+from common.surfaces import REGISTRY, Surface, make_shape
 from dashboards.live import workpiece_mesh
 from services.robot_sim.model import workpiece_geoms
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from common.errors import ConfigError
-from services.sweep import make_points, parse_grid, parse_ranges
+from forcetrace.sweep import make_points, parse_grid, parse_ranges
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = ["--set", "path.end=[-0.035, 0.0]"]
@@ -22,7 +22,7 @@ SHORT = ["--set", "path.end=[-0.035, 0.0]"]
 def _sweep(*args: str, **kw) -> subprocess.CompletedProcess[str]:  # type: ignore[no-untyped-def]
     env = dict(os.environ, RERUN_ANALYTICS="0")
     return subprocess.run(
-        [sys.executable, "-m", "services.cli", "sweep", *args], cwd=ROOT, env=env,
+        [sys.executable, "-m", "forcetrace", "sweep", *args], cwd=ROOT, env=env,
         capture_output=True, text=True, timeout=600, **kw,
     )  # fmt: skip
 
@@ -81,7 +81,7 @@ def test_ctrl_c_keeps_what_finished(tmp_path: Path) -> None:
     out = tmp_path / "s"
     env = dict(os.environ, RERUN_ANALYTICS="0")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "sweep", "plate_line", *SHORT, "--workers", "1",
+        [sys.executable, "-m", "forcetrace", "sweep", "plate_line", *SHORT, "--workers", "1",
          "--grid", "task.force=1.0,1.5,2.0,2.5,3.0,3.5,4.0,4.5", "--out", str(out)],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
@@ -117,7 +117,7 @@ def test_a_local_pool_and_a_local_ray_instance_give_identical_rows(tmp_path: Pat
 def test_a_refused_point_is_a_row_with_its_reason_and_its_folder(tmp_path: Path) -> None:
     import json
 
-    from services.sweep import Point, run_point
+    from forcetrace.sweep import Point, run_point
 
     # a value the scenario refuses (below the force range), and a part out of the arm's
     # reach (the planner refuses it): neither runs, each says why, as `forcetrace run` does

@@ -10,32 +10,8 @@ one line in :data:`REGISTRY`; the config knows the kinds from the registry alone
 
 from __future__ import annotations
 
-from common.config import WorkpieceConfig
-from common.errors import ConfigError
 from common.surfaces.base import Shape
-from common.surfaces.cylinder import Cylinder
-from common.surfaces.dome import Dome
-from common.surfaces.mesh import Mesh
-from common.surfaces.plane import Plane
-from common.surfaces.sine import Sine
+from common.surfaces.registry import REGISTRY, make_shape
+from common.surfaces.surface import Surface
 
-REGISTRY: dict[str, type[Shape]] = {
-    "plane": Plane,
-    "sine": Sine,
-    "dome": Dome,
-    "cylinder": Cylinder,
-    "mesh": Mesh,
-}
-
-
-def make_shape(cfg: WorkpieceConfig) -> Shape:
-    try:
-        cls = REGISTRY[cfg.kind]
-    except KeyError:
-        raise ConfigError(
-            "workpiece.kind", f"unknown kind {cfg.kind!r}; known: {', '.join(REGISTRY)}"
-        ) from None
-    return cls(cfg)
-
-
-__all__ = ["REGISTRY", "Shape", "make_shape"]
+__all__ = ["REGISTRY", "Shape", "Surface", "make_shape"]

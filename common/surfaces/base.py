@@ -8,7 +8,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from common.config import PartParams, WorkpieceConfig
+from common.validate import PartConfig, PartParams
 
 COLLISIONS = ("proxy", "facets")  # MuJoCo contact of the kinds that offer both
 PROXY_HALF = (0.012, 0.012, 0.004)  # m, the tangent box's half sizes (ball radius <= 30 mm)
@@ -26,7 +26,7 @@ class Shape(ABC):
 
     Params: type[PartParams] = PartParams  # the kind's keys of the [workpiece] table
 
-    def __init__(self, cfg: WorkpieceConfig) -> None:
+    def __init__(self, cfg: PartConfig) -> None:
         self.cfg = cfg
         assert isinstance(cfg.params, self.Params), (type(cfg.params), self.Params)
         self.p = cfg.params

@@ -7,8 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import PartParams, _positive
+from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
 from common.surfaces.base import Shape, fmt
+from common.validate import PartParams, _positive
 
 
 @dataclass(frozen=True)
@@ -22,8 +23,6 @@ class CylinderParams(PartParams):
 
 
 def _quat_x90() -> np.ndarray:
-    from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
-
     return matrix_to_quat_wxyz(rpy_to_matrix((math.pi / 2, 0, 0)))
 
 

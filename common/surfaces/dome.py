@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import PartParams, _check, _positive
 from common.surfaces.base import Shape
+from common.validate import PartParams, _check, _positive
 
 
 @dataclass(frozen=True)

@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.config import PartParams, WorkpieceConfig, _check, _choice
 from common.errors import ConfigError
 from common.surfaces.base import COLLISIONS, PROXY_REACH, Shape, fmt, quat_z_to
+from common.validate import PartConfig, PartParams, _check, _choice
 
 MESH_UNITS = ("m", "mm")
 
@@ -296,7 +296,7 @@ class Mesh(Shape):
     Params = MeshParams
     p: MeshParams
 
-    def __init__(self, cfg: WorkpieceConfig) -> None:
+    def __init__(self, cfg: PartConfig) -> None:
         super().__init__(cfg)
         self.mesh = load_mesh(self.p)
         self._locals: list[_Local] = []  # most recent first

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import PartParams, Vec2, _positive
 from common.surfaces.base import Shape
+from common.validate import PartParams, Vec2, _positive
 
 
 @dataclass(frozen=True)

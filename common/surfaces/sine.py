@@ -19,8 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.config import PartParams, Vec2, _choice, _in_range, _positive
+from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
 from common.surfaces.base import COLLISIONS, Shape, fmt
+from common.validate import PartParams, Vec2, _choice, _in_range, _positive
 
 MAX_FACET_LENGTH = 0.0005  # m: corners on both sides of the contact patch average out
 
@@ -58,8 +59,6 @@ def sine_facets(cfg: SineParams, thickness: float = 0.01) -> list[Facet]:
     ``cfg.facet_deg`` within a facet, and facets are at most ``MAX_FACET_LENGTH`` long; a
     chord's normal then deviates from the analytic normal by at most that much.
     """
-    from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
-
     a, lam = cfg.amplitude, cfg.wavelength
     k = 2 * math.pi / lam
     lx, ly = cfg.size

@@ -44,7 +44,7 @@ import numpy as np
 from common.approach import JointMove, plan_approach
 from common.config import Scenario
 from common.errors import KinematicsError
-from common.geometry import Surface, angle_between_deg, cross3, norm3, perpendicular_basis, skew
+from common.geometry import angle_between_deg, cross3, norm3, perpendicular_basis, skew
 from common.kinematics import ArmKinematics
 from common.messages import (
     ControllerStatus,
@@ -55,6 +55,7 @@ from common.messages import (
     Setpoint,
     now_ns,
 )
+from common.surfaces import Surface
 from common.tool import ComAcceleration, Tare, ToolModel
 from common.trajectory import Trajectory
 

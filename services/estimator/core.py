@@ -39,15 +39,14 @@ what they share: the tool's physics, the mu window, the normal's filter state, t
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from common.config import EstimatorConfig, ProbeConfig, WorkpieceConfig
 from common.geometry import norm3
-from common.messages import ControllerStatus, Estimate, RobotState, now_ns
+from common.messages import ControllerStatus, Estimate, RobotState
 from common.tool import ComAcceleration, ToolModel
 from services.estimator.methods import NormalMethod, Tick, make_method
+from services.estimator.state import EstimatorState
 
 
 class EstimatorCore:
@@ -60,42 +59,10 @@ class EstimatorCore:
         self.dt = dt
         self.tool = ToolModel(probe)
         self._com_acc = ComAcceleration(self.tool, probe.length, dt)
-        self.radius = probe.radius
-        m = cfg.window
-        if cfg.weights == "uniform":
-            w = np.ones(m)
-        else:  # linear: w_1 (newest) = m ... w_m (oldest) = 1
-            w = np.arange(m, 0, -1, dtype=float)
-        self.weights = w * (m / w.sum())  # sum to m, eq. 32 then averages
-        self._mu = np.zeros(m)  # ring buffer, newest at self._head - 1
-        self.count = 0  # mu_k samples pushed so far
-        self._head = 0
-        self.mu_bar = cfg.mu0
-        self.mu_k = cfg.mu0
-        self.n_hat = np.array([0.0, 0.0, 1.0])
-        self.s1 = self.n_hat.copy()  # the normal filter's state (Brown's s1, s2)
-        self.s2 = self.n_hat.copy()
-        self.alpha = dt / (cfg.filter_tau + dt) if cfg.filter_tau > 0 else 1.0
-        self.cos_max = math.cos(math.radians(cfg.max_step_deg))
-        self.rejected = 0
-        self.method: NormalMethod = make_method(self, workpiece)
+        self.state = EstimatorState(cfg, dt, probe.radius)
+        self.method: NormalMethod = make_method(self.state, workpiece)
         # only Algorithm 1 (and the methods built on it) needs mu first
-        self.warmup = int(round(cfg.warmup / dt)) if self.method.needs_mu else 0
-
-    def window_mean(self) -> float:
-        """Weighted mean of the last min(count, m) mu_k, newest weighted by w_1 (eq. 32)."""
-        n = min(self.count, self.cfg.window)
-        if n == 0:
-            return self.cfg.mu0
-        idx = (self._head - 1 - np.arange(n)) % self.cfg.window
-        w = self.weights[:n]
-        return float(np.dot(w, self._mu[idx]) / w.sum())
-
-    def push(self, mu: float) -> None:
-        """One mu_k into the moving-average window."""
-        self._mu[self._head] = mu
-        self._head = (self._head + 1) % self.cfg.window
-        self.count += 1
+        self.state.warmup = int(round(cfg.warmup / dt)) if self.method.needs_mu else 0
 
     def update(self, state: RobotState, status: ControllerStatus | None) -> Estimate:
         cfg = self.cfg
@@ -122,20 +89,24 @@ class EstimatorCore:
         t = Tick(state, status, phase, f_s, v_hat, speed, moving, in_trace, loaded)
         f_n_vec = self.method.normal_force(t)
         f_n_norm = float(norm3(f_n_vec))
-        n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.n_hat.copy()
+        n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.state.n_hat.copy()
         return self.method.update(t, n_raw, f_n_norm)
 
-    def hold_reference(self, status: ControllerStatus | None) -> None:
-        """Outside the trace the estimate is the controller's reference normal N."""
-        n_ref = status.n_used if status is not None else self.n_hat
-        self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+    # what the node and the tests read of the state
+    @property
+    def n_hat(self) -> np.ndarray:
+        return self.state.n_hat
 
-    def estimate(
-        self, state: RobotState, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
-    ) -> Estimate:
-        """The output message of this tick (built by this process: not re-validated)."""
-        return Estimate.unchecked(
-            tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
-            n_raw=n_raw, f_s_w=f_s, f_n=f_n, mu_bar=float(self.mu_bar),
-            mu_k=float(self.mu_k), valid=valid,
-        )  # fmt: skip
+    @property
+    def mu_bar(self) -> float:
+        return self.state.mu_bar
+
+    @property
+    def rejected(self) -> int:
+        return self.state.rejected
+
+    def window_mean(self) -> float:
+        return self.state.window_mean()
+
+    def push(self, mu: float) -> None:
+        self.state.push(mu)

@@ -1,7 +1,8 @@
 """The estimator's methods (``estimator.method``): one class each, in a registry.
 
-A method does two things each tick (:class:`EstimatorCore` does the rest: the tool's
-physics, the moving-average mu window, the output message):
+A method receives the shared :class:`EstimatorState` (the mu window, the normal and its
+filter state, the output message) and does two things each tick; :class:`EstimatorCore`
+does the rest (the tool's physics, the tick's inputs):
 
 - :meth:`NormalMethod.normal_force`: the force the normal is taken from, e.g. Algorithm 1's
   friction-compensated ``f_s - f_tau`` (steps 1-7), pushing mu_k into the window;
@@ -16,17 +17,16 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
 from common.config import EstimatorConfig, WorkpieceConfig
 from common.errors import ConfigError
-from common.geometry import Surface, cross3, norm3, perpendicular_basis, skew
+from common.geometry import cross3, norm3, perpendicular_basis, skew
 from common.messages import ControllerStatus, Estimate, RobotState
-
-if TYPE_CHECKING:
-    from services.estimator.core import EstimatorCore
+from common.surfaces import Surface
+from services.estimator.state import EstimatorState
 
 METHODS: dict[str, type[NormalMethod]] = {}
 
@@ -54,16 +54,16 @@ def register(name: str):  # type: ignore[no-untyped-def]
     return deco
 
 
-def make_method(core: EstimatorCore, workpiece: WorkpieceConfig | None) -> NormalMethod:
-    """The method ``core.cfg.method`` names (validated by the config already); the nominal
+def make_method(st: EstimatorState, workpiece: WorkpieceConfig | None) -> NormalMethod:
+    """The method ``st.cfg.method`` names (validated by the config already); the nominal
     part ``workpiece`` for the methods that use it."""
     try:
-        cls = METHODS[core.cfg.method]
+        cls = METHODS[st.cfg.method]
     except KeyError:
         raise ConfigError(
-            "estimator.method", f"unknown method {core.cfg.method!r}; known: {sorted(METHODS)}"
+            "estimator.method", f"unknown method {st.cfg.method!r}; known: {sorted(METHODS)}"
         ) from None
-    return cls(core, workpiece)
+    return cls(st, workpiece)
 
 
 class NormalMethod(ABC):
@@ -72,9 +72,9 @@ class NormalMethod(ABC):
     name: ClassVar[str] = ""
     needs_mu: ClassVar[bool] = True  # the normal waits for ``warmup`` of mu samples
 
-    def __init__(self, core: EstimatorCore, workpiece: WorkpieceConfig | None) -> None:
-        self.core = core
-        self.cfg: EstimatorConfig = core.cfg
+    def __init__(self, st: EstimatorState, workpiece: WorkpieceConfig | None) -> None:
+        self.st = st
+        self.cfg: EstimatorConfig = st.cfg
 
     @abstractmethod
     def normal_force(self, t: Tick) -> np.ndarray:
@@ -83,30 +83,30 @@ class NormalMethod(ABC):
     def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
         """Algorithm 1's estimate: the raw normal low-passed (``filter``), updated in the
         trace while moving with a valid force once mu is learnt, an outlier dropped."""
-        core, cfg = self.core, self.cfg
+        st, cfg = self.st, self.cfg
         valid = False
         loaded, moving = t.loaded, t.moving
         if not t.in_trace:
-            core.hold_reference(t.status)
-            core.s1 = core.n_hat.copy()
-            core.s2 = core.n_hat.copy()
-        elif not loaded or min(core.count, cfg.window) < core.warmup:
+            st.hold_reference(t.status)
+            st.s1 = st.n_hat.copy()
+            st.s2 = st.n_hat.copy()
+        elif not loaded or min(st.count, cfg.window) < st.warmup:
             pass  # too little force, or mu not learned yet: hold the estimate
         elif self.holds_when_static and not moving:
             pass  # static branch (step 6): any direction in the friction cone fits; hold
-        elif float(np.dot(n_raw, core.n_hat)) >= core.cos_max:
-            a = core.alpha
+        elif float(np.dot(n_raw, st.n_hat)) >= st.cos_max:
+            a = st.alpha
             if cfg.filter == "double":  # Brown's double smoothing: no lag on a steady turn
-                core.s1 = core.s1 + a * (n_raw - core.s1)
-                core.s2 = core.s2 + a * (core.s1 - core.s2)
-                n = 2.0 * core.s1 - core.s2
+                st.s1 = st.s1 + a * (n_raw - st.s1)
+                st.s2 = st.s2 + a * (st.s1 - st.s2)
+                n = 2.0 * st.s1 - st.s2
             else:
-                n = core.n_hat + a * (n_raw - core.n_hat)
-            core.n_hat = n / norm3(n)
+                n = st.n_hat + a * (n_raw - st.n_hat)
+            st.n_hat = n / norm3(n)
             valid = True
         else:
-            core.rejected += 1  # an outlier (impact, edge): dropped
-        return core.estimate(t.state, n_raw, t.f_s, f_n, valid)
+            st.rejected += 1  # an outlier (impact, edge): dropped
+        return st.estimate(t.state, n_raw, t.f_s, f_n, valid)
 
     holds_when_static: ClassVar[bool] = True  # at rest the estimate is held (step 6)
 
@@ -119,16 +119,16 @@ class Algorithm1(NormalMethod):
         f_s = t.f_s
         if not t.moving:
             return f_s  # step 6; the gate in update keeps it from tilting the estimate
-        core = self.core
-        core.mu_bar = core.window_mean()
+        st = self.st
+        st.mu_bar = st.window_mean()
         u = t.v_hat / t.speed
         f_v = float(np.dot(f_s, u))
         f_perp = f_s - f_v * u
         f_perp_norm = float(norm3(f_perp))
-        f_tau = -core.mu_bar * f_perp_norm * u
+        f_tau = -st.mu_bar * f_perp_norm * u
         if t.in_trace and t.loaded and f_perp_norm > 1e-9:
-            core.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
-            core.push(core.mu_k)
+            st.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
+            st.push(st.mu_k)
         return f_s - f_tau
 
 
@@ -145,15 +145,15 @@ class Tangent(NormalMethod):
         # The contact point's velocity lies in the tangent plane and Coulomb friction acts
         # along it: the force with its component along the slip removed is normal to the
         # surface whatever mu is (and whatever bias is left along the slip).
-        core = self.core
+        st = self.st
         u = t.v_hat / t.speed
         f_v = float(np.dot(f_s, u))
         f_n_vec = f_s - f_v * u
         f_perp_norm = float(norm3(f_n_vec))
         if t.in_trace and t.loaded and f_perp_norm > 1e-9:
-            core.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
-            core.push(core.mu_k)
-            core.mu_bar = core.window_mean()
+            st.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
+            st.push(st.mu_k)
+            st.mu_bar = st.window_mean()
         return f_n_vec
 
 
@@ -180,38 +180,38 @@ class ModelResidual(Algorithm1):
     gives the deviation at the first point, so the trace starts with it.
     """
 
-    def __init__(self, core: EstimatorCore, workpiece: WorkpieceConfig | None) -> None:
-        super().__init__(core, workpiece)
+    def __init__(self, st: EstimatorState, workpiece: WorkpieceConfig | None) -> None:
+        super().__init__(st, workpiece)
         # the deviation of the measured normal from the nominal one, as a rotation vector
         # [rad] (world), low-passed over residual_tau; learned from the press on
         self.deviation = np.zeros(3)
         tau = self.cfg.residual_tau
-        self._alpha_dev = core.dt / (tau + core.dt) if tau > 0 else 1.0
+        self._alpha_dev = st.dt / (tau + st.dt) if tau > 0 else 1.0
 
     def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
-        core, cfg = self.core, self.cfg
+        st, cfg = self.st, self.cfg
         state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
         loaded, moving = t.loaded, t.moving
-        n_nom = status.n_nom if status is not None else core.n_hat
+        n_nom = status.n_nom if status is not None else st.n_hat
         valid = False
         if phase == "press" and loaded:
             n_static = f_s / max(norm3(f_s), 1e-12)
             self.deviation += self._alpha_dev * (cross3(n_nom, n_static) - self.deviation)
         elif phase == "trace":
             n_pred = rotate(n_nom, self.deviation)
-            learnt = min(core.count, cfg.window) >= core.warmup
-            if loaded and moving and learnt and float(np.dot(n_raw, n_pred)) >= core.cos_max:
+            learnt = min(st.count, cfg.window) >= st.warmup
+            if loaded and moving and learnt and float(np.dot(n_raw, n_pred)) >= st.cos_max:
                 self.deviation += self._alpha_dev * (cross3(n_nom, n_raw) - self.deviation)
                 valid = True
             elif loaded and moving and learnt:
-                core.rejected += 1
+                st.rejected += 1
         elif phase not in ("trace", "retract", "done", "failed"):
             self.deviation = np.zeros(3)
         if phase in ("trace", "retract"):
-            core.n_hat = rotate(n_nom, self.deviation)
+            st.n_hat = rotate(n_nom, self.deviation)
         else:
-            core.hold_reference(status)
-        return core.estimate(state, n_raw, f_s, f_n, valid)
+            st.hold_reference(status)
+        return st.estimate(state, n_raw, f_s, f_n, valid)
 
 
 # "fit": the prior on the part's pose error (a fixture or vision localisation leaves a few mm
@@ -244,8 +244,8 @@ class PoseFit(Algorithm1):
     nominal one at the back-moved point, turned by w.
     """
 
-    def __init__(self, core: EstimatorCore, workpiece: WorkpieceConfig | None) -> None:
-        super().__init__(core, workpiece)
+    def __init__(self, st: EstimatorState, workpiece: WorkpieceConfig | None) -> None:
+        super().__init__(st, workpiece)
         if workpiece is None:
             raise ConfigError("estimator.method", "'fit' needs the nominal workpiece")
         self.surface = Surface(workpiece)
@@ -254,7 +254,7 @@ class PoseFit(Algorithm1):
         self.pose_error = np.zeros(6)  # translation [m], rotation vector [rad] (base frame)
         self._S: np.ndarray | None = None
         mem = self.cfg.fit_memory
-        self._forget = math.exp(-core.dt / mem) if mem > 0 else 0.0
+        self._forget = math.exp(-st.dt / mem) if mem > 0 else 0.0
 
     def _nominal(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closest point and outward normal of the nominal part to ``p`` (base frame)."""
@@ -263,7 +263,7 @@ class PoseFit(Algorithm1):
         return srf.to_base(q_wp), srf.R_base_wp @ m_wp
 
     def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
-        core, cfg = self.core, self.cfg
+        st, cfg = self.st, self.cfg
         state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
         loaded, moving = t.loaded, t.moving
         valid = False
@@ -272,10 +272,10 @@ class PoseFit(Algorithm1):
             self._b[:] = 0.0
             self.pose_error = np.zeros(6)
             self._S = None
-            core.hold_reference(status)
-            return core.estimate(state, n_raw, f_s, f_n, valid)
+            st.hold_reference(status)
+            return st.estimate(state, n_raw, f_s, f_n, valid)
         srf = self.surface
-        radius = core.radius
+        radius = st.radius
         ball = status.x_cnt_hat + radius * status.n_used
         q, m = self._nominal(ball)
         r_q = q - srf.p_base_wp
@@ -287,7 +287,7 @@ class PoseFit(Algorithm1):
             wp = 1.0 / cfg.fit_position_sigma**2
             self._A += wp * np.outer(h, h)
             self._b += wp * d * h
-            warm = min(core.count, cfg.window) >= core.warmup
+            warm = min(st.count, cfg.window) >= st.warmup
             if (phase == "press" or (moving and warm)) and float(np.dot(n_raw, m)) > 0.9:
                 B = perpendicular_basis(m)
                 if self._S is None or state.tick % FIT_EVERY == 0:  # the shape changes slowly
@@ -315,8 +315,8 @@ class PoseFit(Algorithm1):
         t, w = self.pose_error[:3], self.pose_error[3:]
         shift = t + cross3(w, r_q)
         _, m_back = self._nominal(ball - shift)
-        core.n_hat = rotate(m_back, w)
-        return core.estimate(state, n_raw, f_s, f_n, valid)
+        st.n_hat = rotate(m_back, w)
+        return st.estimate(state, n_raw, f_s, f_n, valid)
 
 
 def rotate(v: np.ndarray, w: np.ndarray) -> np.ndarray:

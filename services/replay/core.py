@@ -13,7 +13,7 @@ from common.messages import ControllerStatus, Estimate, GroundTruth, Message, Ro
 
 def _by_tick(payloads: list[bytes], cls: type[Message]) -> dict[int, bytes]:
     """The first payload of each tick that decodes as ``cls`` (raw bytes: replayed as is)."""
-    from services.launcher import by_tick
+    from common.records import by_tick
 
     return by_tick(payloads, cls, raw=True)
 
@@ -52,7 +52,7 @@ class Recording:
         folder always is)."""
         from mcap.reader import make_reader
 
-        from services.export import PACKED
+        from common.records import PACKED
         from services.replay.foreign import is_rosbag2
 
         if is_rosbag2(file):
@@ -90,7 +90,7 @@ class Recording:
         from mcap.reader import make_reader
         from mcap_ros2.decoder import DecoderFactory
 
-        from services.export import PACKED
+        from common.records import PACKED
 
         kinds = {"RobotState": RobotState, "ControllerStatus": ControllerStatus,
                  "GroundTruth": GroundTruth, "Estimate": Estimate}  # fmt: skip
@@ -118,7 +118,7 @@ class Recording:
 
     @classmethod
     def from_run(cls, folder: str | Path) -> Recording:
-        from services.launcher import read_record
+        from common.records import read_record
 
         rec = Path(folder) / "records"
         if not rec.is_dir():

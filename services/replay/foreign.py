@@ -36,9 +36,10 @@ import numpy as np
 
 from common.config import Scenario
 from common.errors import ConfigError
-from common.geometry import Surface, angle_between_deg
+from common.geometry import angle_between_deg
 from common.kinematics import ArmKinematics
 from common.messages import ControllerStatus, RobotState
+from common.surfaces import Surface
 from common.tool import Tare, ToolModel
 
 JOINT_SCHEMA = "sensor_msgs/msg/JointState"

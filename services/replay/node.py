@@ -18,9 +18,8 @@ import zenoh
 
 from common.errors import ServiceError
 from common.messages import Estimate, PhaseChange, now_ns
-from common.node import NodeBase, NodeConfig, serve
+from common.node import NodeBase, NodeConfig, serve, wait_until
 from services.replay.core import Recording
-from services.robot_sim.node import wait_until
 
 log = logging.getLogger(__name__)
 RESEND_S = 0.2  # lockstep: State(k) re-sent while no Estimate(k) came

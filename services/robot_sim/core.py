@@ -15,9 +15,10 @@ import numpy as np
 
 from common.config import Scenario
 from common.errors import ConfigError
-from common.geometry import Surface, matrix_to_quat_wxyz
+from common.geometry import matrix_to_quat_wxyz
 from common.kinematics import ArmKinematics
 from common.messages import GroundTruth, RobotState, now_ns
+from common.surfaces import Surface
 from common.tool import GRAVITY_W
 from services.robot_sim.devices import CommandPath, FTSensorModel
 from services.robot_sim.model import build_mjcf

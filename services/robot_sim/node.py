@@ -25,7 +25,8 @@ import zenoh
 from common.errors import MessageError, ServiceError
 from common.join import Channel, RateLimitedLog, StampedInbox
 from common.messages import TERMINAL_PHASES, JointVelocityCommand, PhaseChange
-from common.node import NodeBase, NodeConfig, Timing, serve
+from common.node import NodeBase, NodeConfig, Timing, serve, wait_until
+from common.paths import PlannedPath
 from services.robot_sim.core import SimCore
 
 log = logging.getLogger(__name__)
@@ -52,9 +53,7 @@ class SimNode(NodeBase):
         self.stale_events = 0
         sc = cfg.scenario
         if sc.run.max_time == 0.0:  # auto, and not resolved by a launcher: from the plan
-            from services.planner.core import PlannerCore
-
-            sc = sc.resolved(PlannerCore(sc).path.duration)
+            sc = sc.resolved(PlannedPath(sc).duration)
         self.max_time = sc.run.max_time
         self.max_ticks = int(round(self.max_time / sc.run.dt))
         self.failure = ""  # why robot_sim ended the run (saved in its summary)
@@ -335,20 +334,6 @@ class SimNode(NodeBase):
                 if time.monotonic() > next_t + 10 * dt:  # far behind: resynchronise
                     next_t = time.monotonic() + dt
         return self._end_of_time()
-
-
-SLEEP_MARGIN_S = float(os.environ.get("FORCETRACE_SLEEP_MARGIN", "2e-4"))  # s polled before a tick
-
-
-def wait_until(t_mono: float) -> None:
-    """Sleep until ``time.monotonic()`` reaches ``t_mono``, the last SLEEP_MARGIN_S polled
-    (yielding the CPU): a sleep overshoots by 50-250 us on this kind of VM (p50-p99,
-    measured), a poll by ~0-100 us."""
-    delay = t_mono - time.monotonic() - SLEEP_MARGIN_S
-    if delay > 0:
-        time.sleep(delay)
-    while time.monotonic() < t_mono:
-        os.sched_yield()
 
 
 def main(cfg: NodeConfig) -> int:

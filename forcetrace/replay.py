@@ -117,8 +117,9 @@ def replay_run(
     ``controller``: the controller's core open loop too (:func:`controller_open_loop`; a
     forcetrace recording only: another tool's log has no controller to compare with)."""
     from common.config import load_scenario, resolve_scenario_path
+    from common.records import by_tick, read_record
     from common.runfolder import compute_metrics, samples_columns, write_run_folder
-    from services.launcher import Launcher, by_tick, read_record
+    from forcetrace.launcher import Launcher
     from services.planner.core import PlannerCore
     from services.replay.core import Recording
     from services.replay.foreign import is_rosbag2

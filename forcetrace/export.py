@@ -33,6 +33,7 @@ import numpy as np
 from common.errors import ForcetraceError
 from common.geometry import matrix_to_quat_wxyz
 from common.messages import RobotState
+from common.records import PACKED, by_tick, read_record
 from common.runfolder import point_to_polyline, read_samples_csv
 
 SEP = "=" * 80 + "\n"
@@ -89,13 +90,6 @@ SCHEMAS = {
     # file feeds the estimator exactly what it saw; other tools may ignore these topics
     "forcetrace_msgs/msg/Packed": "string type\nuint8[] data\n",
 }
-# topic -> (message type, record) of the packed forcetrace messages
-PACKED = {
-    "/forcetrace/robot_state": "RobotState",
-    "/forcetrace/controller_status": "ControllerStatus",
-    "/forcetrace/truth": "GroundTruth",
-    "/forcetrace/estimate": "Estimate",
-}
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 BASE_FRAME = "panda_link0"
 IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
@@ -137,8 +131,6 @@ def _marker(
 
 def robot_states(run: Path) -> list[RobotState]:
     """The robot's states from ``records/robot_sim.msgpack``, one per tick, in order."""
-    from services.launcher import by_tick, read_record
-
     out = by_tick(read_record(run / "records" / "robot_sim.msgpack"), RobotState)
     return [out[k] for k in sorted(out)]
 

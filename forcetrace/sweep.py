@@ -138,7 +138,7 @@ def run_point(scenario: str, base: list[str], point: Point, out: str | None) -> 
     """One point, in this process (a worker): its metrics, or its error. ``out`` None: a
     temporary folder whose files are returned as a tar archive (``folder``), for executors
     whose workers do not share the driver's file system (Ray)."""
-    from services.cli import execute_run
+    from forcetrace.run import execute_run
 
     row: dict[str, Any] = {"index": point.index, **{f"set:{k}": v for k, v in point.values.items()}}
     with tempfile.TemporaryDirectory() as tmp:

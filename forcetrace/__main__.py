@@ -1,0 +1,3 @@
+from forcetrace.cli import main
+
+main()

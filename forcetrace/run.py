@@ -1,0 +1,158 @@
+"""One run of a scenario, distributed or in-process, and its outcome: the run folder with
+samples, metrics, path and records, however it ran.
+
+Exit codes of a run (the command line's): 0 the trace completed, 1 it failed (named),
+2 refused before it started, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import functools
+import logging
+import signal
+from pathlib import Path
+from typing import Any
+
+from common.config import Scenario
+from common.errors import ConfigError, PathError
+from common.keys import default_namespace
+from common.runfolder import (
+    Samples,
+    compute_metrics,
+    format_metric,
+    samples_columns,
+    write_refused_folder,
+    write_run_folder,
+)
+
+log = logging.getLogger(__name__)
+
+
+def default_out(name: str, suffix: str = "") -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    return Path("runs") / f"{name}{suffix}-{stamp}"
+
+
+@dataclasses.dataclass
+class RunOutcome:
+    out: Path
+    metrics: dict[str, Any]
+    samples: Samples
+    interrupted: bool = False
+    failure: str | None = None  # why the trace did not complete (the folder is written)
+
+
+def transport_metrics(records: Path, mode: str, sim: dict[str, Any]) -> dict[str, Any]:
+    """What the distributed loop measured of itself: State -> Command latency (robot_sim's
+    stamps) and, in real time, the commands that missed their tick (``sim``: robot_sim's
+    summary)."""
+    from common.latency import latency_metrics
+
+    m: dict[str, Any] = latency_metrics(records)
+    if mode == "realtime":
+        for key in ("late_commands", "ahead_commands", "stale_events", "overwritten_commands"):
+            if key in sim:
+                m[key] = int(sim[key])
+    m["dropped_commands"] = int(sim.get("dropped", 0))
+    return m
+
+
+def execute_run(
+    scenario: Scenario,
+    out: Path,
+    inprocess: bool = False,
+    namespace: str | None = None,
+    zargs: Any = None,
+    log_level: str = "WARNING",
+    dashboard: list[str] | None = None,
+    remote: tuple[str, ...] = (),
+) -> RunOutcome:
+    """Run one scenario (distributed unless ``inprocess``) and write its run folder."""
+    from services.planner.core import PlannerCore
+
+    # a bad path is rejected here, before any process starts (exit 2: the folder says why)
+    try:
+        planned_core = PlannerCore(scenario)
+    except PathError as exc:
+        write_refused_folder(out, str(exc), scenario)
+        raise
+    scenario = scenario.resolved(planned_core.path.duration)  # run.max_time = 0: from the plan
+    log.info("planner: %s", planned_core.path.speed_note)
+    planned = planned_core.path.to_msg()
+    failure: str | None = None
+    if inprocess:
+        from forcetrace.inprocess import run_inprocess
+
+        res = run_inprocess(scenario)
+        samples, path, wall, late, interrupted = res.samples, res.path, res.wall_s, None, False
+        failure = res.failure
+        link: dict[str, Any] = {}
+    else:
+        from forcetrace.launcher import Launcher
+
+        ns = namespace or default_namespace(scenario.robot.name)
+        launcher = Launcher(
+            scenario, out, ns, zargs, log_level=log_level, dashboard=dashboard, remote=remote
+        )
+        previous = {}
+
+        def on_signal(signum: int, _frame: object) -> None:
+            launcher.request_stop()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, on_signal)
+        try:
+            res = launcher.run(planned)
+        except ConfigError as exc:  # bad credentials: refused before any process starts
+            write_refused_folder(out, str(exc), scenario)
+            raise
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        samples, path, wall, interrupted = res.samples, res.path, res.wall_s, res.interrupted
+        late = res.late_ticks if scenario.mode == "realtime" else None
+        failure = str(res.failure) if res.failure is not None else None
+        link = transport_metrics(out / "records", scenario.mode, res.sim_summary)
+    metrics = compute_metrics(samples_columns(samples), path, scenario.run.dt, wall, late)
+    metrics.update(link)
+    metrics["mode"] = scenario.mode
+    metrics["transport"] = "inprocess" if inprocess else "zenoh"
+    metrics["interrupted"] = interrupted
+    metrics["status"] = "interrupted" if interrupted else ("failed" if failure else "ok")
+    metrics["failure"] = failure.split("\n", 1)[0] if failure else None
+    write_run_folder(out, scenario, samples, path, metrics)
+    return RunOutcome(
+        out=out, metrics=metrics, samples=samples, interrupted=interrupted, failure=failure
+    )
+
+
+def exit_code(outcome: RunOutcome) -> int:
+    """0 only when the trace completed; 1 a failed run (named), 130 interrupted."""
+    if outcome.interrupted:
+        return 130
+    if outcome.failure:
+        log.error("run failed: %s (run folder: %s)", outcome.failure, outcome.out)
+        return 1
+    return 0
+
+
+def summary_line(m: dict[str, Any]) -> str:
+    f = functools.partial(format_metric, m)
+    return (
+        f"lateral error RMS {f('lateral_error_rms_mm', '.4f')} mm "
+        f"(max {f('lateral_error_max_mm', '.3f')}), "
+        f"force error RMS {f('force_error_rms_n', '.4f')} N, "
+        f"normal error RMS {f('normal_error_rms_deg', '.3f')} deg "
+        f"(max {f('normal_error_max_deg', '.2f')}), "
+        f"no-contact ticks {f('no_contact_ticks', 'd')}, coverage {f('coverage', '.3f')}, "
+        f"real-time factor {f('realtime_factor', '.2f')}"
+        + (
+            f", State->Command latency p50 {f('latency_p50_us', '.0f')} us / p99 "
+            f"{f('latency_p99_us', '.0f')} us"
+            if m.get("latency_p50_us") is not None
+            else ""
+        )
+        + (f", late commands {f('late_commands', 'd')}" if "late_commands" in m else "")
+    )

@@ -1,0 +1,71 @@
+"""The estimator's state that its methods share and update: the moving-average mu window
+(eq. 32), the normal estimate with its filter state, the outlier count, and the output
+message. A method receives it (``services.estimator.methods``); the core owns it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.config import EstimatorConfig
+from common.geometry import norm3
+from common.messages import ControllerStatus, Estimate, RobotState, now_ns
+
+
+class EstimatorState:
+    """What the methods read and write each tick; ``dt`` [s], ``radius`` [m] of the ball."""
+
+    def __init__(self, cfg: EstimatorConfig, dt: float, radius: float) -> None:
+        self.cfg = cfg
+        self.dt = dt
+        self.radius = radius
+        m = cfg.window
+        if cfg.weights == "uniform":
+            w = np.ones(m)
+        else:  # linear: w_1 (newest) = m ... w_m (oldest) = 1
+            w = np.arange(m, 0, -1, dtype=float)
+        self.weights = w * (m / w.sum())  # sum to m, eq. 32 then averages
+        self._mu = np.zeros(m)  # ring buffer, newest at self._head - 1
+        self.count = 0  # mu_k samples pushed so far
+        self._head = 0
+        self.mu_bar = cfg.mu0
+        self.mu_k = cfg.mu0
+        self.n_hat = np.array([0.0, 0.0, 1.0])
+        self.s1 = self.n_hat.copy()  # the normal filter's state (Brown's s1, s2)
+        self.s2 = self.n_hat.copy()
+        self.alpha = dt / (cfg.filter_tau + dt) if cfg.filter_tau > 0 else 1.0
+        self.cos_max = math.cos(math.radians(cfg.max_step_deg))
+        self.rejected = 0
+        self.warmup = 0  # mu_k samples before the normal is first updated (set by the core)
+
+    def window_mean(self) -> float:
+        """Weighted mean of the last min(count, m) mu_k, newest weighted by w_1 (eq. 32)."""
+        n = min(self.count, self.cfg.window)
+        if n == 0:
+            return self.cfg.mu0
+        idx = (self._head - 1 - np.arange(n)) % self.cfg.window
+        w = self.weights[:n]
+        return float(np.dot(w, self._mu[idx]) / w.sum())
+
+    def push(self, mu: float) -> None:
+        """One mu_k into the moving-average window."""
+        self._mu[self._head] = mu
+        self._head = (self._head + 1) % self.cfg.window
+        self.count += 1
+
+    def hold_reference(self, status: ControllerStatus | None) -> None:
+        """Outside the trace the estimate is the controller's reference normal N."""
+        n_ref = status.n_used if status is not None else self.n_hat
+        self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+
+    def estimate(
+        self, state: RobotState, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
+    ) -> Estimate:
+        """The output message of this tick (built by this process: not re-validated)."""
+        return Estimate.unchecked(
+            tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
+            n_raw=n_raw, f_s_w=f_s, f_n=f_n, mu_bar=float(self.mu_bar),
+            mu_k=float(self.mu_k), valid=valid,
+        )  # fmt: skip
