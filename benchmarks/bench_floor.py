@@ -379,7 +379,7 @@ def run_variant(
 
 
 def measure_cores() -> dict:
-    """The services' cores in-process on dome_arc: median us per tick (ControllerCore.step,
+    """The services' cores in-process on dome_arc: median us per tick (ControllerCore.update,
     EstimatorCore.update, SimCore.step + state/truth encoding)."""
     import numpy as np
 
@@ -403,12 +403,12 @@ def measure_cores() -> dict:
         g.__wrapped__ = f  # type: ignore[attr-defined]
         setattr(cls, name, g)
 
-    wrap(ControllerCore, "step", "ctl")
+    wrap(ControllerCore, "update", "ctl")
     wrap(EstimatorCore, "update", "est")
     wrap(SimCore, "step", "sim")
     with tempfile.TemporaryDirectory() as tmp:
         m = execute_run(load_scenario("dome_arc"), Path(tmp) / "r", inprocess=True).metrics
-    for cls, name in ((ControllerCore, "step"), (EstimatorCore, "update"), (SimCore, "step")):
+    for cls, name in ((ControllerCore, "update"), (EstimatorCore, "update"), (SimCore, "step")):
         setattr(cls, name, getattr(cls, name).__wrapped__)
     out = {k: float(np.median(v)) / 1e3 for k, v in ts.items()}
     out["rtf"] = float(m["realtime_factor"])

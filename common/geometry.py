@@ -91,3 +91,11 @@ def matrix_to_rpy(rot: np.ndarray) -> tuple[float, float, float]:
     roll = math.atan2(float(rot[2, 1]), float(rot[2, 2]))
     yaw = math.atan2(float(rot[1, 0]), float(rot[0, 0]))
     return roll, pitch, yaw
+
+
+def capped(v: np.ndarray, limit: float) -> np.ndarray:
+    """``v`` scaled down to the norm ``limit`` if it is longer (direction kept)."""
+    speed = norm3(v)
+    if speed > limit:
+        return v * (limit / speed)
+    return v

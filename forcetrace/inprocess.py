@@ -60,7 +60,7 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     for _ in range(max_ticks):
         state = sim.state()
         truth = sim.truth()
-        cmd, new_status = ctl.step(state, estimate)  # estimate(k-1)
+        cmd, new_status = ctl.update(state, estimate)  # estimate(k-1)
         estimate = est.update(state, status)  # status(k-1)
         status = new_status
         samples.add(truth, estimate, status)

@@ -71,7 +71,7 @@ def controller_open_loop(
     dq_err: list[float] = []
     first_diff: int | None = None
     for k in sorted(states):
-        cmd, status = ctl.step(states[k], estimates.get(k - 1))
+        cmd, status = ctl.update(states[k], estimates.get(k - 1))
         if k in recorded:
             compared += 1
             if same_message(status, recorded[k]):

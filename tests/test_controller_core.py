@@ -15,6 +15,7 @@ from common.kinematics import ArmKinematics
 from common.messages import Estimate, RobotState, now_ns
 from common.surfaces import Surface
 from services.controller.core import ControllerCore
+from services.controller.tasks import Jacobians
 from services.planner.core import PlannerCore
 from services.robot_sim.core import SimCore
 
@@ -36,7 +37,9 @@ def test_joint_move_reaches_the_stand_off_pose_within_the_limits() -> None:
     sc = load_scenario("dome_arc")
     ctl, _ = _controller(sc)
     q0 = np.array(sc.robot.q0)
-    move = ctl._plan_approach(q0)
+    ctl.activate(q0)
+    move = ctl.phase_object("approach").move
+    assert move is not None
     q_ref, dq_ref = move.at(0.0)
     assert np.allclose(q_ref, q0) and np.allclose(dq_ref, 0.0)
     q_end, dq_end = move.at(move.duration + 1.0)
@@ -70,7 +73,7 @@ def test_tare_measures_the_bias_and_the_noise() -> None:
     for _ in range(8000):
         st = sim.state()
         sp = planner.setpoint(st.tick, -1)
-        cmd, status = ctl.step(st, _estimate(st.tick, ctl.n0), sp)
+        cmd, status = ctl.update(st, _estimate(st.tick, ctl.n0), sp)
         if status.phase == "seek":
             break
         sim.step(cmd.dq)
@@ -82,7 +85,10 @@ def test_tare_measures_the_bias_and_the_noise() -> None:
 
 def _in_contact_state(ctl: ControllerCore, sim: SimCore, force_w: np.ndarray) -> RobotState:
     """A state at the stand-off configuration whose reading says ``force_w`` (tared)."""
-    q = ctl._plan_approach(np.array(ctl.sc.robot.q0)).waypoints[-1]
+    ctl.activate(np.array(ctl.sc.robot.q0))
+    move = ctl.phase_object("approach").move
+    assert move is not None
+    q = move.waypoints[-1]
     sim.set_configuration(q)
     st = sim.state()
     R = st.tip_rot_w
@@ -100,13 +106,13 @@ def test_a_force_over_the_limit_retracts_along_the_force_and_fails() -> None:
     ctl.trace_tick = 0
     push = np.array([3.0, 0.0, 8.0])  # 8.5 N against a 7 N limit, tilted
     st = _in_contact_state(ctl, sim, push)
-    _, status = ctl.step(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, 0))
+    _, status = ctl.update(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, 0))
     assert status.phase == "retract" and "contact force 8.5 N over the limit 7.0 N" in status.fault
-    assert np.allclose(ctl._retract_normal, push / np.linalg.norm(push))
+    assert np.allclose(ctl.st.retract_normal, push / np.linalg.norm(push))
     ok = _in_contact_state(ctl, sim, np.array([0.0, 0.0, 2.0]))
     ctl2, _ = _controller(sc)
     ctl2.phase = "trace"
-    _, s2 = ctl2.step(ok, _estimate(ok.tick, ctl2.n0), planner.setpoint(ok.tick, 0))
+    _, s2 = ctl2.update(ok, _estimate(ok.tick, ctl2.n0), planner.setpoint(ok.tick, 0))
     assert s2.phase == "trace" and s2.fault == ""
 
 
@@ -127,7 +133,8 @@ def test_alignment_moves_neither_the_contact_point_nor_the_force_direction(align
     tilted = np.array([np.sin(0.1), 0.0, np.cos(0.1)])  # the normal 5.7 deg off the probe
     ctl.phase = "trace"
     v = np.array([0.015, 0.0, 0.0])
-    dq = ctl._solve(st.q, J6, Jv, Jw, a, tilted, v)
+    J = Jacobians(J6, Jv, Jw, a)
+    dq = ctl.solver.solve(st.q, J, tilted, v, tilted, ctl.st.q_posture, np.zeros(3), "trace")
     lever = -ctl.radius * tilted
     skew = np.array([[0, -lever[2], lever[1]], [lever[2], 0, -lever[0]], [-lever[1], lever[0], 0]])
     Jt = Jv - skew @ Jw
@@ -154,7 +161,7 @@ def test_force_step_response_rise_time_and_overshoot() -> None:
     forces, phases = [], []
     for _ in range(6000):
         st = sim.state()
-        cmd, status = ctl.step(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, -1))
+        cmd, status = ctl.update(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, -1))
         forces.append(sim.truth().f_n)
         phases.append(status.phase)
         if status.phase == "trace":
@@ -224,7 +231,7 @@ def test_a_stalled_estimator_ends_the_trace_named() -> None:
     frozen_at = None
     for _ in range(20000):
         st = sim.state()
-        cmd, status = ctl.step(st, est)
+        cmd, status = ctl.update(st, est)
         if status.phase == "trace" and frozen_at is None and st.tick - ctl.trace_tick > 200:
             frozen_at = st.tick  # the estimator stops here: est keeps its last tick
         if frozen_at is None:
@@ -251,7 +258,7 @@ def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:
     prev = None
     for _ in range(40000):
         st = sim.state()
-        cmd, status = ctl.step(st, est)
+        cmd, status = ctl.update(st, est)
         if status.phase in ("done", "failed"):
             break
         if status.phase == "trace" and gap is None and st.tick - ctl.trace_tick > 1500:
@@ -290,7 +297,7 @@ def test_after_a_hold_the_trace_resumes_from_the_arm_without_a_lurch() -> None:
     status = None
     for _ in range(40000):
         st = sim.state()
-        cmd, status = ctl.step(st, est)
+        cmd, status = ctl.update(st, est)
         est = _estimate(st.tick, ctl.n0)
         if status.phase in ("done", "failed"):
             break
@@ -307,7 +314,7 @@ def test_after_a_hold_the_trace_resumes_from_the_arm_without_a_lurch() -> None:
     b = np.array(balls)
     speed = np.linalg.norm(b[10:] - b[:-10], axis=1) / (10 * sc.run.dt)
     assert speed.max() <= 1.5 * sc.path.speed, speed.max()
-    assert ctl._time_debt_ticks > 300  # the clock waited for the arm most of the hold
+    assert ctl.reference.time_debt_ticks > 300  # the clock waited for the arm most of the hold
 
 
 @pytest.mark.parametrize("noise, rate", [(0.0, 1000.0), (0.05, 1000.0), (0.15, 250.0)])
@@ -327,7 +334,7 @@ def test_the_tare_averages_until_the_offset_is_known_to_its_tolerance(
     start = end = None
     for _ in range(12000):
         st = sim.state()
-        cmd, status = ctl.step(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, -1))
+        cmd, status = ctl.update(st, _estimate(st.tick, ctl.n0), planner.setpoint(st.tick, -1))
         if status.phase == "tare" and start is None:
             start = st.tick
         if status.phase == "seek":

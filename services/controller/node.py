@@ -54,7 +54,7 @@ class ControllerNode(NodeBase):
         log.info("trajectory received: %d points, %.3f s", len(path.s), path.duration)
         pending: RobotState | None = self.states.recv()
         assert pending is not None
-        core.prepare(pending.q)  # plan the approach from the arm's pose, before the loop
+        core.activate(pending.q)  # plan the approach from the arm's pose, before the loop
         log.info("approach planned; approaching")
         phase = core.phase
         cached = (b"", b"")
@@ -80,7 +80,7 @@ class ControllerNode(NodeBase):
             else:
                 est = self.estimates.drain()  # (too old in contact: the core's fault)
             t_est = clock()
-            cmd, status = core.step(state, est)
+            cmd, status = core.update(state, est)
             t_done = clock()
             cmd_bytes = cmd.encode()
             self.pub_cmd.put(cmd_bytes)  # the command first: it is the critical path

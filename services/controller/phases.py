@@ -1,0 +1,327 @@
+"""The controller's phases, one class each in a registry, each owning its own state.
+
+A phase's :meth:`Phase.run` gives this tick's motion (a joint-space command, or the task
+point's velocity for the solver) and moves the controller on by ``ctl.enter(name)`` or
+``ctl.fail(reason)``; each has a limit, so none can hang:
+
+- ``approach``: a joint-space move to the stand-off configuration (limit-aware IK of the
+  first path point plus the stand-off d along the nominal normal, eqs. 5-8; via a clearance
+  point when the straight joint path would pass near the part), then a short Cartesian
+  fine approach.
+- ``tare``: held still in the air; the sensor offset is measured with the tool's weight
+  removed for the current orientation (:class:`common.tool.Tare`); the readings' spread
+  gives the sensor noise the thresholds below use.
+- ``seek``: admittance along -N until the (lightly filtered) normal force exceeds the contact
+  threshold, within ``seek_distance`` beyond the nominal surface.
+- ``press``: hold the point until the low-passed normal force stays within the tolerance for
+  ``settle_time``.
+- ``trace``: hybrid force-motion along the path (:mod:`.law`), until the planner says done.
+- ``retract``: along the normal, then ``done`` (or ``failed`` after a fault).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, NamedTuple, Protocol
+
+import numpy as np
+
+from common.approach import JointMove, plan_approach
+from common.config import ControllerConfig
+from common.errors import KinematicsError
+from common.geometry import angle_between_deg, capped, norm3
+from common.kinematics import ArmKinematics
+from common.messages import Setpoint
+from common.surfaces import Surface
+from common.tool import Tare, ToolModel
+from services.controller.law import HybridLaw, LawTerms, LowPass
+from services.controller.reference import TraceReference
+from services.controller.state import ControllerState, TickData
+
+JOINT_TRACK_GAIN = 10.0  # 1/s, joint-space moves: feedback on the reference
+CONTACT_FILTER_TAU = 0.01  # s, low-pass of the normal force for the contact test
+RETRACT_TOLERANCE = 5e-4  # m
+ZERO3 = np.zeros(3)
+
+
+class Motion(NamedTuple):
+    """A phase's output: ``dq_joint`` [rad/s] (a joint-space command) or None (the solver
+    turns ``v_total`` into one); ``v_des`` [m/s] as Algorithm 1 reads it."""
+
+    dq_joint: np.ndarray | None
+    v_des: np.ndarray
+    v_total: np.ndarray
+
+
+class Host(Protocol):
+    """What a phase reads and calls of the controller that runs it."""
+
+    cfg: ControllerConfig
+    dt: float
+    st: ControllerState
+    law: HybridLaw
+    reference: TraceReference
+    kin: ArmKinematics
+    tool: ToolModel
+    surface: Surface
+    x_standoff: np.ndarray
+    n0: np.ndarray
+    radius: float
+    f_des: float
+    normal_source: str
+    trace_limit: float | None
+    f_contact: LowPass
+    f_settle: LowPass
+
+    @property
+    def phase(self) -> str: ...
+    @property
+    def current(self) -> Phase: ...
+    def phase_object(self, name: str) -> Phase: ...
+    def enter(self, phase: str, tick: int) -> None: ...
+    def fail(self, tick: int, reason: str, x_ee: np.ndarray, n: np.ndarray) -> None: ...
+    def elapsed(self, tick: int) -> float: ...
+    def joint_at_limit(self, q: np.ndarray) -> str: ...
+    def filtered_threshold(self, tau: float) -> float: ...
+
+
+PHASES: dict[str, type[Phase]] = {}
+
+
+def register(cls: type[Phase]) -> type[Phase]:
+    PHASES[cls.name] = cls
+    return cls
+
+
+class Phase:
+    name: ClassVar[str] = ""
+    in_contact: ClassVar[bool] = False  # the probe may touch the part (a fault retracts)
+
+    def run(self, ctl: Host, s: TickData) -> Motion:
+        return Motion(None, np.zeros(3), np.zeros(3))
+
+    def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
+        """The normal N of eq. 13 in this phase (``est_n``: the estimate brought to now)."""
+        return ctl.n0
+
+    def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
+        """A contact phase's checks once this tick's command is known."""
+
+
+@register
+class Approach(Phase):
+    name = "approach"
+
+    def __init__(self) -> None:
+        self.move: JointMove | None = None
+        self.plan_error = ""
+
+    def prepare(self, ctl: Host, q: np.ndarray) -> None:
+        """Plan the joint-space move from ``q`` [rad] (seconds of IK; once)."""
+        if self.move is not None or self.plan_error:
+            return
+        try:
+            move = plan_approach(
+                ctl.kin, ctl.surface, np.asarray(q, dtype=float), ctl.x_standoff, ctl.n0,
+                ctl.radius, ctl.cfg.approach_offset, ctl.cfg.approach_speed,
+            )  # fmt: skip
+        except KinematicsError as exc:
+            self.plan_error = str(exc)
+            return
+        ctl.st.q_posture = move.waypoints[-1].copy()  # the posture the trace starts from
+        self.move = move
+
+    def run(self, ctl: Host, s: TickData) -> Motion:
+        cfg, tick, q, x_ee, a = ctl.cfg, s.tick, s.q, s.x_ee, s.J.a
+        if self.move is None:
+            self.prepare(ctl, q)
+        if self.move is None:
+            ctl.fail(tick, f"approach: the stand-off pose is unreachable ({self.plan_error})",
+                     x_ee, a)  # fmt: skip
+            return Motion(np.zeros(7), np.zeros(3), np.zeros(3))
+        t = ctl.elapsed(tick)
+        e = ctl.x_standoff - x_ee
+        if t < self.move.duration:
+            q_ref, dq_ref = self.move.at(t + ctl.dt)
+            return Motion(dq_ref + JOINT_TRACK_GAIN * (q_ref - q), np.zeros(3), np.zeros(3))
+        v_des = capped(cfg.k_ee * e, cfg.approach_speed)
+        aligned = angle_between_deg(a, -ctl.n0) < 0.5
+        if norm3(e) < cfg.approach_tolerance and aligned:
+            ctl.st.hold_q = q.copy()
+            ctl.enter("tare" if cfg.tare else "seek", tick)
+            ctl.st.seek_from = x_ee.copy()
+        elif t > max(cfg.approach_time_max, self.move.duration + 5.0):
+            ctl.fail(
+                tick, f"approach: stopped {norm3(e) * 1e3:.1f} mm from the stand-off point "
+                f"after {t:.1f} s ({ctl.joint_at_limit(q)})", x_ee, ctl.n0,
+            )  # fmt: skip
+        return Motion(None, v_des, v_des)
+
+
+@register
+class TarePhase(Phase):
+    """Hold still; average the readings from half ``tare_time`` on, until ``tare_time`` and
+    until the offset's standard error is within ``tare_tolerance`` (a noisy or slow sensor
+    averages longer), at most until ``tare_time_max``."""
+
+    name = "tare"
+
+    def __init__(self) -> None:
+        self.tare: Tare | None = None
+
+    def run(self, ctl: Host, s: TickData) -> Motion:
+        cfg, tick, state = ctl.cfg, s.tick, s.state
+        if self.tare is None:
+            self.tare = Tare(ctl.tool)
+        t = ctl.elapsed(tick)
+        if t >= 0.5 * cfg.tare_time:
+            self.tare.add(state.wrench_s, state.tip_rot_w)
+        if (
+            t >= cfg.tare_time
+            and self.tare.count > 0
+            and (t >= cfg.tare_time_max or self.tare.standard_error <= cfg.tare_tolerance)
+        ):
+            ctl.st.offset_s = self.tare.offset_s
+            ctl.st.force_noise = self.tare.force_noise
+            ctl.enter("seek", tick)
+        assert ctl.st.hold_q is not None
+        return Motion(JOINT_TRACK_GAIN * (ctl.st.hold_q - s.q), np.zeros(3), np.zeros(3))
+
+
+class ContactPhase(Phase):
+    """Seek, press and trace: the hybrid law (:class:`~.law.HybridLaw`)."""
+
+    in_contact = True
+
+    def run(self, ctl: Host, s: TickData) -> Motion:
+        law = ctl.law
+        terms = law.terms(s.n, s.x_des, s.x_cnt_hat, s.v_path, s.f_n)
+        f_contact = ctl.f_contact(s.f_n)
+        f_settle = ctl.f_settle(s.f_n)
+        v_adm = self.admittance(ctl, s, terms, f_contact)
+        v_total = law.command(terms, v_adm, s.n)
+        # the phase now current: a seek that touched is a press already, a fault a retract
+        ctl.current.after_command(ctl, s, f_settle)
+        return Motion(None, terms.v_des, v_total)
+
+    def admittance(self, ctl: Host, s: TickData, terms: LawTerms, f_contact: float) -> Any:
+        """This phase's admittance velocity [m/s]; the integrators run (not while the
+        robot holds the arm: no wind-up)."""
+        if not ctl.st.robot_held:
+            ctl.law.integrate(terms)
+        return terms.v_adm
+
+
+@register
+class Seek(ContactPhase):
+    name = "seek"
+
+    def admittance(self, ctl: Host, s: TickData, terms: LawTerms, f_contact: float) -> Any:
+        cfg, tick, x_ee, n = ctl.cfg, s.tick, s.x_ee, s.n
+        v_adm_n = max(min(cfg.k_adm * terms.f_err, cfg.seek_speed), -cfg.seek_speed)
+        v_adm = -v_adm_n * n
+        threshold = max(cfg.contact_force, 5.0 * ctl.filtered_threshold(CONTACT_FILTER_TAU))
+        start = ctl.st.seek_from if ctl.st.seek_from is not None else x_ee
+        travel = float(np.dot(start - x_ee, ctl.n0))
+        seek_time_max = 2.0 * (cfg.approach_offset + cfg.seek_distance) / cfg.seek_speed + 2.0
+        if f_contact > min(threshold, 0.5 * ctl.f_des + 0.25):
+            ctl.enter("press", tick)
+            ctl.law.f_int = 0.0
+            ctl.phase_object("press").settled_since = tick  # type: ignore[attr-defined]
+        elif travel > cfg.approach_offset + cfg.seek_distance:
+            ctl.fail(
+                tick, f"seek: no contact within {cfg.seek_distance * 1e3:.0f} mm beyond "
+                f"the nominal surface (travelled {travel * 1e3:.1f} mm)", x_ee, n,
+            )  # fmt: skip
+        elif ctl.elapsed(tick) > seek_time_max:
+            ctl.fail(tick, f"seek: no contact after {ctl.elapsed(tick):.1f} s", x_ee, n)
+        return v_adm
+
+
+@register
+class Press(ContactPhase):
+    name = "press"
+
+    def __init__(self) -> None:
+        self.settled_since = -1  # the tick since which the force stayed within tolerance
+
+    def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
+        cfg, tick = ctl.cfg, s.tick
+        tol = max(cfg.settle_tolerance * ctl.f_des, 4.0 * ctl.filtered_threshold(cfg.settle_tau))
+        if abs(ctl.f_des - f_settle) > tol:
+            self.settled_since = tick
+        elif (tick - self.settled_since) * ctl.dt >= cfg.settle_time:
+            ctl.enter("trace", tick)
+            ctl.st.trace_tick = tick
+        if ctl.phase == "press" and ctl.elapsed(tick) > cfg.press_time_max:
+            ctl.fail(
+                tick, f"press: the normal force did not settle within "
+                f"{cfg.press_time_max:.1f} s (low-passed {f_settle:.3f} N, wanted "
+                f"{ctl.f_des:.3f} +- {tol:.3f} N)", s.x_ee, s.n,
+            )  # fmt: skip
+
+
+@register
+class Trace(ContactPhase):
+    name = "trace"
+
+    def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
+        source = ctl.normal_source
+        if source == "estimate" and est_n is not None:
+            return est_n
+        if source == "nominal" and sp is not None:
+            return sp.n_nom
+        return ctl.n0
+
+    def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
+        tick, sp = s.tick, s.sp
+        if sp is not None and sp.done:
+            ctl.st.retract_from = s.x_ee.copy()
+            ctl.st.retract_normal = np.asarray(s.n, dtype=float).copy()
+            ctl.enter("retract", tick)
+        elif (
+            ctl.trace_limit is not None
+            and ctl.elapsed(tick) - ctl.reference.time_debt_ticks * ctl.dt > ctl.trace_limit
+        ):
+            planned = (ctl.trace_limit - ctl.cfg.trace_time_margin) / 1.2
+            ctl.fail(
+                tick, f"trace: not done after {ctl.elapsed(tick):.1f} s (planned "
+                f"{planned:.1f} s)", s.x_ee, s.n,
+            )  # fmt: skip
+
+
+class Away(Phase):
+    """Retract, done, failed: the normal is the one the probe leaves along."""
+
+    def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
+        return ctl.st.retract_normal
+
+
+@register
+class Retract(Away):
+    name = "retract"
+    in_contact = True
+
+    def run(self, ctl: Host, s: TickData) -> Motion:
+        cfg, tick, st = ctl.cfg, s.tick, ctl.st
+        assert st.retract_from is not None
+        target = st.retract_from + st.retract_normal * cfg.retract_distance
+        e = target - s.x_ee
+        v_des = capped(cfg.k_ee * e, cfg.approach_speed)
+        if norm3(e) < RETRACT_TOLERANCE:
+            ctl.enter("failed" if st.fault else "done", tick)
+        elif ctl.elapsed(tick) > cfg.retract_time_max:
+            st.fault = (st.fault + "; " if st.fault else "") + (
+                f"retract: {norm3(e) * 1e3:.1f} mm short after {cfg.retract_time_max:.1f} s"
+            )
+            ctl.enter("failed", tick)
+        return Motion(None, v_des, v_des)
+
+
+@register
+class Done(Away):
+    name = "done"
+
+
+@register
+class Failed(Away):
+    name = "failed"

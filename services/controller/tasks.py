@@ -1,0 +1,161 @@
+"""The joint-velocity solver as a stack of small tasks (eq. 25 with the alignment of eqs.
+39-49): the contact point's velocity first, the probe's alignment with the normal in its
+null space, the posture in what is left; then the joint velocity limits.
+
+- :class:`ContactPointTask`: the 3-D velocity of the probe's material point at the contact
+  (in contact) or of the ball centre (before), by damped least squares.
+- :class:`AlignmentTask`: the probe's two tilts toward -n, with the nominal normal's turn
+  rate fed forward (``controller.alignment = "task"``), or the paper's null-space gradient
+  -J_w^T [n_ee]x n (``"nullspace"``, eq. 49).
+- :class:`PostureTask`: toward the stand-off configuration and away from the joint limits,
+  only in the self-motion that moves neither the tip nor the probe axis.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from common.config import ControllerConfig
+from common.geometry import capped, cross3, perpendicular_basis, skew
+from common.kinematics import ArmKinematics
+from common.tool import ToolModel
+
+MAX_TIP_SPEED = 0.1  # m/s, cap on the Cartesian command
+LIMIT_ZONE = 0.15  # rad from a joint limit where the posture pushes away from it
+LIMIT_GAIN = 2.0  # 1/s
+ALIGN_DAMPING = 0.02  # damped least squares of the alignment task (rad/s scale)
+
+
+def inv_sym3(m: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive definite 3x3 matrix by cofactors (a third of what
+    ``np.linalg.inv`` costs at this size; the damped J J^T of the task is never singular)."""
+    (a, b, c), (_, d, e), (_, _, f) = m.tolist()
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    inv_det = 1.0 / (a * A + b * B + c * C)
+    return np.array([[A, B, C], [B, D, E], [C, E, F]]) * inv_det
+
+
+def inv_sym2(m: np.ndarray, damping2: float) -> np.ndarray:
+    """(m + damping2 I)^-1 of a symmetric 2x2 matrix, closed form."""
+    (a, b), (_, c) = m.tolist()
+    a += damping2
+    c += damping2
+    inv_det = 1.0 / (a * c - b * b)
+    return np.array([[c, -b], [-b, a]]) * inv_det
+
+
+class Jacobians(NamedTuple):
+    """The tip's Jacobian of this tick (world frame, LOCAL_WORLD_ALIGNED) and probe axis."""
+
+    J6: np.ndarray  # 6x7
+    Jv: np.ndarray  # 3x7, linear
+    Jw: np.ndarray  # 3x7, angular
+    a: np.ndarray  # probe axis n_ee, flange -> tip (world)
+
+
+class ContactPointTask:
+    """The primary task: the task point's velocity ``v`` [m/s] (capped at MAX_TIP_SPEED)."""
+
+    def __init__(self, cfg: ControllerConfig, radius: float) -> None:
+        self.cfg = cfg
+        self.radius = radius
+        self._lambda2 = cfg.damping**2
+        self._eye = np.eye(3)
+
+    def solve(
+        self, J: Jacobians, n: np.ndarray, v: np.ndarray, in_contact: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(dq_task, Jp, Jt): the joint velocity, the damped pseudo-inverse and the task's
+        Jacobian. In contact the task point is the probe's material point at the contact
+        (x_ee - r n): rotating about it does not make the ball slide, so the alignment
+        below cannot slip the contact."""
+        v = capped(v, MAX_TIP_SPEED)
+        if self.cfg.task_point == "contact" and in_contact:
+            Jt = J.Jv - skew(ToolModel.lever(n, self.radius)) @ J.Jw
+        else:
+            Jt = J.Jv
+        Jp = Jt.T @ inv_sym3(Jt @ Jt.T + self._lambda2 * self._eye)
+        return Jp @ v, Jp, Jt
+
+
+class PostureTask:
+    """Toward ``q_posture`` (gain ``controller.k_posture``) and away from the joint limits,
+    projected out of the tip's 6-D motion."""
+
+    def __init__(self, cfg: ControllerConfig, kin: ArmKinematics) -> None:
+        self.cfg = cfg
+        self.kin = kin
+        self._lambda2 = cfg.damping**2
+        self._eye6 = np.eye(6)
+
+    def velocity(self, q: np.ndarray, q_posture: np.ndarray, J6: np.ndarray) -> np.ndarray:
+        posture = self.cfg.k_posture * (q_posture - q)
+        lo = q - self.kin.q_min
+        hi = self.kin.q_max - q
+        posture += LIMIT_GAIN * (
+            np.maximum(LIMIT_ZONE - lo, 0.0) - np.maximum(LIMIT_ZONE - hi, 0.0)
+        )
+        J6J6t = J6 @ J6.T + self._lambda2 * self._eye6
+        return posture - J6.T @ np.linalg.solve(J6J6t, J6 @ posture)
+
+
+class AlignmentTask:
+    """The probe axis toward -``n_align``: a task below the contact point's, or the paper's
+    null-space gradient (eq. 49)."""
+
+    def __init__(self, cfg: ControllerConfig) -> None:
+        self.cfg = cfg
+        self._eye7 = np.eye(7)
+
+    def combine(
+        self, J: Jacobians, n_align: np.ndarray, omega_ff: np.ndarray, dq_task: np.ndarray,
+        Jp: np.ndarray, Jt: np.ndarray, posture: np.ndarray, approach: bool,
+    ) -> np.ndarray:  # fmt: skip
+        """dq [rad/s]: the primary task's ``dq_task`` with the alignment and the posture in
+        its null space (``approach``: before contact)."""
+        cfg = self.cfg
+        if cfg.alignment == "task" and not approach:
+            # the two tilts of the probe (its rotation about its own axis is free) toward
+            # -n, with the nominal normal's rate as feed-forward, in the null space of the
+            # primary task, which holds the contact point
+            null1 = self._eye7 - Jp @ Jt
+            B = perpendicular_basis(J.a)
+            J2 = B.T @ J.Jw  # 2x7
+            omega = omega_ff + cfg.k_align * cross3(J.a, -np.asarray(n_align))
+            J2N = J2 @ null1
+            J2Np = J2N.T @ inv_sym2(J2N @ J2N.T, ALIGN_DAMPING**2)
+            dq = dq_task + J2Np @ (B.T @ omega - J2 @ dq_task)
+            return dq + (null1 - J2Np @ J2N) @ posture
+        grad_g = -J.Jw.T @ cross3(J.a, n_align)  # eq. 49: -J_w^T [n_ee]x n
+        alpha = cfg.alpha_free if approach else cfg.alpha
+        rho = alpha * grad_g + posture
+        return dq_task + rho - Jp @ (Jt @ rho)  # eq. 25
+
+
+class Solver:
+    """The task stack, scaled into the joint velocity limits."""
+
+    def __init__(self, cfg: ControllerConfig, kin: ArmKinematics, radius: float) -> None:
+        self.contact = ContactPointTask(cfg, radius)
+        self.posture = PostureTask(cfg, kin)
+        self.alignment = AlignmentTask(cfg)
+        self._inv_dq_max = 1.0 / kin.dq_max
+
+    def solve(
+        self, q: np.ndarray, J: Jacobians, n: np.ndarray, v_total: np.ndarray,
+        n_align: np.ndarray, q_posture: np.ndarray, omega_ff: np.ndarray, phase: str,
+    ) -> np.ndarray:  # fmt: skip
+        """Joint velocities [rad/s] for the task point's ``v_total`` [m/s] in ``phase``."""
+        in_contact = phase in ("press", "trace")
+        dq_task, Jp, Jt = self.contact.solve(J, n, v_total, in_contact)
+        posture = self.posture.velocity(q, q_posture, J.J6)
+        dq = self.alignment.combine(
+            J, n_align, omega_ff, dq_task, Jp, Jt, posture, phase == "approach"
+        )
+        scale = float((np.abs(dq) * self._inv_dq_max).max())
+        if scale > 1.0:
+            dq = dq / scale
+        return dq
