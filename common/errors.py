@@ -41,7 +41,21 @@ class KinematicsError(ForcetraceError):
 
 
 class ServiceError(ForcetraceError):
-    """A service failed at run time (lost peer, lockstep timeout)."""
+    """A service failed at run time (lost peer, lockstep timeout).
+
+    ``who``: the service the failure is due to, when another than the one raising it (the
+    robot stopped for want of commands: the controller); ``kind``: what happened, in one word
+    (``starved``, ``peer_lost``, ``limit``, ``stall``, ``timeout``, ``time_limit``). The node
+    writes both, with its phase, as the structured cause the launcher reads."""
+
+    def __init__(self, reason: str, who: str = "", kind: str = "") -> None:
+        self.reason = reason
+        self.who = who
+        self.kind = kind
+        super().__init__(reason)
+
+    def __reduce__(self) -> tuple[type, tuple[str, str, str]]:
+        return (type(self), (self.reason, self.who, self.kind))
 
 
 class NodeStop(BaseException):  # noqa: N818 - a control-flow signal, like KeyboardInterrupt

@@ -22,7 +22,7 @@ import zenoh
 
 from common.bulk import Reassembler
 from common.config import Scenario, load_scenario
-from common.errors import ConfigError, ForcetraceError, NodeStop
+from common.errors import ConfigError, ForcetraceError, NodeStop, ServiceError
 from common.join import Channel, RateLimitedLog
 from common.keys import TELEMETRY_EVERY, Keys, default_namespace
 from common.messages import RunControl
@@ -230,6 +230,9 @@ class NodeBase:
     resent = 0  # how many times ``resend`` went out again (the summary's "resent")
     exit_code = 0  # returned when a stop request ends the node (non-zero: a failure)
     summary: dict[str, int | float | str] | None = None  # saved beside the record
+    # why the node ended the run: {"who", "kind", "phase", "reason"} (None: it did not)
+    cause: dict[str, str] | None = None
+    phase_seen = ""  # the controller's last phase as this node saw it ("" if it does not)
 
     def start_heartbeat(self, period_s: float = 0.25) -> None:
         """Publish ``{ns}/heartbeat/<service>`` = last tick handled, a few times a second.
@@ -399,6 +402,8 @@ class NodeBase:
         with contextlib.suppress(OSError):
             os.remove(path + ".part")
         summary = {**(self.summary or {}), "inputs": self.input_counts(), "resent": self.resent}
+        if self.cause is not None:
+            summary["cause"] = self.cause
         with open(os.path.join(self.cfg.record_dir, f"{self.service}.json"), "w") as fh:
             json.dump(summary, fh)
 
@@ -499,6 +504,12 @@ def serve(node: NodeBase) -> int:
         return node.run()  # type: ignore[attr-defined, no-any-return]
     except NodeStop:
         return node.exit_code
+    except ServiceError as exc:  # the structured cause, for the launcher (no log parsing)
+        node.cause = {
+            "who": exc.who or node.service, "kind": exc.kind or "error",
+            "phase": node.phase_seen, "reason": exc.reason,
+        }  # fmt: skip
+        raise
     finally:
         node.stop_event.set()
         if threading.current_thread() is threading.main_thread():

@@ -17,7 +17,6 @@ import ctypes
 import json
 import logging
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -434,8 +433,6 @@ class Launcher:
             known=self.services, clock="replay" if "replay" in self.services else "robot_sim"
         )
         subs = rec.subscribe(session, self.keys, remote=self.remote)
-        failure: RunFailed | None = None
-        interrupted = False
         t0 = time.monotonic()
         try:
             if self.dashboard is not None:
@@ -443,90 +440,7 @@ class Launcher:
                 self.optional.add("dashboard")
             for name in self.local:
                 self._spawn(name, scenario_file)
-            # before the simulator's own lockstep timeout fires, so the service the loop
-            # waits for is named, not the simulator that gave up waiting
-            stall = 0.8 * sc.run.lockstep_timeout if sc.mode == "lockstep" else 2.0
-            t_spawn = time.monotonic()
-            started = False  # every service reported "running" (imports, model build done)
-            while True:
-                if rec.wake.wait(0.05) and not rec.done_event.is_set():
-                    rec.wake.clear()  # a token went: the process is reaped within moments
-                    for _ in range(20):
-                        if any(p.poll() is not None for p in self.procs.values()):
-                            break
-                        time.sleep(0.001)
-                if rec.done_event.is_set():
-                    rec.wait_for_last_estimate()
-                    break
-                if self._stop.is_set():
-                    interrupted = True
-                    break
-                for name, p in list(self.procs.items()):
-                    code = p.poll()
-                    if code is not None and name in self.optional:
-                        log.warning("%s exited (code %s); the run goes on", name, code)
-                        del self.procs[name]
-                        continue
-                    if code is not None:
-                        reason = (
-                            f"exited with code {code}"
-                            if code != 0
-                            else "exited before the run ended"
-                        )
-                        own = self._summary(name).get("failure")
-                        if own:
-                            reason = f"{reason}: {own} (heartbeats: {rec.describe(self.services)})"
-                        culprit = name
-                        starved = bool(own) and "without a" in own and "command" in own
-                        lost = re.search(r"the (\w+)'s session closed", own or "")
-                        if name == "robot_sim" and starved and "controller" in self.services:
-                            # the robot stopped for want of commands: the controller is why
-                            culprit = "controller"
-                            reason = f"sent no commands the robot could use; robot_sim {reason}"
-                        elif name == "robot_sim" and lost and lost.group(1) in self.services:
-                            # the robot stopped because a peer's session closed: that peer
-                            culprit = lost.group(1)
-                            code_of = self.procs[culprit].poll() if culprit in self.procs else None
-                            how = f"exited with code {code_of}" if code_of is not None else "gone"
-                            reason = f"{how} (its session closed); robot_sim {reason}"
-                        log_of = self.logs.get(culprit) or self.logs[name]
-                        failure = RunFailed(culprit, reason, tail(log_of))
-                        break
-                if failure:
-                    break
-                if not started:
-                    if all(rec.stages.get(n) == "running" for n in self.services):
-                        started = True
-                        rec.last_progress = max(rec.last_progress, time.monotonic())
-                    elif time.monotonic() - t_spawn > START_TIMEOUT_S:
-                        culprit = next(n for n in self.services if rec.stages.get(n) != "running")
-                        failure = RunFailed(
-                            culprit, f"did not start within {START_TIMEOUT_S:.0f} s "
-                            f"(heartbeats: {rec.describe(self.services)})",
-                            tail(self.logs[culprit]),
-                        )  # fmt: skip
-                        break
-                    continue
-                silent = rec.silent_service(self.services, stall)
-                if silent is not None:
-                    culprit = silent.split(":", 1)[0]
-                    failure = RunFailed(
-                        culprit, f"stopped answering ({silent.split(': ', 1)[1]}; heartbeats: "
-                        f"{rec.describe(self.services)})", tail(self.logs[culprit]),
-                    )  # fmt: skip
-                    break
-                if time.monotonic() - rec.last_progress > stall:
-                    culprit = rec.stalled_service(self.services)
-                    others = "".join(
-                        f"\n--- last lines of {n}'s log ---\n{tail(self.logs[n], 5)}"
-                        for n in self.services if n != culprit
-                    )  # fmt: skip
-                    failure = RunFailed(
-                        culprit, f"stopped answering: the loop made no progress for {stall:.1f} s "
-                        f"(heartbeats: {rec.describe(self.services)})",
-                        tail(self.logs[culprit]) + others,
-                    )  # fmt: skip
-                    break
+            failure, interrupted = self._supervise(rec)
             t_end = time.monotonic()
         finally:
             self._shutdown(session)
@@ -537,6 +451,101 @@ class Launcher:
                 if d:
                     shutil.rmtree(d, ignore_errors=True)
             rec.save_remote(self.out / "records")
+        return self._result(rec, planned_path, failure, interrupted, t_end - t0)
+
+    def _supervise(self, rec: Recorder) -> tuple[RunFailed | None, bool]:
+        """Watch the run until it is done, interrupted or failed: (failure, interrupted)."""
+        sc = self.scenario
+        # before the simulator's own lockstep timeout fires, so the service the loop waits
+        # for is named, not the simulator that gave up waiting
+        stall = 0.8 * sc.run.lockstep_timeout if sc.mode == "lockstep" else 2.0
+        t_spawn = time.monotonic()
+        started = False  # every service reported "running" (imports, model build done)
+        while True:
+            if rec.wake.wait(0.05) and not rec.done_event.is_set():
+                rec.wake.clear()  # a token went: the process is reaped within moments
+                for _ in range(20):
+                    if any(p.poll() is not None for p in self.procs.values()):
+                        break
+                    time.sleep(0.001)
+            if rec.done_event.is_set():
+                rec.wait_for_last_estimate()
+                return None, False
+            if self._stop.is_set():
+                return None, True
+            failure = self._exited(rec)
+            if failure is None and not started:
+                if all(rec.stages.get(n) == "running" for n in self.services):
+                    started = True
+                    rec.last_progress = max(rec.last_progress, time.monotonic())
+                elif time.monotonic() - t_spawn > START_TIMEOUT_S:
+                    culprit = next(n for n in self.services if rec.stages.get(n) != "running")
+                    failure = RunFailed(
+                        culprit, f"did not start within {START_TIMEOUT_S:.0f} s "
+                        f"(heartbeats: {rec.describe(self.services)})", tail(self.logs[culprit]),
+                    )  # fmt: skip
+                if failure is None:
+                    continue
+            if failure is None:
+                failure = self._stalled(rec, stall)
+            if failure is not None:
+                return failure, False
+
+    def _exited(self, rec: Recorder) -> RunFailed | None:
+        """A service that exited: the run failed, named by the structured cause the service
+        wrote (``records/<service>.json``: who, kind, phase, reason), not by its log text."""
+        for name, p in list(self.procs.items()):
+            code = p.poll()
+            if code is None:
+                continue
+            if name in self.optional:
+                log.warning("%s exited (code %s); the run goes on", name, code)
+                del self.procs[name]
+                continue
+            reason = f"exited with code {code}" if code != 0 else "exited before the run ended"
+            cause = self._summary(name).get("cause") or {}
+            if cause:
+                reason = f"{reason}: {cause['reason']} (heartbeats: {rec.describe(self.services)})"
+            culprit = name
+            who = str(cause.get("who", name))
+            if who != name and who in self.services:
+                culprit = who
+                if cause.get("kind") == "starved":  # the robot stopped for want of commands
+                    reason = f"sent no commands the robot could use; {name} {reason}"
+                else:  # a peer's session closed: that peer
+                    code_of = self.procs[who].poll() if who in self.procs else None
+                    how = f"exited with code {code_of}" if code_of is not None else "gone"
+                    reason = f"{how} (its session closed); {name} {reason}"
+            log_of = self.logs.get(culprit) or self.logs[name]
+            return RunFailed(culprit, reason, tail(log_of))
+        return None
+
+    def _stalled(self, rec: Recorder, stall: float) -> RunFailed | None:
+        """A service gone silent, or a loop that made no progress for ``stall`` s."""
+        silent = rec.silent_service(self.services, stall)
+        if silent is not None:
+            culprit = silent.split(":", 1)[0]
+            return RunFailed(
+                culprit, f"stopped answering ({silent.split(': ', 1)[1]}; heartbeats: "
+                f"{rec.describe(self.services)})", tail(self.logs[culprit]),
+            )  # fmt: skip
+        if time.monotonic() - rec.last_progress > stall:
+            culprit = rec.stalled_service(self.services)
+            others = "".join(
+                f"\n--- last lines of {n}'s log ---\n{tail(self.logs[n], 5)}"
+                for n in self.services if n != culprit
+            )  # fmt: skip
+            return RunFailed(
+                culprit, f"stopped answering: the loop made no progress for {stall:.1f} s "
+                f"(heartbeats: {rec.describe(self.services)})",
+                tail(self.logs[culprit]) + others,
+            )  # fmt: skip
+        return None
+
+    def _result(
+        self, rec: Recorder, planned_path: PathMsg | None, failure: RunFailed | None,
+        interrupted: bool, wall_s: float,
+    ) -> DistributedResult:  # fmt: skip
         if failure is None and not interrupted and rec.controller_failure:
             failure = RunFailed(
                 "controller", rec.controller_failure, tail(self.logs.get("controller", Path()))
@@ -554,13 +563,11 @@ class Launcher:
                 )
             path = planned_path
         samples = assemble_samples(self.out / "records")
-        late = self._late_ticks()
         # the simulator's loop time (from its first tick), not the processes' start-up
-        loop_s = float(self._sim_summary().get("loop_wall_s", t_end - t0))
+        loop_s = float(self._sim_summary().get("loop_wall_s", wall_s))
         return DistributedResult(
-            samples=samples, path=path, wall_s=loop_s, late_ticks=late,
-            sim_summary=self._sim_summary(),
-            interrupted=interrupted, failure=failure,
+            samples=samples, path=path, wall_s=loop_s, late_ticks=self._late_ticks(),
+            sim_summary=self._sim_summary(), interrupted=interrupted, failure=failure,
         )  # fmt: skip
 
     def _summary(self, service: str) -> dict:

@@ -295,6 +295,24 @@ def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     assert rows > 500, rows
 
 
+def test_a_killed_controller_is_named_from_the_robot_s_structured_cause(tmp_path: Path) -> None:
+    """Real time: the robot stops the arm when the controller's session closes and writes
+    why as data (who, kind, phase, reason); the launcher names the controller from it."""
+    proc, ns, out = _start(tmp_path, "--set", "mode=realtime")
+    _wait_under_way(out)
+    time.sleep(1.0)
+    victim = next(p for p in _procs_with(ns)
+                  if b"services.controller" in Path(f"/proc/{p}/cmdline").read_bytes())  # fmt: skip
+    os.kill(victim, signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == 1
+    assert "service 'controller' failed" in stderr, stderr[-2000:]
+    cause = json.loads((out / "records" / "robot_sim.json").read_text())["cause"]
+    assert cause["who"] == "controller" and cause["kind"] in ("peer_lost", "starved"), cause
+    assert "arm stopped" in cause["reason"] and "phase" in cause
+    assert _wait_gone(ns, 5) == []
+
+
 def test_a_frozen_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     """A service that stops answering (SIGSTOP: alive, silent) ends the run, named."""
     proc, ns, out = _start(tmp_path, "--set", "run.lockstep_timeout=3.0")

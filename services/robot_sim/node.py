@@ -177,20 +177,20 @@ class SimNode(NodeBase):
         self.dropped = commands.dropped
         if self._failure:
             self.failure = self._failure
-            raise ServiceError(self._failure)
+            raise ServiceError(self._failure, kind="timeout")
         return self._end_of_time()
 
     def _check_stopped(self) -> None:
         """The robot stopped itself at a limit (force, workspace) and retracted: end the run."""
         if self.core.stopped:
             self.failure = self.core.fault
-            raise ServiceError(self.failure)
+            raise ServiceError(self.failure, kind="limit")
 
     def _end_of_time(self) -> int:
         """The loop left: if run.max_time was reached, that is a failure of the run."""
         if self.core.tick >= self.max_ticks and not self.stop_event.is_set():
             self.failure = f"run.max_time ({self.max_time:g} s) reached before the trace was done"
-            raise ServiceError(self.failure)
+            raise ServiceError(self.failure, kind="time_limit")
         return 0
 
     def _lockstep_watchdog(self, timeout: float) -> None:
@@ -212,6 +212,7 @@ class SimNode(NodeBase):
         except MessageError as exc:
             self.bad_messages[self.keys.phase].add(str(exc))
             return
+        self.phase_seen = msg.phase
         if msg.phase in TERMINAL_PHASES:
             self.trace_over = True
 
@@ -290,7 +291,7 @@ class SimNode(NodeBase):
                     f"at tick {k}: arm stopped"
                 )
                 log.error("%s", self.failure)
-                raise ServiceError(self.failure)
+                raise ServiceError(self.failure, who=self.peer_lost, kind="peer_lost")
             if late_run >= max_late or gap >= max_late:
                 self.core.step(np.zeros(7), stale=True)  # stop the arm where it is
                 self.publish()
@@ -303,7 +304,9 @@ class SimNode(NodeBase):
                     f"robot: {what} (robot.max_late = {max_late}) at tick {k}: arm stopped"
                 )
                 log.error("%s", self.failure)
-                raise ServiceError(self.failure)
+                if gap >= max_late:
+                    raise ServiceError(self.failure, kind="stall")
+                raise ServiceError(self.failure, who="controller", kind="starved")
             if not blind and fresh is not None:
                 late_run = 0
             stale = now - cmd_wall > timeout
@@ -313,7 +316,7 @@ class SimNode(NodeBase):
                     f"{max_hold:g} s) at tick {k}: arm stopped"
                 )
                 log.error("%s", self.failure)
-                raise ServiceError(self.failure)
+                raise ServiceError(self.failure, who="controller", kind="starved")
             if stale and not stale_logged and started:
                 self.stale_events += 1
                 self.stale_starts.append(k)
