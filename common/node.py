@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import gc
-import json
 import logging
 import os
 import signal
@@ -26,6 +24,7 @@ from common.errors import ConfigError, ForcetraceError, NodeStop, ServiceError
 from common.join import Channel, RateLimitedLog
 from common.keys import TELEMETRY_EVERY, Keys, default_namespace
 from common.messages import RunControl
+from common.records import write_record
 from common.security import role_of
 from common.transport import (
     ZenohArgs,
@@ -394,18 +393,10 @@ class NodeBase:
             self.save_timing(self.timing)
         if self.record is None or not self.cfg.record_dir:
             return
-        path = os.path.join(self.cfg.record_dir, f"{self.service}.msgpack")
-        os.makedirs(self.cfg.record_dir, exist_ok=True)
-        with open(path + ".tmp", "wb") as fh:
-            fh.write(msgpack.packb(self.record, use_bin_type=True))
-        os.replace(path + ".tmp", path)
-        with contextlib.suppress(OSError):
-            os.remove(path + ".part")
         summary = {**(self.summary or {}), "inputs": self.input_counts(), "resent": self.resent}
         if self.cause is not None:
             summary["cause"] = self.cause
-        with open(os.path.join(self.cfg.record_dir, f"{self.service}.json"), "w") as fh:
-            json.dump(summary, fh)
+        write_record(self.cfg.record_dir, self.service, self.record, summary)
 
     def save_timing(self, timing: Timing) -> None:
         if not self.cfg.record_dir:

@@ -8,7 +8,11 @@ another's code.
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 from pathlib import Path
+from typing import Any
 
 import msgpack
 
@@ -72,3 +76,22 @@ def assemble_samples(records: Path) -> Samples:
         if status[k].phase in TERMINAL_PHASES:
             break
     return samples
+
+
+def write_record(
+    records: str | os.PathLike[str], service: str, payloads: list[bytes],
+    summary: dict[str, Any] | None = None,
+) -> None:  # fmt: skip
+    """Write a service's record (``<service>.msgpack``, atomically; the running flush
+    ``.part`` removed) and its summary (``<service>.json``): the one format every run
+    folder has, distributed or in-process."""
+    os.makedirs(records, exist_ok=True)
+    path = os.path.join(records, f"{service}.msgpack")
+    with open(path + ".tmp", "wb") as fh:
+        fh.write(msgpack.packb(payloads, use_bin_type=True))
+    os.replace(path + ".tmp", path)
+    with contextlib.suppress(OSError):
+        os.remove(path + ".part")
+    if summary is not None:
+        with open(os.path.join(records, f"{service}.json"), "w") as fh:
+            json.dump(summary, fh)

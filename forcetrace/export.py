@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from common.config import load_scenario
 from common.errors import ForcetraceError
 from common.geometry import matrix_to_quat_wxyz
 from common.messages import RobotState
@@ -135,8 +136,10 @@ def robot_states(run: Path) -> list[RobotState]:
     return [out[k] for k in sorted(out)]
 
 
-def export_mcap(run: Path, file: Path, every: int = 20, dt: float = 1e-3) -> dict[str, int]:
-    """Write ``file``; return the message count per topic."""
+def export_mcap(run: Path, file: Path, every: int = 20) -> dict[str, int]:
+    """Write ``file`` from the run folder ``run`` (distributed or in-process: both record
+    the same); log times are tick x the run's own ``run.dt``. Returns the message count per
+    topic."""
     from mcap_ros2.writer import Writer
 
     if not (run / "samples.csv").is_file():
@@ -145,9 +148,10 @@ def export_mcap(run: Path, file: Path, every: int = 20, dt: float = 1e-3) -> dic
     states = robot_states(run)
     if not states:
         raise ForcetraceError(
-            f"{run}/records/robot_sim.msgpack holds no robot states (an in-process run "
-            "records none: export a distributed run)"
+            f"{run}/records/robot_sim.msgpack holds no robot states (a run folder written "
+            "before runs recorded their states, or a run stopped before its first tick)"
         )
+    dt = load_scenario(str(run / "scenario.toml")).run.dt
     path_pts = np.load(run / "path.npz")["points"]
     counts: dict[str, int] = {}
     dt_ns = int(round(dt * 1e9))

@@ -11,7 +11,7 @@ The per-tick dataflow is the distributed one (README "Dataflow"):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from common.config import Scenario
 from common.messages import TERMINAL_PHASES, ControllerStatus, Estimate, PathMsg
@@ -29,6 +29,8 @@ class RunResult:
     wall_s: float
     late_ticks: int = 0
     failure: str | None = None  # why the trace did not complete (None: it did)
+    # per service, the messages as a distributed run's services send them (records/)
+    records: dict[str, list[bytes]] = field(default_factory=dict)
 
 
 def run_failure(status: ControllerStatus | None, max_time: float) -> str | None:
@@ -53,6 +55,9 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     est = EstimatorCore(scenario.estimator, scenario.probe, scenario.run.dt, scenario.workpiece)
     ctl = ControllerCore.from_path(scenario, path)
     samples = Samples()
+    sim_rec: list[bytes] = []  # states and truth, in the order robot_sim sends them
+    ctl_rec: list[bytes] = []
+    est_rec: list[bytes] = []
     status: ControllerStatus | None = None
     estimate: Estimate | None = None
     max_ticks = int(round(scenario.run.max_time / scenario.run.dt))
@@ -64,6 +69,9 @@ def run_inprocess(scenario: Scenario) -> RunResult:
         estimate = est.update(state, status)  # status(k-1)
         status = new_status
         samples.add(truth, estimate, status)
+        sim_rec += (state.encode(), truth.encode())
+        ctl_rec.append(status.encode())
+        est_rec.append(estimate.encode())
         if status.phase in TERMINAL_PHASES:
             break
         sim.step(cmd.dq)
@@ -72,4 +80,5 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     return RunResult(
         samples=samples, path=path, wall_s=time.perf_counter() - t0,
         failure=sim.fault or run_failure(status, scenario.run.max_time),
+        records={"robot_sim": sim_rec, "controller": ctl_rec, "estimator": est_rec},
     )  # fmt: skip

@@ -18,6 +18,7 @@ from typing import Any
 from common.config import Scenario
 from common.errors import ConfigError, PathError
 from common.keys import default_namespace
+from common.records import write_record
 from common.runfolder import (
     Samples,
     compute_metrics,
@@ -89,6 +90,11 @@ def execute_run(
         samples, path, wall, late, interrupted = res.samples, res.path, res.wall_s, None, False
         failure = res.failure
         link: dict[str, Any] = {}
+        for service, payloads in res.records.items():  # the records a distributed run has
+            summary = {"transport": "inprocess", "messages": len(payloads)}
+            if service == "robot_sim":
+                summary.update(ticks=len(payloads) // 2, failure=failure or "")
+            write_record(out / "records", service, payloads, summary)
     else:
         from forcetrace.launcher import Launcher
 

@@ -306,3 +306,43 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
     assert (tmp_path / "bag-replay" / "estimates.csv").read_bytes() == (
         out / "estimates.csv"
     ).read_bytes()
+
+
+def test_export_and_replay_work_on_an_inprocess_run_and_a_sweep_point(tmp_path: Path) -> None:
+    """Every run folder records the states and statuses as sent, however it ran: the export
+    (log times at the run's own dt, here 2 ms) and the replay work on an in-process run and
+    on a sweep's point."""
+    from mcap.reader import make_reader
+
+    run = tmp_path / "run"
+    short = ["--set", "path.end=[-0.035, 0.0]", "--set", "run.dt=0.002"]
+    res = _cli("run", "plate_line", "--inprocess", *short, "--out", str(run), "--no-report")
+    assert res.returncode == 0, res.stderr
+    sweep = tmp_path / "sweep"
+    res = _cli("sweep", "plate_line", *short, "--grid", "task.force=1.5,2.5", "--workers", "1",
+               "--out", str(sweep))  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    points = sorted(p for p in (sweep / "runs").iterdir() if p.is_dir())
+    assert len(points) == 2
+    for folder in (run, points[1]):
+        mcap_file = tmp_path / f"{folder.name}.mcap"
+        res = _cli("export", str(folder), "--mcap", str(mcap_file))
+        assert res.returncode == 0, res.stderr
+        ticks = [int(r) for r in read_samples_csv(folder / "samples.csv")["tick"]]
+        with mcap_file.open("rb") as fh:
+            stamps = [m.log_time for _s, _c, m in make_reader(fh).iter_messages(["/joint_states"])]
+        assert stamps[0] == 0 and stamps[-1] == ticks[-1] * 2_000_000  # tick x run.dt
+        res = _cli("replay", str(folder), "--out", str(tmp_path / f"{folder.name}-replay"))
+        assert res.returncode == 0, res.stderr
+        replayed, _, identical, compared = _replay_counts(res.stdout)
+        assert replayed == len(stamps) and identical == compared == replayed, res.stdout
+
+
+def _replay_counts(stdout: str) -> tuple[int, int, int, int]:
+    """(states replayed, estimates, identical, compared) from the replay's summary line."""
+    import re
+
+    m = re.search(r"replayed (\d+) states: (\d+) estimates, (\d+) of (\d+) identical", stdout)
+    assert m, stdout
+    a, b, c, d = (int(g) for g in m.groups())
+    return a, b, c, d

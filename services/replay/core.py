@@ -122,14 +122,14 @@ class Recording:
 
         rec = Path(folder) / "records"
         if not rec.is_dir():
-            raise ConfigError("recording", f"{folder}: no records/ (not a distributed run folder)")
+            raise ConfigError("recording", f"{folder}: no records/ (not a run folder)")
         sim = read_record(rec / "robot_sim.msgpack")
         states = _by_tick(sim, RobotState)
         if not states:
             raise ConfigError(
                 "recording",
-                f"{rec / 'robot_sim.msgpack'}: no robot states recorded (a run made before "
-                "robot_sim recorded its states, or an in-process run)",
+                f"{rec / 'robot_sim.msgpack'}: no robot states recorded (a run folder "
+                "written before runs recorded their states)",
             )
         return cls(
             states=states,
