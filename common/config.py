@@ -30,10 +30,8 @@ from common.validate import (
     Vec2,
     Vec3,
     _check,
-    _choice,
-    _in_range,
-    _non_negative,
-    _positive,
+    check_keys,
+    setting,
 )
 
 log = logging.getLogger(__name__)
@@ -81,17 +79,24 @@ class WorkpieceConfig:
     them the same way, flat (``WorkpieceConfig.make(kind="sine", amplitude=0.004)``).
     """
 
-    kind: str = "dome"
-    position: Vec3 = (0.55, 0.0, 0.10)  # m, origin of the workpiece frame in the base frame
-    rpy: Vec3 = (0.0, 0.0, 0.0)  # rad
-    friction: float = 0.3
+    kind: str = setting(
+        "dome",
+        "",
+        "the part's kind (one class each in common/surfaces)",
+        allowed="plane \\| sine \\| dome \\| cylinder \\| mesh",
+    )
+    position: Vec3 = setting(
+        (0.55, 0.0, 0.10), "m", "origin of the workpiece frame (the top) in the base frame"
+    )
+    rpy: Vec3 = setting(
+        (0.0, 0.0, 0.0), "rad", "roll, pitch, yaw of the workpiece frame", lo=-math.pi, hi=math.pi
+    )
+    friction: float = setting(0.3, "", "Coulomb friction coefficient", lo=0.0, hi=2.0)
     params: PartParams | None = None
 
     def __post_init__(self) -> None:
         cls = part_params_class(self.kind)
-        _in_range("workpiece.friction", self.friction, 0.0, 2.0)
-        for i, v in enumerate(self.rpy):
-            _in_range(f"workpiece.rpy[{i}]", v, -math.pi, math.pi)
+        check_keys(self, "workpiece.")
         if self.params is None:
             object.__setattr__(self, "params", cls())
         elif type(self.params) is not cls:
@@ -180,59 +185,90 @@ class WorldConfig:
 class PathConfig:
     """The path in the workpiece frame's xy, projected onto the surface along -z."""
 
-    kind: str = "line"
-    start: Vec2 = (-0.06, 0.0)
-    end: Vec2 = (0.06, 0.0)
-    points: tuple[Vec2, ...] = ()
-    amplitude: float = 0.01  # m, sine path: lateral amplitude
-    wavelength: float = 0.06  # m, sine path
-    file: str = ""  # csv path: x,y,z points on the surface, robot base frame
-    # raster (coverage) path: zig-zag lines over a rectangle of the part frame's xy, ``spacing``
-    # apart, along ``direction`` (rad; 0: lines along x), with turns rounded to spacing / 2
-    region: tuple[Vec2, Vec2] = ((-0.03, -0.02), (0.03, 0.02))
-    spacing: float = 0.01  # m
-    direction: float = 0.0  # rad
-    speed: float = 0.015  # m/s along the path
-    accel: float = 0.1  # m/s^2, bound on the along-path acceleration at both ends
-    # rad/s^2, bound on the probe's angular acceleration where it turns with the normal
-    # (the wrist swinging the probe around crests and inflections; 0: no bound). Measured
-    # (sine_surface asked for 100 mm/s, 4 ms contact): force error RMS 0.34 N unbounded,
-    # 0.095 N at 2, 0.053 N at 1 (trace 2.4 / 3.5 / 4.6 s); 0.093 N at 2 with 6 ms
-    turn_accel: float = 2.0
-    resolution: float = 0.0002  # m, arc-length spacing of the resampled path
+    kind: str = setting("line", "", "the path's shape", choices=PATH_KINDS)
+    start: Vec2 = setting((-0.06, 0.0), "m", "line, sine: the start in the part frame's xy")
+    end: Vec2 = setting((0.06, 0.0), "m", "line, sine: the end in the part frame's xy")
+    points: tuple[Vec2, ...] = setting(
+        (), "m", "polyline: its corners in the part frame's xy", allowed="at least 2 (polyline)"
+    )
+    amplitude: float = setting(0.01, "m", "sine path: lateral amplitude", positive=True)
+    wavelength: float = setting(0.06, "m", "sine path: wavelength along the line", positive=True)
+    file: str = setting(
+        "",
+        "",
+        "csv path: x,y,z points on the surface, robot base frame (relative: to the scenario file)",
+        allowed="required (csv)",
+    )
+    region: tuple[Vec2, Vec2] = setting(
+        ((-0.03, -0.02), (0.03, 0.02)),
+        "m",
+        "raster (coverage): the rectangle [[x0, y0], [x1, y1]] of the part frame's xy",
+        allowed="x1 > x0, y1 > y0 (raster)",
+    )
+    spacing: float = setting(
+        0.01,
+        "m",
+        "raster: distance between lines (turns rounded to spacing / 2)",
+        lo=5e-4,
+        hi=0.5,
+        when=("kind", "raster"),
+    )
+    direction: float = setting(
+        0.0,
+        "rad",
+        "raster: direction of the lines (0: along x)",
+        lo=-2 * math.pi,
+        hi=2 * math.pi,
+        when=("kind", "raster"),
+    )
+    speed: float = setting(0.015, "m/s", "speed along the path", lo=1e-4, hi=0.2)
+    accel: float = setting(
+        0.1, "m/s^2", "bound on every acceleration along and normal to the path", lo=1e-3, hi=10.0
+    )
+    turn_accel: float = setting(
+        2.0,
+        "rad/s^2",
+        "bound on the probe's angular acceleration where it turns with the "
+        "normal (crests, inflections); 0: no bound",
+        lo=0.0,
+        hi=1000.0,
+    )
+    resolution: float = setting(
+        0.0002, "m", "arc-length spacing of the resampled path", lo=1e-5, hi=0.005
+    )
 
     def __post_init__(self) -> None:
-        _choice("path.kind", self.kind, PATH_KINDS)
-        _in_range("path.speed", self.speed, 1e-4, 0.2)
-        _in_range("path.accel", self.accel, 1e-3, 10.0)
-        _in_range("path.turn_accel", self.turn_accel, 0.0, 1000.0)
-        _in_range("path.resolution", self.resolution, 1e-5, 0.005)
-        _positive("path.amplitude", self.amplitude)
-        _positive("path.wavelength", self.wavelength)
+        check_keys(self, "path.")
         if self.kind == "polyline":
             _check("path.points", len(self.points) >= 2, "polyline needs at least 2 points")
         if self.kind == "csv":
             _check("path.file", bool(self.file), "csv path needs path.file")
         if self.kind == "raster":
-            _in_range("path.spacing", self.spacing, 5e-4, 0.5)
-            _in_range("path.direction", self.direction, -2 * math.pi, 2 * math.pi)
             (x0, y0), (x1, y1) = self.region
-            _check("path.region", x1 > x0 and y1 > y0,
-                   f"[[x0, y0], [x1, y1]] with x1 > x0 and y1 > y0, got {self.region}")  # fmt: skip
+            _check(
+                "path.region",
+                x1 > x0 and y1 > y0,
+                f"[[x0, y0], [x1, y1]] with x1 > x0 and y1 > y0, got {self.region}",
+            )
 
 
 @dataclass(frozen=True)
 class TaskConfig:
-    force: float = 2.0  # N, desired normal force pressing into the surface
-    # The normal the controller uses in the trace: "estimate" (online, default), "nominal"
-    # (the nominal part's normal at the desired point: the CAD baseline), "fixed" (the first
-    # path point's nominal normal held: the paper's baseline).
-    normal_source: str = "estimate"
-    normal_update: bool = True  # alias kept from earlier files: false means "fixed"
+    force: float = setting(
+        2.0, "N", "desired normal force pressing into the surface", lo=0.1, hi=50.0
+    )
+    normal_source: str = setting(
+        "estimate",
+        "",
+        "the normal the controller uses in the trace: the online estimate, "
+        "the nominal (CAD) part's at the desired point, or the first point's held (the "
+        "paper's baseline)",
+        choices=NORMAL_SOURCES,
+    )
+    normal_update: bool = setting(True, "", 'alias: false means normal_source = "fixed"')
 
     def __post_init__(self) -> None:
-        _in_range("task.force", self.force, 0.1, 50.0)
-        _choice("task.normal_source", self.normal_source, NORMAL_SOURCES)
+        check_keys(self, "task.")
         if not self.normal_update:
             _check(
                 "task.normal_update",
@@ -249,73 +285,112 @@ class TaskConfig:
 class SensorConfig:
     """The F/T sensor as robot_sim simulates it (seeded by ``seed``); unknown to the others."""
 
-    noise: float = 0.03  # N, std of white noise on each force axis
-    torque_noise: float = 0.001  # N m, std on each torque axis
-    # N, N m, sensor frame: constant offset, unknown to the estimator and controller (tared)
-    bias: tuple[float, float, float, float, float, float] = (0.0,) * 6
-    drift: float = 0.0  # N/sqrt(s), random walk on each force axis (torques: x DRIFT_LEVER)
-    rate: float = 1000.0  # Hz, sample rate; between samples the last sample is held
+    noise: float = setting(0.03, "N", "std of white noise on each force axis", lo=0.0, hi=5.0)
+    torque_noise: float = setting(0.001, "N m", "std on each torque axis", lo=0.0, hi=1.0)
+    bias: tuple[float, float, float, float, float, float] = setting(
+        (0.0,) * 6,
+        "N, N m",
+        "constant offset in the sensor frame, unknown to the estimator and controller (tared)",
+        lo=-50.0,
+        hi=50.0,
+    )
+    drift: float = setting(
+        0.0, "N/sqrt(s)", "random walk on each force axis (torques: x 0.05 m)", lo=0.0, hi=1.0
+    )
+    rate: float = setting(
+        1000.0, "Hz", "sample rate; between samples the last one is held", lo=10.0, hi=100000.0
+    )
 
     def __post_init__(self) -> None:
-        _in_range("sensor.noise", self.noise, 0.0, 5.0)
-        _in_range("sensor.torque_noise", self.torque_noise, 0.0, 1.0)
-        for i, v in enumerate(self.bias):
-            _in_range(f"sensor.bias[{i}]", v, -50.0, 50.0)
-        _in_range("sensor.drift", self.drift, 0.0, 1.0)
-        _in_range("sensor.rate", self.rate, 10.0, 100000.0)
+        check_keys(self, "sensor.")
 
 
 @dataclass(frozen=True)
 class ProbeConfig:
     """Probe: F/T sensor on the flange, a rigid shaft, and a compliant ball tip on its axis."""
 
-    radius: float = 0.005  # m, ball tip radius
-    length: float = 0.10  # m, sensor face to nominal ball centre
-    sensor_offset: float = 0.015  # m, flange to sensor measuring frame
-    mass: float = 0.15  # kg, probe shaft (below the sensor)
-    # kg: the moving mass of the compliant tip, here the ball itself (a 10 mm steel ball:
-    # 4.1 g). 10 g chattered (one-tick contact drops every ~20 ms) at mu >= 0.5 above
-    # ~20 mm/s, and at 50 mm/s on the dome (README "Simulation").
-    ball_mass: float = 0.0041
-    stiffness: float = 2000.0  # N/m, tip compliance along the probe axis
-    damping: float = 9.0  # N s/m
+    radius: float = setting(0.005, "m", "ball tip radius", lo=0.001, hi=0.03)
+    length: float = setting(0.10, "m", "sensor face to nominal ball centre", lo=0.02, hi=0.3)
+    sensor_offset: float = setting(0.015, "m", "flange to sensor measuring frame", lo=0.0, hi=0.1)
+    mass: float = setting(0.15, "kg", "probe shaft (below the sensor)", lo=0.01, hi=2.0)
+    ball_mass: float = setting(
+        0.0041,
+        "kg",
+        "the compliant tip's moving mass, the ball itself (a 10 mm steel ball; "
+        "10 g chattered at mu >= 0.5 above ~20 mm/s)",
+        lo=0.001,
+        hi=0.5,
+    )
+    stiffness: float = setting(
+        2000.0, "N/m", "tip compliance along the probe axis", lo=100.0, hi=1e6
+    )
+    damping: float = setting(9.0, "N s/m", "tip damping along the probe axis", lo=0.0, hi=1e4)
 
     def __post_init__(self) -> None:
-        _in_range("probe.radius", self.radius, 0.001, 0.03)
-        _in_range("probe.length", self.length, 0.02, 0.3)
-        _in_range("probe.sensor_offset", self.sensor_offset, 0.0, 0.1)
-        _in_range("probe.mass", self.mass, 0.01, 2.0)
-        _in_range("probe.ball_mass", self.ball_mass, 0.001, 0.5)
-        _in_range("probe.stiffness", self.stiffness, 100.0, 1e6)
-        _in_range("probe.damping", self.damping, 0.0, 1e4)
+        check_keys(self, "probe.")
 
 
 @dataclass(frozen=True)
 class RobotConfig:
-    name: str = "panda"
-    # rad; default: probe tip 5 cm above the default workpiece origin, pointing down
-    q0: tuple[float, ...] = (0.0, 0.2362, 0.0, -2.2163, 0.0, 2.4525, 0.785)
-    command_timeout: float = 0.015  # s, a command older than this is replaced by zero velocity
-    servo_kp: float = 3000.0  # N m/rad, joint servo tracking the integrated velocity command
-    servo_kd: float = 120.0  # N m s/rad
-    armature: float = 0.1  # kg m^2, reflected rotor inertia per joint
-    delay: float = 0.0  # s, a command takes effect this long after it was sent
-    packet_loss: float = 0.0  # fraction of commands lost (the robot holds the last one)
-    # real time: this many consecutive ticks whose command came late or not at all stop the
-    # arm and end the run (the FCI stops on a burst; a late command is not applied in time,
-    # the previous one is held meanwhile, as the Franka controller extrapolates)
-    max_late: int = 500
-    # s: a stale-command hold (no command at all) longer than this ends the run, exit 1,
-    # naming it (the launcher adds whose heartbeat stopped); the arm is stopped meanwhile
-    max_hold: float = 1.0
-    # actuator-boundary limits, the robot's own (defence in depth behind the controller's):
-    # the contact force from the F/T reading minus the tool's weight [N] (0: auto, above the
-    # controller's own limit: max(3 task.force, task.force + 5) + 3 N), never above
-    # ``force_cap``; and a workspace box: the nominal part's box and the start pose, grown by
-    # ``workspace_margin`` [m]. Exceeded: zero velocity, a short retract, the run ends (exit 1).
-    max_force: float = 0.0
-    force_cap: float = 50.0
-    workspace_margin: float = 0.1
+    name: str = setting(
+        "panda",
+        "",
+        "the robot's name (the Zenoh namespace's last part)",
+        allowed="letters, digits, '-' or '_'",
+    )
+    q0: tuple[float, ...] = setting(
+        (0.0, 0.2362, 0.0, -2.2163, 0.0, 2.4525, 0.785),
+        "rad",
+        "start configuration (default: the tip 5 cm above the default part, pointing down)",
+        allowed="7 angles, 0.01 rad inside the joint limits",
+    )
+    command_timeout: float = setting(
+        0.015, "s", "a command older than this is replaced by zero velocity", lo=0.002, hi=1.0
+    )
+    servo_kp: float = setting(
+        3000.0, "N m/rad", "joint servo tracking the integrated velocity command", positive=True
+    )
+    servo_kd: float = setting(120.0, "N m s/rad", "joint servo damping", positive=True)
+    armature: float = setting(0.1, "kg m^2", "reflected rotor inertia per joint", non_negative=True)
+    delay: float = setting(
+        0.0, "s", "a command takes effect this long after it was sent", lo=0.0, hi=0.1
+    )
+    packet_loss: float = setting(
+        0.0, "", "fraction of commands lost (the robot holds the last one)", lo=0.0, hi=0.5
+    )
+    max_late: int = setting(
+        500,
+        "ticks",
+        "real time: this many consecutive ticks whose command came late or not "
+        "at all stop the arm and end the run (the previous command is held meanwhile)",
+        integer=True,
+        lo=1,
+        hi=100_000,
+    )
+    max_hold: float = setting(
+        1.0,
+        "s",
+        "a stale-command hold (no command at all) longer than this ends the run",
+        lo=0.05,
+        hi=3600.0,
+    )
+    max_force: float = setting(
+        0.0,
+        "N",
+        "the robot's own contact force limit (0: auto, above the controller's: "
+        "max(3 task.force, task.force + 5) + 3), never above force_cap; exceeded: zero "
+        "velocity, a short retract, the run ends",
+        lo=0.0,
+        hi=1000.0,
+    )
+    force_cap: float = setting(50.0, "N", "ceiling of the robot's force limit", lo=0.5, hi=1000.0)
+    workspace_margin: float = setting(
+        0.1,
+        "m",
+        "the workspace box: the nominal part's box and the start pose, grown by this",
+        lo=0.02,
+        hi=2.0,
+    )
 
     def __post_init__(self) -> None:
         _check(
@@ -324,20 +399,12 @@ class RobotConfig:
             f"must be letters, digits, '-' or '_', got {self.name!r}",
         )
         _check("robot.q0", len(self.q0) == 7, f"must have 7 joint angles, got {len(self.q0)}")
-        _in_range("robot.command_timeout", self.command_timeout, 0.002, 1.0)
-        _positive("robot.servo_kp", self.servo_kp)
-        _positive("robot.servo_kd", self.servo_kd)
-        _non_negative("robot.armature", self.armature)
-        _in_range("robot.delay", self.delay, 0.0, 0.1)
-        _in_range("robot.packet_loss", self.packet_loss, 0.0, 0.5)
-        _in_range("robot.max_hold", self.max_hold, 0.05, 3600.0)
-        _in_range("robot.max_force", self.max_force, 0.0, 1000.0)
-        _in_range("robot.force_cap", self.force_cap, 0.5, 1000.0)
-        _in_range("robot.workspace_margin", self.workspace_margin, 0.02, 2.0)
-        _check("robot.max_force", self.max_force <= self.force_cap,
-               f"must be <= robot.force_cap ({self.force_cap}), got {self.max_force}")  # fmt: skip
-        _check("robot.max_late", type(self.max_late) is int and 1 <= self.max_late <= 100_000,
-               f"must be an integer in [1, 100000], got {self.max_late!r}")  # fmt: skip
+        check_keys(self, "robot.")
+        _check(
+            "robot.max_force",
+            self.max_force <= self.force_cap,
+            f"must be <= robot.force_cap ({self.force_cap}), got {self.max_force}",
+        )
         _check_joint_limits(self.q0)
 
     def force_limit(self, task_force: float) -> float:
@@ -359,173 +426,272 @@ AUTO_MAX_TIME_BASE = 60.0  # s: run.max_time = 0 gives this plus the trace's own
 class ControllerConfig:
     """Gains of the hybrid force-motion controller (eqs. 1-27, 39-49) and the phase logic."""
 
-    # the estimate is of tick k-1 (the estimator runs beside the controller): extrapolate the
-    # normal one tick along its rate (benchmarks/bench_loop.py measures both)
-    predict_estimate: bool = True
-    # s: in contact, an estimate older than this (the estimator stalled or died) is a fault:
-    # the probe retracts and the run ends, naming it (real time; lockstep waits instead)
-    estimate_timeout: float = 0.05
-    # s: in the trace, an estimate older than this holds the motion along the path (the
-    # trajectory clock and the integrators stop, the force loop goes on along the last
-    # normal) until estimates come again; a stalled estimator stops the probe in place
-    estimate_hold: float = 0.01
-    k_ee: float = 30.0  # 1/s, position feedback inside v_des (approach and trace)
-    k_i: float = 60.0  # 1/s^2, integral precision term on the motion-projected error
-    k_adm: float = 0.01  # (m/s)/N, admittance gain
-    k_f: float = 10.0  # 1/s, feedback to the admittance reference (force directions)
-    # probe alignment: "task" (the two tilts as a task below the contact point's, with the
-    # nominal normal's rate fed forward) | "nullspace" (the paper's gradient, eq. 49)
-    alignment: str = "task"
-    k_align: float = 1.0  # 1/s, "task": gain on the tilt error (3 and 10 measured worse)
-    # rad/s^2, bound on the change of the fed-forward turn rate (a curvature step of the part,
-    # e.g. where a fillet meets a flat, asks for a step of the wrist's velocity otherwise)
-    align_accel: float = 50.0
-    # m, the fed-forward turn rate is the nominal normal's over the time the path's top speed
-    # takes for this length, centred on the setpoint (0: the last tick's change)
-    align_window: float = 0.005
-    alpha: float = 1.0  # null-space alignment gain (eq. 39) in contact
-    alpha_free: float = 10.0  # the same before contact (approach), where slip cannot occur
-    k_posture: float = 0.5  # 1/s, null-space pull toward q0 (secondary to alignment)
-    damping: float = 1e-3  # damped least squares for J^+
-    # m, d of eqs. (5)-(8): stand-off before contact seeking; larger than the part's
-    # expected pose error, so the sensor is tared in the air
-    approach_offset: float = 0.01
-    approach_speed: float = 0.1  # m/s, peak tip speed of the approach; cap of the retract
-    approach_tolerance: float = 0.0002  # m
-    seek_speed: float = 0.01  # m/s, cap on the normal speed while seeking contact
-    contact_force: float = 0.5  # N, contact declared above this normal force
-    settle_time: float = 0.3  # s, press before tracing starts
-    settle_tau: float = 0.05  # s, low-pass on the normal force for the settle test
-    settle_tolerance: float = 0.1  # fraction of task.force the filtered force must stay within
-    # N: a contact force beyond this ends the run (retract along the force, exit 1); 0 means
-    # max(3 x task.force, task.force + 5 N)
-    max_force: float = 0.0
-    tare: bool = True  # measure the sensor offset at the stand-off point (probe in the air)
-    tare_time: float = 0.3  # s held still at the stand-off point: half settling, half averaging
-    # N: the averaging goes on past tare_time until the force offset's standard error is
-    # below this (a noisy sensor: 0.15 N at 250 Hz needs ~0.9 s), up to tare_time_max [s]
-    tare_tolerance: float = 0.01
-    tare_time_max: float = 2.0
-    seek_distance: float = 0.03  # m beyond the stand-off point searched before giving up
-    approach_time_max: float = 30.0  # s
-    press_time_max: float = 5.0  # s for the filtered force to settle
-    retract_time_max: float = 5.0  # s
-    trace_time_margin: float = 2.0  # s beyond the planned trace duration (x 1.2)
-    retract_distance: float = 0.02  # m
-    compensate_deflection: bool = True  # use the probe's calibrated stiffness
-    task_point: str = "contact"  # in contact: "contact" (no slip on alignment) | "ball"
-    # the force loop reads the surface's force less the tool's inertial force m a too
-    # (common/tool.py), as the estimator does
-    inertia: bool = True
+    predict_estimate: bool = setting(
+        True, "", "extrapolate the estimated normal (of tick k-1) one tick along its rate"
+    )
+    estimate_timeout: float = setting(
+        0.05,
+        "s",
+        "in contact, an estimate older than this is a fault: retract, the run "
+        "ends naming it (real time; lockstep waits instead)",
+        lo=0.005,
+        hi=10.0,
+    )
+    estimate_hold: float = setting(
+        0.01,
+        "s",
+        "in the trace, an estimate older than this holds the motion along the "
+        "path (the clock and integrators stop, the force loop goes on)",
+        lo=0.002,
+        hi="estimate_timeout",
+    )
+    k_ee: float = setting(
+        30.0, "1/s", "position feedback inside v_des (approach and trace)", positive=True
+    )
+    k_i: float = setting(
+        60.0, "1/s^2", "integral precision term on the motion-projected error", non_negative=True
+    )
+    k_adm: float = setting(0.01, "(m/s)/N", "admittance gain", positive=True, lo=1e-5, hi=0.1)
+    k_f: float = setting(
+        10.0, "1/s", "feedback to the admittance reference (force directions)", non_negative=True
+    )
+    alignment: str = setting(
+        "task",
+        "",
+        "probe alignment: the two tilts as a task below the contact point's, "
+        "with the nominal normal's rate fed forward, or the paper's null-space gradient "
+        "(eq. 49)",
+        choices=("task", "nullspace"),
+    )
+    k_align: float = setting(1.0, "1/s", '"task": gain on the tilt error', lo=0.0, hi=200.0)
+    align_accel: float = setting(
+        50.0,
+        "rad/s^2",
+        "bound on the change of the fed-forward turn rate (a curvature step of the part)",
+        lo=0.01,
+        hi=1000.0,
+    )
+    align_window: float = setting(
+        0.005,
+        "m",
+        "the fed-forward turn rate is the nominal normal's over the time the "
+        "path's top speed takes for this length (0: the last tick's change)",
+        lo=0.0,
+        hi=0.5,
+    )
+    alpha: float = setting(
+        1.0, "", "null-space alignment gain (eq. 39) in contact", non_negative=True
+    )
+    alpha_free: float = setting(10.0, "", "the same before contact (approach)", non_negative=True)
+    k_posture: float = setting(
+        0.5, "1/s", "null-space pull toward the start posture", non_negative=True
+    )
+    damping: float = setting(1e-3, "", "damped least squares of J^+", non_negative=True)
+    approach_offset: float = setting(
+        0.01,
+        "m",
+        "d of eqs. 5-8: stand-off before contact seeking (larger than the part's "
+        "expected pose error, so the sensor is tared in the air)",
+        lo=0.0,
+        hi=0.05,
+    )
+    approach_speed: float = setting(
+        0.1, "m/s", "peak tip speed of the approach; cap of the retract", positive=True
+    )
+    approach_tolerance: float = setting(
+        0.0002, "m", "stand-off reached within this", lo=1e-5, hi=0.01
+    )
+    seek_speed: float = setting(
+        0.01, "m/s", "cap on the normal speed while seeking contact", positive=True
+    )
+    contact_force: float = setting(
+        0.5, "N", "contact declared above this normal force", positive=True
+    )
+    settle_time: float = setting(0.3, "s", "press before tracing starts", non_negative=True)
+    settle_tau: float = setting(
+        0.05, "s", "low-pass on the normal force for the settle test", lo=0.0, hi=1.0
+    )
+    settle_tolerance: float = setting(
+        0.1, "", "fraction of task.force the filtered force must stay within", lo=0.01, hi=0.5
+    )
+    max_force: float = setting(
+        0.0,
+        "N",
+        "a contact force beyond this ends the run (retract along the force); 0: "
+        "max(3 task.force, task.force + 5 N)",
+        lo=0.0,
+        hi=200.0,
+    )
+    tare: bool = setting(True, "", "measure the sensor offset at the stand-off point (in the air)")
+    tare_time: float = setting(
+        0.3,
+        "s",
+        "held still at the stand-off point: half settling, half averaging",
+        lo=0.01,
+        hi=5.0,
+    )
+    tare_tolerance: float = setting(
+        0.01,
+        "N",
+        "the averaging goes on past tare_time until the force offset's standard "
+        "error is below this",
+        lo=1e-4,
+        hi=1.0,
+    )
+    tare_time_max: float = setting(2.0, "s", "the longest tare", lo=0.01, hi=30.0)
+    seek_distance: float = setting(
+        0.03, "m", "beyond the stand-off point searched before giving up", lo=0.001, hi=0.2
+    )
+    approach_time_max: float = setting(30.0, "s", "the longest approach", lo=0.1, hi=600.0)
+    press_time_max: float = setting(5.0, "s", "for the filtered force to settle", lo=0.1, hi=600.0)
+    retract_time_max: float = setting(5.0, "s", "the longest retract", lo=0.1, hi=600.0)
+    trace_time_margin: float = setting(
+        2.0,
+        "s",
+        "beyond the planned trace duration (x 1.2) before the trace fails",
+        lo=0.0,
+        hi=600.0,
+    )
+    retract_distance: float = setting(
+        0.02, "m", "the retract's length along the normal", lo=0.0, hi=0.2
+    )
+    compensate_deflection: bool = setting(True, "", "use the probe's calibrated stiffness")
+    task_point: str = setting(
+        "contact",
+        "",
+        "in contact: the probe's material point at the contact (no slip on "
+        "alignment) or the ball centre",
+        choices=("contact", "ball"),
+    )
+    inertia: bool = setting(
+        True,
+        "",
+        "the force loop reads the surface's force less the tool's inertial force "
+        "m a too, as the estimator does",
+    )
 
     def __post_init__(self) -> None:
-        for name in ("k_ee", "k_adm", "approach_speed", "seek_speed", "contact_force"):
-            _positive(f"controller.{name}", getattr(self, name))
-        for name in ("k_i", "k_f", "alpha", "alpha_free", "k_posture", "damping", "settle_time"):
-            _non_negative(f"controller.{name}", getattr(self, name))
-        _in_range("controller.k_adm", self.k_adm, 1e-5, 0.1)
-        _in_range("controller.estimate_timeout", self.estimate_timeout, 0.005, 10.0)
-        _in_range("controller.estimate_hold", self.estimate_hold, 0.002, self.estimate_timeout)
-        _in_range("controller.approach_offset", self.approach_offset, 0.0, 0.05)
-        _in_range("controller.approach_tolerance", self.approach_tolerance, 1e-5, 0.01)
-        _in_range("controller.retract_distance", self.retract_distance, 0.0, 0.2)
-        _choice("controller.task_point", self.task_point, ("contact", "ball"))
-        _choice("controller.alignment", self.alignment, ("task", "nullspace"))
-        _in_range("controller.k_align", self.k_align, 0.0, 200.0)
-        _in_range("controller.align_accel", self.align_accel, 0.01, 1000.0)
-        _in_range("controller.align_window", self.align_window, 0.0, 0.5)
-        _in_range("controller.settle_tau", self.settle_tau, 0.0, 1.0)
-        _in_range("controller.max_force", self.max_force, 0.0, 200.0)
-        _in_range("controller.settle_tolerance", self.settle_tolerance, 0.01, 0.5)
-        _in_range("controller.tare_time", self.tare_time, 0.01, 5.0)
-        _in_range("controller.tare_tolerance", self.tare_tolerance, 1e-4, 1.0)
-        _in_range("controller.tare_time_max", self.tare_time_max, 0.01, 30.0)
-        _in_range("controller.seek_distance", self.seek_distance, 0.001, 0.2)
-        for name in ("approach_time_max", "press_time_max", "retract_time_max"):
-            _in_range(f"controller.{name}", getattr(self, name), 0.1, 600.0)
-        _in_range("controller.trace_time_margin", self.trace_time_margin, 0.0, 600.0)
+        check_keys(self, "controller.")
 
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Algorithm 1 and the safety gates where the paper is silent (see README)."""
+    """Algorithm 1 and the safety gates where the paper is silent (docs/design.md)."""
 
-    # "fit": the nominal part moved by a rigid motion fitted to the traced contact points and
-    # Algorithm 1's normals (README) | "model": Algorithm 1's normal as a deviation from the
-    # nominal normal at the desired point, low-passed over residual_tau | "friction":
-    # Algorithm 1 | "tangent": the force less its component along the measured slip (no mu)
-    # | "raw": f_s / ||f_s||
-    method: str = "fit"
-    residual_tau: float = 0.3  # s, "model": low-pass of the deviation from the nominal normal
-    fit_memory: float = 3.0  # s, "fit": memory of the part's pose-error fit
-    fit_position_sigma: float = 5e-5  # m, "fit": noise of one contact point's height
-    # rad, "fit": noise of one force-based normal; wider than the white noise, since a
-    # normal error is mostly systematic over a trace (a mu estimate a little off, a sensor
-    # bias left): 0.05 let it steer the tangential shift where the part is nearly flat
-    fit_normal_sigma: float = 0.1
-    window: int = 500  # m, number of past mu_k in the moving average
-    weights: str = "uniform"  # "uniform" | "linear" (newest weighs most)
-    v_eps: float = 0.002  # m/s, velocity threshold of Algorithm 1
-    mu0: float = 0.0  # initial mu estimate filling the window
-    mu_max: float = 1.5  # mu_k clipped to [0, mu_max]
-    f_min: float = 0.5  # N, no update below this contact force
-    max_step_deg: float = 20.0  # deg, a raw normal further than this from the estimate is dropped
-    filter_tau: float = 0.04  # s, first-order low-pass on the normal direction
-    filter: str = "single"  # "single" (first order) | "double" (no lag on a steady turn)
-    warmup: float = 0.2  # s of moving mu samples before the normal is first updated
-    # v_hat: "contact" (commanded slip of the contact point) | "v_des" | "measured"
-    velocity: str = "measured"
-    # remove the tool's inertial force m a (its centre of mass's acceleration from the joint
-    # angles' kinematics) from the reading, not only its weight
-    inertia: bool = True
+    method: str = setting(
+        "fit",
+        "",
+        "the normal from contact: the nominal part moved by a rigid motion fitted "
+        "to the contact points and Algorithm 1's normals (fit), Algorithm 1's normal as a "
+        "low-passed deviation from the nominal one (model), Algorithm 1 (friction), the "
+        "force less its component along the slip (tangent), f_s / ||f_s|| (raw)",
+        choices=ESTIMATOR_METHODS,
+    )
+    residual_tau: float = setting(
+        0.3, "s", "model: low-pass of the deviation from the nominal", lo=0.0, hi=10.0
+    )
+    fit_memory: float = setting(
+        3.0, "s", "fit: memory of the part's pose-error fit", lo=0.0, hi=600.0
+    )
+    fit_position_sigma: float = setting(
+        5e-5, "m", "fit: noise of one contact point's height", lo=1e-7, hi=0.01
+    )
+    fit_normal_sigma: float = setting(
+        0.1,
+        "rad",
+        "fit: noise of one force-based normal (mostly systematic over a trace)",
+        lo=1e-4,
+        hi=1.0,
+    )
+    window: int = setting(
+        500, "samples", "number of past mu_k in the moving average (eq. 32)", lo=1, hi=100000
+    )
+    weights: str = setting(
+        "uniform",
+        "",
+        "moving-average weights (linear: newest weighs most)",
+        choices=("uniform", "linear"),
+    )
+    v_eps: float = setting(0.002, "m/s", "velocity threshold of Algorithm 1", non_negative=True)
+    mu0: float = setting(0.0, "", "initial mu estimate filling the window", lo=0.0, hi=2.0)
+    mu_max: float = setting(1.5, "", "mu_k clipped to [0, mu_max]", lo=0.0, hi=5.0)
+    f_min: float = setting(0.5, "N", "no update below this contact force", non_negative=True)
+    max_step_deg: float = setting(
+        20.0,
+        "deg",
+        "a raw normal further than this from the estimate is dropped",
+        lo=0.1,
+        hi=90.0,
+    )
+    filter_tau: float = setting(
+        0.04, "s", "first-order low-pass on the normal direction", lo=0.0, hi=1.0
+    )
+    filter: str = setting(
+        "single",
+        "",
+        "single (first order) or double (no lag on a steady turn)",
+        choices=("double", "single"),
+    )
+    warmup: float = setting(
+        0.2, "s", "of moving mu samples before the normal is first updated", lo=0.0, hi=10.0
+    )
+    velocity: str = setting(
+        "measured",
+        "",
+        "v_hat: the commanded slip of the contact point, the controller's "
+        "v_des, or the measured one",
+        choices=("contact", "v_des", "measured"),
+    )
+    inertia: bool = setting(
+        True,
+        "",
+        "remove the tool's inertial force m a (from the joint angles' kinematics), "
+        "not only its weight",
+    )
 
     def __post_init__(self) -> None:
-        _choice("estimator.method", self.method, ESTIMATOR_METHODS)
-        _in_range("estimator.window", self.window, 1, 100000)
-        _choice("estimator.weights", self.weights, ("uniform", "linear"))
-        _non_negative("estimator.v_eps", self.v_eps)
-        _in_range("estimator.mu0", self.mu0, 0.0, 2.0)
-        _in_range("estimator.mu_max", self.mu_max, 0.0, 5.0)
-        _non_negative("estimator.f_min", self.f_min)
-        _in_range("estimator.max_step_deg", self.max_step_deg, 0.1, 90.0)
-        _in_range("estimator.filter_tau", self.filter_tau, 0.0, 1.0)
-        _in_range("estimator.warmup", self.warmup, 0.0, 10.0)
-        _in_range("estimator.residual_tau", self.residual_tau, 0.0, 10.0)
-        _in_range("estimator.fit_memory", self.fit_memory, 0.0, 600.0)
-        _in_range("estimator.fit_position_sigma", self.fit_position_sigma, 1e-7, 0.01)
-        _in_range("estimator.fit_normal_sigma", self.fit_normal_sigma, 1e-4, 1.0)
-        _choice("estimator.filter", self.filter, ("double", "single"))
-        _choice("estimator.velocity", self.velocity, ("contact", "v_des", "measured"))
+        check_keys(self, "estimator.")
 
 
 @dataclass(frozen=True)
 class RunConfig:
-    dt: float = 0.001  # s, control and simulation period
-    # s of simulated time before the run is cut; 0 (the default): 60 s for the approach, tare,
-    # seek, press and retract plus the trace's own limit (1.2 x its planned duration +
-    # controller.trace_time_margin), so a long path is never cut by a fixed default
-    max_time: float = 0.0
-    lockstep_timeout: float = 10.0  # s of wall time a lockstep peer may stay silent
-    # s the per-tick chain's receivers in lockstep (the controller's state input, robot_sim's
-    # command input) poll (yielding the CPU) before they block; 0: block at once. A
-    # blocked thread's wake-up costs ~0.1-0.2 ms a hop here; against blocking at once, 1 ms
-    # measured +4-23 % lockstep speed on dome_arc and 2 ms another +10-14 %
-    # (benchmarks/bench_loop.py --transport); the estimator never polls.
-    spin_wait: float = 0.002
+    dt: float = setting(0.001, "s", "control and simulation period", lo=1e-4, hi=0.01)
+    max_time: float = setting(
+        0.0,
+        "s",
+        "simulated time before the run is cut; 0: 60 s for the approach, tare, "
+        "seek, press and retract plus the trace's own limit (1.2 x its planned duration + "
+        "controller.trace_time_margin)",
+        zero_ok=True,
+        lo=0.001,
+        hi=86400.0,
+    )
+    lockstep_timeout: float = setting(
+        10.0, "s", "of wall time a lockstep peer may stay silent", lo=0.1, hi=600.0
+    )
+    spin_wait: float = setting(
+        0.002,
+        "s",
+        "lockstep: the per-tick chain's receivers poll (yielding the CPU) this "
+        "long before they block (0: block at once)",
+        lo=0.0,
+        hi=0.1,
+    )
 
     def __post_init__(self) -> None:
-        _in_range("run.dt", self.dt, 1e-4, 0.01)
-        _check("run.max_time", self.max_time == 0.0 or 0.001 <= self.max_time <= 86400.0,
-               f"must be 0 (auto) or in [0.001, 86400.0] s, got {self.max_time}")  # fmt: skip
-        _in_range("run.lockstep_timeout", self.lockstep_timeout, 0.1, 600.0)
-        _in_range("run.spin_wait", self.spin_wait, 0.0, 0.1)
+        check_keys(self, "run.")
 
 
 @dataclass(frozen=True)
 class Scenario:
-    name: str = "dome_arc"
-    mode: str = "lockstep"
-    seed: int = 0
+    name: str = setting("dome_arc", "", "the scenario's name (run folders are named after it)",
+                        allowed="not empty")  # fmt: skip
+    mode: str = setting(
+        "lockstep", "", "lockstep: every tick waits for its command (deterministic); realtime: "
+        "the robot's wall clock", choices=MODES,
+    )  # fmt: skip
+    seed: int = setting(0, "", "seeds the sensor's noise, drift and the robot's faults",
+                        lo=0, hi=2**32 - 1)  # fmt: skip
     workpiece: WorkpieceConfig = field(default_factory=WorkpieceConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     path: PathConfig = field(default_factory=PathConfig)
@@ -540,8 +706,7 @@ class Scenario:
 
     def __post_init__(self) -> None:
         _check("name", bool(self.name), "must not be empty")
-        _choice("mode", self.mode, MODES)
-        _in_range("seed", self.seed, 0, 2**32 - 1)
+        check_keys(self, "")
         self.world.apply(self.workpiece)  # a bad merged part is refused when loading
         f = self.task.force
         limit = self.robot.force_limit(f)

@@ -9,6 +9,8 @@ import pytest
 from common.config import (
     PART_KEYS,
     PartParams,
+    Scenario,
+    WorkpieceConfig,
     builtin_scenarios,
     load_scenario,
     scenario_from_dict,
@@ -140,3 +142,25 @@ def test_run_max_time_is_automatic_unless_set() -> None:
     assert explicit.resolved(trace).run.max_time == 4.0  # set by the user: kept, cut there
     with pytest.raises(ConfigError, match="run.max_time"):
         load_scenario("dome_arc", ["run.max_time=-1"])
+
+
+def test_every_key_is_declared_and_the_reference_is_current() -> None:
+    """Each config key carries its unit, meaning and allowed values (one declaration, one
+    validator), and docs/scenarios.md is what ``python -m common.reference`` writes."""
+    import dataclasses
+
+    from common.reference import SECTIONS, reference
+    from common.surfaces import REGISTRY
+
+    classes = [cls for _, cls, _ in SECTIONS]
+    classes += [Scenario, WorkpieceConfig, *(s.Params for s in REGISTRY.values())]
+    skip = {"workpiece", "world", "path", "task", "sensor", "probe", "robot", "controller",
+            "estimator", "run", "base_dir", "params"}  # fmt: skip
+    for cls in classes:
+        for f in dataclasses.fields(cls):
+            if f.name not in skip:
+                spec = f.metadata.get("spec")
+                assert spec is not None and spec.doc, f"{cls.__name__}.{f.name} is undeclared"
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "scenarios.md").read_text()
+    assert doc == reference(), "docs/scenarios.md is stale: python -m common.reference > it"
+    assert "`k_adm`" in doc and "| `friction` | `0.3` |  | [0, 2] |" in doc

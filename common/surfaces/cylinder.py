@@ -9,17 +9,17 @@ import numpy as np
 
 from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
 from common.surfaces.base import Shape, fmt
-from common.validate import PartParams, _positive
+from common.validate import PartParams, check_keys, setting
 
 
 @dataclass(frozen=True)
 class CylinderParams(PartParams):
-    radius: float = 0.15  # m
-    length: float = 0.20  # m, along the part frame's y
+    radius: float = setting(0.15, "m", "dome: the sphere's; cylinder: the cylinder's",
+                            positive=True)  # fmt: skip
+    length: float = setting(0.20, "m", "cylinder: along the part frame's y", positive=True)
 
     def __post_init__(self) -> None:
-        _positive("workpiece.radius", self.radius)
-        _positive("workpiece.length", self.length)
+        check_keys(self, "workpiece.")
 
 
 def _quat_x90() -> np.ndarray:

@@ -8,17 +8,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.surfaces.base import Shape
-from common.validate import PartParams, _check, _positive
+from common.validate import PartParams, _check, check_keys, setting
 
 
 @dataclass(frozen=True)
 class DomeParams(PartParams):
-    radius: float = 0.15  # m, the sphere's
-    height: float = 0.05  # m, the cap's (<= radius)
+    radius: float = setting(0.15, "m", "dome: the sphere's; cylinder: the cylinder's",
+                            positive=True)  # fmt: skip
+    height: float = setting(0.05, "m", "dome: the cap's height below its apex", positive=True,
+                            allowed="> 0, <= radius")  # fmt: skip
 
     def __post_init__(self) -> None:
-        _positive("workpiece.radius", self.radius)
-        _positive("workpiece.height", self.height)
+        check_keys(self, "workpiece.")
         _check(
             "workpiece.height",
             self.height <= self.radius,

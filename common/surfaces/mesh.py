@@ -32,7 +32,7 @@ import numpy as np
 
 from common.errors import ConfigError
 from common.surfaces.base import COLLISIONS, PROXY_REACH, Shape, fmt, quat_z_to
-from common.validate import PartConfig, PartParams, _check, _choice
+from common.validate import PartConfig, PartParams, _check, check_keys, setting
 
 MESH_UNITS = ("m", "mm")
 
@@ -214,14 +214,19 @@ def _load(path: str, unit: str, mtime_ns: int) -> MeshData:
 
 @dataclass(frozen=True)
 class MeshParams(PartParams):
-    file: str = ""  # STL, OBJ or PLY (relative: to the scenario file); its frame: the part's
-    unit: str = "m"  # the file's length unit, "m" or "mm"
-    collision: str = "proxy"  # MuJoCo contact: "proxy" (tangent box) or "facets" (prisms)
+    file: str = setting(
+        "", "", "mesh: STL, OBJ or PLY (relative: to the scenario file) in the part's frame",
+        allowed="required (mesh)",
+    )  # fmt: skip
+    unit: str = setting("m", "", "mesh: the file's length unit", choices=MESH_UNITS)
+    collision: str = setting(
+        "proxy", "", "sine, mesh: MuJoCo contact by a tangent box placed each tick (proxy) "
+        "or by the surface's own chords or prisms (facets)", choices=COLLISIONS,
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         _check("workpiece.file", bool(self.file), "kind 'mesh' needs a file (STL, OBJ, PLY)")
-        _choice("workpiece.unit", self.unit, MESH_UNITS)
-        _choice("workpiece.collision", self.collision, COLLISIONS)
+        check_keys(self, "workpiece.")
 
 
 def load_mesh(cfg: MeshParams) -> MeshData:

@@ -7,16 +7,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.surfaces.base import Shape
-from common.validate import PartParams, Vec2, _positive
+from common.validate import PartParams, Vec2, check_keys, setting
 
 
 @dataclass(frozen=True)
 class PlaneParams(PartParams):
-    size: Vec2 = (0.20, 0.20)  # m, [lx, ly]
+    size: Vec2 = setting((0.20, 0.20), "m", "plane: its [lx, ly]", positive=True)
 
     def __post_init__(self) -> None:
-        for i, v in enumerate(self.size):
-            _positive(f"workpiece.size[{i}]", v)
+        check_keys(self, "workpiece.")
 
 
 class Plane(Shape):

@@ -21,7 +21,7 @@ import numpy as np
 
 from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
 from common.surfaces.base import COLLISIONS, Shape, fmt
-from common.validate import PartParams, Vec2, _choice, _in_range, _positive
+from common.validate import PartParams, Vec2, check_keys, setting
 
 MAX_FACET_LENGTH = 0.0005  # m: corners on both sides of the contact patch average out
 
@@ -37,19 +37,19 @@ class Facet:
 
 @dataclass(frozen=True)
 class SineParams(PartParams):
-    size: Vec2 = (0.20, 0.20)  # m, [lx, ly]
-    amplitude: float = 0.004  # m
-    wavelength: float = 0.08  # m, along the part frame's x
-    collision: str = "proxy"  # MuJoCo contact: "proxy" (tangent box) or "facets" (chords)
-    facet_deg: float = 0.4  # deg, "facets": max normal turn per facet
+    size: Vec2 = setting((0.20, 0.20), "m", "sine: its [lx, ly]", positive=True)
+    amplitude: float = setting(0.004, "m", "sine: z = amplitude sin(2 pi x / wavelength)",
+                               positive=True)  # fmt: skip
+    wavelength: float = setting(0.08, "m", "sine: along the part frame's x", positive=True)
+    collision: str = setting(
+        "proxy", "", "sine, mesh: MuJoCo contact by a tangent box placed each tick (proxy) "
+        "or by the surface's own chords or prisms (facets)", choices=COLLISIONS,
+    )  # fmt: skip
+    facet_deg: float = setting(0.4, "deg", "sine, facets: max normal turn per facet",
+                               lo=0.05, hi=5.0)  # fmt: skip
 
     def __post_init__(self) -> None:
-        for i, v in enumerate(self.size):
-            _positive(f"workpiece.size[{i}]", v)
-        _positive("workpiece.amplitude", self.amplitude)
-        _positive("workpiece.wavelength", self.wavelength)
-        _choice("workpiece.collision", self.collision, COLLISIONS)
-        _in_range("workpiece.facet_deg", self.facet_deg, 0.05, 5.0)
+        check_keys(self, "workpiece.")
 
 
 def sine_facets(cfg: SineParams, thickness: float = 0.01) -> list[Facet]:
