@@ -1,4 +1,4 @@
-"""Benchmark: faults and attacks during a real-time distributed trace (issue 10's table).
+"""Benchmark: faults and attacks during a real-time distributed trace (the faults table of docs/results.md).
 
 Each row is one `forcetrace run` in real time (authenticated, as by default, with an extra
 loopback endpoint) and one fault injected 1 s into the trace phase:
@@ -15,7 +15,7 @@ Columns: exit code and the named cause, the reaction (fault -> first tick the ro
 zero velocity or the controller leaves ``trace``) [ms], the peak true normal force after the
 fault [N] and in x f_des, the peak tip speed after the fault in x the path speed, the malformed
 payloads counted by the receivers (every service's ``records/<service>.json`` ``inputs``), and
-the trace metrics against the clean run. Targets (issue 10): a killed or paused service: arm
+the trace metrics against the clean run. Targets: a killed or paused service: arm
 stopped within 20 ms, peak force <= 1.5 x f_des, tip speed <= 1.5 x path speed, exit non-zero
 naming the service; floods: 0 crashes, every payload counted, metrics within the accuracy
 targets; rogues: the clean run's metrics.

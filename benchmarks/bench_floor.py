@@ -1,6 +1,6 @@
-"""Benchmark: the floor of the per-tick chain on this machine, without forcetrace's code.
+"""Benchmark: the floor of the per-tick chain on the host it runs on, without forcetrace's code.
 
-The services' loop (issue 8) is State(k) -> controller -> Command(k) -> robot steps, with the
+The services' loop is State(k) -> controller -> Command(k) -> robot steps, with the
 estimator beside it (State(k) and Status(k-1) in, Estimate(k) out, the controller waiting for
 Estimate(k-1) in lockstep). This script runs that exact message pattern between separate
 Python processes over Zenoh with the services' transport settings (peer mesh on loopback,
@@ -8,7 +8,7 @@ low-latency transport, no QoS, the same payload sizes, the controller pinned to 
 its own as the launcher does), but each process's work is a busy loop of a given length
 instead of MuJoCo, Pinocchio and msgpack. With the work set to what the services' cores
 take in-process (measured here first, in the same run: ``--measure``), it gives the best a
-Python-and-Zenoh loop of this shape can do on this machine; with zero work, the cost of the
+Python-and-Zenoh loop of this shape can do on the host; with zero work, the cost of the
 messages and wake-ups alone.
 
     .venv/bin/python benchmarks/bench_floor.py            # ~2 min
@@ -146,7 +146,7 @@ def recv_exact(sock, n: int) -> bytes:  # type: ignore[no-untyped-def]
 
 def socket_main(role: str, spec: dict) -> None:
     """The same pattern (2 processes) over one plain TCP connection, no Zenoh: what the OS
-    and Python alone cost on this machine."""
+    and Python alone cost on the host."""
     import socket
     import threading
 

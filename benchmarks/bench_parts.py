@@ -1,4 +1,4 @@
-"""Benchmark: the CAD-part pipeline (kind = "mesh", issue 11), in-process lockstep.
+"""Benchmark: the CAD-part pipeline (kind = "mesh"), in-process lockstep.
 
 - the three example parts (panel_raster, blade_line, fillet_cross) against the targets;
 - fillet_cross with MuJoCo's own non-convex option, one convex prism per triangle

@@ -1,7 +1,7 @@
 """Benchmark: tracing speed and probe alignment, scenario x speed x alignment law (in-process,
 lockstep: the distributed run gives the same samples to the bit).
 
-Targets (issue 9, trace phase): alignment RMS <= 2 deg and max <= 5 deg; no tick without
+Targets (trace phase): alignment RMS <= 2 deg and max <= 5 deg; no tick without
 contact; force error RMS <= 0.05 N at 15 mm/s and <= 0.1 N at 100 mm/s; lateral error RMS
 <= 0.1 mm; normal error RMS <= 1 deg. Every row states its misses.
 

@@ -1,4 +1,4 @@
-"""Benchmark: a sweep's wall time against points x single-run time / cores (issue 12's target:
+"""Benchmark: a sweep's wall time against points x single-run time / cores (the target:
 <= 1.2x). Both sides in the same call: the single run (in-process dome_arc, the median of
 ``--single`` runs) and the sweep of ``--points`` random points (friction, force, speed) on the
 local pool, or on Ray with ``--ray local``.

@@ -1,7 +1,7 @@
 """Scenario files: TOML loaded into frozen, validated config dataclasses.
 
 The top-level keys ``name, mode, seed`` and the sections ``[workpiece] [path] [task] [sensor]``
-are the public contract (see README). The other sections (``[probe] [robot] [controller]
+are the public contract (docs/scenarios.md). The other sections (``[probe] [robot] [controller]
 [estimator] [run]``) are forcetrace's own tuning knobs; every key has a default.
 
 Validation happens in ``__post_init__``; an unknown key, a wrong type or an out-of-range value

@@ -2,7 +2,7 @@
 
 ``random_scenario(seed)`` draws a part (kind, size, pose in the arm's workspace), a path on
 it (line, polyline or sinusoid, 40-150 mm), speed, force, friction, and a realistic cell
-(``../shared/realism-notes.md``): F/T noise, unknown bias, drift and sample rate, command
+(docs/realism.md): F/T noise, unknown bias, drift and sample rate, command
 delay and loss, and the real part moved and turned from its nominal pose. It returns the
 raw scenario table (TOML-ready), validated by the same loader as any scenario file; a drawn
 path the arm cannot reach is not filtered out here: the planner refuses it (exit 2), which

@@ -1,6 +1,6 @@
 """Every Zenoh key expression of forcetrace, in one place, under a configurable namespace.
 
-Default namespace: ``forcetrace/<robot name>``. See the README's table.
+Default namespace: ``forcetrace/<robot name>``. See docs/architecture.md.
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ class Keys:
         return self._k("alive/*")
 
     def table(self) -> list[tuple[str, str, str]]:
-        """(key, message, meaning) rows, for the README and ``--help``."""
+        """(key, message, meaning) rows, for the docs and ``forcetrace keys``."""
         return [
             (self.robot_state, "RobotState", "robot_sim -> all: q, dq, F/T wrench, tip pose"),
             (self.robot_command, "JointVelocityCommand", "controller -> robot_sim"),

@@ -1,7 +1,7 @@
 """The run folder (a public contract): scenario.toml, samples.csv, metrics.json.
 
 ``samples.csv`` has one row per tick, SI units, base frame; the first columns are the
-contract's (README), extra columns follow. ``metrics.json`` covers the trace phase only.
+contract's (docs/cli.md), extra columns follow. ``metrics.json`` covers the trace phase only.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ The planner plans once (:mod:`services.planner.core`) and sends the whole timed 
 (:class:`common.messages.PathMsg`: points, nominal normals, arc length, and the time and speed
 at every sample); the controller interpolates it each tick from its own trace start. Nothing
 crosses the network per tick for the path, so the per-tick chain is State(k) -> controller ->
-Command(k) only (README "Dataflow"). The same arrays give bit-identical setpoints in-process
+Command(k) only (docs/architecture.md). The same arrays give bit-identical setpoints in-process
 and distributed (msgpack carries float64 exactly).
 """
 

@@ -86,7 +86,7 @@ def part_patch(
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """Vertices [m, base frame] and triangles of the nominal part whose xy lies within
     ``margin`` of the box lo..hi (the path's), or None when the part cannot be built here
-    (a mesh file missing on this machine)."""
+    (a mesh file missing on this host)."""
     from common.config import scenario_from_dict
     from common.surfaces import Surface
 

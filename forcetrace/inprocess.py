@@ -1,6 +1,6 @@
 """The same cores in one process without Zenoh (sweeps, and the transport's cost).
 
-The per-tick dataflow is the distributed one (README "Dataflow"):
+The per-tick dataflow is the distributed one (docs/architecture.md, the per-tick dataflow):
     trajectory  = planner (once)
     state(k), truth(k) = sim
     command(k), status(k) = controller(state(k), estimate(k-1))   (setpoint from the trajectory)

@@ -196,7 +196,7 @@ class LocalPool(Executor):
 
 class RayCluster(Executor):
     """``address``: a Ray cluster (``ray://host:10001``, ``auto``) or ``local`` to start one
-    on this machine. Workers send each run folder back as an archive."""
+    on the local host. Workers send each run folder back as an archive."""
 
     def __init__(self, address: str, workers: int | None = None) -> None:
         try:

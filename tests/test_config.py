@@ -131,7 +131,7 @@ def test_run_max_time_is_automatic_unless_set() -> None:
 
     # the default (0) gives 60 s for the other phases plus the trace's own limit, so a slow
     # or long path is not cut by a fixed default (dome_arc at 2 mm/s: ~55 s of trace, which
-    # the old fixed 60 s cut at 92 % coverage; with this it completes, README)
+    # the old fixed 60 s cut at 92 % coverage; with this it completes)
     sc = load_scenario("dome_arc", ["path.speed=0.002"])
     assert sc.run.max_time == 0.0
     trace = PlannerCore(sc).path.duration

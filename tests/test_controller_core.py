@@ -275,7 +275,7 @@ def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:
     v = sc.path.speed
     assert speeds[gap[0] - 5] == pytest.approx(v, rel=0.1)  # tracing before the gap
     # held from 10 ms into the gap: the tip below 30 % of the path speed 17 ms into it
-    # (measured; issue 10's target: stopped within 20 ms) and staying there
+    # (measured; the target: stopped within 20 ms) and staying there
     slow = next(k for k in range(gap[0], gap[1]) if speeds[k] < 0.3 * v) - gap[0]
     assert 10 <= slow <= 20
     assert max(speeds[k] for k in range(gap[0] + slow, gap[1] + 1)) < 0.3 * v

@@ -63,28 +63,19 @@ def metrics(out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
-# Measured (lateral error RMS [mm], force error RMS [N], normal error RMS [deg], probe
-# alignment RMS [deg]: the probe axis against the true normal), in-process
-# = distributed to the bit; the test allows 3x (README "Results").
-MEASURED = {
-    "plate_line": (0.0067, 0.0061, 0.088, 0.074),
-    "plate_sine_path": (0.0042, 0.0052, 0.037, 0.019),
-    "sine_surface": (0.0066, 0.0106, 0.108, 0.110),
-    "dome_arc": (0.0065, 0.0073, 0.070, 0.074),
-    "cylinder_cross": (0.0084, 0.0101, 0.086, 0.094),
-    "fillet_cross": (0.0077, 0.0243, 0.271, 0.241),
-}
+# Measured by benchmarks/bench_builtins.py (in-process = distributed to the bit): the one
+# file the README's table is rendered from; the tests allow 3x.
+MEASURED = json.loads((ROOT / "benchmarks" / "results" / "builtins.json").read_text())["scenarios"]
 
 
 @pytest.mark.parametrize("name", BUILTINS)
 def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
     out = run_scenario(name)
     m = metrics(out)
-    lateral, force, normal, alignment = MEASURED[name]
-    assert m["lateral_error_rms_mm"] <= 3 * lateral, m
-    assert m["alignment_rms_deg"] <= 3 * alignment, m
-    assert m["force_error_rms_n"] <= 3 * force, m
-    assert m["normal_error_rms_deg"] <= 3 * normal, m
+    ref = MEASURED[name]
+    for key in ("lateral_error_rms_mm", "alignment_rms_deg", "force_error_rms_n",
+                "normal_error_rms_deg"):  # fmt: skip
+        assert m[key] <= 3 * ref[key], (key, m)
     assert m["no_contact_ticks"] == 0, m
     assert m["coverage"] >= 0.98, m
     assert m["status"] == "ok" and m["failure"] is None
@@ -118,7 +109,7 @@ def test_a_sine_surface_asked_for_100_mm_s_keeps_contact_in_process() -> None:
     (path.turn_accel 2 rad/s^2), so the trace takes 3.5 s instead of 2.4 s. Measured: no tick
     without contact, force error RMS 0.0928 N (0.34 N and 3 ticks without contact unbounded;
     0.76 N and 78 ticks with the old chord facets), lateral 0.0069 mm, normal 0.198 deg,
-    alignment max 0.36 deg; bounds 3x, capped at issue 9's targets (0.1 N at 100 mm/s)."""
+    alignment max 0.36 deg; bounds 3x, capped at the speed targets (0.1 N at 100 mm/s)."""
     m = metrics(run_scenario("sine_surface", "path.speed=0.1", inprocess=True))
     assert m["status"] == "ok" and m["no_contact_ticks"] == 0, m
     assert m["force_error_rms_n"] <= 0.1, m
@@ -171,7 +162,7 @@ def test_a_tessellated_dome_traces_like_the_analytic_one(tessellated_dome) -> No
 def test_fixed_normal_baseline_is_at_least_3x_worse(name: str) -> None:
     """The fixed normal puts the contact point r * |n - N| away from where the controller
     believes it is. Over the apex that offset lies along the path, so the distance to the
-    path *curve* cannot see it (README); the distance to the desired point of the same tick
+    path *curve* cannot see it (docs/cli.md); the distance to the desired point of the same tick
     (tracking error) does, and so do the normal and force errors."""
     est = metrics(run_scenario(name))
     # Held 45 deg off the true normal at the end of the arc, the fixed normal presses up to
@@ -374,7 +365,7 @@ def test_realtime_run_keeps_the_clock() -> None:
     assert 0 <= m["late_commands"] < sim_ticks, (m, sim_ticks)
     # a burst of late commands (each one tick late) is a delay the robot rides out; only a
     # run of robot.max_late ticks with no new command at all stops it (not a timing bound:
-    # bursts of 36-1,005 ticks were seen on this machine on a slow day, the run still ok)
+    # bursts of 36-1,005 ticks were seen on a 2-vCPU VM on a slow day, the run still ok)
     assert 0 <= m["late_burst_max"] <= m["late_commands"], m
     assert m["status"] == "ok", m
     assert 0 < m["latency_p50_us"] <= m["latency_p99_us"] <= m["latency_max_us"], m

@@ -1,7 +1,7 @@
 """A realistic world: the part is not its model, the sensor and the command path are real.
 
 Pure cores on the real Panda model and real MuJoCo; whole in-process runs where the number
-asserted is a run's result (bounds ~3x the measured values, README "Results").
+asserted is a run's result (bounds ~3x the measured values, docs/results.md).
 """
 
 from __future__ import annotations
@@ -349,7 +349,7 @@ def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
     Seed 2 misses the force target (0.079 N: 39 mm/s across the fillet, slowed by the turn
     bound; 0.18 N and 1.4 deg before it), seed 3 the normal one (1.49 deg: the estimate
-    turns ~1 mm before the fillet's arc), see the README. The benchmark runs 50 and reports
+    turns ~1 mm before the fillet's arc), see docs/results.md. The benchmark runs 50 and reports
     every miss."""
     sc = random_scenario(seed)
     try:

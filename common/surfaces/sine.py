@@ -1,7 +1,7 @@
 """A sine-wave surface z = amplitude sin(2 pi x / wavelength) over ``size`` = [lx, ly].
 
 MuJoCo collides spheres with convex shapes only, and a height field chattered
-(paper-notes). Two contact models (``collision``):
+(docs/design.md). Two contact models (``collision``):
 
 - ``"proxy"`` (default): a tangent box (mocap) placed each tick at the analytic surface's
   point closest to the ball, its face normal the analytic normal: the exact local contact

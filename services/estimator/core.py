@@ -12,7 +12,7 @@ Algorithm 1 as written, steps 1-12:
     n_raw = f_n / ||f_n||                                    (eq. 37)
     mu_k = ||f_v|| / ||f_perp||  (moving) | mu_{k-1}         (eq. 38)
 
-Choices where the paper is silent or unsafe (README "Estimator choices"; paper-notes 2-4):
+Choices where the paper is silent or unsafe (docs/design.md: the paper's ambiguities 2-4):
 - v_hat is the controller's *unprojected* v_des of the previous tick (path feed-forward plus
   tangential feedback), not the projected command, which would make the estimate
   self-referential.

@@ -215,7 +215,7 @@ class ModelResidual(Algorithm1):
 
 
 # "fit": the prior on the part's pose error (a fixture or vision localisation leaves a few mm
-# and a few deg: realism-notes), which also pins what the traced points cannot tell (on a
+# and a few deg: docs/realism.md), which also pins what the traced points cannot tell (on a
 # sphere, rotations about its centre; on a plane, in-plane motions)
 FIT_EVERY = 10  # ticks between solves of the fit (and updates of the shape operator)
 FIT_PRIOR = np.diag([1 / 0.005**2] * 3 + [1 / 0.05**2] * 3)

@@ -1,7 +1,7 @@
 """planner node: plans the timed trajectory once, publishes it and answers queries for it.
 
 Nothing per tick: the controller interpolates the trajectory from its own trace start, so
-the planner is off the per-tick chain (README "Dataflow").
+the planner is off the per-tick chain (docs/architecture.md).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 :class:`FTSensorModel`: white noise, a constant bias, a random-walk drift and a sample rate
 below the loop's (the last sample is held between samples), as real F/T sensors on an arm
-(``../shared/realism-notes.md``). :class:`CommandPath`: a transport + filter delay and lost
+(docs/realism.md). :class:`CommandPath`: a transport + filter delay and lost
 commands (the robot holds the last command it got, as the Franka controller extrapolates).
 
 Both are seeded from the scenario's ``seed``, each with its own stream, so switching one on

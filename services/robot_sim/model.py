@@ -3,7 +3,7 @@
 The arm's bodies, joint placements, axes, limits and inertias are copied from the Pinocchio
 model of :mod:`common.kinematics`, so MuJoCo and Pinocchio share one kinematic description.
 
-Contact model (see ``../shared/paper-notes.md``): elliptic friction cones with a moderate
+Contact model (docs/design.md, simulation): elliptic friction cones with a moderate
 ``impratio``, a stiff contact, and a compliant probe tip: a light ball on a slide joint along
 the probe axis with a spring and damper, like a real surface-finishing tool.
 """
