@@ -1,4 +1,4 @@
-"""Benchmark: faults and attacks during a real-time distributed trace (the faults table of docs/results.md).
+"""Benchmark: faults and attacks during a real-time distributed trace (docs/results.md).
 
 Each row is one `forcetrace run` in real time (authenticated, as by default, with an extra
 loopback endpoint) and one fault injected 1 s into the trace phase:
