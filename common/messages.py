@@ -152,18 +152,7 @@ class Message:
     @classmethod
     def decode(cls: type[M], payload: bytes) -> M:
         name = cls.__name__
-        try:
-            raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-        except Exception as exc:  # msgpack raises several unrelated types
-            raise MessageError(name, "<payload>", f"not valid msgpack ({exc})") from None
-        if not isinstance(raw, dict):
-            raise MessageError(name, "<payload>", f"must be a map, got {type(raw).__name__}")
-        if raw.get("_t") != name:
-            raise MessageError(name, "_t", f"message type must be {name!r}, got {raw.get('_t')!r}")
-        if raw.get("_v") != SCHEMA_VERSION:
-            raise MessageError(
-                name, "_v", f"schema version must be {SCHEMA_VERSION}, got {raw.get('_v')!r}"
-            )
+        raw = _unpack_map(name, payload)
         spec = cls._fields_spec()
         if len(raw) != len(spec) + 2:
             extra = set(raw) - {f for f, _, _ in spec} - {"_t", "_v"}
@@ -178,25 +167,7 @@ class Message:
             except KeyError:
                 raise MessageError(name, fname, "missing") from None
             if shape is not None:
-                if (
-                    type(v) is not list
-                    or len(v) != 2
-                    or type(v[0]) is not list
-                    or type(v[1]) is not bytes
-                ):
-                    raise MessageError(name, fname, "must be [shape, float64 bytes]")
-                dims = v[0]
-                if tuple(dims) != shape and (
-                    len(dims) != len(shape)
-                    or any(
-                        type(d) is not int or d < 0 or (s != -1 and s != d)
-                        for s, d in zip(shape, dims)
-                    )
-                ):
-                    raise MessageError(name, fname, f"shape must be {shape}, got {dims}")
-                if len(v[1]) != 8 * math.prod(dims):
-                    raise MessageError(name, fname, f"{len(v[1])} bytes do not fill shape {dims}")
-                arrays.append((fname, dims, v[1]))
+                arrays.append((fname, _array_dims(name, fname, v, shape), v[1]))
                 continue
             elif tp is float:
                 if type(v) is int:
@@ -220,23 +191,7 @@ class Message:
                 if choices and v not in choices:
                     raise MessageError(name, fname, f"must be one of {choices}, got {v!r}")
             setattr_(obj, fname, v)
-        # One buffer for all arrays: a single finiteness check, then views into it.
-        flat = np.frombuffer(b"".join(a[2] for a in arrays), dtype="<f8").astype(np.float64)
-        if not math.isfinite(np.vdot(flat, flat)):
-            offset = 0
-            for fname, _dims, data in arrays:
-                part = flat[offset : offset + len(data) // 8]
-                offset += len(data) // 8
-                if fname in cls._nan_ok:
-                    if np.isinf(part).any():
-                        raise MessageError(name, fname, "must not hold Inf")
-                elif not np.isfinite(part).all():
-                    raise MessageError(name, fname, "must be finite (NaN/Inf found)")
-        offset = 0
-        for fname, dims, data in arrays:
-            n = len(data) // 8
-            setattr_(obj, fname, flat[offset : offset + n].reshape(dims))
-            offset += n
+        _attach_arrays(obj, name, arrays, cls._nan_ok)
         obj.check()
         return obj
 
@@ -253,6 +208,61 @@ class Message:
         return True
 
     __hash__ = None  # type: ignore[assignment]
+
+
+def _unpack_map(name: str, payload: bytes) -> dict[str, Any]:
+    """The payload as a map whose type and schema version are ``name``'s."""
+    try:
+        raw = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise MessageError(name, "<payload>", f"not valid msgpack ({exc})") from None
+    if not isinstance(raw, dict):
+        raise MessageError(name, "<payload>", f"must be a map, got {type(raw).__name__}")
+    if raw.get("_t") != name:
+        raise MessageError(name, "_t", f"message type must be {name!r}, got {raw.get('_t')!r}")
+    if raw.get("_v") != SCHEMA_VERSION:
+        raise MessageError(
+            name, "_v", f"schema version must be {SCHEMA_VERSION}, got {raw.get('_v')!r}"
+        )
+    return raw
+
+
+def _array_dims(name: str, fname: str, v: Any, shape: tuple[int, ...]) -> list[int]:
+    """The dims of an encoded array ``[dims, float64 bytes]``, checked against ``shape``
+    (-1: any length)."""
+    if type(v) is not list or len(v) != 2 or type(v[0]) is not list or type(v[1]) is not bytes:
+        raise MessageError(name, fname, "must be [shape, float64 bytes]")
+    dims = v[0]
+    if tuple(dims) != shape and (
+        len(dims) != len(shape)
+        or any(type(d) is not int or d < 0 or (s != -1 and s != d) for s, d in zip(shape, dims))
+    ):
+        raise MessageError(name, fname, f"shape must be {shape}, got {dims}")
+    if len(v[1]) != 8 * math.prod(dims):
+        raise MessageError(name, fname, f"{len(v[1])} bytes do not fill shape {dims}")
+    return dims
+
+
+def _attach_arrays(
+    obj: object, name: str, arrays: list[tuple[str, list[int], bytes]], nan_ok: Any
+) -> None:
+    """One buffer for all arrays: a single finiteness check, then views into it."""
+    flat = np.frombuffer(b"".join(a[2] for a in arrays), dtype="<f8").astype(np.float64)
+    if not math.isfinite(np.vdot(flat, flat)):
+        offset = 0
+        for fname, _dims, data in arrays:
+            part = flat[offset : offset + len(data) // 8]
+            offset += len(data) // 8
+            if fname in nan_ok:
+                if np.isinf(part).any():
+                    raise MessageError(name, fname, "must not hold Inf")
+            elif not np.isfinite(part).all():
+                raise MessageError(name, fname, "must be finite (NaN/Inf found)")
+    offset = 0
+    for fname, dims, data in arrays:
+        n = len(data) // 8
+        object.__setattr__(obj, fname, flat[offset : offset + n].reshape(dims))
+        offset += n
 
 
 def decode_any(payload: bytes) -> Message:

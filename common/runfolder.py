@@ -16,7 +16,7 @@ import numpy as np
 
 from common.config import Scenario, scenario_to_toml
 from common.geometry import angle_between_deg
-from common.messages import PHASES, ControllerStatus, Estimate, GroundTruth, PathMsg
+from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg
 
 CONTRACT_COLUMNS = [
     "t", "phase", "x_des", "y_des", "z_des", "x_cnt", "y_cnt", "z_cnt",
@@ -28,7 +28,6 @@ EXTRA_COLUMNS = [
     "n_raw_x", "n_raw_y", "n_raw_z", "estimate_valid", "axis_x", "axis_y", "axis_z",
 ]  # fmt: skip
 COLUMNS = CONTRACT_COLUMNS + EXTRA_COLUMNS
-PHASE_CODES = PHASES
 
 
 @dataclass
@@ -73,16 +72,6 @@ class Samples:
         if name == "phase":
             return np.array([r[i] for r in self.rows])
         return np.array([r[i] for r in self.rows], dtype=float)
-
-    def as_array(self) -> np.ndarray:
-        """Numeric columns (phase as its index in PHASE_CODES), for exact comparisons."""
-        i_phase = COLUMNS.index("phase")
-        out = np.empty((len(self.rows), len(COLUMNS)))
-        for k, r in enumerate(self.rows):
-            row = list(r)
-            row[i_phase] = PHASE_CODES.index(row[i_phase])
-            out[k] = row
-        return out
 
     def write_csv(self, path: Path) -> None:
         with path.open("w") as fh:

@@ -17,8 +17,6 @@ Entity tree (times are the simulation time of each message, timeline ``sim_time`
 from __future__ import annotations
 
 import logging
-import tomllib
-from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -253,9 +251,3 @@ class DashboardCore:
                 "world/trace",
                 rr.LineStrips3D([np.array(self.trace)], colors=[[30, 170, 60]], radii=[0.0007]),
             )
-
-
-def load_run_scenario(run_dir: Path) -> Scenario:
-    from common.config import scenario_from_dict
-
-    return scenario_from_dict(tomllib.loads((run_dir / "scenario.toml").read_text()))

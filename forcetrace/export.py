@@ -196,28 +196,34 @@ def export_mcap(run: Path, file: Path, every: int = 20) -> dict[str, int]:
             for k in sorted(payloads):
                 put(topic, "forcetrace_msgs/msg/Packed",
                     {"type": PACKED[topic], "data": payloads[k]}, k * dt_ns)  # fmt: skip
-        ticks = cols["tick"].astype(np.int64)
-        cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)
-        n_true = np.stack([cols["n_true_x"], cols["n_true_y"], cols["n_true_z"]], axis=1)
-        n_hat = np.stack([cols["n_hat_x"], cols["n_hat_y"], cols["n_hat_z"]], axis=1)
-        lateral = point_to_polyline(cnt, path_pts) * 1e3
-        cosang = np.clip(np.sum(n_true * n_hat, axis=1), -1.0, 1.0)
-        normal_err = np.degrees(np.arccos(cosang))
-        force_err = cols["f_n_true"] - cols["f_des"]
-        for i, k in enumerate(ticks):
-            t = int(k) * dt_ns
-            for topic, v in (("/errors/force", force_err[i]), ("/errors/lateral", lateral[i]),
-                             ("/errors/normal", normal_err[i])):  # fmt: skip
-                put(topic, "std_msgs/msg/Float64", {"data": float(v)}, t)
-            if i % every == 0 and np.all(np.isfinite(cnt[i])) and np.all(np.isfinite(n_true[i])):
-                tip = cnt[i]
-                markers = [
-                    _marker(t, ns, mid, 0, color, [tip, tip + 0.02 * n], (0.001, 0.002, 0.003))
-                    for mid, (ns, color, n) in enumerate((
-                        ("normal_true", (0.1, 0.8, 0.1, 1.0), n_true[i]),
-                        ("normal_estimated", (0.9, 0.1, 0.1, 1.0), n_hat[i]),
-                    ))
-                ]  # fmt: skip
-                put("/normals", "visualization_msgs/msg/MarkerArray", {"markers": markers}, t)
+        _put_errors(put, cols, path_pts, dt_ns, every)
         w.finish()
     return counts
+
+
+def _put_errors(put: Any, cols: dict[str, np.ndarray], path_pts: np.ndarray, dt_ns: int,
+                every: int) -> None:  # fmt: skip
+    """The per-sample error topics and, every ``every`` samples, the normals' markers."""
+    ticks = cols["tick"].astype(np.int64)
+    cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)
+    n_true = np.stack([cols["n_true_x"], cols["n_true_y"], cols["n_true_z"]], axis=1)
+    n_hat = np.stack([cols["n_hat_x"], cols["n_hat_y"], cols["n_hat_z"]], axis=1)
+    lateral = point_to_polyline(cnt, path_pts) * 1e3
+    cosang = np.clip(np.sum(n_true * n_hat, axis=1), -1.0, 1.0)
+    normal_err = np.degrees(np.arccos(cosang))
+    force_err = cols["f_n_true"] - cols["f_des"]
+    for i, k in enumerate(ticks):
+        t = int(k) * dt_ns
+        for topic, v in (("/errors/force", force_err[i]), ("/errors/lateral", lateral[i]),
+                         ("/errors/normal", normal_err[i])):  # fmt: skip
+            put(topic, "std_msgs/msg/Float64", {"data": float(v)}, t)
+        if i % every == 0 and np.all(np.isfinite(cnt[i])) and np.all(np.isfinite(n_true[i])):
+            tip = cnt[i]
+            markers = [
+                _marker(t, ns, mid, 0, color, [tip, tip + 0.02 * n], (0.001, 0.002, 0.003))
+                for mid, (ns, color, n) in enumerate((
+                    ("normal_true", (0.1, 0.8, 0.1, 1.0), n_true[i]),
+                    ("normal_estimated", (0.9, 0.1, 0.1, 1.0), n_hat[i]),
+                ))
+            ]  # fmt: skip
+            put("/normals", "visualization_msgs/msg/MarkerArray", {"markers": markers}, t)

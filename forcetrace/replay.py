@@ -116,39 +116,18 @@ def replay_run(
     (JointState + WrenchStamped: the controller status is then derived from the log).
     ``controller``: the controller's core open loop too (:func:`controller_open_loop`; a
     forcetrace recording only: another tool's log has no controller to compare with)."""
-    from common.config import load_scenario, resolve_scenario_path
+    from common.config import load_scenario
     from common.records import by_tick, read_record
     from common.runfolder import compute_metrics, samples_columns, write_run_folder
     from forcetrace.launcher import Launcher
     from services.planner.core import PlannerCore
-    from services.replay.core import Recording
-    from services.replay.foreign import is_rosbag2
 
-    foreign = False
-    if run_dir.is_file() or is_rosbag2(run_dir):  # an MCAP (forcetrace export's carries the
-        # scenario in its metadata) or a rosbag2 folder
-        out.mkdir(parents=True, exist_ok=True)
-        foreign = Recording.is_foreign(run_dir)
-        if scenario is not None:
-            scenario_file = resolve_scenario_path(scenario)
-        elif foreign:
-            raise ConfigError(
-                "recording", f"{run_dir} is another tool's log (no /forcetrace topics): the "
-                "controller status the estimator needs every tick is derived from it given "
-                "--scenario (the probe and the nominal part it was recorded with)",
-            )  # fmt: skip
-        else:
-            scenario_file = out / "recorded-scenario.toml"
-            scenario_file.write_text(_mcap_scenario(run_dir))
-        sc0 = load_scenario(str(scenario_file))
-        rec = Recording.from_mcap(run_dir, sc0 if foreign else None, joint_topic, wrench_topic)
-    else:
-        scenario_file = run_dir / "scenario.toml"
-        if not scenario_file.is_file():
-            raise ConfigError("recording", f"{run_dir}: no scenario.toml (not a run folder)")
-        rec = Recording.from_run(run_dir)  # refused before anything starts
-        if scenario is not None:
-            scenario_file = resolve_scenario_path(scenario)
+    rec, scenario_file, foreign = _load_recording(run_dir, out, scenario, joint_topic,
+                                                  wrench_topic)  # fmt: skip
+    if controller and foreign:
+        raise ConfigError(
+            "--controller", "another tool's log has no controller status to compare with"
+        )
     sc = load_scenario(str(scenario_file), [f"mode={'realtime' if realtime else 'lockstep'}"])
     path = PlannerCore(sc).path.to_msg()
     ns = f"forcetrace-replay/{uuid.uuid4().hex[:12]}"
@@ -168,25 +147,10 @@ def replay_run(
 
     mine = by_tick(read_record(out / "records" / "estimator.msgpack"), Estimate)
     recorded = _decode_all(rec.estimates, Estimate)
-    truth = _decode_all(rec.truth, GroundTruth)
     statuses = _decode_all(rec.statuses, ControllerStatus)
     compared = [k for k in mine if k in recorded]
     identical = sum(same_message(mine[k], recorded[k]) for k in compared)
-    rows, ang, df = [], [], []
-    for k in sorted(mine):
-        e, t = mine[k], truth.get(k)
-        n_true = t.normal_w if t is not None else np.full(3, np.nan)
-        f_true = t.f_n if t is not None else np.nan
-        rows.append([k, *e.n_hat, *e.n_raw, e.f_n, e.mu_bar, int(e.valid), *n_true, f_true])
-        st = statuses.get(k)
-        if t is not None and t.in_contact and st is not None and st.phase == "trace":
-            c = float(np.clip(np.dot(e.n_hat, t.normal_w), -1.0, 1.0))
-            ang.append(np.degrees(np.arccos(c)))
-            df.append(e.f_n - t.f_n)
-    header = ("tick,n_hat_x,n_hat_y,n_hat_z,n_raw_x,n_raw_y,n_raw_z,f_n_hat,mu_hat,valid,"
-              "n_true_x,n_true_y,n_true_z,f_n_true")  # fmt: skip
-    np.savetxt(out / "estimates.csv", np.array(rows, dtype=float).reshape(-1, 14),
-               delimiter=",", header=header, comments="", fmt="%.10g")  # fmt: skip
+    ang, df = _write_estimates(out, mine, _decode_all(rec.truth, GroundTruth), statuses)
     figures: dict[str, Any] = {
         "recording": str(run_dir),
         "derived_status": foreign,  # another tool's log: the status derived from it
@@ -202,12 +166,68 @@ def replay_run(
         "interrupted": bool(res.interrupted),
     }
     if controller:
-        if foreign:
-            raise ConfigError(
-                "--controller", "another tool's log has no controller status to compare with"
-            )
         figures.update(
             controller_open_loop(sc, path, _decode_all(rec.states, RobotState), mine, statuses)
         )
     (out / "replay.json").write_text(json.dumps(figures, indent=2) + "\n")
     return figures
+
+
+def _load_recording(
+    run_dir: Path, out: Path, scenario: str | None, joint_topic: str, wrench_topic: str
+) -> tuple[Any, Path, bool]:
+    """(the recording, the scenario file that configures the estimator, whether the
+    recording is another tool's log); refused (ConfigError) before anything starts."""
+    from common.config import load_scenario, resolve_scenario_path
+    from services.replay.core import Recording
+    from services.replay.foreign import is_rosbag2
+
+    if run_dir.is_file() or is_rosbag2(run_dir):  # an MCAP (forcetrace export's carries the
+        # scenario in its metadata) or a rosbag2 folder
+        out.mkdir(parents=True, exist_ok=True)
+        foreign = Recording.is_foreign(run_dir)
+        if scenario is not None:
+            scenario_file = resolve_scenario_path(scenario)
+        elif foreign:
+            raise ConfigError(
+                "recording", f"{run_dir} is another tool's log (no /forcetrace topics): the "
+                "controller status the estimator needs every tick is derived from it given "
+                "--scenario (the probe and the nominal part it was recorded with)",
+            )  # fmt: skip
+        else:
+            scenario_file = out / "recorded-scenario.toml"
+            scenario_file.write_text(_mcap_scenario(run_dir))
+        sc0 = load_scenario(str(scenario_file))
+        rec = Recording.from_mcap(run_dir, sc0 if foreign else None, joint_topic, wrench_topic)
+        return rec, scenario_file, foreign
+    scenario_file = run_dir / "scenario.toml"
+    if not scenario_file.is_file():
+        raise ConfigError("recording", f"{run_dir}: no scenario.toml (not a run folder)")
+    rec = Recording.from_run(run_dir)
+    if scenario is not None:
+        scenario_file = resolve_scenario_path(scenario)
+    return rec, scenario_file, False
+
+
+def _write_estimates(
+    out: Path, mine: dict[int, Estimate], truth: dict[int, GroundTruth],
+    statuses: dict[int, ControllerStatus],
+) -> tuple[list[float], list[float]]:  # fmt: skip
+    """``estimates.csv`` (the replayed estimates beside the recorded truth); returns the
+    normal errors [deg] and normal-force errors [N] over the trace in contact."""
+    rows, ang, df = [], [], []
+    for k in sorted(mine):
+        e, t = mine[k], truth.get(k)
+        n_true = t.normal_w if t is not None else np.full(3, np.nan)
+        f_true = t.f_n if t is not None else np.nan
+        rows.append([k, *e.n_hat, *e.n_raw, e.f_n, e.mu_bar, int(e.valid), *n_true, f_true])
+        st = statuses.get(k)
+        if t is not None and t.in_contact and st is not None and st.phase == "trace":
+            c = float(np.clip(np.dot(e.n_hat, t.normal_w), -1.0, 1.0))
+            ang.append(float(np.degrees(np.arccos(c))))
+            df.append(e.f_n - t.f_n)
+    header = ("tick,n_hat_x,n_hat_y,n_hat_z,n_raw_x,n_raw_y,n_raw_z,f_n_hat,mu_hat,valid,"
+              "n_true_x,n_true_y,n_true_z,f_n_true")  # fmt: skip
+    np.savetxt(out / "estimates.csv", np.array(rows, dtype=float).reshape(-1, 14),
+               delimiter=",", header=header, comments="", fmt="%.10g")  # fmt: skip
+    return ang, df

@@ -205,67 +205,23 @@ def derive(sc: Scenario, streams: dict[str, np.ndarray]) -> tuple[list[RobotStat
     else:
         dq = np.gradient(q, dt, axis=0)
     wrench_s = _held(t_w, w_s, t)
-    kin = ArmKinematics(sc.probe)
     tool = ToolModel(sc.probe)
-    surface = Surface(sc.workpiece)
-    ctl = sc.controller
-    r, k_probe = sc.probe.radius, sc.probe.stiffness
-    states: list[RobotState] = []
-    tips, rots, sensors = [], [], []
-    for k in range(n):
-        p, R = kin.forward(q[k])  # frame placements only: no Jacobians needed here
-        R_ws = kin.sensor_rotation()
-        ws = wrench_s[k]
-        states.append(RobotState(
-            tick=k, stamp=k * dt, wall_ns=0, q=q[k], dq=dq[k], dq_applied=dq[k],
-            wrench_s=ws, wrench_w=np.concatenate([R_ws @ ws[:3], R_ws @ ws[3:]]),
-            tip_pos_w=p, tip_rot_w=R,
-        ))  # fmt: skip
-        tips.append(p)
-        rots.append(R)
-        sensors.append(R_ws)
-    tips_a = np.asarray(tips)
-    speed = np.zeros(n)
-    speed[1:] = np.linalg.norm(np.diff(tips_a, axis=0), axis=1) / dt
-    n_tare = max(int(round(ctl.tare_time / dt)), 2)
-    still = speed < STILL_SPEED
-    run_len = 0
-    tare_start = -1
-    for k in range(n):  # the first hold of tare_time
-        run_len = run_len + 1 if still[k] else 0
-        if run_len >= n_tare:
-            tare_start = k - n_tare + 1
-            break
-    if tare_start < 0:
-        raise ConfigError(
-            "recording", f"the arm never holds still ({STILL_SPEED * 1e3:g} mm/s) for "
-            f"controller.tare_time ({ctl.tare_time} s) in the air: no tare of the sensor",
-        )  # fmt: skip
-    tare_end = tare_start + n_tare
+    states = _states(sc, q, dq, wrench_s)
+    tips = np.asarray([st.tip_pos_w for st in states])
+    rots = [st.tip_rot_w for st in states]
+    tare_start, tare_end = _first_hold(tips, dt, sc.controller.tare_time)
     tare = Tare(tool)
-    for k in range(tare_start + n_tare // 2, tare_end):  # the second half, as the controller
+    for k in range(tare_start + (tare_end - tare_start) // 2, tare_end):  # the second half
         tare.add(wrench_s[k], rots[k])
     offset = tare.offset_s
-    # the contact point of each tick, from the tared force along the probe
-    cnt, normals, f_n = [], [], []
-    for k in range(n):
-        f = tool.surface_force_w(states[k].wrench_w, rots[k], offset, None)
-        a = rots[k][:, 2]
-        ball = tips[k] + (float(np.dot(f, a)) / k_probe) * a  # deflection -f.a / k along -a
-        _, m_wp = surface.closest_point_normal_wp(surface.to_wp(ball))
-        m = surface.R_base_wp @ m_wp
-        cnt.append(ball - r * m)
-        normals.append(m)
-        f_n.append(float(np.dot(f, m)))
-    cnt_a = np.asarray(cnt)
-    m_a = np.asarray(normals)
+    cnt, normals, f_n = _contacts(sc, states, tool, offset)
     # the slip velocity: of the arm's contact point (the tip less r along the normal; the
     # spring's deflection, noisy with the force, is left out), in the tangent plane
     h = VELOCITY_HALF_WINDOW
-    p_arm = tips_a - r * m_a
-    vel = np.zeros_like(cnt_a)
+    p_arm = tips - sc.probe.radius * normals
+    vel = np.zeros_like(cnt)
     vel[h:-h] = (p_arm[2 * h :] - p_arm[: -2 * h]) / (2 * h * dt)
-    vel -= np.sum(vel * m_a, axis=1, keepdims=True) * m_a
+    vel -= np.sum(vel * normals, axis=1, keepdims=True) * normals
     statuses: list[ControllerStatus] = []
     trace_tick = -1
     for k in range(n):
@@ -273,7 +229,7 @@ def derive(sc: Scenario, streams: dict[str, np.ndarray]) -> tuple[list[RobotStat
             phase = "approach"
         elif k < tare_end:
             phase = "tare"
-        elif f_n[k] > ctl.contact_force:  # in contact: held still (press), then moving
+        elif f_n[k] > sc.controller.contact_force:  # in contact: held still, then moving
             moving = float(np.linalg.norm(vel[k])) > sc.estimator.v_eps
             if trace_tick < 0 and moving:
                 trace_tick = k
@@ -283,9 +239,65 @@ def derive(sc: Scenario, streams: dict[str, np.ndarray]) -> tuple[list[RobotStat
         m = normals[k]
         statuses.append(ControllerStatus(
             tick=k, stamp=k * dt, wall_ns=0, phase=phase, v_des=vel[k], v_cmd=vel[k],
-            n_used=m, x_des=cnt_a[k], x_cnt_hat=cnt_a[k], v_contact=vel[k],
+            n_used=m, x_des=cnt[k], x_cnt_hat=cnt[k], v_contact=vel[k],
             v_measured=vel[k], f_des=sc.task.force, trace_tick=trace_tick,
             alignment_deg=angle_between_deg(rots[k][:, 2], -m),
             wrench_offset_s=offset if k >= tare_end else np.zeros(6), fault="", n_nom=m,
         ))  # fmt: skip
     return states, statuses
+
+
+def _states(sc: Scenario, q: np.ndarray, dq: np.ndarray, wrench_s: np.ndarray) -> list[RobotState]:
+    """The robot's state of each tick from the joints and the sensor's wrench, the tip and
+    sensor poses from the same Pinocchio model as the controller's."""
+    kin = ArmKinematics(sc.probe)
+    dt = sc.run.dt
+    states: list[RobotState] = []
+    for k in range(len(q)):
+        p, R = kin.forward(q[k])  # frame placements only: no Jacobians needed here
+        R_ws = kin.sensor_rotation()
+        ws = wrench_s[k]
+        states.append(RobotState(
+            tick=k, stamp=k * dt, wall_ns=0, q=q[k], dq=dq[k], dq_applied=dq[k],
+            wrench_s=ws, wrench_w=np.concatenate([R_ws @ ws[:3], R_ws @ ws[3:]]),
+            tip_pos_w=p, tip_rot_w=R,
+        ))  # fmt: skip
+    return states
+
+
+def _first_hold(tips: np.ndarray, dt: float, tare_time: float) -> tuple[int, int]:
+    """(first, end) tick of the first time the tip holds still for ``tare_time`` [s] (the
+    tare, in the air); ConfigError when it never does."""
+    n = len(tips)
+    speed = np.zeros(n)
+    speed[1:] = np.linalg.norm(np.diff(tips, axis=0), axis=1) / dt
+    n_tare = max(int(round(tare_time / dt)), 2)
+    run_len = 0
+    for k in range(n):
+        run_len = run_len + 1 if speed[k] < STILL_SPEED else 0
+        if run_len >= n_tare:
+            return k - n_tare + 1, k + 1
+    raise ConfigError(
+        "recording", f"the arm never holds still ({STILL_SPEED * 1e3:g} mm/s) for "
+        f"controller.tare_time ({tare_time} s) in the air: no tare of the sensor",
+    )  # fmt: skip
+
+
+def _contacts(
+    sc: Scenario, states: list[RobotState], tool: ToolModel, offset: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per tick: the contact point [m] (the ball centre from the tared force along the
+    probe, less r along the nominal part's normal there), that normal, the normal force."""
+    surface = Surface(sc.workpiece)
+    r, k_probe = sc.probe.radius, sc.probe.stiffness
+    cnt, normals, f_n = [], [], []
+    for st in states:
+        f = tool.surface_force_w(st.wrench_w, st.tip_rot_w, offset, None)
+        a = st.tip_rot_w[:, 2]
+        ball = st.tip_pos_w + (float(np.dot(f, a)) / k_probe) * a  # deflection along -a
+        _, m_wp = surface.closest_point_normal_wp(surface.to_wp(ball))
+        m = surface.R_base_wp @ m_wp
+        cnt.append(ball - r * m)
+        normals.append(m)
+        f_n.append(float(np.dot(f, m)))
+    return np.asarray(cnt), np.asarray(normals), np.asarray(f_n)

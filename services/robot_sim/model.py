@@ -10,6 +10,8 @@ the probe axis with a spring and damper, like a real surface-finishing tool.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from common.config import ProbeConfig, RobotConfig, WorkpieceConfig
@@ -48,18 +50,15 @@ def workpiece_geoms(cfg: WorkpieceConfig) -> list[str]:
     return make_shape(cfg).mjcf_geoms(_contact_attrs(cfg))
 
 
-def build_mjcf(
-    workpiece: WorkpieceConfig, probe: ProbeConfig, robot: RobotConfig, dt: float = 0.001
-) -> str:
-    """The whole MJCF document."""
-    model = build_model(probe)
+def _arm_and_tool(model: Any, probe: ProbeConfig, robot: RobotConfig) -> str:
+    """The arm's chain of bodies (joint i's body at jointPlacements[i] in its parent's
+    frame) with the tool on the flange: sensor site, shaft, and the ball on its slide."""
     lines: list[str] = []
     indent = 2
 
     def emit(text: str) -> None:
         lines.append("  " * indent + text)
 
-    # Arm: a chain, joint i's body placed at jointPlacements[i] in its parent's frame.
     for name in ARM_JOINTS:
         jid = model.getJointId(name)
         placement = model.jointPlacements[jid]
@@ -84,42 +83,43 @@ def build_mjcf(
             '<geom type="capsule" fromto="0 0 0 0 0 -0.05" size="0.04" contype="0" '
             'conaffinity="0" rgba="0.9 0.9 0.9 0.3" group="1" mass="0"/>'
         )
-    # The flange (panda_link8) and the tool on it.
-    flange = model.frames[model.getFrameId(FLANGE)].placement
-    sensor_pos = flange.translation + flange.rotation @ np.array([0, 0, probe.sensor_offset])
-    emit(
-        f'<body name="probe" pos="{fmt(sensor_pos)}" '
-        f'quat="{fmt(matrix_to_quat_wxyz(flange.rotation))}">'
-    )
-    indent += 1
-    emit(
-        f'<inertial pos="0 0 {probe.length / 2}" mass="{probe.mass}" diaginertia="1e-4 1e-4 2e-5"/>'
-    )
-    emit('<site name="ft_site" pos="0 0 0" size="0.01"/>')
-    emit(f'<site name="tip_nominal" pos="0 0 {probe.length}" size="0.002"/>')
-    emit(
-        f'<geom type="cylinder" fromto="0 0 0 0 0 {probe.length - probe.radius}" size="0.004" '
-        'contype="0" conaffinity="0" mass="0" rgba="0.3 0.3 0.35 1"/>'
-    )
-    emit(f'<body name="ball" pos="0 0 {probe.length}">')
-    indent += 1
-    emit(
-        f'<joint name="tip_slide" type="slide" axis="0 0 1" range="-0.01 0.002" '
-        f'stiffness="{probe.stiffness}" damping="{probe.damping}"/>'
-    )
-    emit(
-        f'<geom name="ball" type="sphere" size="{probe.radius}" mass="{probe.ball_mass}" '
-        'contype="2" conaffinity="1" condim="3" friction="0 0 0" rgba="0.8 0.2 0.2 1"/>'
-    )
-    emit('<site name="ball_center" pos="0 0 0" size="0.001"/>')
-    indent -= 1
-    emit("</body>")
-    indent -= 1
-    emit("</body>")
+    for text in _tool(model, probe):
+        lines.append("  " * indent + text)
     for _ in ARM_JOINTS:
         indent -= 1
         emit("</body>")
-    arm = "\n".join(lines)
+    return "\n".join(lines)
+
+
+def _tool(model: Any, probe: ProbeConfig) -> list[str]:
+    """The flange's tool (indented relative to the flange's body)."""
+    flange = model.frames[model.getFrameId(FLANGE)].placement
+    sensor_pos = flange.translation + flange.rotation @ np.array([0, 0, probe.sensor_offset])
+    L, r = probe.length, probe.radius
+    return [
+        f'<body name="probe" pos="{fmt(sensor_pos)}" '
+        f'quat="{fmt(matrix_to_quat_wxyz(flange.rotation))}">',
+        f'  <inertial pos="0 0 {L / 2}" mass="{probe.mass}" diaginertia="1e-4 1e-4 2e-5"/>',
+        '  <site name="ft_site" pos="0 0 0" size="0.01"/>',
+        f'  <site name="tip_nominal" pos="0 0 {L}" size="0.002"/>',
+        f'  <geom type="cylinder" fromto="0 0 0 0 0 {L - r}" size="0.004" '
+        'contype="0" conaffinity="0" mass="0" rgba="0.3 0.3 0.35 1"/>',
+        f'  <body name="ball" pos="0 0 {L}">',
+        f'    <joint name="tip_slide" type="slide" axis="0 0 1" range="-0.01 0.002" '
+        f'stiffness="{probe.stiffness}" damping="{probe.damping}"/>',
+        f'    <geom name="ball" type="sphere" size="{r}" mass="{probe.ball_mass}" '
+        'contype="2" conaffinity="1" condim="3" friction="0 0 0" rgba="0.8 0.2 0.2 1"/>',
+        '    <site name="ball_center" pos="0 0 0" size="0.001"/>',
+        "  </body>",
+        "</body>",
+    ]
+
+
+def build_mjcf(
+    workpiece: WorkpieceConfig, probe: ProbeConfig, robot: RobotConfig, dt: float = 0.001
+) -> str:
+    """The whole MJCF document."""
+    arm = _arm_and_tool(build_model(probe), probe, robot)
 
     wp_rot = rpy_to_matrix(workpiece.rpy)
     wp_pose = f'pos="{fmt(workpiece.position)}" quat="{fmt(matrix_to_quat_wxyz(wp_rot))}"'
