@@ -655,7 +655,21 @@ class EstimatorConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    dt: float = setting(0.001, "s", "control and simulation period", lo=1e-4, hi=0.01)
+    dt: float = setting(
+        0.001,
+        "s",
+        "the robot's servo period: physics, sensor samples, motion generator",
+        lo=1e-4,
+        hi=0.01,
+    )
+    control_rate: float = setting(
+        250.0,
+        "Hz",
+        "the controller's and the estimator's rate: a state (with every sensor "
+        "sample since the last) and a command each period; an integer divisor of 1 / dt",
+        lo=10.0,
+        hi=10000.0,
+    )
     max_time: float = setting(
         0.0,
         "s",
@@ -680,6 +694,23 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         check_keys(self, "run.")
+        ratio = 1.0 / (self.dt * self.control_rate)
+        _check(
+            "run.control_rate", ratio >= 1.0 - 1e-9 and abs(ratio - round(ratio)) < 1e-6,
+            f"must divide the servo rate 1 / run.dt = {1.0 / self.dt:g} Hz by an integer "
+            f"(e.g. {1.0 / self.dt:g}, {0.5 / self.dt:g}, {0.25 / self.dt:g}), got "
+            f"{self.control_rate:g}",
+        )  # fmt: skip
+
+    @property
+    def control_ticks(self) -> int:
+        """Servo ticks per control period (1 / (dt control_rate))."""
+        return int(round(1.0 / (self.dt * self.control_rate)))
+
+    @property
+    def control_dt(self) -> float:
+        """The control period [s]."""
+        return self.control_ticks * self.dt
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import numpy as np
 
 from common.errors import MessageError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 # "failed": terminal, like "done", after a phase could not complete (the reason goes with it)
 PHASES = ("approach", "tare", "seek", "press", "trace", "retract", "done", "failed")
 TERMINAL_PHASES = ("done", "failed")
@@ -291,6 +291,11 @@ class RobotState(Message):
     ``wrench_w``: the same wrench turned into the base (world) frame, gravity not removed.
     ``tip_pos_w`` / ``tip_rot_w``: the nominal (undeflected) probe tip pose from the arm's
     kinematics, T_world_tip. ``dq_applied``: the clamped command that was applied last.
+
+    The robot servos at ``run.dt`` and sends a state each control period: ``samples_*`` are
+    every servo tick's sensor reading (sensor frame) and tip pose since the previous state,
+    oldest first, the last one this tick's (``tick - len + 1 .. tick``), so the estimator
+    sees every sensor sample whatever the control rate.
     """
 
     q: np.ndarray = arr((7,))  # rad
@@ -308,6 +313,23 @@ class RobotState(Message):
     # (-1: none arrived in time), and the ticks whose command missed its deadline so far
     command_latency_us: float = -1.0
     late_commands: int = 0
+    samples_wrench_s: np.ndarray = arr((-1, 6))  # N, N m, sensor frame
+    samples_wrench_w: np.ndarray = arr((-1, 6))  # the same in the world frame
+    samples_tip_pos_w: np.ndarray = arr((-1, 3))  # m
+    samples_tip_rot_w: np.ndarray = arr((-1, 3, 3))
+
+    def check(self) -> None:
+        n = len(self.samples_wrench_s)
+        lengths = (len(self.samples_wrench_w), len(self.samples_tip_pos_w),
+                   len(self.samples_tip_rot_w))  # fmt: skip
+        if n < 1 or any(m != n for m in lengths):
+            raise MessageError(
+                "RobotState", "samples_wrench_s",
+                f"samples: {n} wrenches, then {lengths} (one or more each, as many)",
+            )  # fmt: skip
+        if n > self.tick + 1:
+            raise MessageError("RobotState", "samples_wrench_s",
+                               f"{n} samples reach before tick 0 (tick {self.tick})")  # fmt: skip
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -337,6 +359,9 @@ class GroundTruth(Message):
     deflection: float = 0.0  # m, tip slide travel (positive: pushed into the probe)
     n_contacts: int = 0
     probe_axis_w: np.ndarray = arr((3,))  # unit probe axis, flange -> tip, of the true pose
+    # the servo ticks of the control period ending here, and those of them in contact
+    period_ticks: int = 1
+    contact_ticks: int = 0
 
 
 # --------------------------------------------------------------------------------------------

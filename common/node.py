@@ -303,12 +303,14 @@ class NodeBase:
         publish: Callable[[int, bytes, bool], None],
         out: zenoh.Publisher | None = None,
     ) -> None:
-        """The estimator's and planner's loop: for each new state tick k, ``compute(state(k),
-        status(k-1))`` (lockstep waits for that status; real time takes the newest) and
+        """The estimator's loop: for each new state tick k, ``compute(state(k), status(k-N))``
+        (N: servo ticks per control period; lockstep waits for that status, the previous
+        state's; real time takes the newest) and
         ``publish(k, payload, repeat)``; a re-sent state gets the same payload again
         (``repeat`` True), so a re-send never updates a filter twice. ``out``: the publisher
         ``publish`` puts on, for the heartbeat's re-sends while the loop stands still."""
         lockstep = self.cfg.scenario.mode == "lockstep"
+        step = self.cfg.scenario.run.control_ticks
         cached = b""
         clock = time.time_ns
         timing = self.timing = Timing(("state_in", "status_in", "done", "out"))
@@ -322,7 +324,7 @@ class NodeBase:
             if not lockstep:
                 state = states.drain() or state
             k = state.tick
-            status = statuses.wait_tick(k - 1) if lockstep and k > 0 else statuses.drain()
+            status = statuses.wait_tick(k - step) if lockstep and k > 0 else statuses.drain()
             t_status = clock()
             cached = compute(state, status)
             t_done = clock()
@@ -333,11 +335,14 @@ class NodeBase:
             self.last_tick = k
 
     def telemetry_publisher(self, topic: str):  # type: ignore[no-untyped-def]
-        """A function(tick, payload) that republishes every TELEMETRY_EVERY-th tick."""
+        """A function(tick, payload) that republishes every TELEMETRY_EVERY-th servo tick (a
+        state's at most, at a lower control rate)."""
         pub = self.publisher(self.keys.telemetry(topic))
+        step = self.cfg.scenario.run.control_ticks
+        every = max(TELEMETRY_EVERY // step, 1) * step
 
         def put(tick: int, payload: bytes) -> None:
-            if tick % TELEMETRY_EVERY == 0:
+            if tick % every == 0:
                 pub.put(payload)
 
         return put
@@ -429,13 +434,21 @@ def set_timer_slack(ns: int = 1000) -> None:
         pass
 
 
-CRITICAL_SERVICES = ("robot_sim", "controller")  # the per-tick chain State -> Command
+# the loop's services: in real time they run above the rest of the machine (a viewer, a
+# browser), as robot control stacks run theirs
+CRITICAL_SERVICES = ("robot_sim", "controller", "estimator")
 
 
-def raise_priority(kind: str) -> None:
-    """Every thread of this process (Zenoh's included) above the other services: ``nice``
-    (nice -10) or ``fifo`` (SCHED_FIFO 10, needs root or CAP_SYS_NICE), as robot control
-    stacks do for their 1 kHz loop. Not allowed: a warning, nothing changed."""
+# real-time priorities: the servo above the controller and the estimator, as on a robot
+FIFO_PRIORITY = {"robot_sim": 20, "controller": 10, "estimator": 10}
+NICE = {"robot_sim": -15, "controller": -10, "estimator": -10}
+
+
+def raise_priority(kind: str, service: str = "robot_sim") -> bool:
+    """Every thread of this process (Zenoh's included) above the rest of the machine:
+    ``nice`` (nice -15 robot_sim, -10 the others) or ``fifo`` (SCHED_FIFO, robot_sim 20, the
+    others 10; needs root or CAP_SYS_NICE), as robot control stacks do for their loop.
+    Not allowed: False, nothing changed."""
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
@@ -443,20 +456,23 @@ def raise_priority(kind: str) -> None:
     for tid in tids:
         try:
             if kind == "fifo":
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(10))
+                prio = FIFO_PRIORITY.get(service, 10)
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
             else:
-                os.setpriority(os.PRIO_PROCESS, tid, -10)
-        except (OSError, AttributeError) as exc:
-            log.warning("priority %r not applied to thread %d: %s", kind, tid, exc)
-            return
+                os.setpriority(os.PRIO_PROCESS, tid, NICE.get(service, -10))
+        except (OSError, AttributeError):
+            return False
+    return True
 
 
-def tune_process(service: str) -> None:
+def tune_process(service: str, realtime: bool = False) -> None:
     """Process settings for the 1 kHz loop, from the environment (benchmarks/bench_loop.py
     measures each): ``FORCETRACE_GC`` = ``freeze`` (default: move everything allocated at
     start-up out of the collector's view, so a collection scans only what the loop made;
     +5-8 % lockstep speed) or ``off`` (no cyclic collection in the loop) or ``default``;
-    ``FORCETRACE_PRIORITY``; ``FORCETRACE_AFFINITY`` = ``service:cpu+cpu,...`` pins it."""
+    ``FORCETRACE_PRIORITY`` = ``fifo``, ``nice`` or ``none`` (default: in real time
+    ``fifo`` where allowed, else ``nice``; in lockstep none); ``FORCETRACE_AFFINITY`` =
+    ``service:cpu+cpu,...`` pins it."""
     mode = os.environ.get("FORCETRACE_GC", "freeze")
     if mode == "freeze":
         gc.collect()
@@ -466,9 +482,18 @@ def tune_process(service: str) -> None:
         gc.freeze()
         gc.disable()
     set_timer_slack()
-    prio = os.environ.get("FORCETRACE_PRIORITY", "none")
-    if service in CRITICAL_SERVICES and prio != "none":
-        raise_priority(prio)
+    prio = os.environ.get("FORCETRACE_PRIORITY", "")
+    if service in CRITICAL_SERVICES and prio != "none" and (prio or realtime):
+        # the default in real time: SCHED_FIFO where allowed, else nice, else as it is
+        kinds = [prio] if prio else ["fifo", "nice"]
+        done = next((k for k in kinds if raise_priority(k, service)), None)
+        if done is None:
+            log.warning(
+                "%s: real-time priority not allowed (%s): it runs at the normal priority, "
+                "so a busy machine delays its loop", service, "/".join(kinds),
+            )  # fmt: skip
+        else:
+            log.info("%s: priority %s", service, done)
     pin_process(service)
 
 
@@ -488,7 +513,7 @@ def pin_process(service: str) -> None:
 def serve(node: NodeBase) -> int:
     """Run a node until it ends or is stopped; save its record and close it."""
     node.install_signal_handlers()
-    tune_process(node.service)
+    tune_process(node.service, node.cfg.scenario.mode == "realtime")
     node.stage = "running"
     log.info("%s: running", node.service)
     try:
@@ -510,7 +535,9 @@ def serve(node: NodeBase) -> int:
         node.close()
 
 
-SLEEP_MARGIN_S = float(os.environ.get("FORCETRACE_SLEEP_MARGIN", "2e-4"))  # s polled before a tick
+# s polled (yielding the CPU) before a real-time tick: 0 by default, a plain sleep, whose
+# 50-250 us overshoot (p50-p99 on a 2-vCPU VM) is well inside the servo's half period
+SLEEP_MARGIN_S = float(os.environ.get("FORCETRACE_SLEEP_MARGIN", "0"))
 
 
 def wait_until(t_mono: float) -> None:

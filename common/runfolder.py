@@ -26,6 +26,7 @@ CONTRACT_COLUMNS = [
 EXTRA_COLUMNS = [
     "tick", "x_hat_cnt", "y_hat_cnt", "z_hat_cnt", "deflection", "f_n_hat", "alignment_deg",
     "n_raw_x", "n_raw_y", "n_raw_z", "estimate_valid", "axis_x", "axis_y", "axis_z",
+    "period_ticks", "contact_ticks",
 ]  # fmt: skip
 COLUMNS = CONTRACT_COLUMNS + EXTRA_COLUMNS
 
@@ -61,6 +62,8 @@ class Samples:
                 *est.n_raw,
                 int(est.valid),
                 *truth.probe_axis_w,
+                truth.period_ticks,
+                truth.contact_ticks,
             ]
         )
 
@@ -195,16 +198,27 @@ def compute_metrics(
     cols: dict[str, np.ndarray], path: PathMsg, dt: float, wall_s: float | None = None,
     late_ticks: int | None = None, coverage_tol: float = 0.001,
 ) -> dict[str, Any]:  # fmt: skip
-    """Trace-phase metrics from the sample columns."""
+    """Trace-phase metrics from the sample columns: one row per control period (``dt``
+    [s]: the servo tick; a row's period is read off the rows' own times). Contact is
+    counted per servo tick (``period_ticks``, ``contact_ticks``; a row without them counts
+    as one tick)."""
     trace = cols["phase"] == "trace"
     n = int(trace.sum())
-    m: dict[str, Any] = {"trace_ticks": n, "total_ticks": len(cols["t"])}
+    t = cols["t"]
+    step = max(int(round(float(np.median(np.diff(t))) / dt)), 1) if len(t) > 1 else 1
+    dt_row = step * dt
+    m: dict[str, Any] = {"trace_ticks": n, "total_ticks": len(t), "control_period_s": dt_row}
     if n == 0:
         m.update(coverage=0.0)
         for key, _label, _fmt in SUMMARY_METRICS:
             m.setdefault(key, None)  # not measured: null in metrics.json, never NaN
         return m
     in_contact = cols["in_contact"][trace] > 0.5
+    if "period_ticks" in cols and "contact_ticks" in cols:
+        ticks = float(cols["period_ticks"][trace].sum())
+        lost = ticks - float(cols["contact_ticks"][trace].sum())
+    else:
+        ticks, lost = float(n), float((~in_contact).sum())
     cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)[trace]
     contact_pts = cnt[in_contact]
     err = point_to_polyline(contact_pts, path.points) if len(contact_pts) else np.array([np.nan])
@@ -244,18 +258,18 @@ def compute_metrics(
         normal_error_max_deg=float(np.max(ang)),
         alignment_rms_deg=float(np.sqrt(np.mean(align**2))),
         alignment_max_deg=float(np.max(align)),
-        no_contact_fraction=float(1.0 - in_contact.mean()),
-        no_contact_ticks=int((~in_contact).sum()),
+        no_contact_fraction=float(lost / max(ticks, 1)),
+        no_contact_ticks=int(lost),
         coverage=_coverage(contact_pts, n_true, path, coverage_tol),
         mu_hat_final=float(mu[-1]),
-        trace_time_s=float(n * dt),
+        trace_time_s=float(n * dt_row),
         planned_trace_time_s=float(path.duration),
         planned_speed_peak_mm_s=float(np.max(path.v) * 1e3) if len(path.v) else 0.0,
-        sim_time_s=float(len(cols["t"]) * dt),
+        sim_time_s=float(len(cols["t"]) * dt_row),
     )
     if wall_s is not None and wall_s > 0:
         m["wall_time_s"] = float(wall_s)
-        m["realtime_factor"] = float(len(cols["t"]) * dt / wall_s)
+        m["realtime_factor"] = float(len(cols["t"]) * dt_row / wall_s)
     if late_ticks is not None:
         m["late_ticks"] = int(late_ticks)
     return m

@@ -78,13 +78,16 @@ class ComAcceleration:
     consecutive ticks (second difference, from the joint angles' kinematics: the state's tip
     pose), for :meth:`ToolModel.surface_force_w`. Zero until three consecutive ticks."""
 
-    def __init__(self, tool: ToolModel, length: float, dt: float) -> None:
-        self.tool, self.length, self.dt = tool, length, dt
+    def __init__(self, tool: ToolModel, length: float, dt: float, step: int = 1) -> None:
+        """``dt`` [s] between ticks; ``step``: the ticks between consecutive updates (a
+        controller at a lower rate than the servo's)."""
+        self.tool, self.length, self.step = tool, length, step
+        self.dt = dt * step
         self._hist: list[tuple[int, np.ndarray]] = []
 
     def update(self, tick: int, tip_pos_w: np.ndarray, R_ws: np.ndarray) -> np.ndarray:
         c = self.tool.com_w(np.asarray(tip_pos_w, dtype=float), R_ws, self.length)
-        if self._hist and self._hist[-1][0] != tick - 1:
+        if self._hist and self._hist[-1][0] != tick - self.step:
             self._hist.clear()  # a gap: the difference would span it
         self._hist.append((tick, c))
         if len(self._hist) > 3:

@@ -11,10 +11,16 @@ environment says otherwise.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
 import math
 import os
+import signal
+import subprocess
+import sys
 import time
+import urllib.parse
+from pathlib import Path
 
 import rerun as rr
 import zenoh
@@ -32,7 +38,7 @@ from common.node import (
     serve,
     setup_logging,
 )
-from common.transport import require_auth, zenoh_args_from
+from common.transport import free_port, require_auth, zenoh_args_from
 from dashboards.live import DashboardCore
 
 log = logging.getLogger(__name__)
@@ -57,14 +63,9 @@ class DashboardNode(NodeBase):
         if args.save:
             sinks.append(rr.FileSink(args.save))
         url = None
+        self.server: subprocess.Popen[bytes] | None = None
         if args.serve:
-            self.grpc_url = self.rec.serve_grpc(grpc_port=args.grpc_port or None)
-            rr.serve_web_viewer(
-                web_port=args.web_port or None, open_browser=False, connect_to=self.grpc_url
-            )
-            log.info(
-                "web viewer: http://127.0.0.1:%s/?url=%s", args.web_port or 9090, self.grpc_url
-            )
+            url = self._serve_web(args)
         if args.spawn:
             rr.spawn(connect=False, port=args.grpc_port or 9876)
             url = f"rerun+http://127.0.0.1:{args.grpc_port or 9876}/proxy"
@@ -123,6 +124,43 @@ class DashboardNode(NodeBase):
             log.info("dashboard stops: logged %s", self.core.counts)
         return 0
 
+    def _serve_web(self, args: argparse.Namespace) -> str:
+        """Rerun's gRPC proxy and web viewer as a child process bound to ``--bind`` (default
+        loopback: the SDK's own servers listen on every interface); returns the proxy's URL
+        the recording streams to."""
+        grpc_port = args.grpc_port or free_port()
+        web_port = args.web_port or 9090
+        exe = str(Path(sys.executable).parent / "rerun")
+        cmd = [exe, "--serve-web", "--bind", args.bind, "--port", str(grpc_port),
+               "--web-viewer-port", str(web_port), "--server-memory-limit", "512MiB"]  # fmt: skip
+        env = dict(os.environ, RERUN_ANALYTICS="0")
+        self.server = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            preexec_fn=_pdeathsig, env=env,
+        )  # fmt: skip
+        self.track(self._stop_server)
+        host = "127.0.0.1" if args.bind in ("127.0.0.1", "0.0.0.0", "::") else args.bind
+        self.grpc_url = f"rerun+http://{host}:{grpc_port}/proxy"
+        log.info("web viewer: http://%s:%s/?url=%s", host, web_port,
+                 urllib.parse.quote(self.grpc_url, safe=""))  # fmt: skip
+        return self.grpc_url
+
+    def _stop_server(self) -> None:
+        if self.server is not None and self.server.poll() is None:
+            self.server.terminate()
+            try:
+                self.server.wait(timeout=3)
+            except subprocess.TimeoutExpired:
+                self.server.kill()
+
+
+def _pdeathsig() -> None:  # in the child before exec: it dies with the dashboard
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:  # pragma: no cover - not Linux
+        pass
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser("dashboard", __doc__ or "", auto_mode=True)
@@ -132,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--save", default=None, metavar="FILE.rrd")
     parser.add_argument("--grpc-port", type=int, default=0)
     parser.add_argument("--web-port", type=int, default=0)
+    parser.add_argument(
+        "--bind", default="127.0.0.1",
+        help="the address the web viewer and its gRPC proxy listen on (--serve; default "
+        "loopback only: 0.0.0.0 to share the view on the network)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     setup_logging(args.log_level, "dashboard")
     pin_process("dashboard")  # off the controller's CPU in a local run (FORCETRACE_AFFINITY)

@@ -24,6 +24,10 @@ from forcetrace.run import default_out, execute_run, exit_code, summary_line
 log = logging.getLogger("forcetrace")
 
 
+# the demo's web viewer (loopback only), connected to its gRPC proxy
+DEMO_VIEWER_URL = "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
+
+
 def _out(text: str) -> None:
     sys.stdout.write(text + "\n")
     sys.stdout.flush()
@@ -127,9 +131,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, ["mode=realtime", *args.set])
     out = Path(args.out) if args.out else default_out(scenario.name, "-demo")
     _out(f"demo: {scenario.name} in real-time mode, every service as its own process")
-    live = ["--spawn"] if os.environ.get("DISPLAY") else ["--serve", "--web-port", "9090"]
+    live = (
+        ["--spawn"]
+        if os.environ.get("DISPLAY")
+        else ["--serve", "--web-port", "9090", "--grpc-port", "9876"]
+    )
     if not args.no_dashboard:
-        where = "a native viewer" if live == ["--spawn"] else "http://127.0.0.1:9090 (web viewer)"
+        where = "a native viewer" if live == ["--spawn"] else f"{DEMO_VIEWER_URL} (web viewer)"
         _out(f"live dashboard: {where}")
     outcome = execute_run(
         scenario, out, namespace=args.namespace, zargs=zenoh_args_from(args),

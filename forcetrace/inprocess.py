@@ -1,11 +1,12 @@
 """The same cores in one process without Zenoh (sweeps, and the transport's cost).
 
-The per-tick dataflow is the distributed one (docs/architecture.md, the per-tick dataflow):
+The per-tick dataflow is the distributed one, a tick k being a control period (N servo
+ticks; N = 1 at 1 kHz) (docs/architecture.md, the per-tick dataflow):
     trajectory  = planner (once)
     state(k), truth(k) = sim
-    command(k), status(k) = controller(state(k), estimate(k-1))   (setpoint from the trajectory)
-    estimate(k) = estimator(state(k), status(k-1))                (beside the controller)
-    sim.step(command(k))
+    command(k), status(k) = controller(state(k), estimate(k-N))   (setpoint from the trajectory)
+    estimate(k) = estimator(state(k), status(k-N))                (beside the controller)
+    sim.step(command(k)) N times
 """
 
 from __future__ import annotations
@@ -61,8 +62,9 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     status: ControllerStatus | None = None
     estimate: Estimate | None = None
     max_ticks = int(round(scenario.run.max_time / scenario.run.dt))
+    n = scenario.run.control_ticks  # servo ticks per control period
     t0 = time.perf_counter()
-    for _ in range(max_ticks):
+    while sim.tick < max_ticks:
         state = sim.state()
         truth = sim.truth()
         cmd, new_status = ctl.update(state, estimate)  # estimate(k-1)
@@ -74,8 +76,11 @@ def run_inprocess(scenario: Scenario) -> RunResult:
         est_rec.append(estimate.encode())
         if status.phase in TERMINAL_PHASES:
             break
-        sim.step(cmd.dq)
-        if sim.stopped:  # the robot's own limit (force, workspace): as robot_sim's node does
+        for i in range(n):  # the command is the period's target; the servo follows it
+            sim.step(cmd.dq if i == 0 else None)
+            if sim.stopped:  # the robot's own limit (force, workspace): as robot_sim's node
+                break
+        if sim.stopped:
             break
     return RunResult(
         samples=samples, path=path, wall_s=time.perf_counter() - t0,

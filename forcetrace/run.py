@@ -45,17 +45,25 @@ class RunOutcome:
     failure: str | None = None  # why the trace did not complete (the folder is written)
 
 
-def transport_metrics(records: Path, mode: str, sim: dict[str, Any]) -> dict[str, Any]:
+def transport_metrics(
+    records: Path, mode: str, sim: dict[str, Any], dt: float
+) -> dict[str, Any]:
     """What the distributed loop measured of itself: State -> Command latency (robot_sim's
-    stamps) and, in real time, the commands that missed their tick (``sim``: robot_sim's
-    summary)."""
+    stamps) and, in real time, the commands that missed their period, the servo ticks that
+    started late, and the real-time factor as the robot's own clock measured it (``sim``:
+    robot_sim's summary; ``dt`` [s] its servo tick)."""
     from common.latency import latency_metrics
 
     m: dict[str, Any] = latency_metrics(records)
     if mode == "realtime":
-        for key in ("late_commands", "ahead_commands", "stale_events", "overwritten_commands"):
+        for key in ("late_commands", "ahead_commands", "stale_events", "overwritten_commands",
+                    "overrun_ticks"):  # fmt: skip
             if key in sim:
                 m[key] = int(sim[key])
+        if "ticks" in sim:
+            m["servo_ticks"] = int(sim["ticks"])
+        if sim.get("ticks") and sim.get("loop_wall_s"):  # the robot's clock against the wall
+            m["realtime_factor"] = float(sim["ticks"]) * dt / float(sim["loop_wall_s"])
     m["dropped_commands"] = int(sim.get("dropped", 0))
     return m
 
@@ -120,7 +128,7 @@ def execute_run(
         samples, path, wall, interrupted = res.samples, res.path, res.wall_s, res.interrupted
         late = res.late_ticks if scenario.mode == "realtime" else None
         failure = str(res.failure) if res.failure is not None else None
-        link = transport_metrics(out / "records", scenario.mode, res.sim_summary)
+        link = transport_metrics(out / "records", scenario.mode, res.sim_summary, scenario.run.dt)
     metrics = compute_metrics(samples_columns(samples), path, scenario.run.dt, wall, late)
     metrics.update(link)
     metrics["mode"] = scenario.mode

@@ -1,9 +1,13 @@
-"""A real browser: the dashboard serves Rerun's web viewer during a real run; Debian's headless
-Chromium (driven by playwright-core) opens it, and the screenshot must show the 3-D view and
-the plots drawn. `make test` installs chromium (apt) and playwright-core (npm)."""
+"""A real browser: the dashboard serves Rerun's web viewer (loopback only) during a real-time
+run; Debian's headless Chromium (driven by playwright-core) opens it while the run goes on.
+The run must complete (exit 0, at the wall clock's pace) and the screenshot must be a live
+view of it: the part drawn in the 3-D view and the plots drawn with data (Rerun's welcome
+page or an error page has neither). `make test` installs chromium (apt) and playwright-core
+(npm)."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -26,53 +30,119 @@ BROWSER_DIR = ROOT / "tests" / "browser"
 CHROMIUM = Path("/usr/bin/chromium")
 
 
+def listening_addresses(port: int) -> set[str]:
+    """The local addresses a TCP port listens on (from /proc/net/tcp and tcp6)."""
+    out = set()
+    for name in ("tcp", "tcp6"):
+        try:
+            lines = Path(f"/proc/net/{name}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            local, state = line.split()[1], line.split()[3]
+            addr, hexport = local.rsplit(":", 1)
+            if state == "0A" and int(hexport, 16) == port:  # LISTEN
+                out.add(addr)
+    return out
+
+
+def live_view_problems(shot: Path) -> list[str]:
+    """What a screenshot lacks of a live view: the part (shaded beige) in the 3-D view, and
+    at least two plot series drawn in their colours (f_n blue once in contact, mu purple,
+    latency orange)."""
+    from PIL import Image
+
+    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    h, w, _ = img.shape
+    left = img[h // 10 : 9 * h // 10, : int(w * 0.58)]
+    right = img[h // 10 : 9 * h // 10, int(w * 0.62) :]
+
+    def near(part: np.ndarray, rgb: tuple[int, int, int], tol: int) -> int:
+        return int((np.abs(part - np.array(rgb)).sum(axis=2) < tol).sum())
+
+    problems = []
+    part = near(left, (184, 184, 152), 60)
+    if part < 3000:
+        problems.append(f"no part in the 3-D view ({part} px of its colour)")
+    series = {
+        "f_n": near(right, (30, 120, 220), 60),
+        "mu_hat": near(right, (150, 70, 200), 60),
+        "latency": near(right, (200, 130, 60), 60),
+    }
+    drawn = [name for name, px in series.items() if px >= 80]
+    if len(drawn) < 2:
+        problems.append(f"plots without data: {series} px of each series' colour")
+    return problems
+
+
+def test_live_view_problems_tells_a_welcome_page_from_a_live_view(tmp_path: Path) -> None:
+    """The check itself: a page of the viewer's background with text and a blue button (as
+    Rerun's welcome page) fails; one with the part and two series passes."""
+    from PIL import Image
+
+    page = np.full((900, 1400, 3), 248, dtype=np.uint8)
+    page[60:80, 10:190] = (40, 110, 230)  # the sources panel's selection
+    page[120:160, 380:930] = 20  # a headline
+    Image.fromarray(page).save(tmp_path / "welcome.png")
+    assert len(live_view_problems(tmp_path / "welcome.png")) == 2
+    live = page.copy()
+    live[450:560, 300:520] = (184, 184, 152)
+    for y, rgb in ((600, (150, 70, 200)), (760, (200, 130, 60))):
+        live[y : y + 3, 900:1350] = rgb
+    Image.fromarray(live).save(tmp_path / "live.png")
+    assert live_view_problems(tmp_path / "live.png") == []
+
+
 @pytest.mark.skipif(
     not CHROMIUM.exists() or not (BROWSER_DIR / "node_modules" / "playwright-core").exists()
     or shutil.which("node") is None,
     reason="needs Debian's chromium and playwright-core (make test installs both)",
 )  # fmt: skip
-def test_web_viewer_shows_the_live_run(tmp_path: Path) -> None:
-    from PIL import Image
-
+def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Path) -> None:
     ns = f"ft-br/{uuid.uuid4().hex}"
     zport, gport, wport = free_port(), free_port(), free_port()
     env = dict(os.environ, RERUN_ANALYTICS="0")
     auth = str(Secrets.create(tmp_path / "secrets").directory)
+    out = tmp_path / "run"
     run = subprocess.Popen(
-        [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(tmp_path / "run"),
+        [sys.executable, "-m", "forcetrace", "run", "dome_real", "--out", str(out),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen", f"tcp/127.0.0.1:{zport}",
          "--auth", auth,
-         # as the demo: real time (no polling receivers: the browser needs the CPU), ~60 s
-         # of trace, so the run is still going when the page has loaded
-         "--set", "mode=realtime", "--set", "path.speed=0.002"],
-        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+         # as the demo: real time; a slow trace, so the run goes on while the page loads
+         "--set", "mode=realtime", "--set", "path.speed=0.004"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     dash = subprocess.Popen(
-        [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "plate_line",
+        [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "dome_real",
          "--serve", "--grpc-port", str(gport), "--web-port", str(wport),
          "--connect", f"tcp/127.0.0.1:{zport}", "--log-level", "WARNING", "--auth", auth],
         cwd=ROOT, env=env,
     )  # fmt: skip
     shot = tmp_path / "viewer.png"
     try:
-        time.sleep(8.0)  # the run is under way and the viewer is served
+        time.sleep(6.0)  # the run is under way and the viewer is served
+        # the viewer and its proxy listen on loopback only
+        for port in (gport, wport):
+            addrs = listening_addresses(port)
+            assert addrs and addrs <= {"0100007F", "00000000000000000000000001000000"}, (
+                port, addrs,
+            )  # fmt: skip
         url = f"http://127.0.0.1:{wport}/?url=" + quote(
             f"rerun+http://127.0.0.1:{gport}/proxy", safe=""
         )
-        res = subprocess.run(["node", "screenshot.js", url, str(shot), "15000"], cwd=BROWSER_DIR,
+        res = subprocess.run(["node", "screenshot.js", url, str(shot), "20000"], cwd=BROWSER_DIR,
                              capture_output=True, text=True, timeout=180)  # fmt: skip
         assert res.returncode == 0, res.stderr
+        shutil.copy(shot, ROOT / "tests" / "browser" / "last_screenshot.png")
+        stdout, stderr = run.communicate(timeout=180)  # the trace ends by itself
     finally:
         dash.send_signal(signal.SIGTERM)
-        run.send_signal(signal.SIGINT)
-        run.wait(timeout=30)
+        if run.poll() is None:
+            run.send_signal(signal.SIGINT)
+            run.wait(timeout=30)
         dash.wait(timeout=30)
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(float)
-    shutil.copy(shot, ROOT / "tests" / "browser" / "last_screenshot.png")
-    h, w, _ = img.shape
-    assert img.std() > 10, "blank page"
-    left = img[h // 6 : 5 * h // 6, : int(w * 0.55)]  # the 3-D view
-    right = img[h // 6 : 5 * h // 6, int(w * 0.62) :]  # the time series
-    for name, part in (("3-D view", left), ("plots", right)):
-        colours = len(np.unique((part // 8).reshape(-1, 3), axis=0))
-        assert part.std() > 5 and colours > 40, f"{name} looks empty ({colours} colours)"
+    assert run.returncode == 0, stdout[-2000:] + stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["realtime_factor"] >= 0.95, m
+    problems = live_view_problems(shot)
+    assert not problems, f"{problems} (screenshot: tests/browser/last_screenshot.png)"

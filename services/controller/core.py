@@ -52,8 +52,9 @@ class NormalPredictor:
     (k-1 in lockstep: the estimator runs beside the controller), so it is extrapolated
     along its own rate between the last two estimates (at most PREDICT_MAX_TICKS)."""
 
-    def __init__(self, enabled: bool) -> None:
+    def __init__(self, enabled: bool, max_ticks: int = PREDICT_MAX_TICKS) -> None:
         self.enabled = enabled
+        self.max_ticks = max_ticks
         self._prev: tuple[int, np.ndarray] | None = None
         self._rate: np.ndarray | None = None
 
@@ -67,7 +68,7 @@ class NormalPredictor:
             self._prev = (est.tick, est.n_hat)
         if not self.enabled or self._rate is None:
             return est.n_hat
-        lag = min(tick - est.tick, PREDICT_MAX_TICKS)
+        lag = min(tick - est.tick, self.max_ticks)
         if lag <= 0:
             return est.n_hat
         n = est.n_hat + lag * self._rate
@@ -86,10 +87,13 @@ class ControllerCore:
         trace's planned duration [s] (its time limit; None: none)."""
         self.sc = scenario
         self.cfg = cfg = scenario.controller
-        self.dt = scenario.run.dt
+        self.dt = scenario.run.dt  # s, the servo tick: times are ticks x dt
+        # s, the control period: what every per-update filter and integrator steps by
+        self.dt_c = scenario.run.control_dt
+        self.step_ticks = scenario.run.control_ticks
         self.kin = ArmKinematics(scenario.probe)
         self.tool = ToolModel(scenario.probe)
-        self._com_acc = ComAcceleration(self.tool, scenario.probe.length, self.dt)
+        self._com_acc = ComAcceleration(self.tool, scenario.probe.length, self.dt, self.step_ticks)
         self.surface = Surface(scenario.workpiece)  # the nominal part: all the controller knows
         self.radius = scenario.probe.radius
         self.k_probe = scenario.probe.stiffness
@@ -106,15 +110,19 @@ class ControllerCore:
         self.phases: dict[str, Phase] = {name: cls() for name, cls in PHASES.items()}
         # the force limit in contact: beyond it the probe is stuck or on the wrong side
         max_force = cfg.max_force or max(3.0 * self.f_des, self.f_des + 5.0)
-        self.monitors = (CollisionMonitor(self.tool, self.dt), ForceMonitor(max_force))
-        self.estimate_age = EstimateAgeMonitor(cfg.estimate_timeout, self.dt)
-        self.f_contact = LowPass(CONTACT_FILTER_TAU, self.dt)
-        self.f_settle = LowPass(cfg.settle_tau, self.dt)
+        self.monitors = (CollisionMonitor(self.tool, self.dt_c), ForceMonitor(max_force))
+        # an estimate is one control period old at best (the estimator runs beside)
+        self.estimate_lag = self.dt_c - self.dt
+        self.estimate_age = EstimateAgeMonitor(cfg.estimate_timeout + self.estimate_lag, self.dt)
+        self.f_contact = LowPass(CONTACT_FILTER_TAU, self.dt_c)
+        self.f_settle = LowPass(cfg.settle_tau, self.dt_c)
         feedback_speed_max = max(0.5 * scenario.path.speed, 0.002)  # m/s
-        self.law = HybridLaw(cfg, self.dt, self.f_des, feedback_speed_max)
+        self.law = HybridLaw(cfg, self.dt_c, self.f_des, feedback_speed_max)
         self.solver = Solver(cfg, self.kin, self.radius)
-        self.reference = TraceReference(cfg, self.dt)
-        self.predict = NormalPredictor(cfg.predict_estimate)
+        self.reference = TraceReference(cfg, self.dt, self.dt_c)
+        self.predict = NormalPredictor(
+            cfg.predict_estimate, max(PREDICT_MAX_TICKS, self.step_ticks)
+        )
 
     @classmethod
     def from_path(cls, scenario: Scenario, path: PathMsg) -> ControllerCore:
@@ -190,7 +198,7 @@ class ControllerCore:
         """Noise of the normal force after a low-pass of ``tau`` [s], in N (white noise)."""
         if tau <= 0:
             return self.st.force_noise
-        return self.st.force_noise * math.sqrt(self.dt / (2.0 * tau))
+        return self.st.force_noise * math.sqrt(self.dt_c / (2.0 * tau))
 
     # --- lifecycle --------------------------------------------------------------------------
     def activate(self, q: np.ndarray) -> None:
@@ -225,7 +233,7 @@ class ControllerCore:
         # neither the integrators nor the trajectory clock may run on meanwhile; an estimate
         # late by more than estimate_hold in the trace holds the motion too
         age = (tick - (est.tick if est is not None else -1)) * self.dt
-        st.estimate_held = st.phase == "trace" and age > cfg.estimate_hold
+        st.estimate_held = st.phase == "trace" and age - self.estimate_lag > cfg.estimate_hold
         st.robot_held = state.stale or st.estimate_held
         if sp is None and self.reference.trajectory is not None and st.phase == "trace":
             sp = self.reference.setpoint(tick, st.trace_tick, st.robot_held)

@@ -29,6 +29,7 @@ class CollisionMonitor:
     start-up transient (the arm settling on its servo, the tip spring on its stop)."""
 
     def __init__(self, tool: ToolModel, dt: float) -> None:
+        """``dt`` [s]: the period between checks (the control period)."""
         self.tool = tool
         self._a = dt / (COLLISION_TAU + dt)
         self._load_lp: np.ndarray | None = None  # low-passed reading minus weight [N]

@@ -57,6 +57,7 @@ class ControllerNode(NodeBase):
         core.activate(pending.q)  # plan the approach from the arm's pose, before the loop
         log.info("approach planned; approaching")
         phase = core.phase
+        step = sc.run.control_ticks  # servo ticks per state: Estimate(k - step) is the last
         cached = (b"", b"")
         clock = time.time_ns
         while not self.stop_event.is_set():
@@ -76,7 +77,7 @@ class ControllerNode(NodeBase):
             # The newest estimate, not this tick's: the estimator runs beside the controller,
             # off the critical path (lockstep: exactly Estimate(k-1), deterministic).
             if self.lockstep:
-                est = self.estimates.wait_tick(k - 1) if k > 0 else None
+                est = self.estimates.wait_tick(k - step) if k > 0 else None
             else:
                 est = self.estimates.drain()  # (too old in contact: the core's fault)
             t_est = clock()

@@ -57,6 +57,7 @@ class Host(Protocol):
 
     cfg: ControllerConfig
     dt: float
+    dt_c: float
     st: ControllerState
     law: HybridLaw
     reference: TraceReference
@@ -141,7 +142,7 @@ class Approach(Phase):
         t = ctl.elapsed(tick)
         e = ctl.x_standoff - x_ee
         if t < self.move.duration:
-            q_ref, dq_ref = self.move.at(t + ctl.dt)
+            q_ref, dq_ref = self.move.at(t + ctl.dt_c)
             return Motion(dq_ref + JOINT_TRACK_GAIN * (q_ref - q), np.zeros(3), np.zeros(3))
         v_des = capped(cfg.k_ee * e, cfg.approach_speed)
         aligned = angle_between_deg(a, -ctl.n0) < 0.5

@@ -14,9 +14,12 @@ from common.trajectory import Trajectory
 class TraceReference:
     """``trajectory``: the planner's timed path (None: setpoints are given per tick)."""
 
-    def __init__(self, cfg: ControllerConfig, dt: float) -> None:
+    def __init__(self, cfg: ControllerConfig, dt: float, dt_c: float | None = None) -> None:
+        """``dt`` [s]: the servo tick (the trajectory's clock); ``dt_c`` [s]: the control
+        period (what the feed-forward steps by; default ``dt``)."""
         self.cfg = cfg
         self.dt = dt
+        self.dt_c = dt if dt_c is None else dt_c
         self.trajectory: Trajectory | None = None
         self.time_debt_ticks = 0.0  # trace ticks the clock was held back (arm behind)
         self.last_tick = -1
@@ -73,12 +76,12 @@ class TraceReference:
                 n1 = traj.sample(traj.profile.at(t1)[0])[2]
                 target = cross3(sp.n_nom, (n1 - n0) / (t1 - t0))
         elif self._n_nom_prev is not None:
-            target = cross3(sp.n_nom, (sp.n_nom - self._n_nom_prev) / self.dt)
+            target = cross3(sp.n_nom, (sp.n_nom - self._n_nom_prev) / self.dt_c)
         if target is not None:
             # bounded angular acceleration: a curvature step (a fillet's tangent edges, G1
             # but not G2) would otherwise ask the wrist for a velocity step
             step = target - self.omega_ff
-            limit = self.cfg.align_accel * self.dt
+            limit = self.cfg.align_accel * self.dt_c
             norm = norm3(step)
             self.omega_ff = target if norm <= limit else self.omega_ff + step * (limit / norm)
         self._n_nom_prev = np.asarray(sp.n_nom, dtype=float).copy()

@@ -46,7 +46,7 @@ from common.geometry import norm3
 from common.messages import ControllerStatus, Estimate, RobotState
 from common.tool import ComAcceleration, ToolModel
 from services.estimator.methods import NormalMethod, Tick, make_method
-from services.estimator.state import EstimatorState
+from services.estimator.state import EstimatorState, Sample
 
 
 class EstimatorCore:
@@ -65,6 +65,22 @@ class EstimatorCore:
         self.state.warmup = int(round(cfg.warmup / dt)) if self.method.needs_mu else 0
 
     def update(self, state: RobotState, status: ControllerStatus | None) -> Estimate:
+        """The estimate of ``state.tick``: Algorithm 1 on every sensor sample the state
+        carries (one per servo tick since the previous state, oldest first), with the
+        controller's previous status; the estimate after the last sample."""
+        n = len(state.samples_wrench_s)
+        est: Estimate | None = None
+        for i in range(n):
+            sample = Sample(
+                tick=state.tick - n + 1 + i, stamp=state.stamp - (n - 1 - i) * self.dt,
+                wrench_w=state.samples_wrench_w[i], tip_pos_w=state.samples_tip_pos_w[i],
+                tip_rot_w=state.samples_tip_rot_w[i],
+            )  # fmt: skip
+            est = self._update_sample(sample, status)
+        assert est is not None
+        return est
+
+    def _update_sample(self, state: Sample, status: ControllerStatus | None) -> Estimate:
         cfg = self.cfg
         offset = status.wrench_offset_s if status is not None else None  # the controller's tare
         acc = (

@@ -24,17 +24,17 @@ import numpy as np
 from common.config import EstimatorConfig, WorkpieceConfig
 from common.errors import ConfigError
 from common.geometry import cross3, norm3, perpendicular_basis, skew
-from common.messages import ControllerStatus, Estimate, RobotState
+from common.messages import ControllerStatus, Estimate
 from common.surfaces import Surface
-from services.estimator.state import EstimatorState
+from services.estimator.state import EstimatorState, Sample
 
 METHODS: dict[str, type[NormalMethod]] = {}
 
 
 class Tick(NamedTuple):
-    """One tick's inputs to a method, as the core derived them."""
+    """One sample's inputs to a method, as the core derived them."""
 
-    state: RobotState
+    state: Sample
     status: ControllerStatus | None  # the controller's of the previous tick (None at first)
     phase: str  # the status's phase ("approach" without one)
     f_s: np.ndarray  # N, world: the contact force (tared, the tool's weight removed)
@@ -253,14 +253,25 @@ class PoseFit(Algorithm1):
         self._b = np.zeros(6)
         self.pose_error = np.zeros(6)  # translation [m], rotation vector [rad] (base frame)
         self._S: np.ndarray | None = None
+        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         mem = self.cfg.fit_memory
         self._forget = math.exp(-st.dt / mem) if mem > 0 else 0.0
 
     def _nominal(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closest point and outward normal of the nominal part to ``p`` (base frame)."""
+        """Closest point and outward normal of the nominal part to ``p`` (base frame); the
+        last few answers are kept, since the samples of one state share their contact
+        point (the controller's status is per control period)."""
+        key = p.tobytes()
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
         srf = self.surface
         q_wp, m_wp = srf.closest_point_normal_wp(srf.to_wp(p))
-        return srf.to_base(q_wp), srf.R_base_wp @ m_wp
+        out = (srf.to_base(q_wp), srf.R_base_wp @ m_wp)
+        if len(self._cache) >= 8:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = out
+        return out
 
     def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
         st, cfg = self.st, self.cfg

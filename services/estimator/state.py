@@ -6,12 +6,23 @@ message. A method receives it (``services.estimator.methods``); the core owns it
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from common.config import EstimatorConfig
 from common.geometry import norm3
-from common.messages import ControllerStatus, Estimate, RobotState, now_ns
+from common.messages import ControllerStatus, Estimate, now_ns
+
+
+class Sample(NamedTuple):
+    """One servo tick's sensor sample and tip pose (a state carries one per servo tick)."""
+
+    tick: int
+    stamp: float  # s
+    wrench_w: np.ndarray  # N, N m: the reading in the world frame (gravity not removed)
+    tip_pos_w: np.ndarray  # m
+    tip_rot_w: np.ndarray
 
 
 class EstimatorState:
@@ -61,7 +72,7 @@ class EstimatorState:
         self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
 
     def estimate(
-        self, state: RobotState, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
+        self, state: Sample, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
     ) -> Estimate:
         """The output message of this tick (built by this process: not re-validated)."""
         return Estimate.unchecked(

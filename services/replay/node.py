@@ -62,12 +62,14 @@ class ReplayNode(NodeBase):
         sc = self.cfg.scenario
         lockstep = sc.mode == "lockstep"
         timeout = sc.run.lockstep_timeout
-        dt = sc.run.dt
+        dt = sc.run.control_dt  # a state every control period
         next_t = time.monotonic() + dt
+        prev = -1
         for k in rec.ticks:
             if self.stop_event.is_set():
                 return self.exit_code
-            status = rec.statuses.get(k - 1)
+            status = rec.statuses.get(prev)  # the previous state's status
+            prev = k
             if status is not None:  # Status(k-1) first: the estimator waits for it
                 self.pub_status.put(status)
             if not lockstep:

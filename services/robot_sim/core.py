@@ -9,6 +9,7 @@ gravity compensation, as the Panda's own controller does for a configured tool).
 from __future__ import annotations
 
 import logging
+from collections import deque
 
 import mujoco
 import numpy as np
@@ -20,7 +21,13 @@ from common.kinematics import ArmKinematics
 from common.messages import GroundTruth, RobotState, now_ns
 from common.surfaces import Surface
 from common.tool import GRAVITY_W
-from services.robot_sim.devices import CommandPath, FTSensorModel
+from services.robot_sim.devices import (
+    PANDA_DDDQ_MAX,
+    PANDA_DDQ_MAX,
+    CommandPath,
+    FTSensorModel,
+    MotionGenerator,
+)
 from services.robot_sim.model import build_mjcf
 
 log = logging.getLogger(__name__)
@@ -106,6 +113,13 @@ class SimCore:
         self._kd = scenario.robot.servo_kd
         self.sensor = FTSensorModel(scenario.sensor, self.dt, scenario.seed)
         self.command_path = CommandPath(scenario.robot, self.dt, scenario.seed)
+        self.motion = MotionGenerator(self.dt, PANDA_DDQ_MAX, PANDA_DDDQ_MAX)
+        self.control_ticks = scenario.run.control_ticks
+        # every servo tick's (reading, in the world frame, tip position, tip rotation)
+        self._samples: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = deque(
+            maxlen=self.control_ticks
+        )
+        self._touching: deque[bool] = deque(maxlen=self.control_ticks)  # per tick: contact
         self._jacp = np.zeros((3, m.nv))
         self._f6 = np.zeros(6)
         self.tick = 0
@@ -125,6 +139,7 @@ class SimCore:
         self.fault = ""  # why the robot stopped itself ("" while it has not)
         self._retract_ticks = 0
         self._retract_v = np.zeros(3)
+        self._record_sample()
 
     # ---------------------------------------------------------------------------------------
     @property
@@ -170,7 +185,10 @@ class SimCore:
             dq_cmd = self.command_path.push(dq_cmd)
         if stale and not self.last_stale:
             self.q_ref = q.copy()  # stop where the arm is, not where the last command led
-        dq, clamped = self.clamp_command(dq_cmd)
+        # the motion generator: toward the command within the acceleration and jerk limits
+        dq, clamped = self.clamp_command(self.motion.step(dq_cmd))
+        if clamped:
+            self.motion.reset(dq)  # it follows what the joints were allowed
         self.q_ref = np.clip(
             self.q_ref + dq * self.dt, q - MAX_TRACKING_ERROR, q + MAX_TRACKING_ERROR
         )
@@ -188,6 +206,20 @@ class SimCore:
         mujoco.mj_step(self.model, d)
         self.tick += 1
         self.sensor.advance()
+        self._record_sample()
+
+    def _record_sample(self) -> None:
+        """This tick's sensor reading and tip pose, for the next state's samples, and
+        whether the probe touches the part (the truth counts contact per servo tick)."""
+        d = self.data
+        self._touching.append(self._ball_touches())
+        R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
+        wrench_s = self.reading().copy()
+        wrench_w = np.concatenate([R_ws @ wrench_s[:3], R_ws @ wrench_s[3:]])
+        self._samples.append((
+            wrench_s, wrench_w, d.site_xpos[self._tip_site].copy(),
+            d.site_xmat[self._tip_site].reshape(3, 3).copy(),
+        ))  # fmt: skip
 
     def _place_proxy(self) -> None:
         """Put the part's contact proxy (if its kind has one) under the ball where it is now:
@@ -294,7 +326,21 @@ class SimCore:
             dropped=dropped,
             command_latency_us=float(command_latency_us),
             late_commands=late_commands,
+            samples_wrench_s=np.array([x[0] for x in self._samples]),
+            samples_wrench_w=np.array([x[1] for x in self._samples]),
+            samples_tip_pos_w=np.array([x[2] for x in self._samples]),
+            samples_tip_rot_w=np.array([x[3] for x in self._samples]),
         )
+
+    def _ball_touches(self) -> bool:
+        m, d, ball = self.model, self.data, self._ball_geom
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if c.geom1 == ball or c.geom2 == ball:
+                other = c.geom2 if c.geom1 == ball else c.geom1
+                if m.geom_bodyid[other] in self._wp_bodies:
+                    return True
+        return False
 
     def contact_forces(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """(surface point, outward normal, force on the probe) of each probe/workpiece contact."""
@@ -333,6 +379,7 @@ class SimCore:
                 tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=False,
                 contact_pos_w=nan3, normal_w=nan3.copy(), force_w=np.zeros(3), f_n=0.0, f_t=0.0,
                 ball_pos_w=ball, deflection=deflection, n_contacts=0, probe_axis_w=axis,
+                period_ticks=len(self._touching), contact_ticks=sum(self._touching),
             )  # fmt: skip
         force = contacts[0][2].copy()
         for c in contacts[1:]:
@@ -350,7 +397,8 @@ class SimCore:
             tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=True,
             contact_pos_w=pos, normal_w=normal, force_w=force, f_n=f_n, f_t=f_t,
             ball_pos_w=ball, deflection=deflection, n_contacts=len(contacts),
-            probe_axis_w=axis,
+            probe_axis_w=axis, period_ticks=len(self._touching),
+            contact_ticks=sum(self._touching),
         )  # fmt: skip
 
     @property

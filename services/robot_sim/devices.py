@@ -94,3 +94,52 @@ class CommandPath:
         """Forget queued and held commands (after a stop: nothing old is replayed)."""
         self._queue.clear()
         self._held = np.zeros(7)
+
+
+# The Panda's published joint limits (Franka's control parameters): acceleration [rad/s^2]
+# and jerk [rad/s^3] per joint; velocity from the URDF.
+PANDA_DDQ_MAX = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+PANDA_DDDQ_MAX = np.array([7500.0, 3750.0, 5000.0, 6250.0, 7500.0, 10000.0, 10000.0])
+
+
+class MotionGenerator:
+    """The robot's joint motion generator: each servo tick it moves the joint velocity toward
+    the target (the last command) within the acceleration and jerk limits, so a command that
+    changes once per control period, or a stop, is followed as the arm can: a step becomes a
+    jerk-limited ramp that lands on the target without overshoot."""
+
+    def __init__(self, dt: float, ddq_max: np.ndarray, dddq_max: np.ndarray) -> None:
+        self.dt = dt
+        self.a_max = np.asarray(ddq_max, dtype=float)
+        self.j_max = np.asarray(dddq_max, dtype=float)
+        self.v = np.zeros(len(self.a_max))  # rad/s, the velocity it commands
+        self.a = np.zeros(len(self.a_max))  # rad/s^2
+        self.limited = False  # the last tick's target was not reached at once
+
+    def reset(self, v: np.ndarray | None = None) -> None:
+        self.v = np.zeros_like(self.a_max) if v is None else np.asarray(v, dtype=float).copy()
+        self.a = np.zeros_like(self.a_max)
+
+    def step(self, target: np.ndarray) -> np.ndarray:
+        """The joint velocity [rad/s] for this tick toward ``target`` [rad/s]."""
+        dt, j = self.dt, self.j_max
+        target = np.asarray(target, dtype=float)
+        e = target - self.v
+        # the acceleration from which the jerk limit brings it to zero exactly at the target
+        a_cap = np.minimum(np.sqrt(2.0 * j * np.abs(e)), self.a_max)
+        a_direct = e / dt  # reaching the target this tick
+        reach = (np.abs(a_direct) <= a_cap) & (np.abs(a_direct - self.a) <= j * dt)
+        if reach.all():  # the usual case in a trace: the target, exactly
+            self.limited = False
+            self.a = a_direct
+            self.v = target.copy()
+            return target.copy()
+        a_want = np.sign(e) * np.minimum(np.abs(a_direct), a_cap)
+        a = self.a + np.clip(a_want - self.a, -j * dt, j * dt)
+        v = self.v + a * dt
+        land = reach | (np.sign(target - v) != np.sign(e))  # reached, or would pass it
+        v = np.where(land, target, v)
+        a = np.where(land, a_direct, a)
+        self.limited = True
+        self.v, self.a = v, a
+        return v.copy()

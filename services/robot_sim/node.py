@@ -22,6 +22,7 @@ import time
 import numpy as np
 import zenoh
 
+from common.config import Scenario
 from common.errors import MessageError, ServiceError
 from common.join import Channel, RateLimitedLog, StampedInbox
 from common.messages import TERMINAL_PHASES, JointVelocityCommand, PhaseChange
@@ -50,12 +51,14 @@ class SimNode(NodeBase):
         self.tele_truth = self.telemetry_publisher("truth")
         self.dropped = 0
         self.late_ticks = 0
+        self.overrun_ticks = 0  # real time: servo ticks that started > half a period late
         self.stale_events = 0
         sc = cfg.scenario
         if sc.run.max_time == 0.0:  # auto, and not resolved by a launcher: from the plan
             sc = sc.resolved(PlannedPath(sc).duration)
         self.max_time = sc.run.max_time
         self.max_ticks = int(round(self.max_time / sc.run.dt))
+        self.control_ticks = sc.run.control_ticks  # servo ticks per state and command
         self.failure = ""  # why robot_sim ended the run (saved in its summary)
         # per tick: state(k) published, command(k) received [ns]: the State -> Command latency
         self.timing = Timing(("state_out", "command_in", "late"))
@@ -132,7 +135,7 @@ class SimNode(NodeBase):
         finally:
             self.summary = {
                 "ticks": self.core.tick, "loop_wall_s": time.monotonic() - self._loop_t0,
-                "late_ticks": self.late_ticks,
+                "late_ticks": self.late_ticks, "overrun_ticks": self.overrun_ticks,
                 "stale_events": self.stale_events, "dropped": self.dropped,
                 "stale_starts": self.stale_starts[:100],
                 "clamped": self.core.clamped_count, "failure": self.failure,
@@ -170,10 +173,12 @@ class SimNode(NodeBase):
             if self.core.tick == 0:
                 self._loop_t0 = time.monotonic()  # lockstep time runs from the first command
             self.timing.add(self.core.tick, self._t_put, t_cmd, 0)
-            self.core.step(cmd.dq)
+            # the command is the target of the control period: the servo's ticks follow it
+            for i in range(self.control_ticks):
+                self.core.step(cmd.dq if i == 0 else None)
+                self._check_stopped()
             self.publish()
             self._progress = time.monotonic()
-            self._check_stopped()
         self.dropped = commands.dropped
         if self._failure:
             self.failure = self._failure
@@ -227,116 +232,138 @@ class SimNode(NodeBase):
 
     def _stamp_late(self, tick: int, t_arr: int) -> None:
         rows = self.timing.rows
-        if 0 <= tick < len(rows) and rows[tick][0] == tick and rows[tick][2] == 0:
-            rows[tick] = (tick, rows[tick][1], t_arr, rows[tick][3])
+        i = tick // self.control_ticks  # one row per state sent
+        if 0 <= i < len(rows) and rows[i][0] == tick and rows[i][2] == 0:
+            rows[i] = (tick, rows[i][1], t_arr, rows[i][3])
 
     def run_realtime(self) -> int:
-        """Tick by the wall clock. Command(k) is due before tick k+1 starts: one that came in
-        time is applied; otherwise the tick counts as late (``late_commands``) and the
-        previous command is held (as the Franka controller extrapolates); ``robot.max_late``
-        such ticks in a row stop the arm and end the run. A command older than
-        ``robot.command_timeout`` is replaced by zero velocity (a stale-command stop)."""
+        """The servo ticks by the wall clock at ``run.dt`` and never waits for the network; a
+        state goes out every control period (``run.control_rate``). Command(k), the target
+        for the period after State(k), is applied the tick it arrives; one that has not come
+        when the next state goes out makes that period late (``late_commands``) and the
+        previous target is held meanwhile (the motion generator moves on toward it, as the
+        Franka controller extrapolates). ``robot.max_late`` ticks of late periods in a row, or
+        a stall of this loop as long, stop the arm and end the run; a target older than
+        ``robot.command_timeout`` brings the arm to a stop within its limits."""
         sc = self.cfg.scenario
-        inbox = self.inbox
-        assert inbox is not None
-        dt = sc.run.dt
-        timeout = sc.robot.command_timeout
-        max_late = sc.robot.max_late
-        max_hold = sc.robot.max_hold
-        cmd_wall = -np.inf  # when the newest applied command arrived (monotonic)
-        newest_tick = -1
-        stale_logged = False
-        late_run = 0
+        dt, n = sc.run.dt, self.control_ticks
+        self.rt = _RealtimeLink(sc, n)
         self.publish()
         next_t = time.monotonic() + dt
         while not self.stop_event.is_set() and self.core.tick < self.max_ticks:
             wait_until(next_t)
-            k = self.core.tick
-            fresh: JointVelocityCommand | None = None
-            t_in = 0
-            for t_arr, cmd in inbox.take():
-                if cmd.tick > k:
-                    self.ahead_commands += 1  # for a tick not simulated yet: refused
-                    continue
-                if cmd.tick == k:
-                    t_in = t_arr
-                else:  # came after its deadline: its latency still counts
-                    self._stamp_late(cmd.tick, t_arr)
-                if cmd.tick > newest_tick:
-                    newest_tick = cmd.tick
-                    fresh = cmd
-            self.dropped = inbox.dropped
             now = time.monotonic()
-            if fresh is not None:
-                cmd_wall = now
-            started = np.isfinite(cmd_wall)
-            late = t_in == 0 and started and not self.trace_over
-            self.timing.add(k, self._t_put, t_in, int(late))
-            if late:
-                self.late_commands += 1
-            # the arm runs blind while it holds an old command: no new one applied this tick
-            # (a stream one tick late still brings a new command every tick: a delay, not a
-            # hold), or the robot's own loop stalled (a pause of robot_sim or its host)
-            gap = round((now - self._t_prev) / dt) if self._t_prev else 1
-            self._t_prev = now
-            blind = fresh is None and late
-            if blind:
-                late_run += 1
-            if self.peer_lost and not self.trace_over:
-                self.core.step(np.zeros(7), stale=True)  # stop the arm where it is
-                self.publish()
-                self.stale_starts.append(k)
-                self.failure = (
-                    f"robot: the {self.peer_lost}'s session closed (its liveliness token went) "
-                    f"at tick {k}: arm stopped"
-                )
-                log.error("%s", self.failure)
-                raise ServiceError(self.failure, who=self.peer_lost, kind="peer_lost")
-            if late_run >= max_late or gap >= max_late:
-                self.core.step(np.zeros(7), stale=True)  # stop the arm where it is
-                self.publish()
-                what = (
-                    f"its own loop stalled for {gap} ticks"
-                    if gap >= max_late
-                    else f"{late_run} consecutive ticks without a new command"
-                )
-                self.failure = (
-                    f"robot: {what} (robot.max_late = {max_late}) at tick {k}: arm stopped"
-                )
-                log.error("%s", self.failure)
-                if gap >= max_late:
-                    raise ServiceError(self.failure, kind="stall")
-                raise ServiceError(self.failure, who="controller", kind="starved")
-            if not blind and fresh is not None:
-                late_run = 0
-            stale = now - cmd_wall > timeout
-            if stale and started and not self.trace_over and now - cmd_wall > max_hold:
-                self.failure = (
-                    f"robot: held {now - cmd_wall:.2f} s without a command (robot.max_hold = "
-                    f"{max_hold:g} s) at tick {k}: arm stopped"
-                )
-                log.error("%s", self.failure)
-                raise ServiceError(self.failure, who="controller", kind="starved")
-            if stale and not stale_logged and started:
-                self.stale_events += 1
-                self.stale_starts.append(k)
-                log.warning(
-                    "command stale (> %.0f ms) at tick %d: zero velocity applied",
-                    timeout * 1e3, k,
-                )  # fmt: skip
-            stale_logged = stale
-            if stale:
-                self.core.step(np.zeros(7), stale=True)
-            else:
-                self.core.step(fresh.dq if fresh is not None else None)  # None: hold
-            self.publish()
-            self._check_stopped()
+            if now - next_t > 0.5 * dt:  # this tick started more than half a period late
+                self.overrun_ticks += 1
+            self._servo_tick(now)
             next_t += dt
             if time.monotonic() > next_t:
                 self.late_ticks += 1
                 if time.monotonic() > next_t + 10 * dt:  # far behind: resynchronise
                     next_t = time.monotonic() + dt
         return self._end_of_time()
+
+    def _servo_tick(self, now: float) -> None:
+        """One real-time servo tick at monotonic time ``now``: take what arrived, check the
+        link, step, and on a control tick account the period and publish the state."""
+        rt, k = self.rt, self.core.tick
+        assert self.inbox is not None
+        fresh = self._take_commands(k, now)
+        gap = round((now - self._t_prev) / self.cfg.scenario.run.dt) if self._t_prev else 1
+        self._t_prev = now
+        if self.peer_lost and not self.trace_over:
+            self._stop_arm(
+                f"robot: the {self.peer_lost}'s session closed (its liveliness token went) "
+                f"at tick {k}: arm stopped", who=self.peer_lost, kind="peer_lost",
+            )  # fmt: skip
+        if gap >= rt.max_late:
+            self._stop_arm(f"robot: its own loop stalled for {gap} ticks (robot.max_late = "
+                           f"{rt.max_late}) at tick {k}: arm stopped", kind="stall")  # fmt: skip
+        started = np.isfinite(rt.cmd_wall)
+        stale = started and now - rt.cmd_wall > rt.timeout
+        if stale and not self.trace_over and now - rt.cmd_wall > rt.max_hold:
+            self._stop_arm(
+                f"robot: held {now - rt.cmd_wall:.2f} s without a command (robot.max_hold = "
+                f"{rt.max_hold:g} s) at tick {k}: arm stopped", who="controller", kind="starved",
+            )  # fmt: skip
+        if stale and not rt.stale_logged:
+            self.stale_events += 1
+            self.stale_starts.append(k)
+            log.warning("command stale (> %.0f ms) at tick %d: the arm stops",
+                        rt.timeout * 1e3, k)  # fmt: skip
+        rt.stale_logged = stale
+        if stale:
+            self.core.step(np.zeros(7), stale=True)
+        else:
+            self.core.step(fresh.dq if fresh is not None else None)  # None: hold
+        self._check_stopped()
+        if self.core.tick % self.control_ticks == 0:
+            self._end_period(k)
+            self.publish()
+
+    def _take_commands(self, k: int, now: float) -> JointVelocityCommand | None:
+        """The newest command that arrived for a state already sent (None: none new); the
+        one for the last state sent is noted with its arrival stamp."""
+        rt, inbox = self.rt, self.inbox
+        assert inbox is not None
+        fresh: JointVelocityCommand | None = None
+        for t_arr, cmd in inbox.take():
+            if cmd.tick > k:
+                self.ahead_commands += 1  # for a state not sent yet: refused
+                continue
+            if cmd.tick == rt.awaiting and rt.t_in == 0:
+                rt.t_in = t_arr
+            elif cmd.tick < rt.awaiting:  # came after its period: its latency still counts
+                self._stamp_late(cmd.tick, t_arr)
+            if cmd.tick > rt.newest_tick:
+                rt.newest_tick = cmd.tick
+                fresh = cmd
+        self.dropped = inbox.dropped
+        if fresh is not None:
+            rt.cmd_wall = now
+        return fresh
+
+    def _end_period(self, k: int) -> None:
+        """The period after the state of ``rt.awaiting`` ends: was its command in time?"""
+        rt = self.rt
+        late = rt.t_in == 0 and np.isfinite(rt.cmd_wall) and not self.trace_over
+        self.timing.add(rt.awaiting, self._t_put, rt.t_in, int(late))
+        if late:
+            self.late_commands += 1
+            rt.late_run += self.control_ticks
+        else:
+            rt.late_run = 0
+        if rt.late_run >= rt.max_late:
+            self._stop_arm(
+                f"robot: {rt.late_run} consecutive ticks without a new command (robot.max_late "
+                f"= {rt.max_late}) at tick {k}: arm stopped", who="controller", kind="starved",
+            )  # fmt: skip
+        rt.awaiting = self.core.tick
+        rt.t_in = 0
+
+    def _stop_arm(self, reason: str, who: str = "", kind: str = "") -> None:
+        """Stop the arm where it is, say why, and end the run."""
+        self.core.step(np.zeros(7), stale=True)
+        self.publish()
+        self.stale_starts.append(self.core.tick)
+        self.failure = reason
+        log.error("%s", reason)
+        raise ServiceError(reason, who=who, kind=kind)
+
+
+class _RealtimeLink:
+    """The real-time loop's view of its command link."""
+
+    def __init__(self, sc: Scenario, control_ticks: int) -> None:
+        self.timeout = sc.robot.command_timeout
+        self.max_late = sc.robot.max_late
+        self.max_hold = sc.robot.max_hold
+        self.cmd_wall = -np.inf  # when the newest applied command arrived (monotonic)
+        self.newest_tick = -1
+        self.stale_logged = False
+        self.late_run = 0  # ticks of late periods in a row
+        self.awaiting = 0  # the tick of the last state sent, whose command is due
+        self.t_in = 0  # when that command arrived [ns] (0: not yet)
 
 
 def main(cfg: NodeConfig) -> int:
