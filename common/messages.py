@@ -318,6 +318,14 @@ class RobotState(Message):
     samples_tip_pos_w: np.ndarray = arr((-1, 3))  # m
     samples_tip_rot_w: np.ndarray = arr((-1, 3, 3))
 
+    @classmethod
+    def single(cls, **fields: Any) -> RobotState:
+        """A state whose one sample is its own reading and tip pose (a 1 kHz control rate,
+        a log replayed tick by tick, a test)."""
+        for own in ("wrench_s", "wrench_w", "tip_pos_w", "tip_rot_w"):
+            fields.setdefault("samples_" + own, np.asarray(fields[own], dtype=float)[None].copy())
+        return cls(**fields)
+
     def check(self) -> None:
         n = len(self.samples_wrench_s)
         lengths = (len(self.samples_wrench_w), len(self.samples_tip_pos_w),

@@ -207,7 +207,9 @@ def compute_metrics(
     t = cols["t"]
     step = max(int(round(float(np.median(np.diff(t))) / dt)), 1) if len(t) > 1 else 1
     dt_row = step * dt
-    m: dict[str, Any] = {"trace_ticks": n, "total_ticks": len(t), "control_period_s": dt_row}
+    m: dict[str, Any] = {  # ticks: servo ticks (a row is a control period of ``step``)
+        "trace_ticks": n * step, "total_ticks": len(t) * step, "control_period_s": dt_row,
+    }  # fmt: skip
     if n == 0:
         m.update(coverage=0.0)
         for key, _label, _fmt in SUMMARY_METRICS:

@@ -54,3 +54,13 @@ class Presser:
             e = np.concatenate([v_ff + 20 * (tgt - p), 5 * np.cross(R[:, 2], -axis)])
             dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e)
             self.sim.step(dq)
+
+
+def period(sim: SimCore, dq: np.ndarray, stale: bool = False) -> None:
+    """One control period of the robot: the command is its target for the period's servo
+    ticks (``stale``: the robot's zero-velocity stop instead)."""
+    for i in range(sim.control_ticks):
+        if stale:
+            sim.step(np.zeros(7), stale=True)
+        else:
+            sim.step(dq if i == 0 else None)

@@ -18,6 +18,7 @@ from services.controller.core import ControllerCore
 from services.controller.tasks import Jacobians
 from services.planner.core import PlannerCore
 from services.robot_sim.core import SimCore
+from tests.helpers import period
 
 
 def _controller(sc: Scenario) -> tuple[ControllerCore, PlannerCore]:
@@ -76,7 +77,7 @@ def test_tare_measures_the_bias_and_the_noise() -> None:
         cmd, status = ctl.update(st, _estimate(st.tick, ctl.n0), sp)
         if status.phase == "seek":
             break
-        sim.step(cmd.dq)
+        period(sim, cmd.dq)
     assert status is not None and status.phase == "seek"
     assert np.allclose(ctl.offset_s[:3], bias[:3], atol=0.03)
     assert np.allclose(status.wrench_offset_s, ctl.offset_s)
@@ -166,15 +167,16 @@ def test_force_step_response_rise_time_and_overshoot() -> None:
         phases.append(status.phase)
         if status.phase == "trace":
             break
-        sim.step(cmd.dq)
+        period(sim, cmd.dq)
     f = np.array(forces)
     start = phases.index("press")
     step = f[start:]
-    rise = int(np.argmax(step >= 0.9 * 2.0)) * sc.run.dt
+    dt = sc.run.control_dt  # a row per control period
+    rise = int(np.argmax(step >= 0.9 * 2.0)) * dt
     overshoot = (step.max() - 2.0) / 2.0
-    assert 0.0 < rise < 0.25  # measured 0.082 s
-    assert overshoot < 0.45  # measured 0.162
-    assert abs(step[-100:].mean() - 2.0) < 0.06  # measured 0.021
+    assert 0.0 < rise < 0.25  # measured 0.084 s (0.082 at 1 kHz)
+    assert overshoot < 0.45  # measured 0.158 (0.163 at 1 kHz)
+    assert abs(step[-int(0.1 / dt) :].mean() - 2.0) < 0.06  # measured 0.020
 
 
 def test_sensor_noise_is_unknown_to_the_core() -> None:
@@ -238,10 +240,11 @@ def test_a_stalled_estimator_ends_the_trace_named() -> None:
             est = _estimate(st.tick, ctl.n0)
         if status.fault:
             break
-        sim.step(cmd.dq)
+        period(sim, cmd.dq)
     assert frozen_at is not None and "estimate_timeout" in status.fault, status.fault
     assert status.phase == "retract"
-    assert 50 <= st.tick - frozen_at <= 53  # caught at the timeout, not later
+    # caught at the timeout (and the control period an estimate is old at best), not later
+    assert 50 <= st.tick - frozen_at <= 53 + 2 * sc.run.control_ticks
 
 
 def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:
@@ -267,19 +270,24 @@ def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:
             est = _estimate(st.tick, ctl.n0)
         truth = sim.truth()
         if prev is not None:
-            speeds[st.tick] = float(np.linalg.norm(truth.ball_pos_w - prev)) / sc.run.dt
+            speeds[st.tick] = float(np.linalg.norm(truth.ball_pos_w - prev)) / sc.run.control_dt
         prev = truth.ball_pos_w.copy()
         assert status.phase != "trace" or truth.in_contact
-        sim.step(cmd.dq)
+        period(sim, cmd.dq)
     assert gap is not None and status.phase == "done", status.fault
     v = sc.path.speed
-    assert speeds[gap[0] - 5] == pytest.approx(v, rel=0.1)  # tracing before the gap
-    # held from 10 ms into the gap: the tip below 30 % of the path speed 17 ms into it
-    # (measured; the target: stopped within 20 ms) and staying there
-    slow = next(k for k in range(gap[0], gap[1]) if speeds[k] < 0.3 * v) - gap[0]
-    assert 10 <= slow <= 20
-    assert max(speeds[k] for k in range(gap[0] + slow, gap[1] + 1)) < 0.3 * v
-    assert max(speeds[k] for k in range(gap[1], gap[1] + 400)) < 1.5 * v  # no lurch after
+    ticks = sorted(speeds)  # one per control period
+    before = [k for k in ticks if k < gap[0]][-2]
+    assert speeds[before] == pytest.approx(v, rel=0.1)  # tracing before the gap
+    # held from 10 ms into the gap (plus the control period an estimate is old at best):
+    # the tip below 30 % of the path speed ~20 ms into it (measured 20 ms at 250 Hz, 17 at
+    # 1 kHz; the target: stopped within 20 ms of the hold) and staying there
+    in_gap = [k for k in ticks if gap[0] <= k < gap[1]]
+    slow = next(k for k in in_gap if speeds[k] < 0.3 * v) - gap[0]
+    assert 10 <= slow <= 20 + 2 * sc.run.control_ticks
+    assert max(speeds[k] for k in in_gap if k >= gap[0] + slow) < 0.3 * v
+    after = [k for k in ticks if gap[1] <= k < gap[1] + 400]
+    assert max(speeds[k] for k in after) < 1.5 * v  # no lurch after
 
 
 def test_after_a_hold_the_trace_resumes_from_the_arm_without_a_lurch() -> None:
@@ -308,11 +316,12 @@ def test_after_a_hold_the_trace_resumes_from_the_arm_without_a_lurch() -> None:
             if hold is None and st.tick - ctl.trace_tick == 1000:
                 hold = st.tick
         held = hold is not None and hold <= st.tick < hold + 500
-        sim.step(np.zeros(7), stale=True) if held else sim.step(cmd.dq)
+        period(sim, np.zeros(7), stale=True) if held else period(sim, cmd.dq)
     assert status is not None and status.phase == "done", status.fault
     assert hold is not None and all(contact)
     b = np.array(balls)
-    speed = np.linalg.norm(b[10:] - b[:-10], axis=1) / (10 * sc.run.dt)
+    span = max(10 // sc.run.control_ticks, 1)  # rows: one per control period
+    speed = np.linalg.norm(b[span:] - b[:-span], axis=1) / (span * sc.run.control_dt)
     assert speed.max() <= 1.5 * sc.path.speed, speed.max()
     assert ctl.reference.time_debt_ticks > 300  # the clock waited for the arm most of the hold
 
@@ -340,7 +349,7 @@ def test_the_tare_averages_until_the_offset_is_known_to_its_tolerance(
         if status.phase == "seek":
             end = st.tick
             break
-        sim.step(cmd.dq)
+        period(sim, cmd.dq)
     assert start is not None and end is not None
     took = (end - start) * sc.run.dt
     err = float(np.max(np.abs(ctl.offset_s[:3] - np.array(bias[:3]))))

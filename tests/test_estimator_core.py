@@ -19,7 +19,7 @@ TOOL = PROBE.mass + PROBE.ball_mass
 def state_with_force(tick: int, f_surface: np.ndarray) -> RobotState:
     wrench_w = np.concatenate([f_surface + TOOL * GRAVITY_W, np.zeros(3)])
     z7 = np.zeros(7)
-    return RobotState(tick=tick, stamp=tick * 1e-3, wall_ns=0, q=z7, dq=z7, dq_applied=z7,
+    return RobotState.single(tick=tick, stamp=tick * 1e-3, wall_ns=0, q=z7, dq=z7, dq_applied=z7,
                       wrench_s=wrench_w.copy(), wrench_w=wrench_w, tip_pos_w=np.zeros(3),
                       tip_rot_w=np.eye(3))  # fmt: skip
 

@@ -28,7 +28,7 @@ def robot_state(**over) -> RobotState:
         tip_pos_w=np.array([0.5, 0.0, 0.2]), tip_rot_w=np.eye(3), stale=True, late_ticks=2,
     )  # fmt: skip
     kw.update(over)
-    return RobotState(**kw)
+    return RobotState.single(**kw)
 
 
 def test_round_trip_is_bit_exact() -> None:
@@ -127,7 +127,7 @@ def _drop_dq(raw: dict) -> None:
     [
         (lambda r: r.update(tick="5"), r"RobotState\.tick"),
         (lambda r: r.update(stale=1), r"RobotState\.stale"),
-        (lambda r: r.update(_v=99), "schema version must be 1, got 99"),
+        (lambda r: r.update(_v=99), "schema version must be 2, got 99"),
         (lambda r: r.update(_t="JointVelocityCommand"), "message type must be 'RobotState'"),
         (_drop_dq, r"RobotState\.dq: missing"),
         (lambda r: r.update(extra=1), r"RobotState\.extra: unknown field"),

@@ -12,6 +12,7 @@ from common.config import Scenario, load_scenario
 from common.geometry import angle_between_deg
 from common.kinematics import ArmKinematics
 from services.robot_sim.core import SimCore
+from services.robot_sim.devices import PANDA_DDDQ_MAX
 from tests.helpers import Presser, scenario_for
 
 KINDS = ["plane", "sine", "dome", "cylinder"]
@@ -46,7 +47,11 @@ def test_pinocchio_and_mujoco_agree_on_the_tip() -> None:
 def test_commands_are_clamped_to_velocity_and_position_limits() -> None:
     sim = SimCore(load_scenario("dome_arc", ["robot.workspace_margin=2.0"]))  # far from the part
     big = np.array([10.0, -10.0, 0.1, 5.0, -0.2, 9.0, 0.0])
-    sim.step(big)
+    sim.step(big)  # the motion generator's first tick: within the jerk limit
+    st = sim.state()
+    assert np.all(np.abs(st.dq_applied) <= PANDA_DDDQ_MAX * sim.dt**2 + 1e-12)
+    for _ in range(400):  # it ramps to the command within the acceleration limits
+        sim.step(big)
     st = sim.state()
     assert np.all(np.abs(st.dq_applied) <= sim.dq_max + 1e-12)
     assert st.dq_applied[0] == pytest.approx(2.175) and st.dq_applied[1] == pytest.approx(-2.175)
@@ -178,8 +183,9 @@ def test_the_robot_stops_when_the_tip_leaves_its_workspace_box() -> None:
     tip = sim.data.site_xpos[sim._tip_site]
     assert tip[1] < sim.guard.box_hi[1] + 0.01  # stopped within a few mm of the box
     dq = sim.data.qvel[:7].copy()
-    sim.step(_tip_velocity_command(sim, np.array([0.0, 0.08, 0.0])))
-    assert np.abs(sim.data.qvel[:7]).max() <= np.abs(dq).max() + 1e-6  # not moving on
+    for _ in range(150):  # commands are ignored: the arm comes to rest within its limits
+        sim.step(_tip_velocity_command(sim, np.array([0.0, 0.08, 0.0])))
+    assert np.abs(sim.data.qvel[:7]).max() <= 0.1 * np.abs(dq).max() + 1e-4
 
 
 def _slide(sc: Scenario, speed: float) -> tuple[int, float]:

@@ -36,7 +36,8 @@ def node_config(
     sc = load_scenario(
         "plate_line", [f"mode={mode}", f"robot.max_late={max_late}", f"robot.max_hold={max_hold}"]
     )
-    run = RunConfig(max_time=max_time, lockstep_timeout=5.0, spin_wait=spin)
+    # the node's mechanics tick by tick: one command and one state per servo tick
+    run = RunConfig(max_time=max_time, lockstep_timeout=5.0, spin_wait=spin, control_rate=1000.0)
     sc = dataclasses.replace(sc, run=run)
     return NodeConfig(scenario=sc, zenoh=ZenohArgs(), namespace=namespace)
 
@@ -126,7 +127,7 @@ def test_bad_command_dropped_and_counted_not_applied(namespace: str) -> None:
 
 
 def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
-    with rig(namespace, "realtime", 1.5, zenoh.handlers.RingChannel(8)) as (node, pub, _, thread):
+    with rig(namespace, "realtime", 2.0, zenoh.handlers.RingChannel(8)) as (node, pub, _, thread):
         dq = np.array([0.3, 0, 0, 0, 0, 0, 0])
         t_end = time.monotonic() + 0.4
         seen = []
@@ -136,7 +137,9 @@ def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
             seen.append(node.core.state())
         assert max(st.dq[0] for st in seen) > 0.2  # it moved on the commands
         assert any(not st.stale for st in seen)
-        time.sleep(0.25)  # >> 15 ms (robot.command_timeout) without commands
+        # >> 15 ms (robot.command_timeout) without commands: the arm stops within its
+        # acceleration limits, and the joint servo settles
+        time.sleep(0.6)
         st1 = node.core.state()
         time.sleep(0.1)
         st2 = node.core.state()
@@ -288,7 +291,7 @@ def test_realtime_a_loop_peer_whose_session_closes_stops_the_arm_at_once(namespa
             assert not thread.is_alive()
             assert node.raised and "controller's session closed" in str(node.raised[0])
             assert node.core.state().stale and abs(node.core.state().dq_applied[0]) < 1e-9
-            # stopped within the command timeout (15 ticks) of the token's going
+            # the stop began within the command timeout (15 ticks) of the token's going
             assert node.stale_starts and node.stale_starts[-1] - k_close < 15
         finally:
             peer.close()

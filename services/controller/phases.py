@@ -174,8 +174,10 @@ class TarePhase(Phase):
         if self.tare is None:
             self.tare = Tare(ctl.tool)
         t = ctl.elapsed(tick)
-        if t >= 0.5 * cfg.tare_time:
-            self.tare.add(state.wrench_s, state.tip_rot_w)
+        n = len(state.samples_wrench_s)  # every sensor sample of the period, oldest first
+        for i in range(n):
+            if t - (n - 1 - i) * ctl.dt >= 0.5 * cfg.tare_time:
+                self.tare.add(state.samples_wrench_s[i], state.samples_tip_rot_w[i])
         if (
             t >= cfg.tare_time
             and self.tare.count > 0

@@ -183,12 +183,11 @@ class SimCore:
             dq_cmd = np.zeros(7)
         elif not self.fault:
             dq_cmd = self.command_path.push(dq_cmd)
-        if stale and not self.last_stale:
-            self.q_ref = q.copy()  # stop where the arm is, not where the last command led
         # the motion generator: toward the command within the acceleration and jerk limits
-        dq, clamped = self.clamp_command(self.motion.step(dq_cmd))
+        dq_gen = self.motion.step(dq_cmd)
+        dq, clamped = self.clamp_command(dq_gen)
         if clamped:
-            self.motion.reset(dq)  # it follows what the joints were allowed
+            self.motion.follow(dq, dq != dq_gen)  # the clamped joints go on from their limit
         self.q_ref = np.clip(
             self.q_ref + dq * self.dt, q - MAX_TRACKING_ERROR, q + MAX_TRACKING_ERROR
         )
@@ -272,8 +271,8 @@ class SimCore:
 
     @property
     def stopped(self) -> bool:
-        """The robot stopped itself after a limit and its retract is over."""
-        return bool(self.fault) and self._retract_ticks <= 0
+        """The robot stopped itself after a limit: its retract is over and the arm at rest."""
+        return bool(self.fault) and self._retract_ticks <= 0 and not self.motion.v.any()
 
     # ---------------------------------------------------------------------------------------
     def true_wrench_s(self) -> np.ndarray:

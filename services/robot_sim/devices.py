@@ -120,6 +120,11 @@ class MotionGenerator:
         self.v = np.zeros_like(self.a_max) if v is None else np.asarray(v, dtype=float).copy()
         self.a = np.zeros_like(self.a_max)
 
+    def follow(self, v: np.ndarray, changed: np.ndarray) -> None:
+        """The joints ``changed`` were held to ``v`` [rad/s] (a limit): go on from there."""
+        self.v = np.where(changed, v, self.v)
+        self.a = np.where(changed, 0.0, self.a)
+
     def step(self, target: np.ndarray) -> np.ndarray:
         """The joint velocity [rad/s] for this tick toward ``target`` [rad/s]."""
         dt, j = self.dt, self.j_max

@@ -342,10 +342,14 @@ class SimNode(NodeBase):
         rt.t_in = 0
 
     def _stop_arm(self, reason: str, who: str = "", kind: str = "") -> None:
-        """Stop the arm where it is, say why, and end the run."""
-        self.core.step(np.zeros(7), stale=True)
-        self.publish()
+        """Bring the arm to rest within its limits (the run ends: the rest of the stop is
+        simulated at once, at most 1 s of it), say why, and end the run."""
         self.stale_starts.append(self.core.tick)
+        for _ in range(int(1.0 / self.cfg.scenario.run.dt)):
+            self.core.step(np.zeros(7), stale=True)
+            if not self.core.motion.v.any():
+                break
+        self.publish()
         self.failure = reason
         log.error("%s", reason)
         raise ServiceError(reason, who=who, kind=kind)
