@@ -290,7 +290,9 @@ class RobotState(Message):
     [N, N m], sensor frame (contact force + tool weight + tool inertia, plus noise and bias).
     ``wrench_w``: the same wrench turned into the base (world) frame, gravity not removed.
     ``tip_pos_w`` / ``tip_rot_w``: the nominal (undeflected) probe tip pose from the arm's
-    kinematics, T_world_tip. ``dq_applied``: the clamped command that was applied last.
+    kinematics, T_world_tip. ``dq_applied``: the joint velocity applied last (the motion
+    generator's, clamped); ``dq_target``: the command it moves toward (the last one through
+    the link).
 
     The robot servos at ``run.dt`` and sends a state each control period: ``samples_*`` are
     every servo tick's sensor reading (sensor frame) and tip pose since the previous state,
@@ -301,6 +303,7 @@ class RobotState(Message):
     q: np.ndarray = arr((7,))  # rad
     dq: np.ndarray = arr((7,))  # rad/s
     dq_applied: np.ndarray = arr((7,))  # rad/s
+    dq_target: np.ndarray = arr((7,))  # rad/s
     wrench_s: np.ndarray = arr((6,))
     wrench_w: np.ndarray = arr((6,))
     tip_pos_w: np.ndarray = arr((3,))  # m
@@ -322,6 +325,7 @@ class RobotState(Message):
     def single(cls, **fields: Any) -> RobotState:
         """A state whose one sample is its own reading and tip pose (a 1 kHz control rate,
         a log replayed tick by tick, a test)."""
+        fields.setdefault("dq_target", fields["dq_applied"])
         for own in ("wrench_s", "wrench_w", "tip_pos_w", "tip_rot_w"):
             fields.setdefault("samples_" + own, np.asarray(fields[own], dtype=float)[None].copy())
         return cls(**fields)

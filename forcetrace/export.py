@@ -9,7 +9,7 @@ Topics (log time = simulation time, tick x dt, from 0):
 topic                  schema                              from
 =====================  ==================================  ===============================
 ``/joint_states``      ``sensor_msgs/msg/JointState``      every RobotState (q, dq)
-``/ft_sensor``         ``geometry_msgs/msg/WrenchStamped`` every RobotState (sensor frame)
+``/ft_sensor``         ``geometry_msgs/msg/WrenchStamped`` every sensor sample (sensor frame)
 ``/tip_pose``          ``geometry_msgs/msg/PoseStamped``   every RobotState (T_world_tip)
 ``/path``              ``visualization_msgs/msg/MarkerArray``  once: the path, a line strip
 ``/normals``           ``visualization_msgs/msg/MarkerArray``  every ``every``-th sample: true
@@ -173,11 +173,13 @@ def export_mcap(run: Path, file: Path, every: int = 20) -> dict[str, int]:
                 "position": [float(v) for v in s.q], "velocity": [float(v) for v in s.dq],
                 "effort": [],
             }, t)  # fmt: skip
-            ws = s.wrench_s
-            put("/ft_sensor", "geometry_msgs/msg/WrenchStamped", {
-                "header": _header(t, SENSOR_FRAME),
-                "wrench": {"force": _xyz(ws[:3]), "torque": _xyz(ws[3:])},
-            }, t)  # fmt: skip
+            n = len(s.samples_wrench_s)  # every sensor sample, at its own servo tick
+            for i, ws in enumerate(s.samples_wrench_s):
+                ts = (s.tick - n + 1 + i) * dt_ns
+                put("/ft_sensor", "geometry_msgs/msg/WrenchStamped", {
+                    "header": _header(ts, SENSOR_FRAME),
+                    "wrench": {"force": _xyz(ws[:3]), "torque": _xyz(ws[3:])},
+                }, ts)  # fmt: skip
             put("/tip_pose", "geometry_msgs/msg/PoseStamped", {
                 "header": _header(t, BASE_FRAME),
                 "pose": {"position": _xyz(s.tip_pos_w), "orientation": quaternion(s.tip_rot_w)},

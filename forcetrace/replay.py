@@ -61,27 +61,29 @@ def controller_open_loop(
     recorded: dict[int, ControllerStatus],
 ) -> dict[str, Any]:
     """The controller's core, open loop, on the recorded states and the replayed estimator's
-    estimates (Estimate(k-1) for State(k), as in lockstep): its statuses against the recorded
-    ones (every field but the wall clock), its commands against the ones the robot applied
-    (State(k+1).dq_applied: the command of tick k after the robot's own clamp and delay)."""
+    estimates (the previous state's Estimate for State(k), as in lockstep): its statuses
+    against the recorded ones (every field but the wall clock), its commands against the
+    targets the robot followed (the next state's ``dq_target``: the command after the
+    robot's link delay)."""
     from services.controller.core import ControllerCore
 
     ctl = ControllerCore.from_path(sc, path)
     compared = identical = matched = n_cmd = 0
     dq_err: list[float] = []
     first_diff: int | None = None
-    for k in sorted(states):
-        cmd, status = ctl.update(states[k], estimates.get(k - 1))
+    ticks = sorted(states)
+    for i, k in enumerate(ticks):
+        cmd, status = ctl.update(states[k], estimates.get(ticks[i - 1]) if i > 0 else None)
         if k in recorded:
             compared += 1
             if same_message(status, recorded[k]):
                 identical += 1
             elif first_diff is None:
                 first_diff = k
-        nxt = states.get(k + 1)
+        nxt = states.get(ticks[i + 1]) if i + 1 < len(ticks) else None
         if nxt is not None:
             n_cmd += 1
-            err = float(np.max(np.abs(cmd.dq - nxt.dq_applied)))
+            err = float(np.max(np.abs(cmd.dq - nxt.dq_target)))
             dq_err.append(err)
             matched += err == 0.0
     return {

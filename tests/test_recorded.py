@@ -81,7 +81,7 @@ def test_exported_mcap_reads_back_with_every_topic_count_stamp_and_value(
     states = robot_states(run)
     cols = read_samples_csv(run / "samples.csv")
     n_states, n_samples = len(states), len(cols["tick"])
-    assert n_states > 1000 and n_samples > 1000
+    assert n_states > 250 and n_samples > 250  # a state (and a sample row) per control period
     with mcap_file.open("rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
@@ -90,8 +90,10 @@ def test_exported_mcap_reads_back_with_every_topic_count_stamp_and_value(
         assert {t: summary.schemas[c.schema_id].name for t, c in by_topic.items()} == TOPICS
         assert all(summary.schemas[c.schema_id].encoding == "ros2msg" for c in by_topic.values())
         counts = {t: summary.statistics.channel_message_counts[c.id] for t, c in by_topic.items()}
-        for t in ("/joint_states", "/ft_sensor", "/tip_pose"):
+        for t in ("/joint_states", "/tip_pose"):
             assert counts[t] == n_states, (t, counts)
+        # every sensor sample the states carried, each at its own servo tick
+        assert counts["/ft_sensor"] == sum(len(s.samples_wrench_s) for s in states), counts
         for t in ("/errors/force", "/errors/lateral", "/errors/normal"):
             assert counts[t] == n_samples, (t, counts)
         assert counts["/path"] == 1 and 0 < counts["/normals"] <= n_samples // 20 + 1
@@ -136,7 +138,7 @@ def test_replay_reproduces_the_estimators_samples_exactly(recorded: Path, tmp_pa
     from services.replay.core import Recording
 
     n_status = len(Recording.from_run(recorded).statuses)
-    assert n_status > 5000  # the whole run up to its "done"
+    assert n_status > 1200  # the whole run up to its "done" (a status per control period)
     assert fig["controller_identical_statuses"] == fig["controller_compared_statuses"] == n_status
     # every command against the next state's dq_applied: the last status may have no next
     # state recorded (the run stops robot_sim and the controller in either order)
@@ -197,7 +199,8 @@ def test_replay_from_the_exported_mcap_alone(recorded: Path, tmp_path: Path) -> 
 
 def _foreign_log(run: Path, file: Path, wrench_every: int = 2) -> int:
     """Another tool's log of ``run``: only JointState (joints in another order, by name) and
-    WrenchStamped (every ``wrench_every`` ticks: a 500 Hz sensor), epoch stamps; the other
+    WrenchStamped (every ``wrench_every`` servo ticks' sample: a 500 Hz sensor), epoch
+    stamps; the other
     topics are not written. Returns the number of joint states."""
     from mcap_ros2.writer import Writer
 
@@ -220,13 +223,19 @@ def _foreign_log(run: Path, file: Path, wrench_every: int = 2) -> int:
                 "position": [float(s.q[i]) for i in order],
                 "velocity": [float(s.dq[i]) for i in order], "effort": [],
             }, log_time=t)  # fmt: skip
-            if s.tick % wrench_every == 0:
-                f = [float(v) for v in s.wrench_s]
+            n = len(s.samples_wrench_s)  # every sensor sample the state carries
+            for i, sample in enumerate(s.samples_wrench_s):
+                tick = s.tick - n + 1 + i
+                if tick % wrench_every:
+                    continue
+                ts = t0 + tick * 10**6
+                f = [float(v) for v in sample]
                 w.write_message("/ft", ws, {
-                    "header": {"stamp": stamp, "frame_id": "ft"},
+                    "header": {"stamp": {"sec": ts // 10**9, "nanosec": ts % 10**9},
+                               "frame_id": "ft"},
                     "wrench": {"force": dict(zip("xyz", f[:3], strict=True)),
                                "torque": dict(zip("xyz", f[3:], strict=True))},
-                }, log_time=t)  # fmt: skip
+                }, log_time=ts)  # fmt: skip
         w.finish()
     return len(states)
 
@@ -254,11 +263,17 @@ def _rosbag2(run: Path, folder: Path) -> None:
             js = JS(header=h, name=list(JOINTS), position=np.asarray(s.q, dtype=np.float64),
                     velocity=np.asarray(s.dq, dtype=np.float64), effort=np.zeros(0))  # fmt: skip
             w.write(cj, t, store.serialize_cdr(js, JS.__msgtype__))
-            if s.tick % 2 == 0:
-                f = [float(v) for v in s.wrench_s]
-                ws = WS(header=h, wrench=Wrench(force=Vec(x=f[0], y=f[1], z=f[2]),
-                                                torque=Vec(x=f[3], y=f[4], z=f[5])))  # fmt: skip
-                w.write(cw, t, store.serialize_cdr(ws, WS.__msgtype__))
+            n = len(s.samples_wrench_s)  # every other servo tick's sensor sample: 500 Hz
+            for i, sample in enumerate(s.samples_wrench_s):
+                tick = s.tick - n + 1 + i
+                if tick % 2:
+                    continue
+                ts = t0 + tick * 10**6
+                hs = Header(stamp=Time(sec=ts // 10**9, nanosec=ts % 10**9), frame_id="")
+                f = [float(v) for v in sample]
+                ws = WS(header=hs, wrench=Wrench(force=Vec(x=f[0], y=f[1], z=f[2]),
+                                                 torque=Vec(x=f[3], y=f[4], z=f[5])))  # fmt: skip
+                w.write(cw, ts, store.serialize_cdr(ws, WS.__msgtype__))
 
 
 @pytest.mark.integration
@@ -294,7 +309,7 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
         t, st = truth.get(k), statuses.get(k)
         if t is not None and st is not None and st.phase == "trace" and t.in_contact:
             ang.append(np.degrees(np.arccos(np.clip(row[1:4] @ t.normal_w, -1.0, 1.0))))
-    assert len(ang) > 1000
+    assert len(ang) > 250  # the trace's control periods
     assert np.sqrt(np.mean(np.square(ang))) <= 3 * 0.1305
     assert np.max(ang) <= 3 * 0.23
     # the same log as a rosbag2 folder (sqlite3): the same estimates, to the byte

@@ -28,6 +28,7 @@ Ground truth is absent, so ``replay.json`` has the estimator's output, not its e
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -45,6 +46,7 @@ from common.tool import Tare, ToolModel
 JOINT_SCHEMA = "sensor_msgs/msg/JointState"
 WRENCH_SCHEMA = "geometry_msgs/msg/WrenchStamped"
 PANDA_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+SLIP_HOLD = 0.02  # s of slip that starts the trace
 VELOCITY_HALF_WINDOW = 5  # ticks either side of the contact point's velocity difference
 STILL_SPEED = 1e-3  # m/s: the tip is held still (the tare) below this
 
@@ -224,13 +226,18 @@ def derive(sc: Scenario, streams: dict[str, np.ndarray]) -> tuple[list[RobotStat
     vel -= np.sum(vel * normals, axis=1, keepdims=True) * normals
     statuses: list[ControllerStatus] = []
     trace_tick = -1
+    # the trace begins where the slip is sustained (SLIP_HOLD s above estimator.v_eps), not
+    # at the contact's own transient (the arm braking against the part)
+    hold = max(int(round(SLIP_HOLD / dt)), 1)
+    fast = np.linalg.norm(vel, axis=1) > sc.estimator.v_eps
+    sustained = np.convolve(fast.astype(int), np.ones(hold, dtype=int), "full")[hold - 1 :]
     for k in range(n):
         if k < tare_start:
             phase = "approach"
         elif k < tare_end:
             phase = "tare"
         elif f_n[k] > sc.controller.contact_force:  # in contact: held still, then moving
-            moving = float(np.linalg.norm(vel[k])) > sc.estimator.v_eps
+            moving = bool(sustained[k] >= hold)  # slipping from k for SLIP_HOLD on
             if trace_tick < 0 and moving:
                 trace_tick = k
             phase = "trace" if trace_tick >= 0 else "press"
@@ -244,7 +251,27 @@ def derive(sc: Scenario, streams: dict[str, np.ndarray]) -> tuple[list[RobotStat
             alignment_deg=angle_between_deg(rots[k][:, 2], -m),
             wrench_offset_s=offset if k >= tare_end else np.zeros(6), fault="", n_nom=m,
         ))  # fmt: skip
-    return states, statuses
+    return _per_period(states, statuses, sc.run.control_ticks)
+
+
+def _per_period(
+    states: list[RobotState], statuses: list[ControllerStatus], n: int
+) -> tuple[list[RobotState], list[ControllerStatus]]:
+    """What the robot sends at a control rate of ``n`` servo ticks: a state every n ticks
+    carrying the samples since the previous one, and the status of the same ticks."""
+    if n == 1:
+        return states, statuses
+    out = []
+    for k in range(0, len(states), n):
+        batch = states[max(k - n + 1, 0) : k + 1]
+        out.append(dataclasses.replace(
+            states[k],
+            samples_wrench_s=np.array([s.wrench_s for s in batch]),
+            samples_wrench_w=np.array([s.wrench_w for s in batch]),
+            samples_tip_pos_w=np.array([s.tip_pos_w for s in batch]),
+            samples_tip_rot_w=np.array([s.tip_rot_w for s in batch]),
+        ))  # fmt: skip
+    return out, statuses[::n]
 
 
 def _states(sc: Scenario, q: np.ndarray, dq: np.ndarray, wrench_s: np.ndarray) -> list[RobotState]:
@@ -257,7 +284,7 @@ def _states(sc: Scenario, q: np.ndarray, dq: np.ndarray, wrench_s: np.ndarray) -
         p, R = kin.forward(q[k])  # frame placements only: no Jacobians needed here
         R_ws = kin.sensor_rotation()
         ws = wrench_s[k]
-        states.append(RobotState(
+        states.append(RobotState.single(
             tick=k, stamp=k * dt, wall_ns=0, q=q[k], dq=dq[k], dq_applied=dq[k],
             wrench_s=ws, wrench_w=np.concatenate([R_ws @ ws[:3], R_ws @ ws[3:]]),
             tip_pos_w=p, tip_rot_w=R,

@@ -130,6 +130,7 @@ class SimCore:
         self.data.qpos[:7] = q0
         self.q_ref = q0.copy()
         self.dq_applied = np.zeros(7)
+        self.dq_target = np.zeros(7)  # what the motion generator moves toward
         self.last_clamped = False
         self.last_stale = False
         mujoco.mj_forward(m, self.data)
@@ -184,6 +185,7 @@ class SimCore:
         elif not self.fault:
             dq_cmd = self.command_path.push(dq_cmd)
         # the motion generator: toward the command within the acceleration and jerk limits
+        self.dq_target = np.asarray(dq_cmd, dtype=float).copy()
         dq_gen = self.motion.step(dq_cmd)
         dq, clamped = self.clamp_command(dq_gen)
         if clamped:
@@ -315,6 +317,7 @@ class SimCore:
             q=d.qpos[:7].copy(),
             dq=d.qvel[:7].copy(),
             dq_applied=self.dq_applied.copy(),
+            dq_target=self.dq_target.copy(),
             wrench_s=wrench_s,
             wrench_w=wrench_w,
             tip_pos_w=d.site_xpos[self._tip_site].copy(),
