@@ -236,6 +236,8 @@ class Recorder:
         now = time.monotonic()
         sim_moved = now - self.tick_time.get(self.clock, now) < stall
         for s in services:
+            if self.stages.get(s) == "planning":  # seconds of IK before its loop (bounded)
+                continue
             if now - self.beat_time.get(s, now) > stall:
                 return f"{s}: no heartbeat for {now - self.beat_time[s]:.1f} s"
             if s in TICKING and s != self.clock and sim_moved:

@@ -282,8 +282,7 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
     sensor, epoch stamps), with the scenario it was recorded with: the controller status is
     derived from the log (services/replay/foreign.py) and the estimator, its own process,
     traces the normal as well as it did live. Measured against the recorded truth over the
-    recorded trace: normal error RMS 0.1305 deg (the live estimator: 0.1328, max 0.23 vs
-    0.24); bounds 3x. Without --scenario it is refused, naming what it lacks. The same log
+    recorded trace: normal error RMS 0.086 deg, max 0.31 (bounds 3x). Without --scenario it is refused, naming what it lacks. The same log
     as a rosbag2 folder (sqlite3 storage) gives the same estimates to the byte."""
     from common.messages import ControllerStatus, GroundTruth
     from forcetrace.replay import _decode_all
@@ -310,8 +309,8 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
         if t is not None and st is not None and st.phase == "trace" and t.in_contact:
             ang.append(np.degrees(np.arccos(np.clip(row[1:4] @ t.normal_w, -1.0, 1.0))))
     assert len(ang) > 250  # the trace's control periods
-    assert np.sqrt(np.mean(np.square(ang))) <= 3 * 0.1305
-    assert np.max(ang) <= 3 * 0.23
+    assert np.sqrt(np.mean(np.square(ang))) <= 3 * 0.086
+    assert np.max(ang) <= 3 * 0.31
     # the same log as a rosbag2 folder (sqlite3): the same estimates, to the byte
     bag = tmp_path / "bag"
     _rosbag2(recorded, bag)

@@ -54,7 +54,11 @@ class ControllerNode(NodeBase):
         log.info("trajectory received: %d points, %.3f s", len(path.s), path.duration)
         pending: RobotState | None = self.states.recv()
         assert pending is not None
-        core.activate(pending.q)  # plan the approach from the arm's pose, before the loop
+        # plan the approach from the arm's pose, before the loop (seconds of IK on a busy
+        # machine): the heartbeat says so, and the launcher waits as for a start-up
+        self.stage = "planning"
+        core.activate(pending.q)
+        self.stage = "running"
         log.info("approach planned; approaching")
         phase = core.phase
         step = sc.run.control_ticks  # servo ticks per state: Estimate(k - step) is the last
