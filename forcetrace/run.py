@@ -45,9 +45,7 @@ class RunOutcome:
     failure: str | None = None  # why the trace did not complete (the folder is written)
 
 
-def transport_metrics(
-    records: Path, mode: str, sim: dict[str, Any], dt: float
-) -> dict[str, Any]:
+def transport_metrics(records: Path, mode: str, sim: dict[str, Any], dt: float) -> dict[str, Any]:
     """What the distributed loop measured of itself: State -> Command latency (robot_sim's
     stamps) and, in real time, the commands that missed their period, the servo ticks that
     started late, and the real-time factor as the robot's own clock measured it (``sim``:

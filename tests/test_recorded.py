@@ -282,8 +282,9 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
     sensor, epoch stamps), with the scenario it was recorded with: the controller status is
     derived from the log (services/replay/foreign.py) and the estimator, its own process,
     traces the normal as well as it did live. Measured against the recorded truth over the
-    recorded trace: normal error RMS 0.086 deg, max 0.31 (bounds 3x). Without --scenario it is refused, naming what it lacks. The same log
-    as a rosbag2 folder (sqlite3 storage) gives the same estimates to the byte."""
+    recorded trace: normal error RMS 0.086 deg, max 0.31 (bounds 3x). Without --scenario it
+    is refused, naming what it lacks. The same log as a rosbag2 folder (sqlite3 storage)
+    gives the same estimates to the byte."""
     from common.messages import ControllerStatus, GroundTruth
     from forcetrace.replay import _decode_all
     from services.replay.core import Recording
