@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format bench clean browser-deps
+.PHONY: demo test test-fast lint format bench clean browser-deps
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,12 @@ test: $(STAMP) browser-deps
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest -q
 
+# the pure cores and in-process Zenoh (no service spawned): a few minutes
+test-fast: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(PY) -m pytest -q -m "not integration"
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
 
@@ -38,6 +44,8 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format . && $(VENV)/bin/ruff check --fix .
 
 bench: $(STAMP)
+	$(PY) benchmarks/bench_builtins.py
+	$(PY) benchmarks/bench_rates.py
 	$(PY) benchmarks/bench_sim.py
 	$(PY) benchmarks/bench_parts.py
 	$(PY) benchmarks/bench_loop.py

@@ -1,0 +1,118 @@
+"""The two clocks measured: the scenarios at 1000, 500 and 250 Hz of control (lockstep,
+in-process: the same samples as distributed), lockstep distributed against in-process at the
+default rate, and a real-time run of dome_real with the dashboard on for a minute of trace
+against the same scenario in lockstep (both sides of every ratio in this run).
+
+    python benchmarks/bench_rates.py            # everything (~6 min on a 2-vCPU VM)
+    python benchmarks/bench_rates.py --quick    # the real-time run with 20 s of trace
+
+Writes ``benchmarks/results/rates.json`` and prints the tables of docs/results.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.bench_builtins import commit, machine  # noqa: E402
+
+RATES = (1000, 500, 250)
+SCENARIOS = ("dome_real", "plate_real", "cylinder_cross", "sine_surface")
+TARGETS = {"lateral_error_rms_mm": 0.1, "force_error_rms_n": 0.05, "normal_error_rms_deg": 1.0}
+RESULTS = ROOT / "benchmarks" / "results" / "rates.json"
+
+
+def run(tmp: Path, name: str, *sets: str, inprocess: bool = True) -> dict:
+    out = tmp / f"{name}-{abs(hash(sets))}-{int(inprocess)}"
+    cmd = [sys.executable, "-m", "forcetrace", "run", name, "--no-report", "--out", str(out),
+           "--log-level", "WARNING"]  # fmt: skip
+    cmd += ["--inprocess"] if inprocess else []
+    for s in sets:
+        cmd += ["--set", s]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    m = json.loads((out / "metrics.json").read_text())
+    m["exit_code"] = res.returncode
+    return m
+
+
+def ok(m: dict) -> bool:
+    return (
+        m["exit_code"] == 0
+        and m["no_contact_ticks"] == 0
+        and all(m[k] is not None and m[k] <= v for k, v in TARGETS.items())
+    )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true")
+    args = p.parse_args()
+    command = "python benchmarks/bench_rates.py" + (" --quick" * args.quick)
+    data: dict = {"machine": machine(), "commit": commit(), "date": dt.date.today().isoformat(),
+                  "command": command}  # fmt: skip
+    say = sys.stdout.write
+    with tempfile.TemporaryDirectory() as t:
+        tmp = Path(t)
+        data["rates"] = {}
+        for rate in RATES:
+            rows = {}
+            for name in SCENARIOS:
+                m = run(tmp, name, f"run.control_rate={rate}")
+                rows[name] = {k: m[k] for k in (*TARGETS, "no_contact_ticks", "trace_time_s")}
+                rows[name]["within_targets"] = ok(m)
+            data["rates"][rate] = rows
+            say(f"\n{rate} Hz (lockstep):\n\n| scenario | lateral RMS [mm] | force RMS [N] | "
+                "normal RMS [deg] | no-contact ticks | trace [s] | within targets |\n"
+                "|---|---|---|---|---|---|---|\n")  # fmt: skip
+            for name, r in rows.items():
+                verdict = "yes" if r["within_targets"] else "NO"
+                say(f"| {name} | {r['lateral_error_rms_mm']:.4f} | {r['force_error_rms_n']:.4f} | "
+                    f"{r['normal_error_rms_deg']:.3f} | {r['no_contact_ticks']} | "
+                    f"{r['trace_time_s']:.3f} | {verdict} |\n")  # fmt: skip
+        inp = run(tmp, "dome_real")
+        dist = run(tmp, "dome_real", inprocess=False)
+        data["lockstep"] = {
+            "inprocess_rtf": inp["realtime_factor"], "distributed_rtf": dist["realtime_factor"],
+        }  # fmt: skip
+        say(f"\nLockstep, dome_real at the default rate: distributed RTF "
+            f"{dist['realtime_factor']:.2f}, in-process {inp['realtime_factor']:.2f} "
+            f"({dist['realtime_factor'] / inp['realtime_factor']:.0%})\n")  # fmt: skip
+        speed = 0.006 if args.quick else 0.0021  # dome_real's path: ~20 s / ~60 s of trace
+        lock = run(tmp, "dome_real", f"path.speed={speed}")
+        rt = run(tmp, "dome_real", "mode=realtime", f"path.speed={speed}", inprocess=False)
+        periods = max(rt.get("servo_ticks", 0) * 0.001 / rt["control_period_s"], 1)
+        data["realtime"] = {k: rt.get(k) for k in (
+            "exit_code", "realtime_factor", "late_commands", "overrun_ticks", "servo_ticks",
+            "latency_p50_us", "latency_p99_us", "trace_time_s", "control_period_s", *TARGETS,
+            "no_contact_ticks",
+        )}  # fmt: skip
+        data["realtime"]["lockstep_trace_time_s"] = lock["trace_time_s"]
+        r = data["realtime"]
+        say(
+            f"\nReal time, dome_real at {speed * 1e3:g} mm/s with the dashboard: exit "
+            f"{r['exit_code']}, RTF {r['realtime_factor']:.3f}, late commands "
+            f"{r['late_commands']} ({r['late_commands'] / periods * 1e5:.0f} per 10^5 periods), "
+            f"servo overruns {r['overrun_ticks']} of {r['servo_ticks']} "
+            f"({r['overrun_ticks'] / max(r['servo_ticks'], 1) * 1e5:.0f} per 10^5), latency "
+            f"p50 {r['latency_p50_us']:.0f} / p99 {r['latency_p99_us']:.0f} us "
+            f"({r['latency_p99_us'] / (r['control_period_s'] * 1e6):.0%} of the period), "
+            f"trace {r['trace_time_s']:.3f} s vs {lock['trace_time_s']:.3f} s in lockstep "
+            f"({r['trace_time_s'] / lock['trace_time_s'] - 1:+.2%}); lateral "
+            f"{r['lateral_error_rms_mm']:.4f} mm, force {r['force_error_rms_n']:.4f} N, normal "
+            f"{r['normal_error_rms_deg']:.3f} deg, no-contact ticks {r['no_contact_ticks']}\n"
+        )
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(data, indent=2) + "\n")
+    say(f"\n{data['machine']}; commit {data['commit']}, {data['date']}; `{data['command']}`\n")
+
+
+if __name__ == "__main__":
+    main()
