@@ -108,8 +108,9 @@ def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Pat
         [sys.executable, "-m", "forcetrace", "run", "dome_real", "--out", str(out),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen", f"tcp/127.0.0.1:{zport}",
          "--auth", auth,
-         # as the demo: real time; a slow trace, so the run goes on while the page loads
-         "--set", "mode=realtime", "--set", "path.speed=0.004"],
+         # as the demo: real time; a slow trace (~40 s), so the run goes on while the page
+         # loads and the viewer catches up
+         "--set", "mode=realtime", "--set", "path.speed=0.003"],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     dash = subprocess.Popen(
@@ -130,9 +131,14 @@ def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Pat
         url = f"http://127.0.0.1:{wport}/?url=" + quote(
             f"rerun+http://127.0.0.1:{gport}/proxy", safe=""
         )
-        res = subprocess.run(["node", "screenshot.js", url, str(shot), "20000"], cwd=BROWSER_DIR,
-                             capture_output=True, text=True, timeout=180)  # fmt: skip
+        # the software-rendered viewer replays what it missed before it follows the run:
+        # shots every 8 s from 15 s on, and the first live one is the view the user sees
+        cmd = ["node", "screenshot.js", url, str(shot), "15000", "6", "8000"]
+        res = subprocess.run(cmd, cwd=BROWSER_DIR, capture_output=True, text=True, timeout=240)
         assert res.returncode == 0, res.stderr
+        shots = [tmp_path / f"viewer-{i}.png" for i in range(6)]
+        live = [s for s in shots if s.is_file() and not live_view_problems(s)]
+        shot = live[0] if live else shots[-1]
         shutil.copy(shot, ROOT / "tests" / "browser" / "last_screenshot.png")
         stdout, stderr = run.communicate(timeout=180)  # the trace ends by itself
     finally:

@@ -65,7 +65,8 @@ def test_recording_holds_every_entity_with_consistent_counts(short_run: Path) ->
     # robot transforms every 20th tick of the whole run (the dashboard joins a little late)
     assert 0.8 * ticks / 20 <= rows["/world/robot/link1"] <= simulated / 20 + 2
     cols = read_samples_csv(short_run / "samples.csv")
-    contact = int(cols["in_contact"].sum())
+    step = round(m["control_period_s"] / 0.001)  # servo ticks per sample row
+    contact = int(cols["in_contact"].sum()) * step
     assert 0.8 * contact / 20 <= rows["/plots/path_error_mm"] <= contact / 20 + 2
 
 
@@ -93,7 +94,7 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(out),
-         "--namespace", ns, "--no-report", *SHORT],
+         "--namespace", ns, "--no-report", "--set", "path.speed=0.005"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     deadline = time.monotonic() + 60
@@ -104,7 +105,7 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
         ]
         time.sleep(0.1)
     assert dash
-    time.sleep(4.0)
+    time.sleep(4.0)  # well into the run (~24 s of trace: many seconds of wall time)
     os.kill(dash[0], signal.SIGKILL)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err

@@ -82,7 +82,9 @@ def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
     assert m["transport"] == "zenoh"
     # State(k) -> Command(k) from robot_sim's stamps, every tick but the hand-shake
     assert 0 < m["latency_p50_us"] <= m["latency_p99_us"] <= m["latency_max_us"], m
-    assert m["latency_ticks"] >= m["total_ticks"] - 2, m  # all but tick 0 (and the last)
+    # every control period but tick 0's (and the last)
+    step = round(m["control_period_s"] / 0.001)
+    assert m["latency_ticks"] >= m["total_ticks"] // step - 2, m
     cols = read_samples_csv(out / "samples.csv")
     assert list(cols)[: len(CONTRACT_COLUMNS)] == CONTRACT_COLUMNS
     assert set(cols["phase"]) >= {"approach", "tare", "seek", "press", "trace", "retract", "done"}
@@ -177,7 +179,7 @@ def test_fixed_normal_baseline_is_at_least_3x_worse(name: str) -> None:
 def test_inprocess_and_distributed_give_identical_samples() -> None:
     a = read_samples_csv(run_scenario("dome_arc") / "samples.csv")
     b = read_samples_csv(run_scenario("dome_arc", inprocess=True) / "samples.csv")
-    assert len(a["t"]) == len(b["t"]) > 5000
+    assert len(a["t"]) == len(b["t"]) > 1250  # a row per control period
     assert (a["phase"] == b["phase"]).all()
     for key in a:
         if key == "phase":

@@ -343,15 +343,18 @@ class SimNode(NodeBase):
 
     def _stop_arm(self, reason: str, who: str = "", kind: str = "") -> None:
         """Bring the arm to rest within its limits (the run ends: the rest of the stop is
-        simulated at once, at most 1 s of it), say why, and end the run."""
+        simulated at once, at most 1 s of it), say why, and end the run. The cause is noted
+        first: a stop request meanwhile (the launcher's, on the same event) keeps it."""
+        self.failure = reason
+        self.cause = {"who": who or self.service, "kind": kind or "error",
+                      "phase": self.phase_seen, "reason": reason}  # fmt: skip
+        log.error("%s", reason)
         self.stale_starts.append(self.core.tick)
         for _ in range(int(1.0 / self.cfg.scenario.run.dt)):
             self.core.step(np.zeros(7), stale=True)
             if not self.core.motion.v.any():
                 break
         self.publish()
-        self.failure = reason
-        log.error("%s", reason)
         raise ServiceError(reason, who=who, kind=kind)
 
 

@@ -1,9 +1,10 @@
-// Open the Rerun web viewer in Debian's headless Chromium and save a screenshot.
-// Usage: node screenshot.js URL OUT.png WAIT_MS
+// Open the Rerun web viewer in Debian's headless Chromium and save screenshots.
+// Usage: node screenshot.js URL OUT.png WAIT_MS [SHOTS] [EVERY_MS]
+// With SHOTS > 1 the screenshots are OUT-0.png, OUT-1.png, ... EVERY_MS apart.
 const { chromium } = require("playwright-core");
 
 (async () => {
-  const [url, out, waitMs] = process.argv.slice(2);
+  const [url, out, waitMs, shots, everyMs] = process.argv.slice(2);
   const browser = await chromium.launch({
     executablePath: "/usr/bin/chromium",
     args: [
@@ -21,7 +22,11 @@ const { chromium } = require("playwright-core");
     null, { timeout: 90000, polling: 500 },
   ).catch(() => {});
   await page.waitForTimeout(Number(waitMs || 15000));
-  await page.screenshot({ path: out });
+  const n = Number(shots || 1);
+  for (let i = 0; i < n; i++) {
+    if (i > 0) await page.waitForTimeout(Number(everyMs || 5000));
+    await page.screenshot({ path: n > 1 ? out.replace(/\.png$/, `-${i}.png`) : out });
+  }
   await browser.close();
 })().catch((err) => {
   console.error(err);
