@@ -262,6 +262,12 @@ def _wait_under_way(out: Path, seconds: float = 60.0) -> None:
     raise AssertionError(f"the loop did not start within {seconds} s")
 
 
+def _service_pid(ns: str, service: str) -> int:
+    """The pid of ``service``'s process in the run of namespace ``ns``."""
+    marker = f"services.{service}".encode()
+    return next(p for p in _procs_with(ns) if marker in Path(f"/proc/{p}/cmdline").read_bytes())
+
+
 def _wait_gone(ns: str, seconds: float) -> list[int]:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline and _procs_with(ns):
@@ -273,8 +279,7 @@ def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     proc, ns, out = _start(tmp_path)
     _wait_under_way(out)
     time.sleep(1.5)  # well into the run
-    victim = next(p for p in _procs_with(ns)
-                  if b"services.estimator" in Path(f"/proc/{p}/cmdline").read_bytes())  # fmt: skip
+    victim = _service_pid(ns, "estimator")
     os.kill(victim, signal.SIGKILL)
     _, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 1
@@ -294,8 +299,7 @@ def test_a_killed_controller_is_named_from_the_robot_s_structured_cause(tmp_path
     proc, ns, out = _start(tmp_path, "--set", "mode=realtime")
     _wait_under_way(out)
     time.sleep(1.0)
-    victim = next(p for p in _procs_with(ns)
-                  if b"services.controller" in Path(f"/proc/{p}/cmdline").read_bytes())  # fmt: skip
+    victim = _service_pid(ns, "controller")
     os.kill(victim, signal.SIGKILL)
     _, stderr = proc.communicate(timeout=30)
     assert proc.returncode == 1
@@ -311,8 +315,7 @@ def test_a_frozen_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     proc, ns, out = _start(tmp_path, "--set", "run.lockstep_timeout=3.0")
     _wait_under_way(out)
     time.sleep(1.5)
-    victim = next(p for p in _procs_with(ns)
-                  if b"services.controller" in Path(f"/proc/{p}/cmdline").read_bytes())  # fmt: skip
+    victim = _service_pid(ns, "controller")
     os.kill(victim, signal.SIGSTOP)
     t0 = time.monotonic()
     try:
