@@ -194,6 +194,21 @@ def _coverage(points: np.ndarray, normals: np.ndarray, path: PathMsg, tol: float
     return float(seg[both].sum() / max(s[-1], 1e-12))
 
 
+def row_ticks(t: np.ndarray, dt: float) -> int:
+    """Servo ticks per sample row (the control period), read off the rows' times [s]."""
+    return max(int(round(float(np.median(np.diff(t))) / dt)), 1) if len(t) > 1 else 1
+
+
+def contact_ticks(cols: dict[str, np.ndarray], rows: np.ndarray) -> tuple[float, float]:
+    """(servo ticks, of them without contact) over the selected rows; a row without the
+    per-tick counts stands for one tick."""
+    if "period_ticks" in cols and "contact_ticks" in cols:
+        ticks = float(cols["period_ticks"][rows].sum())
+        return ticks, ticks - float(cols["contact_ticks"][rows].sum())
+    in_contact = cols["in_contact"][rows] > 0.5
+    return float(rows.sum()), float((~in_contact).sum())
+
+
 def compute_metrics(
     cols: dict[str, np.ndarray], path: PathMsg, dt: float, wall_s: float | None = None,
     late_ticks: int | None = None, coverage_tol: float = 0.001,
@@ -205,7 +220,7 @@ def compute_metrics(
     trace = cols["phase"] == "trace"
     n = int(trace.sum())
     t = cols["t"]
-    step = max(int(round(float(np.median(np.diff(t))) / dt)), 1) if len(t) > 1 else 1
+    step = row_ticks(t, dt)
     dt_row = step * dt
     m: dict[str, Any] = {  # ticks: servo ticks (a row is a control period of ``step``)
         "trace_ticks": n * step, "total_ticks": len(t) * step, "control_period_s": dt_row,
@@ -216,11 +231,7 @@ def compute_metrics(
             m.setdefault(key, None)  # not measured: null in metrics.json, never NaN
         return m
     in_contact = cols["in_contact"][trace] > 0.5
-    if "period_ticks" in cols and "contact_ticks" in cols:
-        ticks = float(cols["period_ticks"][trace].sum())
-        lost = ticks - float(cols["contact_ticks"][trace].sum())
-    else:
-        ticks, lost = float(n), float((~in_contact).sum())
+    ticks, lost = contact_ticks(cols, trace)
     cnt = np.stack([cols["x_cnt"], cols["y_cnt"], cols["z_cnt"]], axis=1)[trace]
     contact_pts = cnt[in_contact]
     err = point_to_polyline(contact_pts, path.points) if len(contact_pts) else np.array([np.nan])

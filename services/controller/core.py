@@ -212,9 +212,9 @@ class ControllerCore:
     def update(
         self, state: RobotState, est: Estimate | None, sp: Setpoint | None = None
     ) -> tuple[JointVelocityCommand, ControllerStatus]:
-        """Command and status of ``state.tick`` from the newest estimate (``est``: Estimate
-        of tick k-1 in lockstep, the newest in real time; None before the first) and the
-        setpoint (from the trajectory when none is given; only the trace uses it)."""
+        """Command and status of ``state.tick`` from the newest estimate (``est``: the
+        previous state's in lockstep, the newest in real time; None before the first) and
+        the setpoint (from the trajectory when none is given; only the trace uses it)."""
         s = self._sense(state, est, sp)
         self._monitor(s, est)
         self._reference(s)
