@@ -108,9 +108,9 @@ def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Pat
         [sys.executable, "-m", "forcetrace", "run", "dome_real", "--out", str(out),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen", f"tcp/127.0.0.1:{zport}",
          "--auth", auth,
-         # as the demo: real time; a slow trace (~40 s), so the run goes on while the page
+         # as the demo: real time; a slow trace (~25 s), so the run goes on while the page
          # loads and the viewer catches up
-         "--set", "mode=realtime", "--set", "path.speed=0.003"],
+         "--set", "mode=realtime", "--set", "path.speed=0.005"],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     dash = subprocess.Popen(
