@@ -194,6 +194,15 @@ def _coverage(points: np.ndarray, normals: np.ndarray, path: PathMsg, tol: float
     return float(seg[both].sum() / max(s[-1], 1e-12))
 
 
+def _trace_span(cols: dict[str, np.ndarray], trace: np.ndarray, step: int) -> float:
+    """Servo ticks from the first trace row to the last (rows x ``step`` without a tick
+    column)."""
+    ticks = cols.get("tick")
+    if ticks is None or not trace.any():
+        return float(max(int(trace.sum()) - 1, 0) * step)
+    return float(ticks[trace].max() - ticks[trace].min())
+
+
 def row_ticks(t: np.ndarray, dt: float) -> int:
     """Servo ticks per sample row (the control period), read off the rows' times [s]."""
     return max(int(round(float(np.median(np.diff(t))) / dt)), 1) if len(t) > 1 else 1
@@ -275,7 +284,8 @@ def compute_metrics(
         no_contact_ticks=int(lost),
         coverage=_coverage(contact_pts, n_true, path, coverage_tol),
         mu_hat_final=float(mu[-1]),
-        trace_time_s=float(n * dt_row),
+        # the trace's simulated duration from its ticks (a real-time run may lack a row)
+        trace_time_s=float(_trace_span(cols, trace, step) * dt + dt_row),
         planned_trace_time_s=float(path.duration),
         planned_speed_peak_mm_s=float(np.max(path.v) * 1e3) if len(path.v) else 0.0,
         sim_time_s=float(len(cols["t"]) * dt_row),
