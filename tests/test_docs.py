@@ -41,7 +41,7 @@ def test_the_readme_is_a_landing_page_with_the_two_commands_first() -> None:
 
 HISTORY = re.compile(
     r"\bissue \d+|\(issue \d|this stop|this session|final commit|this machine|last stop"
-    r"|previous session|until this stop",
+    r"|previous session|last session|until this stop",
     re.IGNORECASE,
 )
 

@@ -207,7 +207,6 @@ class ControllerCore:
         otherwise the first tick of the approach does."""
         self.phases["approach"].prepare(self, q)  # type: ignore[attr-defined]
 
-    prepare = activate
 
     def update(
         self, state: RobotState, est: Estimate | None, sp: Setpoint | None = None
@@ -224,7 +223,6 @@ class ControllerCore:
         dq = motion.dq_joint if motion.dq_joint is not None else self._solve(s, motion)
         return self._emit(state, s, motion, dq)
 
-    step = update
 
     # --- the tick's stages ------------------------------------------------------------------
     def _sense(self, state: RobotState, est: Estimate | None, sp: Setpoint | None) -> TickData:
