@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import logging
 import os
@@ -549,3 +550,13 @@ def wait_until(t_mono: float) -> None:
         time.sleep(delay)
     while time.monotonic() < t_mono:
         os.sched_yield()
+
+
+def die_with_parent() -> None:
+    """In a child before exec (``preexec_fn``): it gets SIGTERM when its parent dies
+    (PR_SET_PDEATHSIG), so a killed launcher or dashboard leaves no orphan."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:  # pragma: no cover - not Linux
+        pass

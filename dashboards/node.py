@@ -11,11 +11,9 @@ environment says otherwise.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import logging
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -33,6 +31,7 @@ from common.node import (
     NodeBase,
     NodeConfig,
     build_parser,
+    die_with_parent,
     pin_process,
     query_bulk,
     serve,
@@ -136,7 +135,7 @@ class DashboardNode(NodeBase):
         env = dict(os.environ, RERUN_ANALYTICS="0")
         self.server = subprocess.Popen(
             cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            preexec_fn=_pdeathsig, env=env,
+            preexec_fn=die_with_parent, env=env,
         )  # fmt: skip
         self.track(self._stop_server)
         host = "127.0.0.1" if args.bind in ("127.0.0.1", "0.0.0.0", "::") else args.bind
@@ -152,14 +151,6 @@ class DashboardNode(NodeBase):
                 self.server.wait(timeout=3)
             except subprocess.TimeoutExpired:
                 self.server.kill()
-
-
-def _pdeathsig() -> None:  # in the child before exec: it dies with the dashboard
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:  # pragma: no cover - not Linux
-        pass
 
 
 def main(argv: list[str] | None = None) -> int:

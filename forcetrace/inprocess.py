@@ -62,7 +62,6 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     status: ControllerStatus | None = None
     estimate: Estimate | None = None
     max_ticks = int(round(scenario.run.max_time / scenario.run.dt))
-    n = scenario.run.control_ticks  # servo ticks per control period
     t0 = time.perf_counter()
     while sim.tick < max_ticks:
         state = sim.state()
@@ -76,11 +75,8 @@ def run_inprocess(scenario: Scenario) -> RunResult:
         est_rec.append(estimate.encode())
         if status.phase in TERMINAL_PHASES:
             break
-        for i in range(n):  # the command is the period's target; the servo follows it
-            sim.step(cmd.dq if i == 0 else None)
-            if sim.stopped:  # the robot's own limit (force, workspace): as robot_sim's node
-                break
-        if sim.stopped:
+        sim.step_period(cmd.dq)  # the period's target; the servo's ticks follow it
+        if sim.stopped:  # the robot's own limit (force, workspace): as robot_sim's node does
             break
     return RunResult(
         samples=samples, path=path, wall_s=time.perf_counter() - t0,

@@ -13,12 +13,10 @@ leaves no orphans.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -41,6 +39,7 @@ from common.messages import (
     RunControl,
     now_ns,
 )
+from common.node import die_with_parent
 from common.records import assemble_samples
 from common.runfolder import Samples
 from common.security import Secrets
@@ -91,14 +90,6 @@ class RunFailed(ForcetraceError):
         super().__init__(
             f"service {service!r} failed: {reason}\n--- last lines of its log ---\n{log_tail}"
         )
-
-
-def _pdeathsig() -> None:  # runs in the child before exec
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:  # pragma: no cover - not Linux
-        pass
 
 
 def tail(path: Path, lines: int = 15) -> str:
@@ -387,7 +378,7 @@ class Launcher:
         env.setdefault("FORCETRACE_AFFINITY", default_affinity())
         self.procs[name] = subprocess.Popen(
             cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            preexec_fn=_pdeathsig, env=env,
+            preexec_fn=die_with_parent, env=env,
         )  # fmt: skip
         fh.close()
 

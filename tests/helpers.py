@@ -57,10 +57,5 @@ class Presser:
 
 
 def period(sim: SimCore, dq: np.ndarray, stale: bool = False) -> None:
-    """One control period of the robot: the command is its target for the period's servo
-    ticks (``stale``: the robot's zero-velocity stop instead)."""
-    for i in range(sim.control_ticks):
-        if stale:
-            sim.step(np.zeros(7), stale=True)
-        else:
-            sim.step(dq if i == 0 else None)
+    """One control period of the robot (``SimCore.step_period``)."""
+    sim.step_period(dq, stale)

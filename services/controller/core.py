@@ -110,10 +110,12 @@ class ControllerCore:
         self.phases: dict[str, Phase] = {name: cls() for name, cls in PHASES.items()}
         # the force limit in contact: beyond it the probe is stuck or on the wrong side
         max_force = cfg.max_force or max(3.0 * self.f_des, self.f_des + 5.0)
-        self.monitors = (CollisionMonitor(self.tool, self.dt_c), ForceMonitor(max_force))
         # an estimate is one control period old at best (the estimator runs beside)
         self.estimate_lag = self.dt_c - self.dt
-        self.estimate_age = EstimateAgeMonitor(cfg.estimate_timeout + self.estimate_lag, self.dt)
+        self.monitors = (
+            CollisionMonitor(self.tool, self.dt_c), ForceMonitor(max_force),
+            EstimateAgeMonitor(cfg.estimate_timeout + self.estimate_lag, self.dt),
+        )  # fmt: skip
         self.f_contact = LowPass(CONTACT_FILTER_TAU, self.dt_c)
         self.f_settle = LowPass(cfg.settle_tau, self.dt_c)
         feedback_speed_max = max(0.5 * scenario.path.speed, 0.002)  # m/s
@@ -207,7 +209,6 @@ class ControllerCore:
         otherwise the first tick of the approach does."""
         self.phases["approach"].prepare(self, q)  # type: ignore[attr-defined]
 
-
     def update(
         self, state: RobotState, est: Estimate | None, sp: Setpoint | None = None
     ) -> tuple[JointVelocityCommand, ControllerStatus]:
@@ -222,7 +223,6 @@ class ControllerCore:
             motion = Motion(np.zeros(7), np.zeros(3), np.zeros(3))
         dq = motion.dq_joint if motion.dq_joint is not None else self._solve(s, motion)
         return self._emit(state, s, motion, dq)
-
 
     # --- the tick's stages ------------------------------------------------------------------
     def _sense(self, state: RobotState, est: Estimate | None, sp: Setpoint | None) -> TickData:
@@ -254,19 +254,12 @@ class ControllerCore:
 
     def _monitor(self, s: TickData, est: Estimate | None) -> None:
         n = self.current.normal(self, s.est_n, s.sp)
-        for monitor in self.monitors:
+        for monitor in self.monitors:  # the first fault ends the checks
             if self.st.fault:
                 return
-            if isinstance(monitor, CollisionMonitor):
-                fault = monitor.check(self.st.phase, s.state)
-            else:
-                fault = monitor.check(self.st.phase, s.f_s)
+            fault = monitor.check(self.st.phase, s, est)
             if fault is not None:
                 self.fail(s.tick, fault.reason, s.x_ee, n if fault.away is None else fault.away)
-        if not self.st.fault:
-            fault = self.estimate_age.check(self.st.phase, s.tick, est)
-            if fault is not None:
-                self.fail(s.tick, fault.reason, s.x_ee, n)
 
     def _reference(self, s: TickData) -> None:
         """The normal in use (a fault may have changed the phase), the contact point and

@@ -1,5 +1,6 @@
-"""Faults no phase may ignore, checked every tick before the phase runs. Each monitor
-returns ``None`` or a :class:`Fault`: the reason and the direction to retract along."""
+"""Faults no phase may ignore, checked every tick before the phase runs. Each monitor's
+``check(phase, tick_data, estimate)`` returns ``None`` or a :class:`Fault`: the reason and
+the direction to retract along."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ from typing import NamedTuple
 import numpy as np
 
 from common.geometry import norm3
-from common.messages import Estimate, RobotState
+from common.messages import Estimate
 from common.tool import ToolModel
+from services.controller.state import TickData
 
 COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
 COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
@@ -36,10 +38,10 @@ class CollisionMonitor:
         self._ref: np.ndarray | None = None  # the reference of that reading
         self._first_tick = 0
 
-    def check(self, phase: str, state: RobotState) -> Fault | None:
+    def check(self, phase: str, s: TickData, est: Estimate | None) -> Fault | None:
         if phase not in ("approach", "tare"):
             return None
-        tick = state.tick
+        state, tick = s.state, s.tick
         load = (state.wrench_s - self.tool.weight_load_s(state.tip_rot_w))[:3]
         if self._load_lp is None:
             self._load_lp = load.copy()
@@ -64,9 +66,10 @@ class ForceMonitor:
     def __init__(self, max_force: float) -> None:
         self.max_force = max_force
 
-    def check(self, phase: str, f_s: np.ndarray) -> Fault | None:
+    def check(self, phase: str, s: TickData, est: Estimate | None) -> Fault | None:
         if phase not in IN_CONTACT:
             return None
+        f_s = s.f_s
         f = norm3(f_s)
         if f > self.max_force:
             return Fault(
@@ -84,9 +87,10 @@ class EstimateAgeMonitor:
         self.timeout = timeout  # s, controller.estimate_timeout
         self.dt = dt
 
-    def check(self, phase: str, tick: int, est: Estimate | None) -> Fault | None:
+    def check(self, phase: str, s: TickData, est: Estimate | None) -> Fault | None:
         if phase not in ("seek", "press", "trace"):
             return None
+        tick = s.tick
         age = (tick - (est.tick if est is not None else -1)) * self.dt
         if age > self.timeout:
             return Fault(

@@ -68,27 +68,9 @@ class EstimatorCore:
         """The estimate of ``state.tick``: Algorithm 1 on every sensor sample the state
         carries (one per servo tick since the previous state, oldest first), with the
         controller's previous status; the estimate after the last sample."""
-        n = len(state.samples_wrench_s)
-        est: Estimate | None = None
-        for i in range(n):
-            sample = Sample(
-                tick=state.tick - n + 1 + i, stamp=state.stamp - (n - 1 - i) * self.dt,
-                wrench_w=state.samples_wrench_w[i], tip_pos_w=state.samples_tip_pos_w[i],
-                tip_rot_w=state.samples_tip_rot_w[i],
-            )  # fmt: skip
-            est = self._update_sample(sample, status)
-        assert est is not None
-        return est
-
-    def _update_sample(self, state: Sample, status: ControllerStatus | None) -> Estimate:
         cfg = self.cfg
+        # what the status gives holds for every sample of the state: taken once
         offset = status.wrench_offset_s if status is not None else None  # the controller's tare
-        acc = (
-            self._com_acc.update(state.tick, state.tip_pos_w, state.tip_rot_w)
-            if cfg.inertia
-            else None
-        )
-        f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, offset, acc)
         if status is not None:
             v_hat = {
                 "contact": status.v_contact,
@@ -101,12 +83,28 @@ class EstimatorCore:
         speed = float(norm3(v_hat))
         moving = speed > cfg.v_eps
         in_trace = phase == "trace"
-        loaded = float(norm3(f_s)) > cfg.f_min
-        t = Tick(state, status, phase, f_s, v_hat, speed, moving, in_trace, loaded)
-        f_n_vec = self.method.normal_force(t)
-        f_n_norm = float(norm3(f_n_vec))
-        n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.state.n_hat.copy()
-        return self.method.update(t, n_raw, f_n_norm)
+        n = len(state.samples_wrench_s)
+        est: Estimate | None = None
+        for i in range(n):
+            sample = Sample(
+                tick=state.tick - n + 1 + i, stamp=state.stamp - (n - 1 - i) * self.dt,
+                wrench_w=state.samples_wrench_w[i], tip_pos_w=state.samples_tip_pos_w[i],
+                tip_rot_w=state.samples_tip_rot_w[i],
+            )  # fmt: skip
+            acc = (
+                self._com_acc.update(sample.tick, sample.tip_pos_w, sample.tip_rot_w)
+                if cfg.inertia
+                else None
+            )
+            f_s = self.tool.surface_force_w(sample.wrench_w, sample.tip_rot_w, offset, acc)
+            loaded = float(norm3(f_s)) > cfg.f_min
+            t = Tick(sample, status, phase, f_s, v_hat, speed, moving, in_trace, loaded)
+            f_n_vec = self.method.normal_force(t)
+            f_n_norm = float(norm3(f_n_vec))
+            n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.state.n_hat.copy()
+            est = self.method.update(t, n_raw, f_n_norm)
+        assert est is not None
+        return est
 
     # what the node and the tests read of the state
     @property

@@ -209,6 +209,18 @@ class SimCore:
         self.sensor.advance()
         self._record_sample()
 
+    def step_period(self, dq_cmd: np.ndarray | None, stale: bool = False) -> None:
+        """One control period: ``dq_cmd`` [rad/s] is the target of its servo ticks (the
+        first takes it through the link, the rest hold it; ``stale``: the zero-velocity stop
+        on each); it ends early at the tick the robot stopped itself at a limit."""
+        for i in range(self.control_ticks):
+            if stale:
+                self.step(np.zeros(7), stale=True)
+            else:
+                self.step(dq_cmd if i == 0 else None)
+            if self.stopped:
+                return
+
     def _record_sample(self) -> None:
         """This tick's sensor reading and tip pose, for the next state's samples, and
         whether the probe touches the part (the truth counts contact per servo tick)."""
@@ -307,9 +319,7 @@ class SimCore:
         late_commands: int = 0,
     ) -> RobotState:  # fmt: skip
         d = self.data
-        R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
-        wrench_s = self.reading().copy()
-        wrench_w = np.concatenate([R_ws @ wrench_s[:3], R_ws @ wrench_s[3:]])
+        wrench_s, wrench_w, tip_pos, tip_rot = self._samples[-1]  # this tick's, recorded
         return RobotState.unchecked(
             tick=self.tick,
             stamp=self.time,
@@ -318,10 +328,10 @@ class SimCore:
             dq=d.qvel[:7].copy(),
             dq_applied=self.dq_applied.copy(),
             dq_target=self.dq_target.copy(),
-            wrench_s=wrench_s,
-            wrench_w=wrench_w,
-            tip_pos_w=d.site_xpos[self._tip_site].copy(),
-            tip_rot_w=d.site_xmat[self._tip_site].reshape(3, 3).copy(),
+            wrench_s=wrench_s.copy(),
+            wrench_w=wrench_w.copy(),
+            tip_pos_w=tip_pos.copy(),
+            tip_rot_w=tip_rot.copy(),
             stale=self.last_stale,
             clamped=self.last_clamped,
             late_ticks=late_ticks,
@@ -428,3 +438,7 @@ class SimCore:
         self.data.qvel[:] = 0.0
         self.q_ref = np.asarray(q, dtype=float).copy()
         mujoco.mj_forward(self.model, self.data)
+        self.motion.reset()  # at rest, and the next state's samples are of this pose
+        self._samples.clear()
+        self._touching.clear()
+        self._record_sample()

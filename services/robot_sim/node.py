@@ -173,10 +173,8 @@ class SimNode(NodeBase):
             if self.core.tick == 0:
                 self._loop_t0 = time.monotonic()  # lockstep time runs from the first command
             self.timing.add(self.core.tick, self._t_put, t_cmd, 0)
-            # the command is the target of the control period: the servo's ticks follow it
-            for i in range(self.control_ticks):
-                self.core.step(cmd.dq if i == 0 else None)
-                self._check_stopped()
+            self.core.step_period(cmd.dq)  # the period's target: the servo's ticks follow it
+            self._check_stopped()
             self.publish()
             self._progress = time.monotonic()
         self.dropped = commands.dropped
