@@ -109,9 +109,12 @@ SUMMARY_METRICS: tuple[tuple[str, str, str], ...] = (
 
 
 def format_metric(metrics: dict, key: str, fmt: str) -> str:
-    """One metric formatted, or ``n/a`` where it is missing (or null in metrics.json)."""
+    """One metric formatted, or ``n/a`` where it is missing, null in metrics.json or not a
+    finite number (never ``nan``)."""
     v = metrics.get(key)
-    return format(v, fmt) if isinstance(v, int | float) else "n/a"
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        return "n/a"
+    return format(v, fmt)
 
 
 def read_samples_csv(path: Path) -> dict[str, np.ndarray]:

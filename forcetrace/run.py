@@ -29,6 +29,7 @@ from common.runfolder import (
 )
 
 log = logging.getLogger(__name__)
+REALTIME_BEHIND = 0.98  # a real-time run below this real-time factor is said to lag
 
 
 def default_out(name: str, suffix: str = "") -> Path:
@@ -134,6 +135,14 @@ def execute_run(
     metrics["interrupted"] = interrupted
     metrics["status"] = "interrupted" if interrupted else ("failed" if failure else "ok")
     metrics["failure"] = failure.split("\n", 1)[0] if failure else None
+    rtf = metrics.get("realtime_factor")
+    if scenario.mode == "realtime" and isinstance(rtf, float) and rtf < REALTIME_BEHIND:
+        # the trace ran on a slower clock than the wall's: the physics saw other speeds
+        log.warning(
+            "real time fell behind the wall clock: real-time factor %.2f (%s late commands, "
+            "%s servo ticks started late); the run's speeds are not the planned ones",
+            rtf, metrics.get("late_commands"), metrics.get("overrun_ticks"),
+        )  # fmt: skip
     write_run_folder(out, scenario, samples, path, metrics)
     return RunOutcome(
         out=out, metrics=metrics, samples=samples, interrupted=interrupted, failure=failure

@@ -364,3 +364,13 @@ def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
         # 3x the measured value, but never past the target it meets; a known miss: 1.5x
         bound = min(3 * measured, target) if measured <= target else 1.5 * measured
         assert m[key] <= bound, (key, m[key], bound)
+
+
+def test_a_metric_that_is_not_a_number_prints_as_n_a() -> None:
+    """The summary line never prints nan: a metric not measured reads n/a."""
+    from common.runfolder import format_metric
+
+    m = {"nan": float("nan"), "inf": float("inf"), "none": None, "ok": 0.25}
+    assert [format_metric(m, k, ".2f") for k in ("nan", "inf", "none", "missing", "ok")] == [
+        "n/a", "n/a", "n/a", "n/a", "0.25",
+    ]  # fmt: skip
