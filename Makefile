@@ -26,10 +26,13 @@ browser-deps:
 	  (cd tests/browser && npm install --silent --no-audit --no-fund) || \
 	  echo "playwright-core not installed: the browser test will be skipped"
 
+# two workers (a test file to each) for everything in lockstep or without a clock, then the
+# tests that run against the wall clock, alone on the machine
 test: $(STAMP) browser-deps
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not realtime"
+	$(PY) -m pytest -q -m realtime
 
 # the pure cores and in-process Zenoh (no service spawned): a few minutes
 test-fast: $(STAMP)

@@ -430,10 +430,12 @@ class ControllerConfig:
         True, "", "extrapolate the estimated normal (of tick k-1) one tick along its rate"
     )
     estimate_timeout: float = setting(
-        0.05,
+        0.25,
         "s",
         "in contact, an estimate older than this is a fault: retract, the run "
-        "ends naming it (real time; lockstep waits instead)",
+        "ends naming it (real time; lockstep waits instead). The motion is held "
+        "from estimate_hold on, so a late estimate only stops the probe; this "
+        "is the estimator's watchdog, above a loaded machine's scheduling gaps",
         lo=0.005,
         hi=10.0,
     )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from common.config import Scenario, SensorConfig, WorkpieceConfig
@@ -54,6 +56,48 @@ class Presser:
             e = np.concatenate([v_ff + 20 * (tgt - p), 5 * np.cross(R[:, 2], -axis)])
             dq = J.T @ np.linalg.solve(J @ J.T + 1e-8 * np.eye(6), e)
             self.sim.step(dq)
+
+
+def sliding_friction(
+    mu: float, force: float, speed: float = 0.015, kind: str = "plane", ticks: int = 1500
+) -> tuple[float, float]:
+    """(median |f_t|/|f_n|, mean f_n [N]) of the probe sliding at ``speed`` [m/s] over a
+    part of friction ``mu``, pressed with about ``force`` [N] (ground truth of the contact).
+    The probe is made stiff (20 kN/m) so 20 N stays within the tip's travel; the press depth
+    is servoed to the force before the slide, then held."""
+    sc = scenario_for(kind, friction=mu)
+    sc = sc.replace(
+        probe=dataclasses.replace(sc.probe, stiffness=20000.0, damping=40.0),
+        robot=dataclasses.replace(sc.robot, max_force=min(3.0 * force + 5.0, sc.robot.force_cap)),
+    )
+    pr = Presser(sc)
+    point, normal = pr.surface_point(-0.02, 0.0)
+    depth = force / sc.probe.stiffness
+    target = pr.place(point, normal, preload=depth)
+    stiffness = sc.probe.stiffness  # N/m, probe and contact in series: measured below
+    for _ in range(8):  # the contact's own compliance adds to the probe's: servo the depth
+        pr.hold(target, normal, 150)
+        f_n = pr.sim.truth().f_n
+        if abs(f_n - force) < 0.005 * force:
+            break
+        step = float(np.clip((force - f_n) / stiffness, -0.5 * depth, depth))
+        pr.hold(target + normal * 0.0, normal, 1)
+        depth += step
+        target = point + normal * (pr.r - depth)
+        pr.hold(target, normal, 150)
+        f_new = pr.sim.truth().f_n
+        if abs(step) > 1e-7 and f_new - f_n > 0.01 * force:
+            stiffness = float(np.clip((f_new - f_n) / step, 500.0, 1e6))
+    v = np.array([speed, 0.0, 0.0])
+    ratios, forces = [], []
+    for i in range(ticks):
+        pr.hold(target + v * (i * pr.sim.dt), normal, 1, v_ff=v)
+        if i > ticks // 3:
+            t = pr.sim.truth()
+            if t.in_contact:
+                ratios.append(t.f_t / t.f_n)
+                forces.append(t.f_n)
+    return float(np.median(ratios)), float(np.mean(forces))
 
 
 def period(sim: SimCore, dq: np.ndarray, stale: bool = False) -> None:

@@ -25,7 +25,7 @@ from common.security import Secrets
 from common.transport import free_port
 from tests.test_integration import ROOT
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.realtime]
 BROWSER_DIR = ROOT / "tests" / "browser"
 CHROMIUM = Path("/usr/bin/chromium")
 

@@ -222,7 +222,7 @@ def test_estimate_of_the_previous_tick_drives_the_same_trace() -> None:
 
 
 def test_a_stalled_estimator_ends_the_trace_named() -> None:
-    """In contact, an estimate older than controller.estimate_timeout (50 ms) is a fault:
+    """In contact, an estimate older than controller.estimate_timeout (250 ms) is a fault:
     the probe retracts and the run fails naming the estimator, instead of tracing on a
     frozen normal."""
     sc = load_scenario("plate_line")
@@ -231,7 +231,7 @@ def test_a_stalled_estimator_ends_the_trace_named() -> None:
     sim = SimCore(sc)
     est = None
     frozen_at = None
-    for _ in range(20000):
+    for _ in range(30000):
         st = sim.state()
         cmd, status = ctl.update(st, est)
         if status.phase == "trace" and frozen_at is None and st.tick - ctl.trace_tick > 200:
@@ -244,7 +244,8 @@ def test_a_stalled_estimator_ends_the_trace_named() -> None:
     assert frozen_at is not None and "estimate_timeout" in status.fault, status.fault
     assert status.phase == "retract"
     # caught at the timeout (and the control period an estimate is old at best), not later
-    assert 50 <= st.tick - frozen_at <= 53 + 2 * sc.run.control_ticks
+    timeout_ticks = round(sc.controller.estimate_timeout / sc.run.dt)
+    assert timeout_ticks <= st.tick - frozen_at <= timeout_ticks + 3 + 2 * sc.run.control_ticks
 
 
 def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:

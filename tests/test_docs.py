@@ -40,8 +40,8 @@ def test_the_readme_is_a_landing_page_with_the_two_commands_first() -> None:
 
 
 HISTORY = re.compile(
-    r"\bissue \d+|\(issue \d|this stop|this session|final commit|this machine|last stop"
-    r"|previous session|last session|until this stop",
+    r"\bissue\s+\d+|\(issue\s+\d|this\s+stop|this\s+session|final\s+commit|this\s+machine"
+    r"|last\s+stop|previous\s+session|last\s+session|until\s+this\s+stop|earlier\s+session",
     re.IGNORECASE,
 )
 
@@ -55,7 +55,8 @@ def test_words_are_about_the_software_only() -> None:
     for f in files:
         if f.name == "test_docs.py":
             continue
-        for i, line in enumerate(f.read_text(errors="replace").splitlines(), 1):
-            if HISTORY.search(line):
-                hits.append(f"{f.relative_to(ROOT)}:{i}: {line.strip()}")
+        text = f.read_text(errors="replace")
+        for hit in HISTORY.finditer(text):  # across line breaks too
+            line = text.count("\n", 0, hit.start()) + 1
+            hits.append(f"{f.relative_to(ROOT)}:{line}: {' '.join(hit.group().split())}")
     assert not hits, "\n".join(hits[:40])

@@ -293,6 +293,7 @@ def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     assert rows > 500, rows
 
 
+@pytest.mark.realtime
 def test_a_killed_controller_is_named_from_the_robot_s_structured_cause(tmp_path: Path) -> None:
     """Real time: the robot stops the arm when the controller's session closes and writes
     why as data (who, kind, phase, reason); the launcher names the controller from it."""
@@ -352,6 +353,7 @@ def test_a_killed_launcher_leaves_no_orphans(tmp_path: Path) -> None:
     assert _wait_gone(ns, 5.0) == []
 
 
+@pytest.mark.realtime
 def test_realtime_run_keeps_the_clock() -> None:
     out = run_scenario("plate_line", "mode=realtime", "path.end=[-0.03, 0.0]")
     m = metrics(out)

@@ -13,7 +13,7 @@ from common.geometry import angle_between_deg
 from common.kinematics import ArmKinematics
 from services.robot_sim.core import SimCore
 from services.robot_sim.devices import PANDA_DDDQ_MAX
-from tests.helpers import Presser, scenario_for
+from tests.helpers import Presser, scenario_for, sliding_friction
 
 KINDS = ["plane", "sine", "dome", "cylinder"]
 # a point of each surface where the normal is tilted (workpiece frame xy)
@@ -77,7 +77,7 @@ def test_static_press_sensor_matches_contact_force(kind: str) -> None:
     truth = pr.sim.truth()
     st = pr.sim.state()
     assert truth.in_contact
-    assert 1.0 < truth.f_n < 4.0
+    assert 0.5 < truth.f_n < 4.0  # 1 mm into the surface: the probe and contact in series
     f_sensor = pr.sim.surface_force_from_sensor(st.wrench_s)
     rel = np.linalg.norm(f_sensor - truth.force_w) / np.linalg.norm(truth.force_w)
     assert rel < 0.02, (f_sensor, truth.force_w)
@@ -85,9 +85,22 @@ def test_static_press_sensor_matches_contact_force(kind: str) -> None:
     assert np.allclose(st.wrench_w[:3] + pr.sim.tool_mass * 9.81 * np.array([0, 0, 1.0]), f_sensor)
 
 
-@pytest.mark.parametrize("mu", [0.1, 0.3, 0.5])
-def test_sliding_friction_ratio_matches_mu(mu: float) -> None:
-    pr = Presser(scenario_for("plane", friction=mu))
+@pytest.mark.parametrize("force", [1.0, 5.0, 20.0])
+@pytest.mark.parametrize("mu", [0.1, 0.3, 0.5, 0.8])
+def test_sliding_friction_is_the_world_s_over_forces(mu: float, force: float) -> None:
+    """The simulated friction is the one the scenario sets: sliding at 2 mm/s (the slowest
+    trace speed, where MuJoCo's soft friction is weakest), |f_t|/|f_n| within 3 % of
+    world.friction at 1, 5 and 20 N (measured: within 0.5 % at each; impratio 1 gave 0.27
+    for mu 0.5 at 5 N and 0.08 for every mu at 20 N; benchmarks/bench_friction.py has the
+    grid over 2-50 mm/s)."""
+    ratio, f_n = sliding_friction(mu, force, speed=0.002)
+    assert abs(f_n / force - 1.0) < 0.1, f_n
+    assert abs(ratio / mu - 1.0) <= 0.03, ratio
+
+
+def test_sliding_friction_ratio_is_steady() -> None:
+    """Coulomb's friction tick by tick, not only on average (mu 0.5, 2 N, 15 mm/s)."""
+    pr = Presser(scenario_for("plane", friction=0.5))
     point, normal = pr.surface_point(-0.02, 0.0)
     target = pr.place(point, normal)
     pr.hold(target, normal, 300)
@@ -98,8 +111,8 @@ def test_sliding_friction_ratio_matches_mu(mu: float) -> None:
         if i > 300:
             t = pr.sim.truth()
             ratios.append(t.f_t / t.f_n)
-    assert np.mean(ratios) == pytest.approx(mu, abs=0.02)
-    assert np.max(np.abs(np.array(ratios) - mu)) < 0.05
+    assert np.mean(ratios) == pytest.approx(0.5, abs=0.01)
+    assert np.max(np.abs(np.array(ratios) - 0.5)) < 0.05
 
 
 @pytest.mark.parametrize("rpy", [(0.0, 0.0, 0.0), (0.15, -0.1, 0.6)])
@@ -232,22 +245,23 @@ def _slide_on_plate(mu: float, speed: float) -> tuple[int, float]:
 
 
 def test_high_friction_fast_slide_does_not_chatter() -> None:
-    """mu 0.5 at 100 mm/s on a plate, position control only: the contact time constant of
-    6 ms keeps the ball on the plate (measured: 1 tick without contact over 60 mm, force std
-    0.184 N; with 4 ms 28 ticks and 0.48 N, a friction-driven limit cycle every ~26 ms)."""
+    """mu 0.5 at 100 mm/s on a plate, position control only, with friction as set: the
+    contact time constant of 10 ms keeps the ball on the plate (measured: 0 ticks without
+    contact over 60 mm, force std 0.14 N; with 6 ms 19 ticks and 0.61 N, a friction-driven
+    limit cycle). mu 0.8 at that speed still hops (15 ticks, 0.77 N)."""
     lost, std = _slide_on_plate(0.5, 0.1)
-    assert lost <= 3 and std < 0.55
+    assert lost <= 2 and std < 0.42
 
 
 def test_sine_proxy_keeps_contact_sliding_fast() -> None:
     """The sine's default contact (a tangent proxy at the analytic closest point) keeps the
     ball on the surface at 15 and 50 mm/s (measured: 0 ticks without contact, force std
-    0.029 / 0.132 N, the arm's servo lag with the wrist swinging); the chord facets lost
-    contact for 53 ticks at 50 mm/s (force std 0.54 N), why they are no longer the default.
-    (Figures with the 4 ms contact time constant; with 6 ms: 0.022 / 0.107 N, facets 37.)"""
+    0.016 / 0.090 N, the arm's servo lag with the wrist swinging); the chord facets lose
+    contact at 50 mm/s (26 ticks, 0.81 N: the light ball hops across short facets), why they are not the
+    default."""
     lost, std = _slide_over_sine("proxy", 0.015)
-    assert lost == 0 and std < 0.09
+    assert lost == 0 and std < 0.05
     lost, std = _slide_over_sine("proxy", 0.05)
-    assert lost == 0 and std < 0.4
+    assert lost == 0 and std < 0.27
     lost, std = _slide_over_sine("facets", 0.05)
     assert lost > 10  # the reason: the light ball hops across short facets at speed

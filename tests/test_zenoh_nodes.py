@@ -126,6 +126,7 @@ def test_bad_command_dropped_and_counted_not_applied(namespace: str) -> None:
         assert node.dropped == 2
 
 
+@pytest.mark.realtime
 def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
     with rig(namespace, "realtime", 2.0, zenoh.handlers.RingChannel(8)) as (node, pub, _, thread):
         dq = np.array([0.3, 0, 0, 0, 0, 0, 0])
@@ -150,6 +151,7 @@ def test_realtime_stale_command_stops_the_arm(namespace: str) -> None:
         thread.join(timeout=5)
 
 
+@pytest.mark.realtime
 def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str) -> None:
     """A command that misses its tick is counted and the previous one held; robot.max_late
     missed ticks in a row stop the arm and end the run, naming the limit; a command for a
@@ -182,6 +184,7 @@ def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str
         assert np.all(lat > -1_000_000)  # an answer to tick k arrives after state(k) (1 ms slack)
 
 
+@pytest.mark.realtime
 def test_realtime_a_hold_longer_than_max_hold_ends_the_run(namespace: str) -> None:
     """No command at all for robot.max_hold: the arm is already stopped (stale-command stop
     after 15 ms); after max_hold the run ends, exit 1, naming the limit."""
@@ -261,6 +264,7 @@ def test_lockstep_a_lost_estimate_is_sent_again_while_the_loop_stands_still(
         server.close()
 
 
+@pytest.mark.realtime
 def test_realtime_a_loop_peer_whose_session_closes_stops_the_arm_at_once(namespace: str) -> None:
     """A killed controller's links close and its liveliness token goes: the robot stops the
     arm on its next tick, before the 15 ms command timeout, and ends the run naming it. A

@@ -3,8 +3,8 @@
 The arm's bodies, joint placements, axes, limits and inertias are copied from the Pinocchio
 model of :mod:`common.kinematics`, so MuJoCo and Pinocchio share one kinematic description.
 
-Contact model (docs/design.md, simulation): elliptic friction cones with a moderate
-``impratio``, a stiff contact, and a compliant probe tip: a light ball on a slide joint along
+Contact model (docs/design.md, simulation): elliptic friction cones with a high
+``impratio`` (a sliding contact is Coulomb's, |f_t| = mu |f_n|), a stiff contact, and a compliant probe tip: a light ball on a slide joint along
 the probe axis with a spring and damper, like a real surface-finishing tool.
 """
 
@@ -21,18 +21,21 @@ from common.surfaces import make_shape
 from common.surfaces.base import fmt
 from common.surfaces.sine import MAX_FACET_LENGTH, Facet, sine_facets  # noqa: F401 (re-exported)
 
-# Contact tuning, measured (tests/test_robot_sim_core.py):
-# - |f_t|/|f_n| matches mu to 1e-3 for mu in {0.1, 0.3, 0.5} (impratio 0.3 capped mu = 0.5
-#   near 0.34 with this softer time constant);
+# Contact tuning, measured (tests/test_robot_sim_core.py, benchmarks/bench_friction.py):
+# - friction as set: elliptic cones with impratio 300 make the friction constraint hard
+#   enough that a sliding contact is Coulomb's: |f_t|/|f_n| within 0.5 % of mu over mu
+#   0.1-0.8, 1-20 N and 2-50 mm/s. MuJoCo's friction is soft (a regularised constraint), so
+#   below that the friction force is capped by the slip speed, not by mu |f_n|: impratio 1
+#   gave 0.27 for mu 0.5 at 5 N, 0.083 for any mu >= 0.1 at 20 N; 30 still capped mu 0.8 at
+#   0.37 at 20 N and 5 mm/s, 100 at 0.47 at 2 mm/s;
+# - a contact time constant of 10 ms: with the harder friction, 6 ms let the ball sliding
+#   at 100 mm/s with mu 0.5 under pure position control lose contact for 18-19 ticks over
+#   60 mm (a friction-driven limit cycle), 10 ms for none (mu 0.8: 15);
 # - a harder solimp (0.99) made the 10 g ball chatter at 100 Hz while sliding, and a time
 #   constant of 2 ms let it hop across the sine surface's facets (several contacts at once
-#   stiffen the contact); 4 ms does neither;
-# - at 4 ms the ball sliding at 100 mm/s with mu 0.5 dropped contact for a tick every ~26 ms
-#   (a friction-driven limit cycle: 28 ticks over 60 mm under pure position control, force
-#   std 0.48 N; closed loop 18-19 ticks on plate, dome and cylinder), 6 ms does not (1 tick,
-#   0.18 N; closed loop 0). The series compliance is the probe tip's 2000 N/m either way.
-IMPRATIO = 1.0
-SOLREF = (0.006, 1.0)
+#   stiffen the contact). The series compliance is the probe tip's 2000 N/m either way.
+IMPRATIO = 300.0
+SOLREF = (0.01, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
 
