@@ -6,9 +6,18 @@ move before anything starts, so a start the arm cannot leave safely is refused (
 The stand-off configuration comes from limit-aware IK; the move is minimum-jerk in joint
 space (a box: no joint limit can be crossed), timed so that the peak joint speed stays
 within ``JOINT_SPEED_SHARE`` of each limit and the peak tip speed within the approach
-speed. The straight joint path is checked against the nominal part (the ball must stay
-``clearance`` above it and never be under it); if it is not clear, the move goes via a
-point ``CLEARANCE_VIA`` up the normal from the stand-off point, and both legs are checked.
+speed. Each leg is checked against the nominal part (the ball must stay ``clearance`` above
+it and never be under it). Tried in turn, the first clear one wins:
+
+1. the straight joint move to the stand-off point;
+2. via a point ``CLEARANCE_VIA`` up the normal from the stand-off point;
+3. over a clearance plane, as CAM does: rise straight up to ``CLEARANCE_MARGIN`` above the
+   part's highest point, traverse at that height to above the stand-off point (in steps of
+   at most ``TRAVERSE_STEP``, the probe turning to the normal on the way), then descend
+   along the normal.
+
+None clear (a start under the part, a clearance height out of reach): KinematicsError
+naming the leg and why.
 """
 
 from __future__ import annotations
@@ -24,6 +33,8 @@ from common.surfaces import Surface
 JOINT_SPEED_SHARE = 0.5  # of each joint's velocity limit, at the approach's peak
 CLEARANCE_VIA = 0.05  # m up the normal from the stand-off point: the via point
 SAMPLES = 40  # tip positions checked along each leg
+CLEARANCE_MARGIN = 0.05  # m above the part's highest point: the clearance plane
+TRAVERSE_STEP = 0.1  # m: the traverse's Cartesian waypoints at most this far apart
 
 
 def _min_jerk(tau: float) -> tuple[float, float]:
@@ -102,18 +113,88 @@ def plan_approach(
     limit = radius + 0.5 * offset
     direct = tip_positions(kin, q_start, q_goal)
     if clearance_violation(surface, direct, limit, arrival=SAMPLES // 10) is None:
-        waypoints = [q_start.copy(), q_goal]
-    else:
+        return _timed(kin, [q_start.copy(), q_goal], tip_speed)
+    try:
         via = kin.solve_ik(x_standoff + CLEARANCE_VIA * n0, -n0, q_goal, tol=1e-7)
-        first = tip_positions(kin, q_start, via)
-        worst = clearance_violation(surface, first, limit)
-        if worst is not None:
-            where = "under" if worst < 0 else "within"
-            raise KinematicsError(
-                f"the probe's way from robot.q0 to the stand-off point passes {where} "
-                f"{abs(worst) * 1e3:.0f} mm of the part's surface (it starts "
-                f"{'below' if worst < 0 else 'too close to'} the part): start it above the part"
-            )
-        waypoints = [q_start.copy(), via, q_goal]
+    except KinematicsError:
+        via = None
+    if (
+        via is not None
+        and clearance_violation(surface, tip_positions(kin, q_start, via), limit) is None
+    ):
+        return _timed(kin, [q_start.copy(), via, q_goal], tip_speed)
+    return _timed(
+        kin, _over_clearance_plane(kin, surface, q_start, q_goal, x_standoff, n0, limit),
+        tip_speed,
+    )  # fmt: skip
+
+
+def _timed(kin: ArmKinematics, waypoints: list[np.ndarray], tip_speed: float) -> JointMove:
     durations = [move_time(kin, a, b, tip_speed) for a, b in zip(waypoints[:-1], waypoints[1:])]
     return JointMove(waypoints, durations)
+
+
+def _over_clearance_plane(
+    kin: ArmKinematics, surface: Surface, q_start: np.ndarray, q_goal: np.ndarray,
+    x_standoff: np.ndarray, n0: np.ndarray, limit: float,
+) -> list[np.ndarray]:  # fmt: skip
+    """Waypoints rise - traverse - descend over the plane ``CLEARANCE_MARGIN`` above the
+    part's highest point (base frame z); KinematicsError naming the leg that fails."""
+    p_start, R_start = kin.forward(q_start)
+    w = surface.to_wp(p_start)
+    if surface.contains_xy(w[0], w[1]) and w[2] < surface.height(w[0], w[1]):
+        raise KinematicsError(
+            f"the probe starts {(surface.height(w[0], w[1]) - w[2]) * 1e3:.0f} mm under the "
+            "part's surface (robot.q0): no way up to it that does not cross the part; start "
+            "it beside or above the part"
+        )
+    _, top = surface.extent_base()
+    z_plane = float(top[2]) + CLEARANCE_MARGIN
+    axis_start = R_start[:, 2]
+    # above the stand-off point: up the normal to the plane (a steep normal: straight up)
+    if n0[2] > 0.3:
+        x_above = x_standoff + n0 * max(CLEARANCE_VIA, (z_plane - x_standoff[2]) / n0[2])
+    else:
+        x_above = x_standoff + CLEARANCE_VIA * n0
+        x_above[2] = max(x_above[2], z_plane)
+    x_rise = np.array([p_start[0], p_start[1], max(z_plane, float(p_start[2]))])
+    span = float(np.linalg.norm(x_above[:2] - x_rise[:2]))
+    steps = max(int(np.ceil(span / TRAVERSE_STEP)), 1)
+    z_cruise = max(x_rise[2], x_above[2])
+    legs: list[tuple[str, np.ndarray, np.ndarray]] = [
+        ("the rise", np.array([x_rise[0], x_rise[1], z_cruise]), axis_start)
+    ]
+    for i in range(1, steps + 1):
+        s = i / steps
+        axis = (1 - s) * axis_start + s * (-n0)
+        axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-6 else -n0
+        xy = (1 - s) * x_rise[:2] + s * x_above[:2]
+        legs.append(("the traverse", np.array([xy[0], xy[1], z_cruise]), axis))
+    legs.append(("the descent", x_above, -n0))
+    waypoints = [q_start.copy()]
+    for name, x, axis in legs:
+        try:
+            q = kin.solve_ik(x, axis, waypoints[-1], iterations=400, tol=1e-7)
+        except KinematicsError:
+            raise KinematicsError(
+                f"{name} over the clearance plane ({z_plane * 1e3:.0f} mm, "
+                f"{CLEARANCE_MARGIN * 1e3:.0f} mm above the part's top) leaves the arm's "
+                f"reach at {np.round(x, 3).tolist()} m"
+            ) from None
+        worst = clearance_violation(surface, tip_positions(kin, waypoints[-1], q), limit)
+        if worst is not None:
+            raise KinematicsError(
+                f"{name} over the clearance plane passes {'under' if worst < 0 else 'within'} "
+                f"{abs(worst) * 1e3:.0f} mm of the part's surface"
+            )
+        waypoints.append(q)
+    worst = clearance_violation(
+        surface, tip_positions(kin, waypoints[-1], q_goal), limit, arrival=SAMPLES // 10
+    )
+    if worst is not None:
+        raise KinematicsError(
+            f"the descent to the stand-off point passes within {abs(worst) * 1e3:.0f} mm of "
+            "the part's surface"
+        )
+    waypoints.append(q_goal)
+    return waypoints

@@ -510,6 +510,14 @@ class ControllerConfig:
         0.5, "N", "contact declared above this normal force", positive=True
     )
     settle_time: float = setting(0.3, "s", "press before tracing starts", non_negative=True)
+    press_rate: float = setting(
+        25.0,
+        "N/s",
+        "press: the force set-point rises from the touch's force to task.force at most this "
+        "fast, the admittance speed capped at seek_speed meanwhile, so the first contact "
+        "does not overshoot (0: a step)",
+        non_negative=True,
+    )
     settle_tau: float = setting(
         0.05, "s", "low-pass on the normal force for the settle test", lo=0.0, hi=1.0
     )

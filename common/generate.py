@@ -6,8 +6,10 @@ it (line, polyline or sinusoid, 40-150 mm), speed, force, friction, and a realis
 delay and loss, and the real part moved and turned from its nominal pose. It returns the
 raw scenario table (TOML-ready), validated by the same loader as any scenario file; a drawn
 path the arm cannot reach is not filtered out here: the planner refuses it (exit 2), which
-is part of what the generator tests. The start pose (robot.q0) is set 80 mm above the part,
-as a user would for a new part.
+is part of what the generator tests. The start pose (robot.q0) is drawn from its own stream
+(the rest of a seed's scenario does not depend on it): 80 mm above the part as a user sets it
+for a new part, the default start, Franka's ready pose, or beside the part at any height from
+below its top to above it (the approach rises over a clearance plane where it must).
 """
 
 from __future__ import annotations
@@ -154,6 +156,41 @@ def start_above(workpiece: dict[str, Any], height: float = 0.08) -> list[float] 
     return [round(float(v), 6) for v in q]
 
 
+FRANKA_READY = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)  # rad: Franka's ready pose
+START_KINDS = ("above", "default", "ready", "beside")
+
+
+def start_beside(workpiece: dict[str, Any], rng: np.random.Generator) -> list[float] | None:
+    """robot.q0 with the probe pointing down 150-250 mm beside the part's origin (base xy, a
+    random bearing) and from 50 mm below to 100 mm above it (None if the arm cannot)."""
+    from common.config import ProbeConfig, RobotConfig
+    from common.errors import KinematicsError
+    from common.kinematics import ArmKinematics
+
+    kin = ArmKinematics(ProbeConfig())
+    bearing = rng.uniform(-math.pi, math.pi)
+    dist, dz = rng.uniform(0.15, 0.25), rng.uniform(-0.05, 0.1)
+    p = np.asarray(workpiece["position"], dtype=float)
+    target = p + np.array([dist * math.cos(bearing), dist * math.sin(bearing), dz])
+    try:
+        q = kin.solve_ik(target, np.array([0.0, 0.0, -1.0]), np.asarray(RobotConfig().q0))
+    except KinematicsError:
+        return None
+    return [round(float(v), 6) for v in q]
+
+
+def start_pose(workpiece: dict[str, Any], seed: int) -> tuple[str, list[float] | None]:
+    """(how, robot.q0) of a seed's start, from its own stream; None: the default start."""
+    rng = np.random.default_rng([seed, 0x57A7])
+    kind = START_KINDS[int(rng.integers(len(START_KINDS)))]
+    if kind == "default":
+        return kind, None
+    if kind == "ready":
+        return kind, list(FRANKA_READY)
+    q0 = start_beside(workpiece, rng) if kind == "beside" else start_above(workpiece)
+    return (kind, q0) if q0 is not None else ("above", start_above(workpiece))
+
+
 def random_scenario_dict(seed: int) -> dict[str, Any]:
     """The raw scenario table drawn from ``seed`` (the same seed, the same scenario)."""
     rng = np.random.default_rng([seed, 0x5CE7])
@@ -167,7 +204,7 @@ def random_scenario_dict(seed: int) -> dict[str, Any]:
         "task": {"force": round(rng.uniform(1.0, 5.0), 2)},
     }
     data.update(realistic_cell(rng, workpiece))
-    q0 = start_above(workpiece)
+    _, q0 = start_pose(workpiece, seed)
     if q0 is not None:
         data["robot"]["q0"] = q0
     return data

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from common import generate
+from common.approach import CLEARANCE_MARGIN, plan_approach
 from common.config import (
     RobotConfig,
     Scenario,
@@ -230,6 +231,46 @@ def test_turned_sine_part_is_approached_within_the_limits() -> None:
 
 
 # --- reach ----------------------------------------------------------------------------------
+def _approach(sc: Scenario):  # type: ignore[no-untyped-def]
+    path = PlannerCore(sc).path
+    kin = ArmKinematics(sc.probe)
+    r, ctl = sc.probe.radius, sc.controller
+    standoff = path.points[0] + path.normals[0] * (r + ctl.approach_offset)
+    move = plan_approach(
+        kin, path.surface, np.array(sc.robot.q0), standoff, path.normals[0], r,
+        ctl.approach_offset, ctl.approach_speed,
+    )  # fmt: skip
+    return kin, path, move
+
+
+def test_a_part_above_the_start_is_reached_over_a_clearance_plane() -> None:
+    """The part's top 95 mm above the probe's start, beside it: the approach rises to the
+    clearance plane (50 mm above the part's top), traverses, descends along the normal, its
+    ball never within the clearance of the part; then the trace runs."""
+    sc = load_scenario(
+        "plate_line", ["workpiece.position=[0.45, 0.3, 0.25]", "path.end=[-0.02, 0.0]"]
+    )
+    kin, path, move = _approach(sc)
+    assert len(move.waypoints) >= 4  # rise, traverse, descent, stand-off
+    top = path.surface.extent_base()[1][2]
+    p_rise, _ = kin.forward(move.waypoints[1])
+    assert p_rise[2] >= top + CLEARANCE_MARGIN - 1e-6
+    for t in np.linspace(0.0, move.duration, 400):
+        q, _ = move.at(float(t))
+        p, _ = kin.forward(q)
+        w = path.surface.to_wp(p)
+        if path.surface.contains_xy(w[0], w[1]):
+            assert w[2] - path.surface.height(w[0], w[1]) > sc.probe.radius
+    m, failure = _metrics(sc)
+    assert failure is None, failure
+    assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98
+
+
+def test_a_start_under_the_part_is_refused_naming_why() -> None:
+    with pytest.raises(PathError, match=r"starts \d+ mm under the part's surface"):
+        PlannerCore(load_scenario("plate_line", ["workpiece.position=[0.55, 0.0, 0.25]"]))
+
+
 def test_limit_aware_ik_reaches_what_the_arm_reaches() -> None:
     kin = ArmKinematics(Scenario().probe)
     rng = np.random.default_rng(5)

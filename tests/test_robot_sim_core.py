@@ -257,8 +257,8 @@ def test_sine_proxy_keeps_contact_sliding_fast() -> None:
     """The sine's default contact (a tangent proxy at the analytic closest point) keeps the
     ball on the surface at 15 and 50 mm/s (measured: 0 ticks without contact, force std
     0.016 / 0.090 N, the arm's servo lag with the wrist swinging); the chord facets lose
-    contact at 50 mm/s (26 ticks, 0.81 N: the light ball hops across short facets), why they are not the
-    default."""
+    contact at 50 mm/s (26 ticks, 0.81 N: the light ball hops across short facets), why
+    they are not the default."""
     lost, std = _slide_over_sine("proxy", 0.015)
     assert lost == 0 and std < 0.05
     lost, std = _slide_over_sine("proxy", 0.05)

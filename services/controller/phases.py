@@ -197,6 +197,7 @@ class ContactPhase(Phase):
 
     def run(self, ctl: Host, s: TickData) -> Motion:
         law = ctl.law
+        law.f_des = self.force_setpoint(ctl, s)
         terms = law.terms(s.n, s.x_des, s.x_cnt_hat, s.v_path, s.f_n)
         f_contact = ctl.f_contact(s.f_n)
         f_settle = ctl.f_settle(s.f_n)
@@ -205,6 +206,10 @@ class ContactPhase(Phase):
         # the phase now current: a seek that touched is a press already, a fault a retract
         ctl.current.after_command(ctl, s, f_settle)
         return Motion(None, terms.v_des, v_total)
+
+    def force_setpoint(self, ctl: Host, s: TickData) -> float:
+        """The law's normal force set-point [N] this tick: the task's."""
+        return ctl.f_des
 
     def admittance(self, ctl: Host, s: TickData, terms: LawTerms, f_contact: float) -> Any:
         """This phase's admittance velocity [m/s]; the integrators run (not while the
@@ -229,7 +234,9 @@ class Seek(ContactPhase):
         if f_contact > min(threshold, 0.5 * ctl.f_des + 0.25):
             ctl.enter("press", tick)
             ctl.law.f_int = 0.0
-            ctl.phase_object("press").settled_since = tick  # type: ignore[attr-defined]
+            press = ctl.phase_object("press")
+            press.settled_since = tick  # type: ignore[attr-defined]
+            press.f_entry = min(max(f_contact, 0.0), ctl.f_des)  # type: ignore[attr-defined]
         elif travel > cfg.approach_offset + cfg.seek_distance:
             ctl.fail(
                 tick, f"seek: no contact within {cfg.seek_distance * 1e3:.0f} mm beyond "
@@ -246,6 +253,28 @@ class Press(ContactPhase):
 
     def __init__(self) -> None:
         self.settled_since = -1  # the tick since which the force stayed within tolerance
+        self.f_entry = 0.0  # N, the contact force when the seek touched
+
+    def ramping(self, ctl: Host, tick: int) -> bool:
+        rate = ctl.cfg.press_rate
+        return rate > 0.0 and ctl.elapsed(tick) * rate < ctl.f_des - self.f_entry
+
+    def force_setpoint(self, ctl: Host, s: TickData) -> float:
+        """The set-point rises from the touch's force to the task's at ``press_rate``."""
+        if not self.ramping(ctl, s.tick):
+            return ctl.f_des
+        return self.f_entry + ctl.elapsed(s.tick) * ctl.cfg.press_rate
+
+    def admittance(self, ctl: Host, s: TickData, terms: LawTerms, f_contact: float) -> Any:
+        """The admittance as in the trace, its speed capped at ``seek_speed`` (what the
+        force loop can stop) while the set-point rises."""
+        v_adm = super().admittance(ctl, s, terms, f_contact)
+        cap = ctl.cfg.seek_speed
+        if self.ramping(ctl, s.tick):
+            speed = float(np.linalg.norm(v_adm))
+            if speed > cap:
+                v_adm = v_adm * (cap / speed)
+        return v_adm
 
     def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
         cfg, tick = ctl.cfg, s.tick

@@ -4,7 +4,8 @@ The arm's bodies, joint placements, axes, limits and inertias are copied from th
 model of :mod:`common.kinematics`, so MuJoCo and Pinocchio share one kinematic description.
 
 Contact model (docs/design.md, simulation): elliptic friction cones with a high
-``impratio`` (a sliding contact is Coulomb's, |f_t| = mu |f_n|), a stiff contact, and a compliant probe tip: a light ball on a slide joint along
+``impratio`` (a sliding contact is Coulomb's, |f_t| = mu |f_n|), a stiff contact, and a
+compliant probe tip: a light ball on a slide joint along
 the probe axis with a spring and damper, like a real surface-finishing tool.
 """
 

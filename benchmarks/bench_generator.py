@@ -1,0 +1,75 @@
+"""The generator's scenarios (``common.generate``) on seeds nobody tuned for: the share that
+traces within every target, the refused (no reachable approach or path) and the failed,
+with the start pose each drew. In-process lockstep runs on a process pool.
+
+Seeds used while developing: 0-49 (the tests use 0-3); held out: 9000 onward.
+
+    python benchmarks/bench_generator.py [--first 9000] [--count 40] [--workers 2]
+
+Writes ``benchmarks/results/generator.json`` (machine, commit, date, command, every row).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.bench_builtins import commit, machine  # noqa: E402
+from benchmarks.bench_envelope import run_one, table, within_targets  # noqa: E402
+from common.generate import random_scenario_dict, start_pose  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results" / "generator.json"
+
+
+def job(seed: int) -> dict[str, Any]:
+    data = random_scenario_dict(seed)
+    how, _ = start_pose(data["workpiece"], seed)
+    wp = data["workpiece"]
+    label = f"{seed} {wp['kind']} {data['path']['kind']} start {how}"
+    row = run_one((label, data, []))
+    row.update(seed=seed, kind=wp["kind"], start=how, force=data["task"]["force"])
+    return row
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--first", type=int, default=9000)
+    ap.add_argument("--count", type=int, default=40)
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    seeds = list(range(args.first, args.first + args.count))
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.workers) as pool:
+        rows = list(pool.map(job, seeds))
+    ok = [r for r in rows if within_targets(r)]
+    refused = [r for r in rows if r.get("refused")]
+    failed = [r for r in rows if r.get("failure")]
+    traced = len(rows) - len(refused)
+    summary = (
+        f"{len(ok)} of {len(rows)} within every target ({len(ok) / len(rows):.0%}; "
+        f"{len(ok) / max(traced, 1):.0%} of the {traced} not refused), {len(refused)} refused, "
+        f"{len(failed)} failed; seeds {seeds[0]}-{seeds[-1]}, {time.perf_counter() - t0:.0f} s"
+    )
+    sys.stdout.write(table(rows, "generator") + "\n" + summary + "\n")
+    keep = ("label", "seed", "kind", "start", "force", "refused", "failure",
+            "lateral_error_rms_mm", "force_error_rms_n", "normal_error_rms_deg",
+            "no_contact_ticks", "coverage")  # fmt: skip
+    RESULTS.write_text(json.dumps({
+        "machine": machine(), "commit": commit(), "date": dt.date.today().isoformat(),
+        "command": " ".join(["python benchmarks/bench_generator.py", *sys.argv[1:]]),
+        "summary": summary, "rows": [{k: r.get(k) for k in keep} for r in rows],
+    }, indent=1) + "\n")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
