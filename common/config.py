@@ -387,7 +387,8 @@ class RobotConfig:
     workspace_margin: float = setting(
         0.1,
         "m",
-        "the workspace box: the nominal part's box and the start pose, grown by this",
+        "the workspace box: the nominal part's box, the start pose and the approach's "
+        "clearance plane, grown by this",
         lo=0.02,
         hi=2.0,
     )

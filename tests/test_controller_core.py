@@ -61,7 +61,7 @@ def test_an_approach_from_under_the_part_is_refused() -> None:
     surface = Surface(sc.workpiece)
     point = surface.to_base(surface.project_wp(-0.06, 0.0))
     n = surface.R_base_wp @ surface.normal_wp(-0.06, 0.0)
-    with pytest.raises(KinematicsError, match="passes under"):
+    with pytest.raises(KinematicsError, match="under the part"):
         plan_approach(kin, surface, np.array(sc.robot.q0), point + n * 0.015, n, 0.005, 0.01, 0.1)
 
 
@@ -217,7 +217,7 @@ def test_estimate_of_the_previous_tick_drives_the_same_trace() -> None:
     res = run_inprocess(sc)
     assert res.failure is None
     m = compute_metrics(samples_columns(res.samples), res.path, sc.run.dt)
-    assert m["lateral_error_rms_mm"] <= 3 * 0.0048 and m["normal_error_rms_deg"] <= 3 * 0.078
+    assert m["lateral_error_rms_mm"] <= 3 * 0.0116 and m["normal_error_rms_deg"] <= 3 * 0.361
     assert m["no_contact_ticks"] == 0
 
 

@@ -40,8 +40,9 @@ def test_the_readme_is_a_landing_page_with_the_two_commands_first() -> None:
 
 
 HISTORY = re.compile(
-    r"\bissue\s+\d+|\(issue\s+\d|this\s+stop|this\s+session|final\s+commit|this\s+machine"
-    r"|last\s+stop|previous\s+session|last\s+session|until\s+this\s+stop|earlier\s+session",
+    r"\bissue\s+\d+|\(issue\s+\d|this\s+stop|this\s+session|final\s+commit|final\s+code"
+    r"|this\s+machine|last\s+stop|previous\s+session|last\s+session|until\s+this\s+stop"
+    r"|earlier\s+session",
     re.IGNORECASE,
 )
 

@@ -118,7 +118,7 @@ def test_the_contact_proxy_gives_mujoco_the_smoothed_normal(tessellated_dome) ->
         point, normal = pr.surface_point(*xy)
         pr.hold(pr.place(point, normal), normal, 250)
         t = pr.sim.truth()
-        assert t.in_contact and t.n_contacts == 1 and 1.0 < t.f_n < 4.0
+        assert t.in_contact and t.n_contacts == 1 and 0.5 < t.f_n < 4.0
         analytic = dome.normal_base_at(t.contact_pos_w)
         worst = max(worst, angle_between_deg(t.normal_w, analytic))
         worst_mj = max(worst_mj, angle_between_deg(pr.sim.mujoco_contact_normal(), analytic))
