@@ -230,6 +230,24 @@ def test_turned_sine_part_is_approached_within_the_limits() -> None:
     assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98
 
 
+@pytest.mark.parametrize(
+    ("name", "force", "peak_measured"), [("plate_line", 20.0, 1.06), ("plate_line", 2.0, 1.17)]
+)
+def test_the_first_contact_does_not_overshoot(
+    name: str, force: float, peak_measured: float
+) -> None:
+    """The press ramps its set-point (controller.press_rate) with the admittance speed capped:
+    the peak normal force of seek and press within 20 % of the set force (measured 6 % at
+    20 N, 17 % at 2 N; a step gave 50 % at 20 N)."""
+    sc = load_scenario(name, [f"task.force={force}", "path.end=[-0.05, 0.0]"])
+    r = run_inprocess(sc)
+    assert r.failure is None, r.failure
+    cols = samples_columns(r.samples)
+    touch = np.isin(cols["phase"], ["seek", "press"])
+    peak = float(np.max(cols["f_n_true"][touch])) / force
+    assert peak <= min(1.2, 1.0 + 1.5 * (peak_measured - 1.0)), peak
+
+
 # --- reach ----------------------------------------------------------------------------------
 def _approach(sc: Scenario):  # type: ignore[no-untyped-def]
     path = PlannerCore(sc).path
