@@ -22,14 +22,22 @@ log = logging.getLogger(__name__)
 
 
 def fetch_path(session: zenoh.Session, key: str, timeout_s: float, stop: object) -> PathMsg:
-    """Ask the planner's queryable for the path until it answers or ``timeout_s`` passes."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not stop.is_set():
-        payload = query_bulk(session, key, timeout_s=2.0)
+    """Ask the planner's queryable for the path until it answers or ``timeout_s`` passes
+    (each query given 1 s; a slow start is logged, attempt by attempt)."""
+    t0 = time.monotonic()
+    attempts = 0
+    while time.monotonic() - t0 < timeout_s and not stop.is_set():
+        payload = query_bulk(session, key, timeout_s=1.0)
+        attempts += 1
         if payload is not None:
+            if attempts > 1:
+                log.info("path received after %d queries, %.1f s", attempts, time.monotonic() - t0)
             return PathMsg.decode(payload)
+        if attempts % 5 == 0:
+            log.warning("no path from the planner yet (%.1f s, %d queries)",
+                        time.monotonic() - t0, attempts)  # fmt: skip
         time.sleep(0.05)
-    raise ServiceError(f"no path from the planner on {key!r} within {timeout_s} s")
+    raise ServiceError(f"no path from the planner on {key!r} within {timeout_s:g} s")
 
 
 class ControllerNode(NodeBase):
@@ -49,6 +57,8 @@ class ControllerNode(NodeBase):
 
     def run(self) -> int:
         sc = self.cfg.scenario
+        # the launcher waits as for a start-up; fetch_path bounds the wait and names it
+        self.stage = "planning"
         path = fetch_path(self.session, self.keys.path, sc.run.lockstep_timeout, self.stop_event)
         self.core = core = ControllerCore.from_path(sc, path)
         log.info("trajectory received: %d points, %.3f s", len(path.s), path.duration)
