@@ -2,7 +2,9 @@
 traces within every target, the refused (no reachable approach or path) and the failed,
 with the start pose each drew. In-process lockstep runs on a process pool.
 
-Seeds used while developing: 0-49 (the tests use 0-3); held out: 9000 onward.
+Seeds used while developing: 0-49 (the tests use 0-3), and 9006 and 9039 of the held-out
+range, whose failures became tests (an approach out of the workspace box, a retract short);
+held out: the rest from 9000 onward.
 
     python benchmarks/bench_generator.py [--first 9000] [--count 40] [--workers 2]
 

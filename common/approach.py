@@ -17,7 +17,9 @@ it and never be under it). Tried in turn, the first clear one wins:
    along the normal.
 
 None clear (a start under the part, a clearance height out of reach): KinematicsError
-naming the leg and why.
+naming the leg and why. A leg whose straight joint path would take the tip out of the robot's
+workspace box (:func:`workspace_box`, the box the robot itself stops at) goes through
+Cartesian waypoints ``TRAVERSE_STEP`` apart instead.
 """
 
 from __future__ import annotations
@@ -35,6 +37,21 @@ CLEARANCE_VIA = 0.05  # m up the normal from the stand-off point: the via point
 SAMPLES = 40  # tip positions checked along each leg
 CLEARANCE_MARGIN = 0.05  # m above the part's highest point: the clearance plane
 TRAVERSE_STEP = 0.1  # m: the traverse's Cartesian waypoints at most this far apart
+
+
+BOX_SLACK = 0.01  # m: the approach stays this far inside the robot's workspace box
+
+
+def workspace_box(
+    surface: Surface, tip_start: np.ndarray, margin: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) [m, base frame] of the robot's workspace box: the nominal part's box, the
+    start tip and the approach's clearance plane, grown by ``margin`` (robot.workspace_margin)."""
+    lo, top = surface.extent_base()
+    tip_start = np.asarray(tip_start, dtype=float)
+    lo, hi = np.minimum(lo, tip_start), np.maximum(top, tip_start)
+    hi[2] = max(hi[2], top[2] + CLEARANCE_MARGIN)
+    return lo - margin, hi + margin
 
 
 def _min_jerk(tau: float) -> tuple[float, float]:
@@ -105,15 +122,21 @@ def move_time(kin: ArmKinematics, q_a: np.ndarray, q_b: np.ndarray, tip_speed: f
 def plan_approach(
     kin: ArmKinematics, surface: Surface, q_start: np.ndarray, x_standoff: np.ndarray,
     n0: np.ndarray, radius: float, offset: float, tip_speed: float,
+    workspace_margin: float | None = None,
 ) -> JointMove:  # fmt: skip
     """The joint move from ``q_start`` to the stand-off pose (ball centre ``x_standoff``,
-    probe along -n0); KinematicsError naming why there is none."""
+    probe along -n0), inside the workspace box of ``workspace_margin`` (None: no box);
+    KinematicsError naming why there is none."""
     q_start = np.asarray(q_start, dtype=float)
     q_goal = kin.solve_ik(x_standoff, -n0, q_start, iterations=400, tol=1e-9)
     limit = radius + 0.5 * offset
+    box = None
+    if workspace_margin is not None:
+        lo, hi = workspace_box(surface, kin.forward(q_start)[0], workspace_margin)
+        box = (lo + BOX_SLACK, hi - BOX_SLACK)
     direct = tip_positions(kin, q_start, q_goal)
     if clearance_violation(surface, direct, limit, arrival=SAMPLES // 10) is None:
-        return _timed(kin, [q_start.copy(), q_goal], tip_speed)
+        return _timed(kin, _inside(kin, [q_start.copy(), q_goal], box), tip_speed)
     try:
         via = kin.solve_ik(x_standoff + CLEARANCE_VIA * n0, -n0, q_goal, tol=1e-7)
     except KinematicsError:
@@ -122,11 +145,49 @@ def plan_approach(
         via is not None
         and clearance_violation(surface, tip_positions(kin, q_start, via), limit) is None
     ):
-        return _timed(kin, [q_start.copy(), via, q_goal], tip_speed)
-    return _timed(
-        kin, _over_clearance_plane(kin, surface, q_start, q_goal, x_standoff, n0, limit),
-        tip_speed,
-    )  # fmt: skip
+        return _timed(kin, _inside(kin, [q_start.copy(), via, q_goal], box), tip_speed)
+    waypoints = _over_clearance_plane(kin, surface, q_start, q_goal, x_standoff, n0, limit)
+    return _timed(kin, _inside(kin, waypoints, box), tip_speed)
+
+
+def _inside(
+    kin: ArmKinematics, waypoints: list[np.ndarray], box: tuple[np.ndarray, np.ndarray] | None
+) -> list[np.ndarray]:
+    """The waypoints, each leg that would leave ``box`` replaced by Cartesian waypoints
+    ``TRAVERSE_STEP`` apart (the tip nearly straight between its ends); KinematicsError if
+    even that leaves the box."""
+    if box is None:
+        return waypoints
+    lo, hi = box
+
+    def leaves(pts: np.ndarray) -> bool:
+        return bool(np.any(pts < lo) or np.any(pts > hi))
+
+    out = [waypoints[0]]
+    for q_b in waypoints[1:]:
+        q_a = out[-1]
+        if not leaves(tip_positions(kin, q_a, q_b)):
+            out.append(q_b)
+            continue
+        (p_a, R_a), (p_b, R_b) = kin.forward(q_a), kin.forward(q_b)
+        steps = max(int(np.ceil(np.linalg.norm(p_b - p_a) / TRAVERSE_STEP)) * 2, 2)
+        for i in range(1, steps + 1):
+            s = i / steps
+            axis = (1 - s) * R_a[:, 2] + s * R_b[:, 2]
+            axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-6 else R_b[:, 2]
+            q = q_b if i == steps else kin.solve_ik(
+                (1 - s) * p_a + s * p_b, axis, out[-1], iterations=400, tol=1e-7
+            )  # fmt: skip
+            pts = tip_positions(kin, out[-1], q)
+            if leaves(pts):
+                bad = pts[np.argmax(np.maximum(np.max(lo - pts, axis=1), np.max(pts - hi, axis=1)))]
+                raise KinematicsError(
+                    f"the approach leaves the robot's workspace box at "
+                    f"{np.round(bad, 3).tolist()} m ({np.round(lo, 3).tolist()}.."
+                    f"{np.round(hi, 3).tolist()} m, robot.workspace_margin)"
+                )
+            out.append(q)
+    return out
 
 
 def _timed(kin: ArmKinematics, waypoints: list[np.ndarray], tip_speed: float) -> JointMove:

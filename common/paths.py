@@ -283,7 +283,7 @@ class PlannedPath:
         try:
             move = plan_approach(
                 kin, self.surface, q, standoff, self.normals[0], r, ctl.approach_offset,
-                ctl.approach_speed,
+                ctl.approach_speed, scenario.robot.workspace_margin,
             )  # fmt: skip
         except KinematicsError as exc:
             if "did not converge" in str(exc):

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from common import generate
-from common.approach import CLEARANCE_MARGIN, plan_approach
+from common.approach import CLEARANCE_MARGIN, plan_approach, workspace_box
 from common.config import (
     RobotConfig,
     Scenario,
@@ -256,7 +256,7 @@ def _approach(sc: Scenario):  # type: ignore[no-untyped-def]
     standoff = path.points[0] + path.normals[0] * (r + ctl.approach_offset)
     move = plan_approach(
         kin, path.surface, np.array(sc.robot.q0), standoff, path.normals[0], r,
-        ctl.approach_offset, ctl.approach_speed,
+        ctl.approach_offset, ctl.approach_speed, sc.robot.workspace_margin,
     )  # fmt: skip
     return kin, path, move
 
@@ -279,6 +279,29 @@ def test_a_part_above_the_start_is_reached_over_a_clearance_plane() -> None:
         w = path.surface.to_wp(p)
         if path.surface.contains_xy(w[0], w[1]):
             assert w[2] - path.surface.height(w[0], w[1]) > sc.probe.radius
+    m, failure = _metrics(sc)
+    assert failure is None, failure
+    assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98
+
+
+def test_the_approach_stays_inside_the_robot_s_workspace_box() -> None:
+    """A tilted cylinder low beside the start (generator seed 9006): the straight joint
+    move to it swung the tip 100 mm up, out of the robot's workspace box, and the robot
+    stopped the run; the approach goes through Cartesian waypoints instead, inside the box
+    the robot itself enforces, and the run traces."""
+    sc = load_scenario(
+        "cylinder_cross",
+        ["workpiece.radius=0.0883", "workpiece.length=0.2655",
+         "workpiece.rpy=[-0.0185, -0.2995, -0.5663]",
+         "workpiece.position=[0.3806, -0.1813, 0.0286]",
+         "path.start=[-0.0198, -0.01682]", "path.end=[-0.0434, 0.02309]"],
+    )  # fmt: skip
+    kin, path, move = _approach(sc)
+    lo, hi = workspace_box(path.surface, kin.forward(np.array(sc.robot.q0))[0],
+                           sc.robot.workspace_margin)  # fmt: skip
+    for t in np.linspace(0.0, move.duration, 600):
+        p, _ = kin.forward(move.at(float(t))[0])
+        assert np.all(p >= lo) and np.all(p <= hi), (t, p, lo, hi)
     m, failure = _metrics(sc)
     assert failure is None, failure
     assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98

@@ -100,6 +100,7 @@ class ControllerCore:
         self.f_des = scenario.task.force
         self.normal_source = scenario.task.normal_source
         self.q0 = np.asarray(scenario.robot.q0, dtype=float)
+        self.workspace_margin = scenario.robot.workspace_margin  # m: the robot's own box
         self.x0 = np.asarray(start_point, dtype=float)
         self.n0 = np.asarray(start_normal, dtype=float) / norm3(start_normal)
         self.x_standoff = self.x0 + self.n0 * (self.radius + cfg.approach_offset)  # eq. 8

@@ -65,6 +65,7 @@ class Host(Protocol):
     tool: ToolModel
     surface: Surface
     x_standoff: np.ndarray
+    workspace_margin: float
     n0: np.ndarray
     radius: float
     f_des: float
@@ -124,6 +125,7 @@ class Approach(Phase):
             move = plan_approach(
                 ctl.kin, ctl.surface, np.asarray(q, dtype=float), ctl.x_standoff, ctl.n0,
                 ctl.radius, ctl.cfg.approach_offset, ctl.cfg.approach_speed,
+                ctl.workspace_margin,
             )  # fmt: skip
         except KinematicsError as exc:
             self.plan_error = str(exc)

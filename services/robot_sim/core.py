@@ -14,7 +14,7 @@ from collections import deque
 import mujoco
 import numpy as np
 
-from common.approach import CLEARANCE_MARGIN
+from common.approach import workspace_box
 from common.config import Scenario
 from common.errors import ConfigError
 from common.geometry import matrix_to_quat_wxyz
@@ -49,11 +49,9 @@ class ActuatorGuard:
     def __init__(self, scenario: Scenario, tip_start_w: np.ndarray) -> None:
         rc = scenario.robot
         self.max_force = rc.force_limit(scenario.task.force)  # above the controller's own
-        lo, top = Surface(scenario.workpiece).extent_base()
-        lo, hi = np.minimum(lo, tip_start_w), np.maximum(top, tip_start_w)
-        hi[2] = max(hi[2], top[2] + CLEARANCE_MARGIN)  # the approach's clearance plane
-        self.box_lo = lo - rc.workspace_margin
-        self.box_hi = hi + rc.workspace_margin
+        self.box_lo, self.box_hi = workspace_box(
+            Surface(scenario.workpiece), tip_start_w, rc.workspace_margin
+        )
         self._a = scenario.run.dt / (FORCE_TAU + scenario.run.dt)
         self._f_lp = 0.0
 
