@@ -7,6 +7,7 @@ range, whose failures became tests (an approach out of the workspace box, a retr
 held out: the rest from 9000 onward.
 
     python benchmarks/bench_generator.py [--first 9000] [--count 40] [--workers 2]
+                                         [--set KEY=VALUE ...] [--out FILE]
 
 Writes ``benchmarks/results/generator.json`` (machine, commit, date, command, every row).
 """
@@ -32,12 +33,13 @@ from common.generate import random_scenario_dict, start_pose  # noqa: E402
 RESULTS = ROOT / "benchmarks" / "results" / "generator.json"
 
 
-def job(seed: int) -> dict[str, Any]:
+def job(args: tuple[int, list[str]]) -> dict[str, Any]:
+    seed, overrides = args
     data = random_scenario_dict(seed)
     how, _ = start_pose(data["workpiece"], seed)
     wp = data["workpiece"]
     label = f"{seed} {wp['kind']} {data['path']['kind']} start {how}"
-    row = run_one((label, data, []))
+    row = run_one((label, data, overrides))
     row.update(seed=seed, kind=wp["kind"], start=how, force=data["task"]["force"])
     return row
 
@@ -47,11 +49,13 @@ def main() -> int:
     ap.add_argument("--first", type=int, default=9000)
     ap.add_argument("--count", type=int, default=40)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], help="KEY=VALUE on every scenario")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="the JSON written")
     args = ap.parse_args()
     seeds = list(range(args.first, args.first + args.count))
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(job, seeds))
+        rows = list(pool.map(job, [(seed, args.set) for seed in seeds]))
     ok = [r for r in rows if within_targets(r)]
     refused = [r for r in rows if r.get("refused")]
     failed = [r for r in rows if r.get("failure")]
@@ -65,7 +69,7 @@ def main() -> int:
     keep = ("label", "seed", "kind", "start", "force", "refused", "failure",
             "lateral_error_rms_mm", "force_error_rms_n", "normal_error_rms_deg",
             "no_contact_ticks", "coverage")  # fmt: skip
-    RESULTS.write_text(json.dumps({
+    args.out.write_text(json.dumps({
         "machine": machine(), "commit": commit(), "date": dt.date.today().isoformat(),
         "command": " ".join(["python benchmarks/bench_generator.py", *sys.argv[1:]]),
         "summary": summary, "rows": [{k: r.get(k) for k in keep} for r in rows],

@@ -602,7 +602,12 @@ class EstimatorConfig:
         0.3, "s", "model: low-pass of the deviation from the nominal", lo=0.0, hi=10.0
     )
     fit_memory: float = setting(
-        3.0, "s", "fit: memory of the part's pose-error fit", lo=0.0, hi=600.0
+        0.5,
+        "s",
+        "fit: memory of the part's pose-error fit (chosen on the generator's development "
+        "seeds 0-39: 3 s 32 % within every target, 1 s 40 %, 0.5 s 45 %, 0.25 s 45 %)",
+        lo=0.0,
+        hi=600.0,
     )
     fit_position_sigma: float = setting(
         5e-5, "m", "fit: noise of one contact point's height", lo=1e-7, hi=0.01

@@ -307,6 +307,17 @@ def test_the_approach_stays_inside_the_robot_s_workspace_box() -> None:
     assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98
 
 
+def test_a_trace_the_arm_cannot_finish_fails_naming_the_joint() -> None:
+    """Generator seed 9039 (a plate turned 1.5 rad and tilted, the path near its edge): the
+    planner's reach check passes, but following the path the arm reaches a joint limit and
+    the trace's clock runs out with the probe 8 mm short. That is a failure named so, not a
+    trace that ends well and a retract that fails (as it read before)."""
+    sc = random_scenario(9039)
+    _, failure = _metrics(sc)
+    assert failure is not None and "short of the path's end" in failure, failure
+    assert "from its limit" in failure, failure
+
+
 def test_a_start_under_the_part_is_refused_naming_why() -> None:
     with pytest.raises(PathError, match=r"starts \d+ mm under the part's surface"):
         PlannerCore(load_scenario("plate_line", ["workpiece.position=[0.55, 0.0, 0.25]"]))

@@ -40,6 +40,8 @@ from services.controller.state import ControllerState, TickData
 JOINT_TRACK_GAIN = 10.0  # 1/s, joint-space moves: feedback on the reference
 CONTACT_FILTER_TAU = 0.01  # s, low-pass of the normal force for the contact test
 RETRACT_TOLERANCE = 5e-4  # m
+# m: the contact point this near the path's end, along the surface, when the trace's clock ends
+TRACE_END_TOLERANCE = 2e-3
 ZERO3 = np.zeros(3)
 
 
@@ -309,6 +311,14 @@ class Trace(ContactPhase):
     def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
         tick, sp = s.tick, s.sp
         if sp is not None and sp.done:
+            gap = ctl.reference.end_point - s.x_cnt_hat
+            short = float(norm3(gap - float(np.dot(gap, s.n)) * s.n))  # along the surface
+            if short > TRACE_END_TOLERANCE:  # the clock ran out with the probe behind
+                ctl.fail(
+                    tick, f"trace: the probe ended {short * 1e3:.1f} mm short of the path's "
+                    f"end ({ctl.joint_at_limit(s.q)})", s.x_ee, s.n,
+                )  # fmt: skip
+                return
             ctl.st.retract_from = s.x_ee.copy()
             ctl.st.retract_normal = np.asarray(s.n, dtype=float).copy()
             ctl.enter("retract", tick)
@@ -345,7 +355,8 @@ class Retract(Away):
             ctl.enter("failed" if st.fault else "done", tick)
         elif ctl.elapsed(tick) > cfg.retract_time_max:
             st.fault = (st.fault + "; " if st.fault else "") + (
-                f"retract: {norm3(e) * 1e3:.1f} mm short after {cfg.retract_time_max:.1f} s"
+                f"retract: {norm3(e) * 1e3:.1f} mm short after {cfg.retract_time_max:.1f} s "
+                f"({ctl.joint_at_limit(s.q)})"
             )
             ctl.enter("failed", tick)
         return Motion(None, v_des, v_des)

@@ -22,6 +22,7 @@ class TraceReference:
         self.dt_c = dt if dt_c is None else dt_c
         self.trajectory: Trajectory | None = None
         self.time_debt_ticks = 0.0  # trace ticks the clock was held back (arm behind)
+        self.end_point = np.zeros(3)  # m, the path's last point (set by follow)
         self.last_tick = -1
         self.omega_ff = np.zeros(3)  # rad/s, the nominal normal's turn rate (feed-forward)
         self._traj_time: float | None = None  # s into the trajectory of this tick's setpoint
@@ -31,6 +32,7 @@ class TraceReference:
     def follow(self, path: PathMsg) -> None:
         """Interpolate ``path`` (the controller then needs no per-tick setpoint messages)."""
         self.trajectory = Trajectory(path, self.dt)
+        self.end_point = np.asarray(path.points[-1], dtype=float).copy()
         v_top = float(np.max(path.v)) if len(path.v) else 0.0
         if v_top > 0:
             self._align_half_t = 0.5 * self.cfg.align_window / v_top
