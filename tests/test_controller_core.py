@@ -217,7 +217,7 @@ def test_estimate_of_the_previous_tick_drives_the_same_trace() -> None:
     res = run_inprocess(sc)
     assert res.failure is None
     m = compute_metrics(samples_columns(res.samples), res.path, sc.run.dt)
-    assert m["lateral_error_rms_mm"] <= 3 * 0.0116 and m["normal_error_rms_deg"] <= 3 * 0.361
+    assert m["lateral_error_rms_mm"] <= 3 * 0.0112 and m["normal_error_rms_deg"] <= 3 * 0.271
     assert m["no_contact_ticks"] == 0
 
 

@@ -127,9 +127,9 @@ def test_a_sine_surface_asked_for_100_mm_s_keeps_contact_in_process() -> None:
 # 2026-12-18); bounds 3x, never past the targets (0.1 mm, 0.05 N, 1 deg, no tick without
 # contact, coverage >= 0.98)
 PARTS_MEASURED = {
-    "blade_line": (0.0158, 0.0091, 0.251, 1.11),
-    "fillet_cross": (0.0083, 0.0271, 0.675, 4.68),
-    "panel_raster": (0.0245, 0.0081, 0.331, 1.93),
+    "blade_line": (0.0226, 0.0100, 0.310, 1.48),
+    "fillet_cross": (0.0082, 0.0275, 0.663, 4.71),
+    "panel_raster": (0.0113, 0.0086, 0.155, 1.17),
 }
 
 
@@ -147,21 +147,17 @@ def test_example_cad_parts_meet_the_targets(name: str) -> None:
 
 def test_a_tessellated_dome_traces_like_the_analytic_one(tessellated_dome) -> None:
     """dome_arc on the dome tessellated at 0.5 mm (313,640 triangles) against the analytic
-    dome, same seed. The force within 10 % (measured 0.0099 vs 0.0101 N); with friction as
-    set the facets' proxy contact adds a little of its own: lateral 0.024 vs 0.012 mm, normal
-    0.47 vs 0.36 deg, alignment 0.38 vs 0.18 deg RMS (with MuJoCo's softer friction all
-    within 10 %), bounds 3x the measured excess; the worst sample's normal error is the
-    trace's start (analytic 2.21 deg, mesh 0.95)."""
+    dome, same seed: every RMS metric within 10 % (and a little: 2 um, 0.03 deg), the mesh
+    pipeline adds no error of its own (measured: lateral 0.0103 vs 0.0112 mm, force 0.0096
+    vs 0.0101 N, normal 0.222 vs 0.271 deg, alignment 0.130 vs 0.121 deg). The worst
+    sample's normal error is the trace's start (analytic 1.75 deg, mesh 0.91), bound 3x."""
     part = f"workpiece.file={tessellated_dome(0.0005)}"
     mesh = metrics(run_scenario("dome_arc", "workpiece.kind=mesh", part, inprocess=True))
     ana = metrics(run_scenario("dome_arc", inprocess=True))
-    assert (
-        abs(mesh["force_error_rms_n"] - ana["force_error_rms_n"]) <= 0.1 * ana["force_error_rms_n"]
-    )
-    for key, excess in (("lateral_error_rms_mm", 0.012), ("normal_error_rms_deg", 0.11),
-                        ("alignment_rms_deg", 0.20)):  # fmt: skip
-        assert mesh[key] <= ana[key] + 3 * excess, (key, mesh, ana)
-    assert mesh["normal_error_max_deg"] <= 3 * 2.21, mesh
+    for key, floor in (("lateral_error_rms_mm", 0.002), ("force_error_rms_n", 0.002),
+                       ("normal_error_rms_deg", 0.03), ("alignment_rms_deg", 0.03)):  # fmt: skip
+        assert mesh[key] <= 1.1 * ana[key] + floor, (key, mesh, ana)
+    assert mesh["normal_error_max_deg"] <= 3 * 1.75, mesh
     assert mesh["no_contact_ticks"] == 0 and mesh["status"] == "ok"
 
 

@@ -371,9 +371,8 @@ def test_matrix_to_rpy_inverts_rpy_to_matrix() -> None:
 # --- estimation and the baselines -----------------------------------------------------------
 def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None:
     """dome_real: 2 deg turned, 2 mm high, 0.1 N noise, 1 N bias, drift, 500 Hz, 2 ms delay,
-    1 % loss. Measured: lateral 0.044 mm, force 0.037 N, normal 0.69 deg, probe alignment
-    0.86 deg; nominal normal 2.05 deg (2.97x; 4.0x with MuJoCo's softer friction, which let
-    the press's tangential load creep away)."""
+    1 % loss. Measured: lateral 0.038 mm, force 0.036 N, normal 0.58 deg, probe alignment
+    0.78 deg; nominal normal 2.05 deg (3.5x)."""
     sc = load_scenario("dome_real")
     est, f0 = _metrics(sc)
     assert f0 is None
@@ -383,12 +382,12 @@ def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None
     assert est["no_contact_ticks"] == 0 and est["coverage"] >= 0.98
     assert est["alignment_rms_deg"] <= 2.5
     nominal, _ = _metrics(load_scenario("dome_real", ["task.normal_source=nominal"]))
-    assert nominal["normal_error_rms_deg"] >= 2.5 * est["normal_error_rms_deg"]
+    assert nominal["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
 
 
 def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
     """plate_real (tilted 2 deg, drifting sensor): the traced contact points pin the plane,
-    so the normal no longer rests on the drifting force. Measured: fit 0.18 deg (0.087 with
+    so the normal no longer rests on the drifting force. Measured: fit 0.26 deg (0.087 with
     MuJoCo's softer friction), nominal 1.97 deg."""
     fit, f0 = _metrics(load_scenario("plate_real"))
     model, f1 = _metrics(load_scenario("plate_real", ["estimator.method=model"]))
@@ -432,10 +431,10 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 # on CAD mesh parts): lateral [mm], force [N] and normal [deg] error RMS, measured by
 # `python benchmarks/bench_generator.py --first 0 --count 4` (2026-12-18)
 GENERATED_MEASURED = {
-    0: (0.0181, 0.0303, 0.296),
-    1: (0.0313, 0.0406, 0.483),
-    2: (0.1285, 0.0921, 2.163),
-    3: (0.0944, 0.0476, 2.205),
+    0: (0.0258, 0.0308, 0.419),
+    1: (0.0276, 0.0417, 0.468),
+    2: (0.1258, 0.0905, 2.110),
+    3: (0.0944, 0.0444, 1.821),
 }
 
 
@@ -443,7 +442,7 @@ GENERATED_MEASURED = {
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
     Seeds 2 and 3 (mesh parts: a sine path at 39 mm/s across the fillet, a line over it)
-    miss the normal target (2.2 deg) and seed 2 the lateral and force ones too, with the
+    miss the normal target (2.1, 1.8 deg) and seed 2 the lateral and force ones too, with the
     friction simulated as set (Coulomb's, static friction holding what the press left
     tangentially), see docs/results.md; benchmarks/bench_generator.py runs the held-out
     seeds and reports every miss."""

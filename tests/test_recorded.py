@@ -282,7 +282,7 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
     sensor, epoch stamps), with the scenario it was recorded with: the controller status is
     derived from the log (services/replay/foreign.py) and the estimator, its own process,
     converges to the normal. Measured against the recorded truth over the recorded trace:
-    normal error RMS 4.0 deg, max 7.4, over the last fifth 0.086 deg (live: 0.45 deg RMS).
+    normal error RMS 3.9 deg, max 7.3, over the last fifth 0.038 deg (live: 0.45 deg RMS).
     The miss is the derived press: a log has no phases, so the press runs on until the slip
     is sustained, through the start's stick, where the friction at the cone's edge tilts the
     force up to atan(mu) and the pose fit starts 7 deg off (with MuJoCo's softer friction the
@@ -315,10 +315,10 @@ def test_replay_of_another_tools_joint_and_wrench_log(recorded: Path, tmp_path: 
         if t is not None and st is not None and st.phase == "trace" and t.in_contact:
             ang.append(np.degrees(np.arccos(np.clip(row[1:4] @ t.normal_w, -1.0, 1.0))))
     assert len(ang) > 250  # the trace's control periods
-    assert np.sqrt(np.mean(np.square(ang))) <= 1.5 * 4.02
-    assert np.max(ang) <= 1.5 * 7.44
+    assert np.sqrt(np.mean(np.square(ang))) <= 1.5 * 3.89
+    assert np.max(ang) <= 1.5 * 7.33
     tail = np.asarray(ang[-len(ang) // 5 :])
-    assert np.sqrt(np.mean(np.square(tail))) <= 3 * 0.086
+    assert np.sqrt(np.mean(np.square(tail))) <= 3 * 0.038
     # the same log as a rosbag2 folder (sqlite3): the same estimates, to the byte
     bag = tmp_path / "bag"
     _rosbag2(recorded, bag)
