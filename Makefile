@@ -49,6 +49,8 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_builtins.py
 	$(PY) benchmarks/bench_rates.py
+	$(PY) benchmarks/bench_friction.py
+	$(PY) benchmarks/bench_generator.py
 	$(PY) benchmarks/bench_sim.py
 	$(PY) benchmarks/bench_parts.py
 	$(PY) benchmarks/bench_loop.py
