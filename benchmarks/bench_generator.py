@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_builtins import commit, machine  # noqa: E402
 from benchmarks.bench_envelope import run_one, table, within_targets  # noqa: E402
-from common.generate import random_scenario_dict, start_pose  # noqa: E402
+from common.generate import random_scenario_dict, shape_error, start_pose  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "generator.json"
 
@@ -37,10 +37,12 @@ def job(args: tuple[int, list[str]]) -> dict[str, Any]:
     seed, overrides = args
     data = random_scenario_dict(seed)
     how, _ = start_pose(data["workpiece"], seed)
+    shape, _ = shape_error(data["workpiece"], seed)
     wp = data["workpiece"]
     label = f"{seed} {wp['kind']} {data['path']['kind']} start {how}"
+    label += f", {shape}" if shape else ""
     row = run_one((label, data, overrides))
-    row.update(seed=seed, kind=wp["kind"], start=how, force=data["task"]["force"])
+    row.update(seed=seed, kind=wp["kind"], start=how, shape=shape, force=data["task"]["force"])
     return row
 
 
@@ -60,13 +62,17 @@ def main() -> int:
     refused = [r for r in rows if r.get("refused")]
     failed = [r for r in rows if r.get("failure")]
     traced = len(rows) - len(refused)
+    shaped = [r for r in rows if r["shape"] and not r.get("refused")]
+    shaped_ok = [r for r in shaped if within_targets(r)]
     summary = (
         f"{len(ok)} of {len(rows)} within every target ({len(ok) / len(rows):.0%}; "
         f"{len(ok) / max(traced, 1):.0%} of the {traced} not refused), {len(refused)} refused, "
-        f"{len(failed)} failed; seeds {seeds[0]}-{seeds[-1]}, {time.perf_counter() - t0:.0f} s"
+        f"{len(failed)} failed; of them another shape than the CAD: {len(shaped_ok)} of "
+        f"{len(shaped)} within every target; seeds {seeds[0]}-{seeds[-1]}, "
+        f"{time.perf_counter() - t0:.0f} s"
     )
     sys.stdout.write(table(rows, "generator") + "\n" + summary + "\n")
-    keep = ("label", "seed", "kind", "start", "force", "refused", "failure",
+    keep = ("label", "seed", "kind", "start", "shape", "force", "refused", "failure",
             "lateral_error_rms_mm", "force_error_rms_n", "normal_error_rms_deg",
             "no_contact_ticks", "coverage")  # fmt: skip
     args.out.write_text(json.dumps({

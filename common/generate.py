@@ -6,10 +6,12 @@ it (line, polyline or sinusoid, 40-150 mm), speed, force, friction, and a realis
 delay and loss, and the real part moved and turned from its nominal pose. It returns the
 raw scenario table (TOML-ready), validated by the same loader as any scenario file; a drawn
 path the arm cannot reach is not filtered out here: the planner refuses it (exit 2), which
-is part of what the generator tests. The start pose (robot.q0) is drawn from its own stream
-(the rest of a seed's scenario does not depend on it): 80 mm above the part as a user sets it
-for a new part, the default start, Franka's ready pose, or beside the part at any height from
-below its top to above it (the approach rises over a clearance plane where it must).
+is part of what the generator tests. Two draws have their own streams (the rest of a seed's
+scenario does not depend on them): the real part's shape error, for half the seeds another
+shape than its CAD (:func:`shape_error`), and the start pose (robot.q0): 80 mm above the part
+as a user sets it for a new part, the default start, Franka's ready pose, or beside the part
+at any height from below its top to above it (the approach rises over a clearance plane
+where it must).
 """
 
 from __future__ import annotations
@@ -157,6 +159,38 @@ def start_above(workpiece: dict[str, Any], height: float = 0.08) -> list[float] 
 
 
 FRANKA_READY = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)  # rad: Franka's ready pose
+SHAPE_SHARE = 0.5  # of the seeds whose real part differs in shape from its CAD
+
+
+def shape_error(workpiece: dict[str, Any], seed: int) -> tuple[str, dict[str, Any]]:
+    """(what, [world] keys) of a seed's shape error, from its own stream: for half the seeds
+    the real part is another shape than its CAD (a dome 10 % wider or 15 % higher or flatter,
+    a cylinder's radius within 3 %, a sine 12 % higher or lower and 5 % longer or shorter, a
+    flat plate warped as a sine of 0.5-2 mm over 100-300 mm); ("", {}) for the rest and for
+    mesh parts (their real mesh is their CAD)."""
+    rng = np.random.default_rng([seed, 0x5A4E])
+    if rng.uniform() >= SHAPE_SHARE or workpiece["kind"] == "mesh":
+        return "", {}
+    kind = workpiece["kind"]
+    if kind == "dome":
+        r = workpiece["radius"] * rng.uniform(0.9, 1.1)
+        h = min(workpiece["height"] * rng.uniform(0.85, 1.15), 0.95 * r)
+        return "dome reshaped", {"radius": round(r, 5), "height": round(h, 5)}
+    if kind == "cylinder":
+        return "cylinder radius", {
+            "radius": round(workpiece["radius"] * rng.uniform(0.97, 1.03), 5)
+        }
+    if kind == "sine":
+        return "sine reshaped", {
+            "amplitude": round(workpiece["amplitude"] * rng.uniform(0.88, 1.12), 6),
+            "wavelength": round(workpiece["wavelength"] * rng.uniform(0.95, 1.05), 5),
+        }  # fmt: skip
+    return "plate warped", {
+        "kind": "sine", "amplitude": round(rng.uniform(0.0005, 0.002), 6),
+        "wavelength": round(rng.uniform(0.1, 0.3), 4),
+    }  # fmt: skip
+
+
 START_KINDS = ("above", "default", "ready", "beside")
 
 
@@ -204,6 +238,7 @@ def random_scenario_dict(seed: int) -> dict[str, Any]:
         "task": {"force": round(rng.uniform(1.0, 5.0), 2)},
     }
     data.update(realistic_cell(rng, workpiece))
+    data["world"].update(shape_error(workpiece, seed)[1])
     _, q0 = start_pose(workpiece, seed)
     if q0 is not None:
         data["robot"]["q0"] = q0

@@ -415,6 +415,31 @@ def test_generator_is_seeded_and_valid() -> None:
         assert sc.sensor.noise >= 0.05 and max(map(abs, sc.sensor.bias[:3])) <= 1.0
 
 
+def test_generator_draws_real_parts_of_another_shape_and_starts_of_every_kind() -> None:
+    """About half the seeds simulate another shape than the CAD the planner and controller
+    are told (each kind's way; a plate warped as a sine), from streams of their own: the
+    rest of a seed's scenario is the same with or without them."""
+    shapes, starts = set(), set()
+    for s in range(80):
+        data = random_scenario_dict(s)
+        what, keys = generate.shape_error(data["workpiece"], s)
+        starts.add(generate.start_pose(data["workpiece"], s)[0])
+        sc = random_scenario(s)
+        nominal, real = sc.workpiece, sc.world_workpiece
+        if not what:
+            assert (real.kind, real.params) == (nominal.kind, nominal.params)
+            continue
+        shapes.add(what)
+        if what == "plate warped":
+            assert nominal.kind == "plane" and real.kind == "sine"
+            assert 0.0005 <= real.params.amplitude <= 0.002
+        else:
+            assert real.kind == nominal.kind and real.params != nominal.params
+        assert data["path"] == random_scenario_dict(s)["path"]
+    assert shapes == {"dome reshaped", "cylinder radius", "sine reshaped", "plate warped"}
+    assert starts == set(generate.START_KINDS)
+
+
 def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
     """What ``forcetrace generate`` writes loads back as the same scenario (it once wrote
     ``np.float64(...)`` into [world], which no TOML reader takes), and so does the
