@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_builtins import commit, machine  # noqa: E402
-from tests.helpers import sliding_friction  # noqa: E402
+from forcetrace.rig import sliding_friction  # noqa: E402
 
 MUS = (0.1, 0.3, 0.5, 0.8)
 FORCES = (1.0, 5.0, 20.0)  # N

@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 from common.keys import Keys  # noqa: E402
 from common.messages import JointVelocityCommand, RobotState, now_ns  # noqa: E402
 from common.transport import ZenohArgs, free_port, open_session  # noqa: E402
-from tests.helpers import Presser, scenario_for  # noqa: E402
+from forcetrace.rig import Presser, scenario_for  # noqa: E402
 
 POINTS = {
     "plane": (-0.02, 0.0),
