@@ -37,8 +37,6 @@ CLEARANCE_VIA = 0.05  # m up the normal from the stand-off point: the via point
 SAMPLES = 40  # tip positions checked along each leg
 CLEARANCE_MARGIN = 0.05  # m above the part's highest point: the clearance plane
 TRAVERSE_STEP = 0.1  # m: the traverse's Cartesian waypoints at most this far apart
-
-
 BOX_SLACK = 0.01  # m: the approach stays this far inside the robot's workspace box
 
 
@@ -52,6 +50,14 @@ def workspace_box(
     lo, hi = np.minimum(lo, tip_start), np.maximum(top, tip_start)
     hi[2] = max(hi[2], top[2] + CLEARANCE_MARGIN)
     return lo - margin, hi + margin
+
+
+def _blend_axis(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """The probe axis a share ``s`` of the way from ``a`` to ``b`` (unit; ``b`` where they
+    are opposite)."""
+    axis = (1 - s) * a + s * b
+    size = float(np.linalg.norm(axis))
+    return axis / size if size > 1e-6 else np.asarray(b, dtype=float)
 
 
 def _min_jerk(tau: float) -> tuple[float, float]:
@@ -173,8 +179,7 @@ def _inside(
         steps = max(int(np.ceil(np.linalg.norm(p_b - p_a) / TRAVERSE_STEP)) * 2, 2)
         for i in range(1, steps + 1):
             s = i / steps
-            axis = (1 - s) * R_a[:, 2] + s * R_b[:, 2]
-            axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-6 else R_b[:, 2]
+            axis = _blend_axis(R_a[:, 2], R_b[:, 2], s)
             q = q_b if i == steps else kin.solve_ik(
                 (1 - s) * p_a + s * p_b, axis, out[-1], iterations=400, tol=1e-7
             )  # fmt: skip
@@ -202,12 +207,11 @@ def _over_clearance_plane(
     """Waypoints rise - traverse - descend over the plane ``CLEARANCE_MARGIN`` above the
     part's highest point (base frame z); KinematicsError naming the leg that fails."""
     p_start, R_start = kin.forward(q_start)
-    w = surface.to_wp(p_start)
-    if surface.contains_xy(w[0], w[1]) and w[2] < surface.height(w[0], w[1]):
+    below = clearance_violation(surface, p_start[None, :], 0.0)  # < 0: under the part
+    if below is not None and below < 0.0:
         raise KinematicsError(
-            f"the probe starts {(surface.height(w[0], w[1]) - w[2]) * 1e3:.0f} mm under the "
-            "part's surface (robot.q0): no way up to it that does not cross the part; start "
-            "it beside or above the part"
+            f"the probe starts {-below * 1e3:.0f} mm under the part's surface (robot.q0): no "
+            "way up to it that does not cross the part; start it beside or above the part"
         )
     _, top = surface.extent_base()
     z_plane = float(top[2]) + CLEARANCE_MARGIN
@@ -227,10 +231,10 @@ def _over_clearance_plane(
     ]
     for i in range(1, steps + 1):
         s = i / steps
-        axis = (1 - s) * axis_start + s * (-n0)
-        axis = axis / np.linalg.norm(axis) if np.linalg.norm(axis) > 1e-6 else -n0
         xy = (1 - s) * x_rise[:2] + s * x_above[:2]
-        legs.append(("the traverse", np.array([xy[0], xy[1], z_cruise]), axis))
+        legs.append(
+            ("the traverse", np.array([xy[0], xy[1], z_cruise]), _blend_axis(axis_start, -n0, s))
+        )
     legs.append(("the descent", x_above, -n0))
     waypoints = [q_start.copy()]
     for name, x, axis in legs:

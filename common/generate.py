@@ -141,21 +141,25 @@ def realistic_cell(rng: np.random.Generator, workpiece: dict[str, Any]) -> dict[
     return {"world": world, "sensor": sensor, "robot": robot}
 
 
-def start_above(workpiece: dict[str, Any], height: float = 0.08) -> list[float] | None:
-    """robot.q0 with the probe ``height`` above the part's origin along its z axis, pointing
-    at it, as a user sets the start pose for a new part (None if the arm cannot)."""
+def _start_at(target: np.ndarray, axis: np.ndarray) -> list[float] | None:
+    """robot.q0 with the probe tip at ``target`` [m] pointing along ``axis`` (None if the
+    arm cannot)."""
     from common.config import ProbeConfig, RobotConfig
     from common.errors import KinematicsError
     from common.kinematics import ArmKinematics
 
-    kin = ArmKinematics(ProbeConfig())
-    z = rpy_to_matrix(workpiece["rpy"])[:, 2]
-    target = np.asarray(workpiece["position"], dtype=float) + height * z
     try:
-        q = kin.solve_ik(target, -z, np.asarray(RobotConfig().q0), tol=1e-9)
+        q = ArmKinematics(ProbeConfig()).solve_ik(target, axis, np.asarray(RobotConfig().q0))
     except KinematicsError:
         return None
     return [round(float(v), 6) for v in q]
+
+
+def start_above(workpiece: dict[str, Any], height: float = 0.08) -> list[float] | None:
+    """robot.q0 with the probe ``height`` above the part's origin along its z axis, pointing
+    at it, as a user sets the start pose for a new part (None if the arm cannot)."""
+    z = rpy_to_matrix(workpiece["rpy"])[:, 2]
+    return _start_at(np.asarray(workpiece["position"], dtype=float) + height * z, -z)
 
 
 FRANKA_READY = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)  # rad: Franka's ready pose
@@ -197,20 +201,11 @@ START_KINDS = ("above", "default", "ready", "beside")
 def start_beside(workpiece: dict[str, Any], rng: np.random.Generator) -> list[float] | None:
     """robot.q0 with the probe pointing down 150-250 mm beside the part's origin (base xy, a
     random bearing) and from 50 mm below to 100 mm above it (None if the arm cannot)."""
-    from common.config import ProbeConfig, RobotConfig
-    from common.errors import KinematicsError
-    from common.kinematics import ArmKinematics
-
-    kin = ArmKinematics(ProbeConfig())
     bearing = rng.uniform(-math.pi, math.pi)
     dist, dz = rng.uniform(0.15, 0.25), rng.uniform(-0.05, 0.1)
     p = np.asarray(workpiece["position"], dtype=float)
     target = p + np.array([dist * math.cos(bearing), dist * math.sin(bearing), dz])
-    try:
-        q = kin.solve_ik(target, np.array([0.0, 0.0, -1.0]), np.asarray(RobotConfig().q0))
-    except KinematicsError:
-        return None
-    return [round(float(v), 6) for v in q]
+    return _start_at(target, np.array([0.0, 0.0, -1.0]))
 
 
 def start_pose(workpiece: dict[str, Any], seed: int) -> tuple[str, list[float] | None]:

@@ -232,6 +232,12 @@ class NodeBase:
     summary: dict[str, int | float | str] | None = None  # saved beside the record
     # why the node ended the run: {"who", "kind", "phase", "reason"} (None: it did not)
     cause: dict[str, str] | None = None
+
+    def note_cause(self, reason: str, who: str = "", kind: str = "") -> None:
+        """Why this service ends, as data for the launcher: who, kind, phase, reason."""
+        self.cause = {"who": who or self.service, "kind": kind or "error",
+                      "phase": self.phase_seen, "reason": reason}  # fmt: skip
+
     phase_seen = ""  # the controller's last phase as this node saw it ("" if it does not)
 
     def start_heartbeat(self, period_s: float = 0.25) -> None:
@@ -522,10 +528,8 @@ def serve(node: NodeBase) -> int:
     except NodeStop:
         return node.exit_code
     except ServiceError as exc:  # the structured cause, for the launcher (no log parsing)
-        node.cause = {
-            "who": exc.who or node.service, "kind": exc.kind or "error",
-            "phase": node.phase_seen, "reason": exc.reason,
-        }  # fmt: skip
+        if node.cause is None:
+            node.note_cause(exc.reason, exc.who, exc.kind)
         raise
     finally:
         node.stop_event.set()

@@ -84,7 +84,6 @@ def sliding_friction(
         if abs(f_n - force) < 0.005 * force:
             break
         step = float(np.clip((force - f_n) / stiffness, -0.5 * depth, depth))
-        pr.hold(target + normal * 0.0, normal, 1)
         depth += step
         target = point + normal * (pr.r - depth)
         pr.hold(target, normal, 150)

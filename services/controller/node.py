@@ -57,16 +57,15 @@ class ControllerNode(NodeBase):
 
     def run(self) -> int:
         sc = self.cfg.scenario
-        # the launcher waits as for a start-up; fetch_path bounds the wait and names it
+        # until the loop: the path (fetch_path bounds the wait and names it), then the
+        # approach planned from the arm's pose (seconds of IK on a busy machine); the
+        # heartbeat says so, and the launcher waits as for a start-up
         self.stage = "planning"
         path = fetch_path(self.session, self.keys.path, sc.run.lockstep_timeout, self.stop_event)
         self.core = core = ControllerCore.from_path(sc, path)
         log.info("trajectory received: %d points, %.3f s", len(path.s), path.duration)
         pending: RobotState | None = self.states.recv()
         assert pending is not None
-        # plan the approach from the arm's pose, before the loop (seconds of IK on a busy
-        # machine): the heartbeat says so, and the launcher waits as for a start-up
-        self.stage = "planning"
         core.activate(pending.q)
         self.stage = "running"
         log.info("approach planned; approaching")

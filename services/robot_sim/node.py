@@ -344,8 +344,7 @@ class SimNode(NodeBase):
         simulated at once, at most 1 s of it), say why, and end the run. The cause is noted
         first: a stop request meanwhile (the launcher's, on the same event) keeps it."""
         self.failure = reason
-        self.cause = {"who": who or self.service, "kind": kind or "error",
-                      "phase": self.phase_seen, "reason": reason}  # fmt: skip
+        self.note_cause(reason, who, kind)
         log.error("%s", reason)
         self.stale_starts.append(self.core.tick)
         for _ in range(int(1.0 / self.cfg.scenario.run.dt)):
