@@ -46,10 +46,12 @@ def listening_addresses(port: int) -> set[str]:
     return out
 
 
-def live_view_problems(shot: Path) -> list[str]:
-    """What a screenshot lacks of a live view: the part (shaded beige) in the 3-D view, and
-    at least two plot series drawn in their colours (f_n blue once in contact, mu purple,
-    latency orange)."""
+SERIES_MIN_PX = 80  # px of a series' colour for it to count as drawn
+
+
+def _pixels(shot: Path) -> tuple[int, dict[str, int]]:
+    """(px of the part's beige in the 3-D view, px of each plot series' colour: f_n blue once
+    in contact, mu purple, latency orange)."""
     from PIL import Image
 
     img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
@@ -60,16 +62,28 @@ def live_view_problems(shot: Path) -> list[str]:
     def near(part: np.ndarray, rgb: tuple[int, int, int], tol: int) -> int:
         return int((np.abs(part - np.array(rgb)).sum(axis=2) < tol).sum())
 
-    problems = []
-    part = near(left, (184, 184, 152), 60)
-    if part < 3000:
-        problems.append(f"no part in the 3-D view ({part} px of its colour)")
     series = {
         "f_n": near(right, (30, 120, 220), 60),
         "mu_hat": near(right, (150, 70, 200), 60),
         "latency": near(right, (200, 130, 60), 60),
     }
-    drawn = [name for name, px in series.items() if px >= 80]
+    return near(left, (184, 184, 152), 60), series
+
+
+def shows_contact(shot: Path) -> bool:
+    """The screenshot shows the trace streamed live: the measured normal force drawn."""
+    return _pixels(shot)[1]["f_n"] >= SERIES_MIN_PX
+
+
+def live_view_problems(shot: Path) -> list[str]:
+    """What a screenshot lacks of a live view: the part (shaded beige) in the 3-D view, and
+    at least two plot series drawn in their colours (f_n blue once in contact, mu purple,
+    latency orange)."""
+    part, series = _pixels(shot)
+    problems = []
+    if part < 3000:
+        problems.append(f"no part in the 3-D view ({part} px of its colour)")
+    drawn = [name for name, px in series.items() if px >= SERIES_MIN_PX]
     if len(drawn) < 2:
         problems.append(f"plots without data: {series} px of each series' colour")
     return problems
@@ -85,12 +99,17 @@ def test_live_view_problems_tells_a_welcome_page_from_a_live_view(tmp_path: Path
     page[120:160, 380:930] = 20  # a headline
     Image.fromarray(page).save(tmp_path / "welcome.png")
     assert len(live_view_problems(tmp_path / "welcome.png")) == 2
+    assert not shows_contact(tmp_path / "welcome.png")
     live = page.copy()
     live[450:560, 300:520] = (184, 184, 152)
     for y, rgb in ((600, (150, 70, 200)), (760, (200, 130, 60))):
         live[y : y + 3, 900:1350] = rgb
     Image.fromarray(live).save(tmp_path / "live.png")
     assert live_view_problems(tmp_path / "live.png") == []
+    assert not shows_contact(tmp_path / "live.png")  # the approach: no contact force yet
+    live[300:303, 900:1350] = (30, 120, 220)
+    Image.fromarray(live).save(tmp_path / "contact.png")
+    assert shows_contact(tmp_path / "contact.png")
 
 
 @pytest.mark.skipif(
@@ -139,7 +158,11 @@ def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Pat
         shots = [tmp_path / f"viewer-{i}.png" for i in range(6)]
         live = [s for s in shots if s.is_file() and not live_view_problems(s)]
         shot = live[0] if live else shots[-1]
-        shutil.copy(shot, ROOT / "tests" / "browser" / "last_screenshot.png")
+        # the one to look at: the last that shows the trace itself (the approach shows none)
+        contact = [s for s in live if shows_contact(s)]
+        shutil.copy(
+            contact[-1] if contact else shot, ROOT / "tests" / "browser" / "last_screenshot.png"
+        )
         stdout, stderr = run.communicate(timeout=180)  # the trace ends by itself
     finally:
         dash.send_signal(signal.SIGTERM)
@@ -152,3 +175,4 @@ def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Pat
     assert m["status"] == "ok" and m["realtime_factor"] >= 0.95, m
     problems = live_view_problems(shot)
     assert not problems, f"{problems} (screenshot: tests/browser/last_screenshot.png)"
+    assert contact, "no screenshot shows the contact force streamed live (tests/browser/)"
