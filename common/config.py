@@ -46,10 +46,15 @@ NORMAL_SOURCES = ("estimate", "nominal", "fixed")
 # Pinocchio model in tests/test_config.py), so robot.q0 is refused when the scenario loads.
 PANDA_Q_MIN = (-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973)
 PANDA_Q_MAX = (2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973)
+# the Franka Research 3's joint limits [rad] (its URDF, franka_description)
+FR3_Q_MIN = (-2.9007, -1.8361, -2.9007, -3.077, -2.8763, 0.4398, -3.0508)
+FR3_Q_MAX = (2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508)
+ARM_Q_LIMITS = {"panda": (PANDA_Q_MIN, PANDA_Q_MAX), "fr3": (FR3_Q_MIN, FR3_Q_MAX)}
 
 
-def _check_joint_limits(q0: tuple[float, ...]) -> None:
-    for i, (v, lo, hi) in enumerate(zip(q0, PANDA_Q_MIN, PANDA_Q_MAX)):
+def _check_joint_limits(q0: tuple[float, ...], arm: str = "panda") -> None:
+    q_min, q_max = ARM_Q_LIMITS[arm]
+    for i, (v, lo, hi) in enumerate(zip(q0, q_min, q_max)):
         _check(
             f"robot.q0[{i}]",
             lo + 0.01 <= v <= hi - 0.01,
@@ -338,6 +343,13 @@ class RobotConfig:
         "the robot's name (the Zenoh namespace's last part)",
         allowed="letters, digits, '-' or '_'",
     )
+    model: str = setting(
+        "panda",
+        "",
+        "the arm's kinematic model, the same for the robot, controller, planner and IK "
+        "(fr3 needs pip install 'forcetrace[franka]')",
+        allowed="panda, fr3",
+    )
     q0: tuple[float, ...] = setting(
         (0.0, 0.2362, 0.0, -2.2163, 0.0, 2.4525, 0.785),
         "rad",
@@ -406,7 +418,12 @@ class RobotConfig:
             self.max_force <= self.force_cap,
             f"must be <= robot.force_cap ({self.force_cap}), got {self.max_force}",
         )
-        _check_joint_limits(self.q0)
+        _check(
+            "robot.model",
+            self.model in ARM_Q_LIMITS,
+            f"must be one of {', '.join(ARM_Q_LIMITS)}, got {self.model!r}",
+        )
+        _check_joint_limits(self.q0, self.model)
 
     def force_limit(self, task_force: float) -> float:
         """The robot's own contact force limit [N] for a task pressing ``task_force``:

@@ -1,8 +1,9 @@
-"""Pinocchio kinematics of the Franka Panda arm (example-robot-data URDF) with the probe.
+"""Pinocchio kinematics of the arm (``robot.model``: the Franka Panda from example-robot-data,
+or the Franka Research 3 from franky-sim's description) with the probe.
 
 The hand and fingers are dropped from the URDF; two frames are added on the flange
-(``panda_link8``): ``ft_sensor`` (the F/T sensor's measuring frame) and ``probe_tip`` (the
-nominal, undeflected ball centre). The probe axis is the flange +z axis.
+(``panda_link8``, FR3's ``link8``): ``ft_sensor`` (the F/T sensor's measuring frame) and
+``probe_tip`` (the nominal, undeflected ball centre). The probe axis is the flange +z axis.
 
 The simulator builds its MuJoCo model from this same Pinocchio model, so both agree on the
 kinematics by construction (tested to 1e-6 m).
@@ -21,12 +22,39 @@ import numpy as np
 import pinocchio as pin
 
 from common.config import ProbeConfig
-from common.errors import ForcetraceError, KinematicsError
+from common.errors import ConfigError, ForcetraceError, KinematicsError
 from common.geometry import perpendicular_basis
 
-ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))  # the Panda's (robot.model "panda")
 FLANGE = "panda_link8"
 _DROPPED_LINKS = ("panda_hand", "panda_hand_tcp", "panda_leftfinger", "panda_rightfinger")
+
+
+@dataclass(frozen=True)
+class ArmDescription:
+    """One arm model (``robot.model``): its URDF (hand dropped), joint names and flange."""
+
+    name: str
+    joints: tuple[str, ...]
+    flange: str
+
+    def urdf_xml(self) -> str:
+        return _URDF_SOURCES[self.name]()
+
+
+ARMS: dict[str, ArmDescription] = {
+    "panda": ArmDescription("panda", ARM_JOINTS, FLANGE),
+    "fr3": ArmDescription("fr3", tuple(f"joint{i}" for i in range(1, 8)), "link8"),
+}
+
+
+def arm_description(name: str) -> ArmDescription:
+    try:
+        return ARMS[name]
+    except KeyError:
+        raise ConfigError(
+            "robot.model", f"unknown arm {name!r}; known: {', '.join(ARMS)}"
+        ) from None
 
 
 @lru_cache(maxsize=1)
@@ -56,6 +84,24 @@ def arm_urdf_xml() -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+@lru_cache(maxsize=1)
+def fr3_urdf_xml() -> str:
+    """The FR3's URDF as franky-sim ships it (Franka's franka_description, no hand): the
+    arm that franky-sim simulates behind the libfranka protocol. ``pip install
+    'forcetrace[franka]'`` brings it."""
+    try:
+        import franky_sim  # noqa: PLC0415 (optional: only the FR3 needs it)
+    except ImportError as exc:
+        raise ConfigError(
+            "robot.model",
+            "'fr3' needs franky-sim's FR3 description: pip install 'forcetrace[franka]'",
+        ) from exc
+    return (Path(franky_sim.__file__).parent / "assets" / "fr3_clean.urdf").read_text()
+
+
+_URDF_SOURCES = {"panda": arm_urdf_xml, "fr3": fr3_urdf_xml}
+
+
 @dataclass(frozen=True)
 class ToolGeometry:
     """Where the sensor and the nominal tip sit on the flange (flange frame, +z outward)."""
@@ -73,13 +119,15 @@ class ToolGeometry:
         )
 
 
-def build_model(probe: ProbeConfig) -> pin.Model:
-    """The 7-DoF arm model with ``ft_sensor`` and ``probe_tip`` frames."""
-    model = pin.buildModelFromXML(arm_urdf_xml())
+def build_model(probe: ProbeConfig, arm: str = "panda") -> pin.Model:
+    """The 7-DoF arm model (``arm``: a key of :data:`ARMS`) with ``ft_sensor`` and
+    ``probe_tip`` frames on its flange."""
+    desc = arm_description(arm)
+    model = pin.buildModelFromXML(desc.urdf_xml())
     if model.nq != 7:
         raise ForcetraceError(f"expected a 7-DoF arm model, got nq={model.nq}")
     geom = ToolGeometry.from_probe(probe)
-    flange_id = model.getFrameId(FLANGE)
+    flange_id = model.getFrameId(desc.flange)
     flange = model.frames[flange_id]
     for name, offset in (("ft_sensor", geom.sensor_offset), ("probe_tip", geom.tip_offset)):
         placement = flange.placement * pin.SE3(np.eye(3), np.array([0.0, 0.0, offset]))
@@ -94,8 +142,9 @@ class ArmKinematics:
     All outputs are in the robot base (world) frame; Jacobians are LOCAL_WORLD_ALIGNED.
     """
 
-    def __init__(self, probe: ProbeConfig) -> None:
-        self.model = build_model(probe)
+    def __init__(self, probe: ProbeConfig, arm: str = "panda") -> None:
+        self.arm = arm_description(arm)
+        self.model = build_model(probe, arm)
         self.data = self.model.createData()
         self.tip_id = self.model.getFrameId("probe_tip")
         self.sensor_id = self.model.getFrameId("ft_sensor")

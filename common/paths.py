@@ -275,7 +275,7 @@ class PlannedPath:
     def check_reach(self, scenario: Scenario) -> None:
         """Limit-aware IK (several starts) at the stand-off pose and at points along the
         path, the probe along -normal; PathError naming the first point that fails."""
-        kin = ArmKinematics(scenario.probe)
+        kin = ArmKinematics(scenario.probe, scenario.robot.model)
         q = np.asarray(scenario.robot.q0, dtype=float)
         r = scenario.probe.radius
         ctl = scenario.controller

@@ -94,7 +94,7 @@ class DashboardCore:
         self.sc = scenario
         self.rec = rec
         self.flush_every = flush_every
-        self.kin = ArmKinematics(scenario.probe)
+        self.kin = ArmKinematics(scenario.probe, scenario.robot.model)
         self.surface = Surface(scenario.workpiece)
         self.path: np.ndarray | None = None
         self.trace: list[np.ndarray] = []

@@ -32,7 +32,7 @@ class Presser:
     def __init__(self, scenario: Scenario) -> None:
         self.sc = scenario
         self.sim = SimCore(scenario)
-        self.kin = ArmKinematics(scenario.probe)
+        self.kin = ArmKinematics(scenario.probe, scenario.robot.model)
         self.surface = Surface(scenario.workpiece)
         self.r = scenario.probe.radius
 

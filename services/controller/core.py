@@ -91,7 +91,7 @@ class ControllerCore:
         # s, the control period: what every per-update filter and integrator steps by
         self.dt_c = scenario.run.control_dt
         self.step_ticks = scenario.run.control_ticks
-        self.kin = ArmKinematics(scenario.probe)
+        self.kin = ArmKinematics(scenario.probe, scenario.robot.model)
         self.tool = ToolModel(scenario.probe)
         self._com_acc = ComAcceleration(self.tool, scenario.probe.length, self.dt, self.step_ticks)
         self.surface = Surface(scenario.workpiece)  # the nominal part: all the controller knows

@@ -277,7 +277,7 @@ def _per_period(
 def _states(sc: Scenario, q: np.ndarray, dq: np.ndarray, wrench_s: np.ndarray) -> list[RobotState]:
     """The robot's state of each tick from the joints and the sensor's wrench, the tip and
     sensor poses from the same Pinocchio model as the controller's."""
-    kin = ArmKinematics(sc.probe)
+    kin = ArmKinematics(sc.probe, sc.robot.model)
     dt = sc.run.dt
     states: list[RobotState] = []
     for k in range(len(q)):

@@ -84,7 +84,9 @@ class SimCore:
         self.model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self._kin = ArmKinematics(scenario.probe)  # limits come from the same URDF
+        self._kin = ArmKinematics(
+            scenario.probe, scenario.robot.model
+        )  # limits come from the same URDF
         self.q_min = self._kin.q_min + LIMIT_MARGIN
         self.q_max = self._kin.q_max - LIMIT_MARGIN
         self.dq_max = self._kin.dq_max.copy()

@@ -17,7 +17,7 @@ import numpy as np
 
 from common.config import ProbeConfig, RobotConfig, WorkpieceConfig
 from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix
-from common.kinematics import ARM_JOINTS, FLANGE, build_model
+from common.kinematics import arm_description, build_model
 from common.surfaces import make_shape
 from common.surfaces.base import fmt
 from common.surfaces.sine import MAX_FACET_LENGTH, Facet, sine_facets  # noqa: F401 (re-exported)
@@ -38,7 +38,7 @@ from common.surfaces.sine import MAX_FACET_LENGTH, Facet, sine_facets  # noqa: F
 IMPRATIO = 300.0
 SOLREF = (0.01, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
-TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda datasheet
+TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda and FR3 datasheets
 
 
 def _contact_attrs(cfg: WorkpieceConfig) -> str:
@@ -59,11 +59,12 @@ def _arm_and_tool(model: Any, probe: ProbeConfig, robot: RobotConfig) -> str:
     frame) with the tool on the flange: sensor site, shaft, and the ball on its slide."""
     lines: list[str] = []
     indent = 2
+    joints = arm_description(robot.model).joints
 
     def emit(text: str) -> None:
         lines.append("  " * indent + text)
 
-    for name in ARM_JOINTS:
+    for name in joints:
         jid = model.getJointId(name)
         placement = model.jointPlacements[jid]
         inertia = model.inertias[jid]
@@ -87,17 +88,18 @@ def _arm_and_tool(model: Any, probe: ProbeConfig, robot: RobotConfig) -> str:
             '<geom type="capsule" fromto="0 0 0 0 0 -0.05" size="0.04" contype="0" '
             'conaffinity="0" rgba="0.9 0.9 0.9 0.3" group="1" mass="0"/>'
         )
-    for text in _tool(model, probe):
+    for text in tool_mjcf(model, probe, arm_description(robot.model).flange):
         lines.append("  " * indent + text)
-    for _ in ARM_JOINTS:
+    for _ in joints:
         indent -= 1
         emit("</body>")
     return "\n".join(lines)
 
 
-def _tool(model: Any, probe: ProbeConfig) -> list[str]:
-    """The flange's tool (indented relative to the flange's body)."""
-    flange = model.frames[model.getFrameId(FLANGE)].placement
+def tool_mjcf(model: Any, probe: ProbeConfig, flange_frame: str) -> list[str]:
+    """The flange's tool (MJCF lines for the last link's body, indented relative to it):
+    the sensor site, the shaft and the ball on its sprung slide."""
+    flange = model.frames[model.getFrameId(flange_frame)].placement
     sensor_pos = flange.translation + flange.rotation @ np.array([0, 0, probe.sensor_offset])
     L, r = probe.length, probe.radius
     return [
@@ -123,7 +125,7 @@ def build_mjcf(
     workpiece: WorkpieceConfig, probe: ProbeConfig, robot: RobotConfig, dt: float = 0.001
 ) -> str:
     """The whole MJCF document."""
-    arm = _arm_and_tool(build_model(probe), probe, robot)
+    arm = _arm_and_tool(build_model(probe, robot.model), probe, robot)
 
     wp_rot = rpy_to_matrix(workpiece.rpy)
     wp_pose = f'pos="{fmt(workpiece.position)}" quat="{fmt(matrix_to_quat_wxyz(wp_rot))}"'
@@ -135,7 +137,7 @@ def build_mjcf(
         f'<general name="servo{i}" joint="{name}" biastype="affine" gainprm="{robot.servo_kp}" '
         f'biasprm="0 {-robot.servo_kp} {-robot.servo_kd}" forcerange="{-tl} {tl}" '
         f'ctrlrange="-10 10"/>'
-        for i, (name, tl) in enumerate(zip(ARM_JOINTS, TORQUE_LIMITS))
+        for i, (name, tl) in enumerate(zip(arm_description(robot.model).joints, TORQUE_LIMITS))
     )
     return f"""<mujoco model="forcetrace">
   <compiler angle="radian" autolimits="true"/>
