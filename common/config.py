@@ -305,8 +305,42 @@ class SensorConfig:
     rate: float = setting(
         1000.0, "Hz", "sample rate; between samples the last one is held", lo=10.0, hi=100000.0
     )
+    # a real arm's sensor (services/franka): where its readings come from
+    source: str = setting(
+        "sim",
+        "",
+        "the F/T readings: sim (robot_sim's model above), netft (an ATI Net F/T box over "
+        "RDT/UDP at sensor.address), robot (the arm's own estimate, O_F_ext_hat_K)",
+        allowed="sim, netft, robot",
+    )
+    address: str = setting("", "", "the Net F/T box: netft://HOST[:PORT] (port 49152 by default)")
+    counts_per_force: float = setting(
+        1e6, "counts/N", "the box's force scale (its configuration page)", positive=True
+    )
+    counts_per_torque: float = setting(
+        1e6, "counts/(N m)", "the box's torque scale (its configuration page)", positive=True
+    )
+    mount_rpy: tuple[float, float, float] = setting(
+        (0.0, 0.0, 0.0),
+        "rad",
+        "the sensor's measuring frame in the flange-aligned sensor frame (roll, pitch, yaw)",
+        lo=-7.0,
+        hi=7.0,
+    )
+    timeout: float = setting(
+        2.0,
+        "s",
+        "a real sensor silent this long (at start or in the run) ends it",
+        lo=0.01,
+        hi=60.0,
+    )
 
     def __post_init__(self) -> None:
+        _check(
+            "sensor.source",
+            self.source in ("sim", "netft", "robot"),
+            f"must be sim, netft or robot, got {self.source!r}",
+        )
         check_keys(self, "sensor.")
 
 
@@ -349,6 +383,17 @@ class RobotConfig:
         "the arm's kinematic model, the same for the robot, controller, planner and IK "
         "(fr3 needs pip install 'forcetrace[franka]')",
         allowed="panda, fr3",
+    )
+    address: str = setting(
+        "", "", "a real arm's FCI address (services/franka: the robot's or franky-sim's IP)"
+    )
+    dynamics_factor: float = setting(
+        1.0,
+        "",
+        "a real arm: share of its joint velocity, acceleration and jerk limits its motion "
+        "generator may use (franky's relative_dynamics_factor)",
+        lo=0.01,
+        hi=1.0,
     )
     q0: tuple[float, ...] = setting(
         (0.0, 0.2362, 0.0, -2.2163, 0.0, 2.4525, 0.785),

@@ -65,9 +65,10 @@ def by_tick(payloads: list[bytes], cls: type, raw: bool = False) -> dict:
     return out
 
 
-def assemble_samples(records: Path) -> Samples:
-    """Rows for ticks present in truth, estimate and status, up to the first ``done``."""
-    truth = by_tick(read_record(records / "robot_sim.msgpack"), GroundTruth)
+def assemble_samples(records: Path, robot: str = "robot_sim") -> Samples:
+    """Rows for ticks present in truth, estimate and status, up to the first ``done``
+    (``robot``: the service in the robot's place, whose record carries the truth)."""
+    truth = by_tick(read_record(records / f"{robot}.msgpack"), GroundTruth)
     est = by_tick(read_record(records / "estimator.msgpack"), Estimate)
     status = by_tick(read_record(records / "controller.msgpack"), ControllerStatus)
     samples = Samples()

@@ -12,6 +12,7 @@ controller    ``robot/command``, ``controller/status``, ``controller/phase``, ``
 planner       ``planner/path`` (put, queryable, replies)
 replay        ``robot/state``, ``sim/truth``, ``controller/status``, ``controller/phase``
               (``forcetrace replay``: a recording in place of robot_sim and the controller)
+franka        robot_sim's keys (a real arm's driver in its place: ``--robot franka``)
 launcher      ``run/control``; it is also the run's router, so it may forward everything
 router        (``forcetrace router``, multi-host) forwards everything
 viewer        nothing (dashboards, recorders: read only)
@@ -54,7 +55,7 @@ from typing import Any
 
 from common.errors import ConfigError
 
-SERVICE_ROLES = ("robot_sim", "estimator", "controller", "planner", "replay")
+SERVICE_ROLES = ("robot_sim", "estimator", "controller", "planner", "replay", "franka")
 ROLES = (*SERVICE_ROLES, "launcher", "router", "viewer")
 TRUSTED_ROLES = ("launcher", "router")  # routers: they forward what others publish
 
@@ -74,6 +75,9 @@ _PUTS: dict[str, tuple[str, ...]] = {
     "planner": ("planner/path",),
     # replay plays a recording in place of robot_sim and the controller (never beside them)
     "replay": ("robot/state", "sim/truth", "controller/status", "controller/phase"),
+    # franka: a real arm's driver in robot_sim's place (never beside it); its truth, only
+    # on a test bench that knows it
+    "franka": ("robot/state", "sim/truth", "telemetry/state", "telemetry/truth"),
     "launcher": ("run/control",),
     "router": (),
     "viewer": (),

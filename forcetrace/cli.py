@@ -47,7 +47,21 @@ def _add_run(sub: Any) -> None:
         help="a service started elsewhere (another host, joining through --connect): "
         "not spawned, waited for and supervised (repeatable)",
     )  # fmt: skip
+    r.add_argument("--robot", choices=("sim", "franka"), default="sim",
+                   help="the robot side: robot_sim, or a real Franka (or franky-sim) through "
+                   "the franka driver (real time)")  # fmt: skip
+    r.add_argument("--robot-address", default="", help="the arm's FCI address (robot.address)")
+    r.add_argument("--ft", default="", metavar="netft://HOST[:PORT]|robot",
+                   help="the wrist sensor: a Net F/T box, or the arm's own estimate")  # fmt: skip
+    r.add_argument("--truth", default="", metavar="HOST:PORT",
+                   help="a test bench's ground truth (forcetrace bench-robot)")  # fmt: skip
     r.set_defaults(func=commands.cmd_run)
+    b = sub.add_parser("bench-robot", help="franky-sim with the scenario's part and probe, "
+                       "its wrist sensor as a Net F/T stream: a Franka to run against")  # fmt: skip
+    b.add_argument("scenario")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    b.add_argument("--host", default="127.0.0.1", help="the loopback address it serves on")
+    b.set_defaults(func=commands.cmd_bench_robot)
 
 
 def _add_sweep(sub: Any) -> None:

@@ -33,9 +33,23 @@ def _out(text: str) -> None:
     sys.stdout.flush()
 
 
+def robot_overrides(args: argparse.Namespace) -> list[str]:
+    """``--robot franka``'s flags as scenario keys (real time; the arm and its sensor)."""
+    if getattr(args, "robot", "sim") != "franka":
+        return []
+    sets = ["mode=realtime"]
+    if args.robot_address:
+        sets.append(f"robot.address={args.robot_address!s}")
+    if args.ft == "robot":
+        sets.append("sensor.source=robot")
+    elif args.ft:
+        sets += ["sensor.source=netft", f"sensor.address={args.ft}"]
+    return sets
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     try:
-        scenario = load_scenario(args.scenario, args.set)
+        scenario = load_scenario(args.scenario, [*args.set, *robot_overrides(args)])
     except ConfigError as exc:  # refused before anything starts: exit 2, the folder says why
         out = Path(args.out) if args.out else default_out(Path(args.scenario).stem)
         write_refused_folder(out, str(exc))
@@ -47,6 +61,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             scenario, out, inprocess=args.inprocess, namespace=args.namespace,
             zargs=zenoh_args_from(args), log_level=args.service_log_level,
             dashboard=_dashboard_flags(args, out), remote=tuple(args.remote),
+            robot=args.robot, truth=args.truth,
         )  # fmt: skip
     except (ConfigError, PathError):  # refused (execute_run wrote the folder): say where
         _out(f"run folder: {out}")
@@ -55,6 +70,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     _out(f"{scenario.name}: {summary_line(outcome.metrics)}")
     _out(f"run folder: {out}")
     return exit_code(outcome)
+
+
+def cmd_bench_robot(args: argparse.Namespace) -> int:
+    from forcetrace import benchrobot
+
+    scenario = load_scenario(args.scenario, ["robot.model=fr3", *args.set])
+    return benchrobot.main(scenario, args.host)
 
 
 # Every normal the controller can use, and the uncompensated estimate; the scenario's own

@@ -47,7 +47,9 @@ from common.transport import DEFAULT_LISTEN, ZenohArgs, free_port, open_session
 
 log = logging.getLogger(__name__)
 # services whose heartbeat tick advances (replay: in place of robot_sim, the run's clock)
-TICKING = ("robot_sim", "controller", "estimator", "replay")
+TICKING = ("robot_sim", "controller", "estimator", "replay", "franka")
+# the robot side of a run: robot_sim, or a real arm's driver in its place
+ROBOT_SIDES = ("robot_sim", "franka")
 
 
 def default_affinity(cpus: set[int] | None = None) -> str:
@@ -74,6 +76,7 @@ SERVICES = ("planner", "estimator", "controller", "robot_sim")
 # the per-tick stream the recording reads from each service (common.keys.Keys attribute)
 REMOTE_RECORDED = {
     "robot_sim": "sim_truth",
+    "franka": "sim_truth",
     "estimator": "estimate",
     "controller": "controller_status",
 }
@@ -383,6 +386,16 @@ class Launcher:
         fh.close()
 
     @property
+    def robot_side(self) -> str:
+        """The service in the robot's place: robot_sim, or franka for a real arm."""
+        return next((s for s in self.services if s in ROBOT_SIDES), "robot_sim")
+
+    @property
+    def clock(self) -> str:
+        """The service whose tick is the run's progress."""
+        return "replay" if "replay" in self.services else self.robot_side
+
+    @property
     def local(self) -> tuple[str, ...]:
         """The services this launcher spawns."""
         return tuple(s for s in self.services if s not in self.remote)
@@ -422,9 +435,7 @@ class Launcher:
         scenario_file = self.out / "scenario.toml"
         scenario_file.write_text(scenario_to_toml(sc))
         session = open_session(self.zargs)
-        rec = Recorder(
-            known=self.services, clock="replay" if "replay" in self.services else "robot_sim"
-        )
+        rec = Recorder(known=self.services, clock=self.clock)
         subs = rec.subscribe(session, self.keys, remote=self.remote)
         t0 = time.monotonic()
         try:
@@ -555,7 +566,7 @@ class Launcher:
                     f"scenario and service logs are in {self.out}"
                 )
             path = planned_path
-        samples = assemble_samples(self.out / "records")
+        samples = assemble_samples(self.out / "records", self.robot_side)
         # the simulator's loop time (from its first tick), not the processes' start-up
         loop_s = float(self._sim_summary().get("loop_wall_s", wall_s))
         return DistributedResult(
@@ -572,7 +583,7 @@ class Launcher:
             return {}
 
     def _sim_summary(self) -> dict:
-        return self._summary("robot_sim")
+        return self._summary(self.robot_side)
 
     def _late_ticks(self) -> int:
         """The simulator's late-tick count from its summary (-1: unknown)."""

@@ -76,8 +76,12 @@ def execute_run(
     log_level: str = "WARNING",
     dashboard: list[str] | None = None,
     remote: tuple[str, ...] = (),
+    robot: str = "sim",
+    truth: str = "",
 ) -> RunOutcome:
-    """Run one scenario (distributed unless ``inprocess``) and write its run folder."""
+    """Run one scenario (distributed unless ``inprocess``) and write its run folder.
+    ``robot``: "sim" (robot_sim) or "franka" (the driver of a real arm, or franky-sim;
+    ``truth``: a bench's ground-truth address for the metrics)."""
     from services.planner.core import PlannerCore
 
     # a bad path is rejected here, before any process starts (exit 2: the folder says why)
@@ -106,9 +110,15 @@ def execute_run(
         from forcetrace.launcher import Launcher
 
         ns = namespace or default_namespace(scenario.robot.name)
+        services: tuple[str, ...] = ("planner", "estimator", "controller", "robot_sim")
+        extra: dict[str, list[str]] = {}
+        if robot == "franka":
+            services = ("planner", "estimator", "controller", "franka")
+            extra["franka"] = ["--truth", truth] if truth else []
         launcher = Launcher(
-            scenario, out, ns, zargs, log_level=log_level, dashboard=dashboard, remote=remote
-        )
+            scenario, out, ns, zargs, services=services, log_level=log_level,
+            dashboard=dashboard, remote=remote, extra_args=extra,
+        )  # fmt: skip
         previous = {}
 
         def on_signal(signum: int, _frame: object) -> None:

@@ -44,11 +44,17 @@ def test_each_role_is_denied_exactly_what_others_own() -> None:
     subjects = {s["id"] for s in acl["subjects"]}
     assert subjects == {f"user-{r}" for r in ROLES if r not in TRUSTED_ROLES}
     # every key the run uses is owned by exactly one role of a run (replay stands in for
-    # robot_sim and the controller, never beside them)
+    # robot_sim and the controller, franka for robot_sim: never beside them)
     suffixes = {k[len("ns/x/") :] for k, _m, _w in Keys("ns/x").table() if "*" not in k}
-    owners = {s: [r for r in ROLES if r != "replay" and s in owned_puts(r)] for s in suffixes}
+    owners = {
+        s: [r for r in ROLES if r not in ("replay", "franka") and s in owned_puts(r)]
+        for s in suffixes
+    }
     assert all(len(o) == 1 for s, o in owners.items()), owners
     assert "robot/command" in _denied("replay")["puts"]  # a replay never moves an arm
+    assert set(owned_puts("franka")) - {"heartbeat/franka"} == set(owned_puts("robot_sim")) - {
+        "heartbeat/robot_sim"
+    }
 
 
 def test_secrets_directory_is_private_and_complete(tmp_path: Path) -> None:

@@ -14,10 +14,10 @@ from collections import deque
 import mujoco
 import numpy as np
 
-from common.approach import workspace_box
 from common.config import Scenario
 from common.errors import ConfigError
 from common.geometry import matrix_to_quat_wxyz
+from common.guard import ActuatorGuard
 from common.kinematics import ArmKinematics
 from common.messages import GroundTruth, RobotState, now_ns
 from common.surfaces import Surface
@@ -39,36 +39,6 @@ MAX_TRACKING_ERROR = 0.05  # rad, the joint reference never runs further ahead t
 
 RETRACT_SPEED = 0.02  # m/s, the robot's own retract after a limit
 RETRACT_DISTANCE = 0.005  # m
-FORCE_TAU = 0.005  # s, low-pass of the measured contact force for the force limit
-
-
-class ActuatorGuard:
-    """The robot's limits: contact force (from the F/T reading, low-passed) and a workspace
-    box; ``check`` returns why a limit is exceeded ("" while none is)."""
-
-    def __init__(self, scenario: Scenario, tip_start_w: np.ndarray) -> None:
-        rc = scenario.robot
-        self.max_force = rc.force_limit(scenario.task.force)  # above the controller's own
-        self.box_lo, self.box_hi = workspace_box(
-            Surface(scenario.workpiece), tip_start_w, rc.workspace_margin
-        )
-        self._a = scenario.run.dt / (FORCE_TAU + scenario.run.dt)
-        self._f_lp = 0.0
-
-    def check(self, f_w: np.ndarray, tip_w: np.ndarray) -> str:
-        self._f_lp += self._a * (float(np.linalg.norm(f_w)) - self._f_lp)
-        if self._f_lp > self.max_force:
-            return (
-                f"contact force {self._f_lp:.1f} N over the robot's limit {self.max_force:.1f} N "
-                "(robot.max_force)"
-            )
-        if np.any(tip_w < self.box_lo) or np.any(tip_w > self.box_hi):
-            return (
-                f"tip {np.round(tip_w, 3).tolist()} m left the workspace box "
-                f"{np.round(self.box_lo, 3).tolist()}..{np.round(self.box_hi, 3).tolist()} m "
-                "(robot.workspace_margin)"
-            )
-        return ""
 
 
 class SimCore:

@@ -1,0 +1,289 @@
+"""``forcetrace bench-robot SCENARIO``: a test bench that is real on both wires.
+
+franky-sim (a MuJoCo FR3 behind the libfranka network protocol) with the scenario's real
+part (``[world]``: its pose, friction and shape) and the probe on the flange added to its
+scene, and the probe's load on its wrist sensor served from the same physics as an ATI Net
+F/T RDT stream (with the scenario's sensor noise, bias and drift). Then
+
+    forcetrace run SCENARIO --robot franka --robot-address 127.0.0.1 --ft netft://127.0.0.1
+
+runs planner, estimator, controller and dashboard unchanged against it through the franka
+driver. The bench's ground truth (the contact point, normal and force, for the run's
+metrics only) goes to a driver that asks for it on ``--truth HOST:PORT`` (UDP).
+
+The hand's bodies stay in franky-sim's FR3 (its server drives the finger joints) but touch
+nothing and are hidden; the contact model is robot_sim's (elliptic cones, impratio, solref).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from common.config import Scenario
+from common.errors import ConfigError
+from common.kinematics import arm_description, build_model
+from common.messages import GroundTruth, now_ns
+from common.netft import PORT, NetFTStreamer
+from common.surfaces import Surface, make_shape
+from common.surfaces.base import fmt
+from services.robot_sim.devices import FTSensorModel
+from services.robot_sim.model import IMPRATIO, SOLIMP, SOLREF, tool_mjcf
+
+log = logging.getLogger(__name__)
+
+TRUTH_PORT = PORT + 1
+HAND_BODIES = ("hand", "left_finger", "right_finger")
+
+
+@dataclass
+class BenchInfo:
+    host: str
+    netft_port: int
+    truth_port: int
+
+
+def _fragment(lines: list[str] | str) -> ET.Element:
+    text = lines if isinstance(lines, str) else "\n".join(lines)
+    return ET.fromstring(text)
+
+
+def _soft_contact(el: ET.Element) -> None:
+    for g in el.iter("geom"):
+        if g.get("contype", "1") != "0" or g.get("conaffinity", "1") != "0":
+            g.set("solref", fmt(SOLREF))
+            g.set("solimp", fmt(SOLIMP))
+
+
+class Bench:
+    """franky-sim with the part, the probe, the sensor stream and the truth stream."""
+
+    def __init__(
+        self,
+        sc: Scenario,
+        host: str = "127.0.0.1",
+        netft_port: int = PORT,
+        truth_port: int = TRUTH_PORT,
+    ) -> None:
+        if sc.robot.model != "fr3":
+            raise ConfigError("robot.model", "franky-sim simulates an FR3: set robot.model = fr3")
+        from franky_sim import RobotParameters  # noqa: PLC0415 (the franka extra)
+        from franky_sim.mujoco_simulator import MujocoSimulator  # noqa: PLC0415
+
+        world = sc.world_workpiece
+        self.sc = sc
+        self.surface = Surface(world)
+        shape = make_shape(world)
+        if shape.has_proxy:
+            raise ConfigError(
+                "workpiece.kind",
+                f"the bench cannot simulate {world.kind!r} parts "
+                "(a contact proxy placed each step): plane, dome, cylinder ...",
+            )
+        probe = sc.probe
+        params = RobotParameters(ee_mass=0.73 + probe.mass + probe.ball_mass)
+        self.sim = MujocoSimulator()
+        self.robot = self.sim.add_robot(initial_q=tuple(sc.robot.q0), robot_parameters=params)
+        scene = self.sim.scene
+        option = scene.find("option")
+        if option is None:
+            option = ET.SubElement(scene, "option")
+        option.set("cone", "elliptic")
+        option.set("impratio", str(IMPRATIO))
+        option.set("solver", "Newton")
+        option.set("iterations", "50")
+        option.set("tolerance", "1e-10")
+        option.set("integrator", "implicitfast")
+        for body in self.sim.worldbody.iter("body"):
+            name = body.get("name", "")
+            if any(name.endswith(h) for h in HAND_BODIES):
+                for g in body.findall("geom"):
+                    g.set("contype", "0")
+                    g.set("conaffinity", "0")
+                    g.set("rgba", "0 0 0 0")
+        link7 = next(
+            b for b in self.sim.worldbody.iter("body") if b.get("name", "").endswith("link7")
+        )
+        model = build_model(probe, "fr3")
+        tool = _fragment(tool_mjcf(model, probe, arm_description("fr3").flange))
+        _soft_contact(tool)
+        link7.append(tool)
+        attrs = (
+            f'contype="1" conaffinity="2" condim="3" friction="{world.friction:.17g} 0 0" '
+            'rgba="0.75 0.7 0.6 1"'
+        )
+        from common.geometry import matrix_to_quat_wxyz, rpy_to_matrix  # noqa: PLC0415
+
+        wp = ET.SubElement(
+            self.sim.worldbody,
+            "body",
+            name="workpiece",
+            pos=fmt(world.position),
+            quat=fmt(matrix_to_quat_wxyz(rpy_to_matrix(world.rpy))),
+        )
+        for g in shape.mjcf_geoms(attrs):
+            el = _fragment(g)
+            _soft_contact(el)
+            wp.append(el)
+        for b in shape.mjcf_world_bodies(attrs):
+            el = _fragment(b)
+            _soft_contact(el)
+            self.sim.worldbody.append(el)
+        asset = scene.find("asset")
+        for a in shape.mjcf_assets():
+            asset.append(_fragment(a))  # type: ignore[union-attr]
+        sensor = ET.SubElement(scene, "sensor")
+        ET.SubElement(sensor, "force", name="ft_force", site="ft_site")
+        ET.SubElement(sensor, "torque", name="ft_torque", site="ft_site")
+        self.host = host
+        self.netft = NetFTStreamer(
+            host, netft_port, sc.sensor.counts_per_force, sc.sensor.counts_per_torque
+        )
+        self.truth_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.truth_sock.bind((host, truth_port))
+        self.truth_sock.setblocking(False)
+        self.truth_client: tuple[str, int] | None = None
+        self.ft_model = FTSensorModel(sc.sensor, 0.001, sc.seed)
+        self.steps = 0
+        self._f6 = np.zeros(6)
+        self.info = BenchInfo(host, self.netft.port, int(self.truth_sock.getsockname()[1]))
+
+    # ---------------------------------------------------------------------------------------
+    def _ids(self) -> None:
+        m = self.sim.model
+        self.m, self.d = m, self.sim.data
+        self.ball_geom = m.geom("ball").id
+        self.wp_body = m.body("workpiece").id
+        self.ft_site = m.site("ft_site").id
+        self.tip_site = m.site("tip_nominal").id
+        self.ball_site = m.site("ball_center").id
+        self.slide = m.jnt_qposadr[m.joint("tip_slide").id]
+        self.f_adr = m.sensor_adr[m.sensor("ft_force").id]
+        self.t_adr = m.sensor_adr[m.sensor("ft_torque").id]
+
+    def _after_step(self, _sim: Any) -> None:
+        # the robot's time as the driver sees it: the id of the state sent after this step
+        # (franky-sim counts from the client's connection; a private field, read only)
+        self.steps = int(getattr(self._server, "_FrankaServer__message_id", self.steps + 1))
+        sd = self.d.sensordata
+        true_s = -np.concatenate([sd[self.f_adr : self.f_adr + 3], sd[self.t_adr : self.t_adr + 3]])
+        self.ft_model.advance()
+        self.netft.send(self.ft_model.read(true_s, self.steps * 1e-3))
+        if self.truth_client is not None:
+            try:
+                self.truth_sock.sendto(self.truth().encode(), self.truth_client)
+            except OSError:
+                self.truth_client = None
+
+    def truth(self) -> GroundTruth:
+        """The contact as it is, stamped with the robot's time [ms] as ``tick``."""
+        m, d = self.m, self.d
+        force = np.zeros(3)
+        n = 0
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if self.ball_geom not in (c.geom1, c.geom2):
+                continue
+            other = c.geom2 if c.geom1 == self.ball_geom else c.geom1
+            if m.geom_bodyid[other] != self.wp_body:
+                continue
+            import mujoco  # noqa: PLC0415
+
+            mujoco.mj_contactForce(m, d, i, self._f6)
+            frame = c.frame.reshape(3, 3)
+            f_on_g2 = frame.T @ self._f6[:3]
+            force += f_on_g2 if c.geom2 == self.ball_geom else -f_on_g2
+            n += 1
+        ball = d.site_xpos[self.ball_site].copy()
+        axis = d.site_xmat[self.tip_site].reshape(3, 3)[:, 2].copy()
+        defl = -float(d.qpos[self.slide])
+        common = dict(
+            tick=self.steps,
+            stamp=self.steps * 1e-3,
+            wall_ns=now_ns(),
+            ball_pos_w=ball,
+            deflection=defl,
+            probe_axis_w=axis,
+            period_ticks=1,
+        )
+        if n == 0:
+            nan3 = np.full(3, np.nan)
+            return GroundTruth.unchecked(
+                in_contact=False,
+                contact_pos_w=nan3,
+                normal_w=nan3.copy(),
+                force_w=np.zeros(3),
+                f_n=0.0,
+                f_t=0.0,
+                n_contacts=0,
+                contact_ticks=0,
+                **common,
+            )
+        srf = self.surface
+        pos_wp, n_wp = srf.closest_point_normal_wp(srf.to_wp(ball))
+        normal = srf.R_base_wp @ n_wp
+        f_n = float(force @ normal)
+        f_t = float(np.linalg.norm(force - f_n * normal))
+        return GroundTruth.unchecked(
+            in_contact=True,
+            contact_pos_w=srf.to_base(pos_wp),
+            normal_w=normal,
+            force_w=force,
+            f_n=f_n,
+            f_t=f_t,
+            n_contacts=n,
+            contact_ticks=1,
+            **common,
+        )
+
+    def _poll_truth(self) -> None:
+        try:
+            data, sender = self.truth_sock.recvfrom(64)
+        except (BlockingIOError, OSError):
+            return
+        if data == b"truth":
+            self.truth_client = sender
+
+    def serve(self, stop: threading.Event, ready: threading.Event | None = None) -> None:
+        """Run the server loop (1 kHz by the wall clock) until ``stop``."""
+        import franky_sim  # noqa: PLC0415
+
+        with (
+            self.sim,
+            franky_sim.SimulationServer(self.sim, hostname_candidates=[self.host]) as srv,
+        ):
+            self._ids()
+            self._server = srv.robot_servers[0]
+            self.sim.register_post_step_callback(self._after_step)
+            log.info(
+                "bench: FR3 at %s, Net F/T at netft://%s:%d, truth at %s:%d",
+                self.host,
+                self.host,
+                self.info.netft_port,
+                self.host,
+                self.info.truth_port,
+            )
+            if ready is not None:
+                ready.set()
+            while not stop.is_set():
+                self.netft.poll()
+                self._poll_truth()
+                srv.run_once(True)
+        self.netft.close()
+        self.truth_sock.close()
+
+
+def main(sc: Scenario, host: str = "127.0.0.1") -> int:
+    bench = Bench(sc, host)
+    stop = threading.Event()
+    try:
+        bench.serve(stop)
+    except KeyboardInterrupt:
+        stop.set()
+    return 0

@@ -1,0 +1,143 @@
+"""The Franka driver's pure core: a real arm's readings into the robot interface's state,
+the controller's command into a velocity target within the arm's limits (no I/O, no franky).
+
+The arm's own 1 kHz loop runs in libfranka's real-time thread (franky-control); this core
+sees it at the control rate: joint positions and velocities with the robot's time [ms], and
+the wrist sensor's samples since the previous state. The state carries the tip pose from
+the configured arm model (``robot.model``, the same Pinocchio model the controller, planner
+and IK use), the sensor's samples turned from its measuring frame (``sensor.mount_rpy``)
+into the flange-aligned sensor frame and into the world, and the tip pose of each sample
+interpolated between the two states' poses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import Scenario
+from common.geometry import rpy_to_matrix
+from common.guard import ActuatorGuard
+from common.kinematics import ArmKinematics
+from common.messages import RobotState, now_ns
+
+
+class FrankaCore:
+    """Readings in, states out; ``tick`` runs on the robot's own clock (1 ms per servo tick,
+    from the first state), so a late or skipped control period shows as a tick gap."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.sc = scenario
+        self.kin = ArmKinematics(scenario.probe, scenario.robot.model)
+        self.dt = scenario.run.dt
+        self.control_ticks = scenario.run.control_ticks
+        self.dq_max = self.kin.dq_max * scenario.robot.dynamics_factor  # rad/s
+        self.R_mount = rpy_to_matrix(scenario.sensor.mount_rpy)
+        self.t0_ms: int | None = None
+        self.tick = 0
+        self.clamped_count = 0
+        self.held_samples = 0  # sensor samples repeated because none came for a servo tick
+        self.guard: ActuatorGuard | None = None
+        self.fault = ""
+        self._last_wrench = np.zeros(6)
+        self._last_tip: np.ndarray | None = None
+        self.dq_target = np.zeros(7)
+        self.last_clamped = False
+
+    def tick_of(self, robot_ms: int) -> int:
+        """The servo tick of the robot's time ``robot_ms`` (0 at the first state)."""
+        if self.t0_ms is None:
+            self.t0_ms = int(robot_ms)
+        return int(round((int(robot_ms) - self.t0_ms) * 1e-3 / self.dt))
+
+    def clamp(self, dq_cmd: np.ndarray) -> np.ndarray:
+        """The command within the arm's joint velocity limits (scaled by
+        ``robot.dynamics_factor``), the whole vector scaled so the direction is kept."""
+        dq = np.asarray(dq_cmd, dtype=float)
+        ratio = float(np.max(np.abs(dq) / self.dq_max))
+        self.last_clamped = ratio > 1.0
+        if self.last_clamped:
+            self.clamped_count += 1
+            dq = dq / ratio
+        self.dq_target = dq.copy()
+        return dq
+
+    def sensor_wrench(self, raw: np.ndarray) -> np.ndarray:
+        """A reading in the sensor's measuring frame -> the flange-aligned sensor frame."""
+        R = self.R_mount
+        return np.concatenate([R @ raw[:3], R @ raw[3:]])
+
+    def _period_samples(self, wrenches: list[np.ndarray], n: int) -> list[np.ndarray]:
+        """``n`` samples for the period's ``n`` servo ticks: the newest ``n`` that came;
+        fewer (a slower sensor, lost packets): the earliest ticks hold the last one."""
+        got = [self.sensor_wrench(np.asarray(w, dtype=float)) for w in wrenches[-n:]]
+        missing = n - len(got)
+        if missing > 0:
+            self.held_samples += missing
+            first = got[0] if got else self._last_wrench
+            got = [self._last_wrench] * missing + got if got else [first] * n
+        self._last_wrench = got[-1]
+        return got
+
+    def state(
+        self,
+        robot_ms: int,
+        q: np.ndarray,
+        dq: np.ndarray,
+        wrenches: list[np.ndarray],
+        stale: bool = False,
+        late_commands: int = 0,
+        command_latency_us: float = -1.0,
+    ) -> RobotState:
+        """The state at the robot's time ``robot_ms``; sets ``fault`` when a limit of the
+        guard (force, workspace box) is exceeded by any sample."""
+        tick = self.tick_of(robot_ms)
+        n = max(1, min(tick - self.tick, 4 * self.control_ticks)) if tick > 0 else 1
+        self.tick = tick
+        q = np.asarray(q, dtype=float)
+        self.kin.update(q)
+        tip, R_tip = self.kin.tip_pose()
+        R_ws = self.kin.sensor_rotation()
+        if self.guard is None:
+            self.guard = ActuatorGuard(self.sc, tip)
+        prev = self._last_tip if self._last_tip is not None else tip
+        self._last_tip = tip.copy()
+        ws = self._period_samples(wrenches, n)
+        samples_s = np.array(ws)
+        samples_w = np.concatenate([samples_s[:, :3] @ R_ws.T, samples_s[:, 3:] @ R_ws.T], 1)
+        frac = (np.arange(1, n + 1) / n)[:, None]
+        tips = prev[None] + frac * (tip - prev)[None]
+        for w, p in zip(samples_w, tips):
+            why = self.guard.check(w[:3], p)
+            if why and not self.fault:
+                self.fault = why
+        return RobotState.unchecked(
+            tick=tick,
+            stamp=tick * self.dt,
+            wall_ns=now_ns(),
+            q=q.copy(),
+            dq=np.asarray(dq, dtype=float).copy(),
+            dq_applied=np.asarray(dq, dtype=float).copy(),
+            dq_target=self.dq_target.copy(),
+            wrench_s=samples_s[-1].copy(),
+            wrench_w=samples_w[-1].copy(),
+            tip_pos_w=tip.copy(),
+            tip_rot_w=R_tip.copy(),
+            stale=stale,
+            clamped=self.last_clamped,
+            late_ticks=0,
+            dropped=0,
+            command_latency_us=float(command_latency_us),
+            late_commands=late_commands,
+            samples_wrench_s=samples_s,
+            samples_wrench_w=samples_w,
+            samples_tip_pos_w=tips,
+            samples_tip_rot_w=np.repeat(R_tip[None], n, axis=0),
+        )
+
+    def external_wrench_s(self, o_f_ext: np.ndarray) -> np.ndarray:
+        """``sensor.source = "robot"``: the arm's estimated external wrench on its end
+        effector (O_F_ext_hat_K, base frame, libfranka's convention) as the load the tool
+        puts on a sensor at the flange (sensor frame). Not tested on an arm."""
+        R_ws = self.kin.sensor_rotation()
+        f = np.asarray(o_f_ext, dtype=float)
+        return np.concatenate([R_ws.T @ f[:3], R_ws.T @ f[3:]])

@@ -1,0 +1,183 @@
+"""The Franka driver (services/franka): its pure core, and end to end against the test bench
+(franky-sim's FR3 with the part, the probe and a Net F/T stream: ``forcetrace bench-robot``),
+the planner, estimator and controller unchanged; a bad address and a silent sensor named."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import load_scenario
+from common.kinematics import ArmKinematics
+
+ROOT = Path(__file__).resolve().parent.parent
+pytest.importorskip("franky")
+pytest.importorskip("franky_sim")
+
+from services.franka.core import FrankaCore  # noqa: E402
+
+
+def test_fr3_model_matches_franky_sims_urdf_limits() -> None:
+    sc = load_scenario("plate_real", ["robot.model=fr3"])
+    kin = ArmKinematics(sc.probe, "fr3")
+    assert kin.arm.flange == "link8"
+    np.testing.assert_allclose(kin.q_max[[3, 5]], [-0.1169, 4.6216])
+    np.testing.assert_allclose(kin.dq_max[:4], 2.62)
+
+
+def test_core_clamps_batches_and_guards() -> None:
+    sc = load_scenario("plate_real", ["robot.model=fr3", "mode=realtime", "run.control_rate=250"])
+    core = FrankaCore(sc)
+    q0 = np.asarray(sc.robot.q0)
+    # a command over the limits is scaled as a whole: the direction kept
+    dq = core.clamp(np.array([10.0, 0, 0, 0, 0, 0, 1.0]))
+    assert core.last_clamped and abs(dq[0] - core.dq_max[0]) < 1e-12
+    assert abs(dq[6] / dq[0] - 0.1) < 1e-12
+    s0 = core.state(1000, q0, np.zeros(7), [np.array([0, 0, 1.0, 0, 0, 0])])
+    assert s0.tick == 0 and len(s0.samples_wrench_s) == 1
+    # 4 ms later on the robot's clock: 4 samples; 3 came, the first tick holds the last one
+    ws = [np.array([0, 0, v, 0, 0, 0]) for v in (2.0, 3.0, 4.0)]
+    s1 = core.state(1004, q0, np.zeros(7), ws)
+    assert s1.tick == 4 and len(s1.samples_wrench_s) == 4
+    np.testing.assert_allclose(s1.samples_wrench_s[:, 2], [1.0, 2.0, 3.0, 4.0])
+    assert core.held_samples == 1
+    s1.check()
+    # the world-frame samples are the sensor-frame ones turned by the sensor's rotation
+    R = core.kin.sensor_rotation()
+    np.testing.assert_allclose(s1.samples_wrench_w[-1, :3], R @ s1.samples_wrench_s[-1, :3])
+    assert core.fault == ""
+    core.state(1008, q0, np.zeros(7), [np.array([0, 0, 500.0, 0, 0, 0])] * 4)
+    assert "robot.max_force" in core.fault
+
+
+def _free_udp() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "forcetrace", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+
+
+@pytest.fixture(scope="module")
+def bench():  # type: ignore[no-untyped-def]
+    """``forcetrace bench-robot plate_real`` as its own process (the robot's machine)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "forcetrace", "bench-robot", "plate_real"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
+    time.sleep(5.0)  # franky-sim builds its scene
+    assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+    yield proc
+    proc.terminate()
+    proc.wait(timeout=10)
+
+
+FRANKA = ["--robot", "franka", "--robot-address", "127.0.0.1", "--set", "robot.model=fr3"]
+
+
+@pytest.mark.realtime
+def test_plate_real_traces_through_the_driver_against_franky_sim(bench, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "run"
+    res = _cli(
+        "run",
+        "plate_real",
+        *FRANKA,
+        "--ft",
+        "netft://127.0.0.1",
+        "--truth",
+        "127.0.0.1:49153",
+        "--out",
+        str(out),
+        "--no-report",
+        "--namespace",
+        f"ft-franka/{uuid.uuid4().hex}",
+    )
+    assert res.returncode == 0, res.stdout + res.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["coverage"] >= 0.98, m
+    # measured on the 2-vCPU VM: lateral 0.056-0.060 mm, normal 0.53-0.56 deg; the force's
+    # mean within 0.01 N of the set 2 N (its RMS error 1.07-1.09 N: the ball chatters on
+    # franky-sim, docs/results.md)
+    assert m["lateral_error_rms_mm"] <= 0.2, m
+    assert m["normal_error_rms_deg"] <= 1.5, m
+    summary = json.loads((out / "records" / "franka.json").read_text())
+    assert summary["failure"] == "" and summary["motions"] > 1000, summary
+
+
+@pytest.mark.realtime
+def test_a_silent_sensor_is_named(bench, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    silent = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    silent.bind(("127.0.0.1", 0))
+    port = silent.getsockname()[1]
+    t0 = time.monotonic()
+    try:
+        res = _cli(
+            "run",
+            "plate_real",
+            *FRANKA,
+            "--ft",
+            f"netft://127.0.0.1:{port}",
+            "--set",
+            "sensor.timeout=1.0",
+            "--out",
+            str(tmp_path / "run"),
+            "--no-report",
+            "--namespace",
+            f"ft-franka/{uuid.uuid4().hex}",
+        )
+    finally:
+        silent.close()
+    assert res.returncode != 0
+    assert f"127.0.0.1:{port}" in res.stdout + res.stderr and "no RDT record" in (
+        res.stdout + res.stderr
+    )
+    assert time.monotonic() - t0 < 60
+
+
+@pytest.mark.realtime
+def test_a_bad_address_is_named_never_a_hang(tmp_path: Path) -> None:
+    t0 = time.monotonic()
+    res = _cli(
+        "run",
+        "plate_real",
+        "--robot",
+        "franka",
+        "--robot-address",
+        "127.0.0.77",
+        "--set",
+        "robot.model=fr3",
+        "--ft",
+        f"netft://127.0.0.1:{_free_udp()}",
+        "--out",
+        str(tmp_path / "run"),
+        "--no-report",
+        "--namespace",
+        f"ft-franka/{uuid.uuid4().hex}",
+    )
+    assert res.returncode in (1, 2), res.stdout + res.stderr
+    assert "127.0.0.77" in res.stdout + res.stderr
+    assert time.monotonic() - t0 < 60
