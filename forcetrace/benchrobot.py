@@ -18,8 +18,10 @@ nothing and are hidden; the contact model is robot_sim's (elliptic cones, imprat
 from __future__ import annotations
 
 import logging
+import signal
 import socket
 import threading
+import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from typing import Any
@@ -40,6 +42,7 @@ log = logging.getLogger(__name__)
 
 TRUTH_PORT = PORT + 1
 HAND_BODIES = ("hand", "left_finger", "right_finger")
+BENCH_KV = (450.0, 450.0, 350.0, 350.0, 100.0, 100.0, 100.0)
 
 
 @dataclass
@@ -89,7 +92,9 @@ class Bench:
         probe = sc.probe
         params = RobotParameters(ee_mass=0.73 + probe.mass + probe.ball_mass)
         self.sim = MujocoSimulator()
-        self.robot = self.sim.add_robot(initial_q=tuple(sc.robot.q0), robot_parameters=params)
+        self.robot = self.sim.add_robot(
+            initial_q=tuple(sc.robot.q0), robot_parameters=params, kv=BENCH_KV
+        )
         scene = self.sim.scene
         option = scene.find("option")
         if option is None:
@@ -152,6 +157,10 @@ class Bench:
         self.ft_model = FTSensorModel(sc.sensor, 0.001, sc.seed)
         self.steps = 0
         self._f6 = np.zeros(6)
+        # per step: the robot's time [ms], the wall clock (monotonic, s), the fastest joint's
+        # speed as a share of its limit, the contact's normal force [N] (--log)
+        self.motion_log: list[tuple[int, float, float, float]] = []
+        self._dq_limit = build_model(probe, "fr3").velocityLimit.copy()
         self.info = BenchInfo(host, self.netft.port, int(self.truth_sock.getsockname()[1]))
 
     # ---------------------------------------------------------------------------------------
@@ -166,6 +175,9 @@ class Bench:
         self.slide = m.jnt_qposadr[m.joint("tip_slide").id]
         self.f_adr = m.sensor_adr[m.sensor("ft_force").id]
         self.t_adr = m.sensor_adr[m.sensor("ft_torque").id]
+        self._dof = np.array(
+            [m.jnt_dofadr[m.joint(f"robot0_fr3_joint{i}").id] for i in range(1, 8)]
+        )
 
     def _after_step(self, _sim: Any) -> None:
         # the robot's time as the driver sees it: the id of the state sent after this step
@@ -175,9 +187,13 @@ class Bench:
         true_s = -np.concatenate([sd[self.f_adr : self.f_adr + 3], sd[self.t_adr : self.t_adr + 3]])
         self.ft_model.advance()
         self.netft.send(self.ft_model.read(true_s, self.steps * 1e-3))
+        truth = self.truth()
+        dq = self.d.qvel[self._dof]
+        share = float(np.max(np.abs(dq) / self._dq_limit))
+        self.motion_log.append((self.steps, time.monotonic(), share, truth.f_n))
         if self.truth_client is not None:
             try:
-                self.truth_sock.sendto(self.truth().encode(), self.truth_client)
+                self.truth_sock.sendto(truth.encode(), self.truth_client)
             except OSError:
                 self.truth_client = None
 
@@ -278,12 +294,22 @@ class Bench:
         self.netft.close()
         self.truth_sock.close()
 
+    def save_log(self, path: str) -> None:
+        a = np.array(self.motion_log) if self.motion_log else np.zeros((0, 4))
+        np.savez(path, robot_ms=a[:, 0], wall_s=a[:, 1], speed_share=a[:, 2], f_n=a[:, 3])
 
-def main(sc: Scenario, host: str = "127.0.0.1") -> int:
+
+def main(sc: Scenario, host: str = "127.0.0.1", log_file: str = "") -> int:
+    """Serve until SIGINT/SIGTERM; ``log_file``: the per-step motion log (npz) at exit."""
     bench = Bench(sc, host)
     stop = threading.Event()
-    try:
-        bench.serve(stop)
-    except KeyboardInterrupt:
+
+    def on_signal(_signum: int, _frame: object) -> None:
         stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    bench.serve(stop)
+    if log_file:
+        bench.save_log(log_file)
     return 0

@@ -61,6 +61,9 @@ def _add_run(sub: Any) -> None:
     b.add_argument("scenario")
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     b.add_argument("--host", default="127.0.0.1", help="the loopback address it serves on")
+    b.add_argument("--log", default="", metavar="FILE.npz",
+                   help="at exit: every step's robot time, wall clock, fastest joint speed "
+                   "(share of its limit) and contact force")  # fmt: skip
     b.set_defaults(func=commands.cmd_bench_robot)
 
 

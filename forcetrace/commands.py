@@ -76,7 +76,7 @@ def cmd_bench_robot(args: argparse.Namespace) -> int:
     from forcetrace import benchrobot
 
     scenario = load_scenario(args.scenario, ["robot.model=fr3", *args.set])
-    return benchrobot.main(scenario, args.host)
+    return benchrobot.main(scenario, args.host, args.log)
 
 
 # Every normal the controller can use, and the uncompensated estimate; the scenario's own

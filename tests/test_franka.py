@@ -78,11 +78,10 @@ def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
     )
 
 
-@pytest.fixture(scope="module")
-def bench():  # type: ignore[no-untyped-def]
+def _start_bench(*extra: str) -> subprocess.Popen[str]:
     """``forcetrace bench-robot plate_real`` as its own process (the robot's machine)."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "forcetrace", "bench-robot", "plate_real"],
+        [sys.executable, "-m", "forcetrace", "bench-robot", "plate_real", *extra],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -91,6 +90,12 @@ def bench():  # type: ignore[no-untyped-def]
     )
     time.sleep(5.0)  # franky-sim builds its scene
     assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+    return proc
+
+
+@pytest.fixture(scope="module")
+def bench():  # type: ignore[no-untyped-def]
+    proc = _start_bench()
     yield proc
     proc.terminate()
     proc.wait(timeout=10)
@@ -181,3 +186,61 @@ def test_a_bad_address_is_named_never_a_hang(tmp_path: Path) -> None:
     assert res.returncode in (1, 2), res.stdout + res.stderr
     assert "127.0.0.77" in res.stdout + res.stderr
     assert time.monotonic() - t0 < 60
+
+
+@pytest.mark.realtime
+def test_a_killed_controller_stops_the_arm_within_100_ms(tmp_path: Path) -> None:
+    """The controller killed mid-trace: franky-sim's joints below 1 % of their speed limits
+    within 100 ms, the contact force at most 1.5 x the set force, the run ends non-zero
+    naming the controller."""
+    log_file = tmp_path / "motion.npz"
+    bench_proc = _start_bench("--log", str(log_file))
+    out = tmp_path / "run"
+    ns = f"ft-franka/{uuid.uuid4().hex}"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "forcetrace", "run", "plate_real", *FRANKA, "--ft",
+         "netft://127.0.0.1", "--truth", "127.0.0.1:49153", "--out", str(out), "--no-report",
+         "--namespace", ns],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )  # fmt: skip
+    try:
+        ctl_log = out / "logs" / "controller.log"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if ctl_log.is_file() and "phase trace" in ctl_log.read_text(errors="replace"):
+                break
+            time.sleep(0.05)
+        else:
+            raise AssertionError("the trace did not start")
+        time.sleep(1.0)
+        pid = next(
+            int(p) for p in os.listdir("/proc") if p.isdigit()
+            and b"services.controller" in _cmdline(p) and ns.encode() in _cmdline(p)
+        )  # fmt: skip
+        t_kill = time.monotonic()
+        os.kill(pid, 9)
+        _, stderr = run.communicate(timeout=60)
+    finally:
+        if run.poll() is None:
+            run.kill()
+        bench_proc.terminate()
+        bench_proc.wait(timeout=20)
+    assert run.returncode == 1, stderr[-2000:]
+    assert "service 'controller' failed" in stderr, stderr[-2000:]
+    z = np.load(log_file)
+    after = z["wall_s"] >= t_kill
+    moving = after & (z["speed_share"] >= 0.01)
+    last_moving = float(z["wall_s"][moving].max()) - t_kill if moving.any() else 0.0
+    # measured on the 2-vCPU VM: see docs/franka.md
+    assert last_moving <= 0.1, last_moving
+    assert float(z["f_n"][after].max()) <= 1.5 * 2.0
+    before = (z["wall_s"] < t_kill) & (z["wall_s"] > t_kill - 1.0)
+    assert float(z["f_n"][before].mean()) > 1.5  # it was tracing, in contact
+
+
+def _cmdline(pid: str) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""

@@ -98,7 +98,9 @@ def _arm_and_tool(model: Any, probe: ProbeConfig, robot: RobotConfig) -> str:
 
 def tool_mjcf(model: Any, probe: ProbeConfig, flange_frame: str) -> list[str]:
     """The flange's tool (MJCF lines for the last link's body, indented relative to it):
-    the sensor site, the shaft and the ball on its sprung slide."""
+    the sensor site, the shaft and the ball on its sprung slide. Every joint property is
+    explicit, so a scene's default class (franky-sim's FR3 gives each joint 0.195 kg m^2 of
+    armature and 1.1 N m of friction) cannot stiffen the probe's tip."""
     flange = model.frames[model.getFrameId(flange_frame)].placement
     sensor_pos = flange.translation + flange.rotation @ np.array([0, 0, probe.sensor_offset])
     L, r = probe.length, probe.radius
@@ -112,7 +114,8 @@ def tool_mjcf(model: Any, probe: ProbeConfig, flange_frame: str) -> list[str]:
         'contype="0" conaffinity="0" mass="0" rgba="0.3 0.3 0.35 1"/>',
         f'  <body name="ball" pos="0 0 {L}">',
         f'    <joint name="tip_slide" type="slide" axis="0 0 1" range="-0.01 0.002" '
-        f'stiffness="{probe.stiffness}" damping="{probe.damping}"/>',
+        f'stiffness="{probe.stiffness}" damping="{probe.damping}" armature="0" '
+        'frictionloss="0"/>',
         f'    <geom name="ball" type="sphere" size="{r}" mass="{probe.ball_mass}" '
         'contype="2" conaffinity="1" condim="3" friction="0 0 0" rgba="0.8 0.2 0.2 1"/>',
         '    <site name="ball_center" pos="0 0 0" size="0.001"/>',
