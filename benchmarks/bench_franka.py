@@ -65,6 +65,7 @@ def one_run(scenario: str, out: Path) -> dict[str, Any]:
     row = {"scenario": scenario, "exit": res.returncode, "status": m["status"],
            "failure": m.get("failure"), **{k: m.get(k) for k in KEYS},
            "motions": summary.get("motions"), "held_samples": summary.get("held_samples"),
+           "dropped_samples": summary.get("dropped_samples"),
            "sensor_lost": summary.get("sensor_lost")}  # fmt: skip
     text = res.stdout + res.stderr
     row["libfranka_errors"] = text.count("libfranka error")
@@ -72,10 +73,12 @@ def one_run(scenario: str, out: Path) -> dict[str, Any]:
     return row
 
 
-def killed_controller(tmp: Path) -> dict[str, Any]:
-    log_file = tmp / "motion.npz"
+def killed_controller(tmp: Path, during: str) -> dict[str, Any]:
+    """The controller killed 0.5 s into the approach (the arm moving fastest) or 3 s into
+    the trace (in contact)."""
+    log_file = tmp / f"motion-{during}.npz"
     bench = start_bench("plate_real", "--log", str(log_file))
-    out = tmp / "killed"
+    out = tmp / f"killed-{during}"
     ns = f"ft-bench/{uuid.uuid4().hex}"
     run = subprocess.Popen(
         [sys.executable, "-m", "forcetrace", "run", "plate_real", *FRANKA, "--out", str(out),
@@ -84,11 +87,11 @@ def killed_controller(tmp: Path) -> dict[str, Any]:
     )  # fmt: skip
     try:
         log = out / "logs" / "controller.log"
-        while not (log.is_file() and "phase trace" in log.read_text(errors="replace")):
+        marker = "phase trace" if during == "trace" else "approaching"
+        while not (log.is_file() and marker in log.read_text(errors="replace")):
             time.sleep(0.05)
-        time.sleep(3.0)
-        pid = next(int(p) for p in os.listdir("/proc") if p.isdigit()
-                   and b"services.controller" in _cmdline(p) and ns.encode() in _cmdline(p))  # fmt: skip
+        time.sleep(3.0 if during == "trace" else 0.5)
+        pid = next(int(p) for p in os.listdir("/proc") if _is_controller(p, ns))
         t_kill = time.monotonic()
         os.kill(pid, 9)
         _, stderr = run.communicate(timeout=60)
@@ -99,6 +102,7 @@ def killed_controller(tmp: Path) -> dict[str, Any]:
     moving = after & (z["speed_share"] >= 0.01)
     before = (z["wall_s"] < t_kill) & (z["wall_s"] > t_kill - 0.5)
     return {
+        "during": during,
         "exit": run.returncode,
         "named": "service 'controller' failed" in stderr,
         "speed_share_before_kill": float(z["speed_share"][before].max()),
@@ -106,6 +110,12 @@ def killed_controller(tmp: Path) -> dict[str, Any]:
         "peak_force_after_kill_n": float(z["f_n"][after].max()),
         "force_set_n": 2.0,
     }
+
+
+def _is_controller(pid: str, ns: str) -> bool:
+    return (
+        pid.isdigit() and b"services.controller" in _cmdline(pid) and ns.encode() in _cmdline(pid)
+    )
 
 
 def _cmdline(pid: str) -> bytes:
@@ -119,16 +129,17 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--killed-only", action="store_true", help="only the killed controller")
     args = ap.parse_args()
-    rows = []
+    rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for scenario in ("plate_real", "dome_real"):
+        for scenario in () if args.killed_only else ("plate_real", "dome_real"):
             for i in range(args.runs):
                 row = one_run(scenario, Path(tmp) / f"{scenario}-{i}")
                 rows.append(row)
                 sys.stdout.write(json.dumps(row) + "\n")
                 sys.stdout.flush()
-        killed = killed_controller(Path(tmp))
+        killed = [killed_controller(Path(tmp), during) for during in ("approach", "trace")]
     sys.stdout.write(json.dumps(killed) + "\n")
     args.out.write_text(json.dumps({
         "machine": machine(), "commit": commit(), "date": dt.date.today().isoformat(),

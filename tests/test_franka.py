@@ -244,3 +244,14 @@ def _cmdline(pid: str) -> bytes:
         return Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
         return b""
+
+
+@pytest.mark.realtime
+def test_the_robot_s_own_model_is_checked(bench, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """franky-sim reports an FR3: a scenario that says Panda is refused, both named."""
+    res = _cli("run", "plate_real", "--robot", "franka", "--robot-address", "127.0.0.1",
+               "--ft", "netft://127.0.0.1", "--out", str(tmp_path / "run"), "--no-report",
+               "--namespace", f"ft-franka/{uuid.uuid4().hex}")  # fmt: skip
+    assert res.returncode != 0
+    text = res.stdout + res.stderr
+    assert "reports an fr3" in text and "'panda'" in text, text[-2000:]

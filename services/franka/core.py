@@ -12,6 +12,8 @@ interpolated between the two states' poses.
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from common.config import Scenario
@@ -36,6 +38,8 @@ class FrankaCore:
         self.tick = 0
         self.clamped_count = 0
         self.held_samples = 0  # sensor samples repeated because none came for a servo tick
+        self.dropped_samples = 0  # samples beyond the backlog's bound, dropped oldest first
+        self._backlog: deque[np.ndarray] = deque()
         self.guard: ActuatorGuard | None = None
         self.fault = ""
         self._last_wrench = np.zeros(6)
@@ -67,14 +71,20 @@ class FrankaCore:
         return np.concatenate([R @ raw[:3], R @ raw[3:]])
 
     def _period_samples(self, wrenches: list[np.ndarray], n: int) -> list[np.ndarray]:
-        """``n`` samples for the period's ``n`` servo ticks: the newest ``n`` that came;
-        fewer (a slower sensor, lost packets): the earliest ticks hold the last one."""
-        got = [self.sensor_wrench(np.asarray(w, dtype=float)) for w in wrenches[-n:]]
+        """``n`` samples for the period's ``n`` servo ticks, oldest first, from the backlog
+        of what came (a sample that arrives just after a state goes out is the next
+        period's first, not lost). Fewer than ``n`` (a slower sensor, lost records): the
+        period's first ticks hold the last sample (``held_samples``); a backlog beyond two
+        periods' worth (a faster sensor) keeps its newest (``dropped_samples``)."""
+        self._backlog.extend(self.sensor_wrench(np.asarray(w, dtype=float)) for w in wrenches)
+        while len(self._backlog) > n + 2 * self.control_ticks:
+            self._backlog.popleft()
+            self.dropped_samples += 1
+        got = [self._backlog.popleft() for _ in range(min(n, len(self._backlog)))]
         missing = n - len(got)
         if missing > 0:
             self.held_samples += missing
-            first = got[0] if got else self._last_wrench
-            got = [self._last_wrench] * missing + got if got else [first] * n
+            got = [self._last_wrench] * missing + got
         self._last_wrench = got[-1]
         return got
 

@@ -378,6 +378,7 @@ class FrankaNode(NodeBase):
                 "motions": self.motions,
                 "clamped": self.core.clamped_count,
                 "held_samples": self.core.held_samples,
+                "dropped_samples": self.core.dropped_samples,
                 "sensor_lost": self.sensor.lost if self.sensor else 0,
                 "failure": self.failure,
             }
