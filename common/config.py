@@ -681,6 +681,14 @@ class EstimatorConfig:
         lo=1e-4,
         hi=1.0,
     )
+    fit_static_sigma: float = setting(
+        0.1,
+        "rad",
+        "fit: noise of one normal from the press, at rest (static friction may tilt the "
+        "force anywhere in its cone; 0: the press gives no normal rows)",
+        lo=0.0,
+        hi=10.0,
+    )
     window: int = setting(
         500, "samples", "number of past mu_k in the moving average (eq. 32)", lo=1, hi=100000
     )

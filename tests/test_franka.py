@@ -194,13 +194,15 @@ def test_a_killed_controller_stops_the_arm_within_100_ms(tmp_path: Path) -> None
     within 100 ms, the contact force at most 1.5 x the set force, the run ends non-zero
     naming the controller."""
     log_file = tmp_path / "motion.npz"
-    bench_proc = _start_bench("--log", str(log_file))
+    # a bench of its own on another loopback address (the module's holds 127.0.0.1's ports)
+    host = "127.0.0.2"
+    bench_proc = _start_bench("--log", str(log_file), "--host", host)
     out = tmp_path / "run"
     ns = f"ft-franka/{uuid.uuid4().hex}"
     run = subprocess.Popen(
-        [sys.executable, "-m", "forcetrace", "run", "plate_real", *FRANKA, "--ft",
-         "netft://127.0.0.1", "--truth", "127.0.0.1:49153", "--out", str(out), "--no-report",
-         "--namespace", ns],
+        [sys.executable, "-m", "forcetrace", "run", "plate_real", "--robot", "franka",
+         "--robot-address", host, "--set", "robot.model=fr3", "--ft", f"netft://{host}",
+         "--truth", f"{host}:49153", "--out", str(out), "--no-report", "--namespace", ns],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(os.environ, PYTHONPATH=str(ROOT)),
     )  # fmt: skip

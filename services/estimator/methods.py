@@ -299,7 +299,10 @@ class PoseFit(Algorithm1):
             self._A += wp * np.outer(h, h)
             self._b += wp * d * h
             warm = min(st.count, cfg.window) >= st.warmup
-            if (phase == "press" or (moving and warm)) and float(np.dot(n_raw, m)) > 0.9:
+            static = phase == "press"
+            if static and cfg.fit_static_sigma <= 0:
+                pass  # the press's force tells nothing of the normal: positions only
+            elif (static or (moving and warm)) and float(np.dot(n_raw, m)) > 0.9:
                 B = perpendicular_basis(m)
                 if self._S is None or state.tick % FIT_EVERY == 0:  # the shape changes slowly
                     step = 1e-4
@@ -309,7 +312,8 @@ class PoseFit(Algorithm1):
                 Jn = np.hstack([-S, -skew(m) + S @ skew(r_q)])  # d n_true / d (t, w)
                 rows = B.T @ Jn
                 y = B.T @ (n_raw - m)
-                wf = 1.0 / cfg.fit_normal_sigma**2
+                sigma = cfg.fit_static_sigma if static else cfg.fit_normal_sigma
+                wf = 1.0 / sigma**2
                 self._A += wf * rows.T @ rows
                 self._b += wf * rows.T @ y
                 valid = True
