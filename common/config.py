@@ -681,6 +681,14 @@ class EstimatorConfig:
         lo=1e-4,
         hi=1.0,
     )
+    fit_normal_rows: str = setting(
+        "both",
+        "",
+        "fit: what a sliding normal tells: both tangent tilts (both), or only the tilt "
+        "across the slip (cross: friction, and an error in mu, act along the slip; the "
+        "contact points' track gives the slope along it)",
+        choices=("both", "cross"),
+    )
     fit_static_sigma: float = setting(
         0.1,
         "rad",

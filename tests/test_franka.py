@@ -59,6 +59,26 @@ def test_core_clamps_batches_and_guards() -> None:
     assert "robot.max_force" in core.fault
 
 
+def test_the_robot_s_flange_pose_is_compared_with_the_model() -> None:
+    import pinocchio as pin
+
+    sc = load_scenario("plate_real", ["robot.model=fr3", "mode=realtime"])
+    core = FrankaCore(sc)
+    q = np.asarray(sc.robot.q0)
+    pin.framesForwardKinematics(core.kin.model, core.kin.data, q)
+    T = core.kin.data.oMf[core.kin.model.getFrameId("link8")].homogeneous.copy()
+    assert core.flange_mismatch(q, T) == pytest.approx((0.0, 0.0), abs=1e-6)
+    T[:3, 3] += [0.002, 0.0, 0.0]
+    dp, angle = core.flange_mismatch(q, T)
+    assert dp == pytest.approx(0.002) and angle == pytest.approx(0.0, abs=1e-6)
+    # the Panda and the FR3 share their kinematic parameters (not their joint limits): the
+    # arm itself is told from the URDF the robot reports (test_the_robot_s_own_model_...)
+    panda = ArmKinematics(sc.probe, "panda")
+    pin.framesForwardKinematics(panda.model, panda.data, q)
+    T_panda = panda.data.oMf[panda.model.getFrameId("panda_link8")].homogeneous
+    assert core.flange_mismatch(q, T_panda)[0] < 1e-9
+
+
 def _free_udp() -> int:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
@@ -131,6 +151,9 @@ def test_plate_real_traces_through_the_driver_against_franky_sim(bench, tmp_path
     assert m["normal_error_rms_deg"] <= 1.5, m
     summary = json.loads((out / "records" / "franka.json").read_text())
     assert summary["failure"] == "" and summary["motions"] > 1000, summary
+    # the robot's own kinematics and robot.model's agree (checked at connection)
+    log = (out / "logs" / "franka.log").read_text()
+    assert "flange pose and robot.model's differ by 0.000 mm" in log, log[-2000:]
 
 
 @pytest.mark.realtime

@@ -310,8 +310,14 @@ class PoseFit(Algorithm1):
                     self._S = np.stack(dn, axis=1) @ B.T  # 3x3, d n / d p along the surface
                 S = self._S
                 Jn = np.hstack([-S, -skew(m) + S @ skew(r_q)])  # d n_true / d (t, w)
-                rows = B.T @ Jn
-                y = B.T @ (n_raw - m)
+                if static or cfg.fit_normal_rows == "both":
+                    P = B
+                else:  # across the slip only: the direction in the tangent plane normal to it
+                    u = t.v_hat - float(np.dot(t.v_hat, m)) * m
+                    u_norm = norm3(u)
+                    P = (cross3(m, u / u_norm) if u_norm > 1e-9 else B[:, 0])[:, None]
+                rows = P.T @ Jn
+                y = P.T @ (n_raw - m)
                 sigma = cfg.fit_static_sigma if static else cfg.fit_normal_sigma
                 wf = 1.0 / sigma**2
                 self._A += wf * rows.T @ rows

@@ -144,6 +144,19 @@ class FrankaCore:
             samples_tip_rot_w=np.repeat(R_tip[None], n, axis=0),
         )
 
+    def flange_mismatch(self, q: np.ndarray, O_T_F: np.ndarray) -> tuple[float, float]:
+        """How far the flange pose the robot reports (``O_T_F``, 4x4, from its own
+        kinematics) lies from this model's at ``q``: (distance [m], angle [deg])."""
+        import pinocchio as pin  # noqa: PLC0415
+
+        kin = self.kin
+        pin.framesForwardKinematics(kin.model, kin.data, np.asarray(q, dtype=float))
+        ours = kin.data.oMf[kin.model.getFrameId(kin.arm.flange)]
+        dp = float(np.linalg.norm(np.asarray(O_T_F)[:3, 3] - ours.translation))
+        R = np.asarray(O_T_F)[:3, :3].T @ ours.rotation
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+        return dp, angle
+
     def external_wrench_s(self, o_f_ext: np.ndarray) -> np.ndarray:
         """``sensor.source = "robot"``: the arm's estimated external wrench on its end
         effector (O_F_ext_hat_K, base frame, libfranka's convention) as the load the tool

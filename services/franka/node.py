@@ -39,6 +39,8 @@ from services.franka.core import FrankaCore
 log = logging.getLogger(__name__)
 
 CONNECT_TIMEOUT_S = 10.0
+FLANGE_TOLERANCE_M = 1e-3  # the robot's flange pose against robot.model's, at connection
+FLANGE_TOLERANCE_DEG = 0.5
 LOOP_PEERS = ("controller", "estimator", "planner")
 TRUTH_REQUEST = b"truth"
 
@@ -188,6 +190,7 @@ class FrankaNode(NodeBase):
                     f"the robot at {sc.robot.address} reports an "
                     f"{reported}, the scenario says {sc.robot.model!r}",
                 )
+            self._check_kinematics()
             log.info("franka: connected to %s", sc.robot.address)
             if sc.sensor.source == "netft":
                 self.sensor = NetFTReader(
@@ -215,6 +218,23 @@ class FrankaNode(NodeBase):
             self.save_record()
             self.close()
             raise
+
+    def _check_kinematics(self) -> None:
+        """The robot's own flange pose (O_T_EE F_T_EE^-1) against this model's at the same
+        joint angles: the controller, planner and IK must use the arm the robot is."""
+        s = self.robot.state
+        O_T_F = np.asarray(s.O_T_EE.matrix) @ np.linalg.inv(np.asarray(s.F_T_EE.matrix))
+        dp, angle = self.core.flange_mismatch(np.asarray(s.q), O_T_F)
+        log.info("franka: the robot's flange pose and robot.model's differ by %.3f mm, %.3f deg",
+                 dp * 1e3, angle)  # fmt: skip
+        if dp > FLANGE_TOLERANCE_M or angle > FLANGE_TOLERANCE_DEG:
+            raise ConfigError(
+                "robot.model",
+                f"the robot at {self.cfg.scenario.robot.address} puts its flange "
+                f"{dp * 1e3:.1f} mm and {angle:.2f} deg from robot.model "
+                f"{self.cfg.scenario.robot.model!r}'s (allowed {FLANGE_TOLERANCE_M * 1e3:g} mm, "
+                f"{FLANGE_TOLERANCE_DEG:g} deg): another arm or description",
+            )
 
     def _on_phase(self, sample: zenoh.Sample) -> None:
         try:
