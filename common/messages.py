@@ -320,6 +320,11 @@ class RobotState(Message):
     samples_wrench_w: np.ndarray = arr((-1, 6))  # the same in the world frame
     samples_tip_pos_w: np.ndarray = arr((-1, 3))  # m
     samples_tip_rot_w: np.ndarray = arr((-1, 3, 3))
+    # a real arm's own view (services/franka): its mode as the robot reports it (libfranka's
+    # RobotMode: "Idle", "Move", "Reflex", ...) and its current errors ("" while none);
+    # robot_sim: "sim", ""
+    robot_mode: str = ""
+    robot_errors: str = ""
 
     @classmethod
     def single(cls, **fields: Any) -> RobotState:

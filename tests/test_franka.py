@@ -151,6 +151,14 @@ def test_plate_real_traces_through_the_driver_against_franky_sim(bench, tmp_path
     assert m["normal_error_rms_deg"] <= 1.5, m
     summary = json.loads((out / "records" / "franka.json").read_text())
     assert summary["failure"] == "" and summary["motions"] > 1000, summary
+    # the states carry the robot's own mode and errors
+    from common.messages import RobotState
+    from common.records import by_tick, read_record
+
+    states = by_tick(read_record(out / "records" / "franka.msgpack"), RobotState)
+    modes = {st.robot_mode for st in states.values()}
+    assert "Move" in modes and modes <= {"Idle", "Move"}, modes
+    assert all(st.robot_errors == "" for st in states.values())
     # the robot's own kinematics and robot.model's agree (checked at connection)
     log = (out / "logs" / "franka.log").read_text()
     assert "flange pose and robot.model's differ by 0.000 mm" in log, log[-2000:]

@@ -97,6 +97,8 @@ class FrankaCore:
         stale: bool = False,
         late_commands: int = 0,
         command_latency_us: float = -1.0,
+        robot_mode: str = "",
+        robot_errors: str = "",
     ) -> RobotState:
         """The state at the robot's time ``robot_ms``; sets ``fault`` when a limit of the
         guard (force, workspace box) is exceeded by any sample."""
@@ -142,6 +144,8 @@ class FrankaCore:
             samples_wrench_w=samples_w,
             samples_tip_pos_w=tips,
             samples_tip_rot_w=np.repeat(R_tip[None], n, axis=0),
+            robot_mode=robot_mode,
+            robot_errors=robot_errors,
         )
 
     def flange_mismatch(self, q: np.ndarray, O_T_F: np.ndarray) -> tuple[float, float]:

@@ -86,6 +86,18 @@ def _reported_arm(robot: Any) -> str:
     return "fr3" if "fr3" in head else ("panda" if "panda" in head else "")
 
 
+def _mode_name(s: Any) -> str:
+    """libfranka's RobotMode as its name ("Idle", "Move", "Reflex", ...)."""
+    return str(getattr(s, "robot_mode", "")).rsplit(".", 1)[-1]
+
+
+def _errors_text(s: Any) -> str:
+    """The robot's current errors ("" while none): libfranka's Errors print as a list of the
+    active ones' names."""
+    text = str(getattr(s, "current_errors", ""))
+    return "" if text in ("", "[]") else text
+
+
 class TruthLink:
     """The bench's truth over UDP: asks once, then keeps the newest records by robot time."""
 
@@ -281,6 +293,8 @@ class FrankaNode(NodeBase):
             self._readings(s),
             stale=stale,
             late_commands=self.late_commands,
+            robot_mode=_mode_name(s),
+            robot_errors=_errors_text(s),
         )
         payload = state.encode()
         if self.record is not None:

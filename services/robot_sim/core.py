@@ -314,6 +314,8 @@ class SimCore:
             samples_wrench_w=np.array([x[1] for x in self._samples]),
             samples_tip_pos_w=np.array([x[2] for x in self._samples]),
             samples_tip_rot_w=np.array([x[3] for x in self._samples]),
+            robot_mode="sim",
+            robot_errors=self.fault,
         )
 
     def _ball_touches(self) -> bool:
