@@ -21,10 +21,10 @@ import zenoh
 
 from common.bulk import Reassembler
 from common.config import Scenario, load_scenario
-from common.errors import ConfigError, ForcetraceError, NodeStop, ServiceError
+from common.errors import ConfigError, ForcetraceError, MessageError, NodeStop, ServiceError
 from common.join import Channel, RateLimitedLog
 from common.keys import TELEMETRY_EVERY, Keys, default_namespace
-from common.messages import RunControl
+from common.messages import TERMINAL_PHASES, PhaseChange, RunControl
 from common.records import write_record
 from common.security import role_of
 from common.transport import (
@@ -173,6 +173,12 @@ def load_timing(records: str | os.PathLike[str], service: str) -> dict[str, np.n
         return {k: z[k] for k in z.files}
 
 
+# the services whose session closing stops the arm at once in real time (their liveliness
+# token goes when their links close: a killed process; a pause keeps it, the command and
+# estimate timeouts catch that); a dashboard or any viewer may come and go
+LOOP_PEERS = ("controller", "estimator", "planner")
+
+
 class NodeBase:
     """Session, liveliness token, stop (SIGINT/SIGTERM or RunControl stop), cleanup.
 
@@ -222,6 +228,46 @@ class NodeBase:
             self.stop_event.set()
             if self._signals_installed:
                 os.kill(os.getpid(), signal.SIGTERM)
+
+    # the robot side's view of the loop (watch_loop): the controller's terminal phase came
+    # (no command is late after it), and a loop peer whose liveliness token went
+    trace_over = False
+    peer_lost = ""
+
+    def watch_loop(self) -> None:
+        """For the robot side (robot_sim, a real arm's driver): note the controller's
+        terminal phase, and a loop peer (``LOOP_PEERS``) whose session closed (its liveliness
+        token went: a killed process; a pause keeps it) before it; the node's loop acts."""
+        self.bad_messages[self.keys.phase] = RateLimitedLog(
+            log, f"{self.service}: dropped bad phases"
+        )
+        seen: set[str] = set()
+
+        def on_phase(sample: zenoh.Sample) -> None:
+            try:
+                msg = PhaseChange.decode(sample.payload.to_bytes())
+            except MessageError as exc:
+                self.bad_messages[self.keys.phase].add(str(exc))
+                return
+            self.phase_seen = msg.phase
+            if msg.phase in TERMINAL_PHASES:
+                self.trace_over = True
+
+        def on_token(sample: zenoh.Sample) -> None:  # on a Zenoh thread: note it only
+            name = str(sample.key_expr).rsplit("/", 1)[-1]
+            if name not in LOOP_PEERS:
+                return
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen.add(name)
+            elif name in seen and not self.trace_over and not self.peer_lost:
+                self.peer_lost = name
+
+        sub = self.session.declare_subscriber(self.keys.phase, on_phase)
+        self.track(sub.undeclare)
+        tokens = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, on_token, history=True
+        )
+        self.track(tokens.undeclare)
 
     last_tick = -1  # newest tick this node has handled (heartbeats report it)
     # lockstep: what this node published for ``last_tick`` (publisher, payload), re-sent by

@@ -31,10 +31,11 @@ import numpy as np
 from common.config import Scenario
 from common.errors import ConfigError
 from common.kinematics import arm_description, build_model
-from common.messages import GroundTruth, now_ns
+from common.messages import GroundTruth
 from common.netft import PORT, NetFTStreamer
 from common.surfaces import Surface, make_shape
 from common.surfaces.base import fmt
+from services.robot_sim.core import contact_truth, probe_contacts
 from services.robot_sim.devices import FTSensorModel
 from services.robot_sim.model import IMPRATIO, SOLIMP, SOLREF, tool_mjcf
 
@@ -198,65 +199,15 @@ class Bench:
                 self.truth_client = None
 
     def truth(self) -> GroundTruth:
-        """The contact as it is, stamped with the robot's time [ms] as ``tick``."""
-        m, d = self.m, self.d
-        force = np.zeros(3)
-        n = 0
-        for i in range(d.ncon):
-            c = d.contact[i]
-            if self.ball_geom not in (c.geom1, c.geom2):
-                continue
-            other = c.geom2 if c.geom1 == self.ball_geom else c.geom1
-            if m.geom_bodyid[other] != self.wp_body:
-                continue
-            import mujoco  # noqa: PLC0415
-
-            mujoco.mj_contactForce(m, d, i, self._f6)
-            frame = c.frame.reshape(3, 3)
-            f_on_g2 = frame.T @ self._f6[:3]
-            force += f_on_g2 if c.geom2 == self.ball_geom else -f_on_g2
-            n += 1
-        ball = d.site_xpos[self.ball_site].copy()
-        axis = d.site_xmat[self.tip_site].reshape(3, 3)[:, 2].copy()
-        defl = -float(d.qpos[self.slide])
-        common = dict(
-            tick=self.steps,
-            stamp=self.steps * 1e-3,
-            wall_ns=now_ns(),
-            ball_pos_w=ball,
-            deflection=defl,
-            probe_axis_w=axis,
-            period_ticks=1,
-        )
-        if n == 0:
-            nan3 = np.full(3, np.nan)
-            return GroundTruth.unchecked(
-                in_contact=False,
-                contact_pos_w=nan3,
-                normal_w=nan3.copy(),
-                force_w=np.zeros(3),
-                f_n=0.0,
-                f_t=0.0,
-                n_contacts=0,
-                contact_ticks=0,
-                **common,
-            )
-        srf = self.surface
-        pos_wp, n_wp = srf.closest_point_normal_wp(srf.to_wp(ball))
-        normal = srf.R_base_wp @ n_wp
-        f_n = float(force @ normal)
-        f_t = float(np.linalg.norm(force - f_n * normal))
-        return GroundTruth.unchecked(
-            in_contact=True,
-            contact_pos_w=srf.to_base(pos_wp),
-            normal_w=normal,
-            force_w=force,
-            f_n=f_n,
-            f_t=f_t,
-            n_contacts=n,
-            contact_ticks=1,
-            **common,
-        )
+        """The contact as it is (robot_sim's truth, from the same functions), stamped with
+        the robot's time [ms] as ``tick``."""
+        d = self.d
+        contacts = probe_contacts(self.m, d, self.ball_geom, {self.wp_body}, self._f6)
+        return contact_truth(
+            contacts, self.surface, d.site_xpos[self.ball_site].copy(),
+            -float(d.qpos[self.slide]), d.site_xmat[self.tip_site].reshape(3, 3)[:, 2],
+            self.steps, self.steps * 1e-3, 1, int(bool(contacts)),
+        )  # fmt: skip
 
     def _poll_truth(self) -> None:
         try:

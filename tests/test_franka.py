@@ -191,7 +191,7 @@ def test_a_silent_sensor_is_named(bench, tmp_path: Path) -> None:  # type: ignor
     assert f"127.0.0.1:{port}" in res.stdout + res.stderr and "no RDT record" in (
         res.stdout + res.stderr
     )
-    assert time.monotonic() - t0 < 60
+    assert time.monotonic() - t0 < 20  # measured ~4 s (sensor.timeout 1 s)
 
 
 @pytest.mark.realtime
@@ -216,7 +216,19 @@ def test_a_bad_address_is_named_never_a_hang(tmp_path: Path) -> None:
     )
     assert res.returncode in (1, 2), res.stdout + res.stderr
     assert "127.0.0.77" in res.stdout + res.stderr
-    assert time.monotonic() - t0 < 60
+    assert time.monotonic() - t0 < 20  # measured 4.4 s on the 2-vCPU VM (target 10 s)
+
+
+@pytest.mark.realtime
+def test_an_address_that_never_answers_is_named_in_seconds(tmp_path: Path) -> None:
+    t0 = time.monotonic()
+    res = _cli("run", "plate_real", "--robot", "franka", "--robot-address", "10.255.255.1",
+               "--set", "robot.model=fr3", "--ft", f"netft://127.0.0.1:{_free_udp()}",
+               "--out", str(tmp_path / "run"), "--no-report",
+               "--namespace", f"ft-franka/{uuid.uuid4().hex}")  # fmt: skip
+    assert res.returncode in (1, 2), res.stdout + res.stderr
+    assert "10.255.255.1" in res.stdout + res.stderr
+    assert time.monotonic() - t0 < 20  # measured 7.5 s under load (a 3 s connect timeout)
 
 
 @pytest.mark.realtime

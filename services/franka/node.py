@@ -26,11 +26,10 @@ from collections import deque
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from common.errors import ConfigError, MessageError, ServiceError
-from common.join import RateLimitedLog, StampedInbox
-from common.messages import TERMINAL_PHASES, GroundTruth, JointVelocityCommand, PhaseChange
+from common.join import StampedInbox
+from common.messages import GroundTruth, JointVelocityCommand
 from common.netft import NetFTReader, SensorError
 from common.node import NodeBase, NodeConfig, serve, wait_until
 from common.paths import PlannedPath
@@ -38,10 +37,9 @@ from services.franka.core import FrankaCore
 
 log = logging.getLogger(__name__)
 
-CONNECT_TIMEOUT_S = 10.0
+CONNECT_TIMEOUT_S = 3.0  # s: franky-sim answers in ~10 ms, a real FCI within a second
 FLANGE_TOLERANCE_M = 1e-3  # the robot's flange pose against robot.model's, at connection
 FLANGE_TOLERANCE_DEG = 0.5
-LOOP_PEERS = ("controller", "estimator", "planner")
 TRUTH_REQUEST = b"truth"
 
 
@@ -176,19 +174,10 @@ class FrankaNode(NodeBase):
             sc = sc.resolved(PlannedPath(sc).duration)
         self.max_time = sc.run.max_time
         self.failure = ""
-        self.trace_over = False
-        self.peers_seen: set[str] = set()
-        self.peer_lost = ""
         self.late_commands = 0
         self.motions = 0
         self.errors: list[str] = []
-        self.bad_messages[self.keys.phase] = RateLimitedLog(log, "franka: dropped bad phases")
-        sub = self.session.declare_subscriber(self.keys.phase, self._on_phase)
-        self.track(sub.undeclare)
-        tokens = self.session.liveliness().declare_subscriber(
-            self.keys.alive_all, self._on_token, history=True
-        )
-        self.track(tokens.undeclare)
+        self.watch_loop()
         self.stage = "connecting"
         self.sensor: NetFTReader | None = None
         self.truth: TruthLink | None = None
@@ -247,25 +236,6 @@ class FrankaNode(NodeBase):
                 f"{self.cfg.scenario.robot.model!r}'s (allowed {FLANGE_TOLERANCE_M * 1e3:g} mm, "
                 f"{FLANGE_TOLERANCE_DEG:g} deg): another arm or description",
             )
-
-    def _on_phase(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = PhaseChange.decode(sample.payload.to_bytes())
-        except MessageError as exc:
-            self.bad_messages[self.keys.phase].add(str(exc))
-            return
-        self.phase_seen = msg.phase
-        if msg.phase in TERMINAL_PHASES:
-            self.trace_over = True
-
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
-        if name not in LOOP_PEERS:
-            return
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.peers_seen.add(name)
-        elif name in self.peers_seen and not self.trace_over and not self.peer_lost:
-            self.peer_lost = name
 
     # ---------------------------------------------------------------------------------------
     def _readings(self, s: Any) -> list[np.ndarray]:

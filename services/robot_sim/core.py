@@ -330,61 +330,14 @@ class SimCore:
 
     def contact_forces(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """(surface point, outward normal, force on the probe) of each probe/workpiece contact."""
-        m, d = self.model, self.data
-        out = []
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = c.geom1, c.geom2
-            if self._ball_geom not in (g1, g2):
-                continue
-            other = g2 if g1 == self._ball_geom else g1
-            if m.geom_bodyid[other] not in self._wp_bodies:
-                continue
-            mujoco.mj_contactForce(m, d, i, self._f6)
-            frame = c.frame.reshape(3, 3)
-            # frame[0] points from geom1 to geom2; the force of geom1 on geom2 is +f along it.
-            f_on_g2 = frame.T @ self._f6[:3]
-            if g2 == self._ball_geom:
-                normal, force = frame[0].copy(), f_on_g2
-            else:
-                normal, force = -frame[0], -f_on_g2
-            # c.pos lies mid-way into the (soft) penetration; the point of the workpiece's
-            # undeformed surface is half the penetration further out along the normal.
-            out.append((c.pos - normal * (0.5 * c.dist), normal, force))
-        return out
+        return probe_contacts(self.model, self.data, self._ball_geom, self._wp_bodies, self._f6)
 
     def truth(self) -> GroundTruth:
         d = self.data
-        contacts = self.contact_forces()
-        ball = d.site_xpos[self._ball_site].copy()
-        deflection = -float(d.qpos[self._slide_qpos])
-        axis = d.site_xmat[self._tip_site].reshape(3, 3)[:, 2].copy()
-        if not contacts:
-            nan3 = np.full(3, np.nan)
-            return GroundTruth.unchecked(
-                tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=False,
-                contact_pos_w=nan3, normal_w=nan3.copy(), force_w=np.zeros(3), f_n=0.0, f_t=0.0,
-                ball_pos_w=ball, deflection=deflection, n_contacts=0, probe_axis_w=axis,
-                period_ticks=len(self._touching), contact_ticks=sum(self._touching),
-            )  # fmt: skip
-        force = contacts[0][2].copy()
-        for c in contacts[1:]:
-            force += c[2]
-        # The contact point and normal of the simulated part's analytic surface: the surface
-        # point closest to the ball centre (a sphere touches where its centre is nearest), so
-        # the truth does not carry the facets of the sine model (up to 1.6 deg off).
-        srf = self.world_surface
-        pos_wp, n_wp = srf.closest_point_normal_wp(srf.to_wp(ball))
-        pos = srf.to_base(pos_wp)
-        normal = srf.R_base_wp @ n_wp
-        f_n = float(force @ normal)
-        f_t = float(np.linalg.norm(force - f_n * normal))
-        return GroundTruth.unchecked(
-            tick=self.tick, stamp=self.time, wall_ns=now_ns(), in_contact=True,
-            contact_pos_w=pos, normal_w=normal, force_w=force, f_n=f_n, f_t=f_t,
-            ball_pos_w=ball, deflection=deflection, n_contacts=len(contacts),
-            probe_axis_w=axis, period_ticks=len(self._touching),
-            contact_ticks=sum(self._touching),
+        return contact_truth(
+            self.contact_forces(), self.world_surface, d.site_xpos[self._ball_site].copy(),
+            -float(d.qpos[self._slide_qpos]), d.site_xmat[self._tip_site].reshape(3, 3)[:, 2],
+            self.tick, self.time, len(self._touching), sum(self._touching),
         )  # fmt: skip
 
     @property
@@ -416,3 +369,64 @@ class SimCore:
         self._samples.clear()
         self._touching.clear()
         self._record_sample()
+
+
+def probe_contacts(
+    m: mujoco.MjModel, d: mujoco.MjData, ball_geom: int, wp_bodies: set[int], f6: np.ndarray
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(surface point, outward normal, force on the probe) of each contact of the probe's
+    ball with the part's bodies (``f6``: a 6-vector to work in)."""
+    out = []
+    for i in range(d.ncon):
+        c = d.contact[i]
+        g1, g2 = c.geom1, c.geom2
+        if ball_geom not in (g1, g2):
+            continue
+        other = g2 if g1 == ball_geom else g1
+        if m.geom_bodyid[other] not in wp_bodies:
+            continue
+        mujoco.mj_contactForce(m, d, i, f6)
+        frame = c.frame.reshape(3, 3)
+        # frame[0] points from geom1 to geom2; the force of geom1 on geom2 is +f along it.
+        f_on_g2 = frame.T @ f6[:3]
+        if g2 == ball_geom:
+            normal, force = frame[0].copy(), f_on_g2
+        else:
+            normal, force = -frame[0], -f_on_g2
+        # c.pos lies mid-way into the (soft) penetration; the point of the workpiece's
+        # undeformed surface is half the penetration further out along the normal.
+        out.append((c.pos - normal * (0.5 * c.dist), normal, force))
+    return out
+
+
+def contact_truth(
+    contacts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], surface: Surface,
+    ball_w: np.ndarray, deflection: float, axis_w: np.ndarray, tick: int, stamp: float,
+    period_ticks: int, contact_ticks: int,
+) -> GroundTruth:  # fmt: skip
+    """The ground truth of the probe's contact: the force summed over ``contacts``, the
+    point and normal of the part's analytic surface nearest the ball's centre ``ball_w``
+    (a sphere touches where its centre is nearest), so the truth does not carry the
+    facets of a tessellated model (up to 1.6 deg off on the sine surface)."""
+    axis = np.asarray(axis_w, dtype=float).copy()
+    if not contacts:
+        nan3 = np.full(3, np.nan)
+        return GroundTruth.unchecked(
+            tick=tick, stamp=stamp, wall_ns=now_ns(), in_contact=False, contact_pos_w=nan3,
+            normal_w=nan3.copy(), force_w=np.zeros(3), f_n=0.0, f_t=0.0, ball_pos_w=ball_w,
+            deflection=deflection, n_contacts=0, probe_axis_w=axis, period_ticks=period_ticks,
+            contact_ticks=contact_ticks,
+        )  # fmt: skip
+    force = contacts[0][2].copy()
+    for c in contacts[1:]:
+        force += c[2]
+    pos_wp, n_wp = surface.closest_point_normal_wp(surface.to_wp(ball_w))
+    normal = surface.R_base_wp @ n_wp
+    f_n = float(force @ normal)
+    f_t = float(np.linalg.norm(force - f_n * normal))
+    return GroundTruth.unchecked(
+        tick=tick, stamp=stamp, wall_ns=now_ns(), in_contact=True,
+        contact_pos_w=surface.to_base(pos_wp), normal_w=normal, force_w=force, f_n=f_n,
+        f_t=f_t, ball_pos_w=ball_w, deflection=deflection, n_contacts=len(contacts),
+        probe_axis_w=axis, period_ticks=period_ticks, contact_ticks=contact_ticks,
+    )  # fmt: skip

@@ -20,12 +20,11 @@ import threading
 import time
 
 import numpy as np
-import zenoh
 
 from common.config import Scenario
-from common.errors import MessageError, ServiceError
-from common.join import Channel, RateLimitedLog, StampedInbox
-from common.messages import TERMINAL_PHASES, JointVelocityCommand, PhaseChange
+from common.errors import ServiceError
+from common.join import Channel, StampedInbox
+from common.messages import JointVelocityCommand
 from common.node import NodeBase, NodeConfig, Timing, serve, wait_until
 from common.paths import PlannedPath
 from services.robot_sim.core import SimCore
@@ -33,10 +32,6 @@ from services.robot_sim.core import SimCore
 log = logging.getLogger(__name__)
 
 WATCHDOG_S = 0.2  # lockstep: how often the watchdog looks for progress
-# the services whose session closing stops the arm at once in real time (their liveliness
-# token goes when their links close: a killed process; a pause keeps it, the command and
-# estimate timeouts catch that); a dashboard or any viewer may come and go
-LOOP_PEERS = ("controller", "estimator", "planner")
 
 
 class SimNode(NodeBase):
@@ -73,17 +68,9 @@ class SimNode(NodeBase):
                 self.session, self.keys.robot_command, JointVelocityCommand, self.track
             )  # fmt: skip
         )
-        self.bad_messages[self.keys.phase] = RateLimitedLog(log, "robot_sim: dropped bad phases")
-        # after the controller's terminal phase no more commands come: none is late then
-        self.trace_over = False
-        sub = self.session.declare_subscriber(self.keys.phase, self._on_phase)
-        self.track(sub.undeclare)
-        self.peers_seen: set[str] = set()
-        self.peer_lost = ""  # a loop peer whose liveliness token went (real time: stop)
-        tokens = self.session.liveliness().declare_subscriber(
-            self.keys.alive_all, self._on_token, history=True
-        )
-        self.track(tokens.undeclare)
+        # after the controller's terminal phase no more commands come: none is late then; a
+        # loop peer whose liveliness token went stops the arm (real time)
+        self.watch_loop()
         self._t_put = 0
         # lockstep: a FIFO, every command in order (real time: an inbox stamping arrivals)
         self.commands = (
@@ -208,25 +195,6 @@ class SimNode(NodeBase):
                 self.stop_event.set()
                 os.kill(os.getpid(), signal.SIGTERM)
                 return
-
-    def _on_phase(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = PhaseChange.decode(sample.payload.to_bytes())
-        except MessageError as exc:
-            self.bad_messages[self.keys.phase].add(str(exc))
-            return
-        self.phase_seen = msg.phase
-        if msg.phase in TERMINAL_PHASES:
-            self.trace_over = True
-
-    def _on_token(self, sample: zenoh.Sample) -> None:  # on a Zenoh thread: note it only
-        name = str(sample.key_expr).rsplit("/", 1)[-1]
-        if name not in LOOP_PEERS:
-            return
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.peers_seen.add(name)
-        elif name in self.peers_seen and not self.trace_over and not self.peer_lost:
-            self.peer_lost = name
 
     def _stamp_late(self, tick: int, t_arr: int) -> None:
         rows = self.timing.rows
