@@ -157,7 +157,7 @@ def replay_run(
         "recording": str(run_dir),
         "derived_status": foreign,  # another tool's log: the status derived from it
         "mode": sc.mode,
-        "states_replayed": len(rec.states),
+        "states_replayed": len(rec.answered_ticks() if sc.mode == "lockstep" else rec.ticks),
         "estimates": len(mine),
         "compared_estimates": len(compared),
         "identical_estimates": int(identical),

@@ -32,6 +32,19 @@ class Recording:
     def ticks(self) -> list[int]:
         return sorted(self.states)
 
+    def answered_ticks(self) -> list[int]:
+        """The states a lockstep replay plays: each whose previous state the controller
+        answered (its status recorded); robot_sim may have sent a period or two more, whose
+        status the estimator would wait for for ever."""
+        out: list[int] = []
+        prev = -1
+        for k in self.ticks:
+            if prev >= 0 and prev not in self.statuses:
+                break
+            out.append(k)
+            prev = k
+        return out
+
     @classmethod
     def load(
         cls, source: str | Path, scenario: Scenario | None = None, joint_topic: str = "",

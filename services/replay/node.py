@@ -65,15 +65,10 @@ class ReplayNode(NodeBase):
         dt = sc.run.control_dt  # a state every control period
         next_t = time.monotonic() + dt
         prev = -1
-        for k in rec.ticks:
+        for k in rec.answered_ticks() if lockstep else rec.ticks:
             if self.stop_event.is_set():
                 return self.exit_code
             status = rec.statuses.get(prev)  # the previous state's status
-            if lockstep and prev >= 0 and status is None:
-                # the run stopped before the controller answered the previous state (robot_sim
-                # may step one period more than the controller): lockstep, the estimator would
-                # wait for that status for ever, so the replay ends with the last one recorded
-                break
             prev = k
             if status is not None:  # Status(k-1) first: the estimator waits for it
                 self.pub_status.put(status)
