@@ -241,7 +241,7 @@ class NodeBase:
         self.bad_messages[self.keys.phase] = RateLimitedLog(
             log, f"{self.service}: dropped bad phases"
         )
-        seen: set[str] = set()
+        self.peers_seen: set[str] = set()  # the loop peers whose token came
 
         def on_phase(sample: zenoh.Sample) -> None:
             try:
@@ -258,8 +258,8 @@ class NodeBase:
             if name not in LOOP_PEERS:
                 return
             if sample.kind == zenoh.SampleKind.PUT:
-                seen.add(name)
-            elif name in seen and not self.trace_over and not self.peer_lost:
+                self.peers_seen.add(name)
+            elif name in self.peers_seen and not self.trace_over and not self.peer_lost:
                 self.peer_lost = name
 
         sub = self.session.declare_subscriber(self.keys.phase, on_phase)

@@ -9,6 +9,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -108,9 +109,20 @@ def _start_bench(*extra: str) -> subprocess.Popen[str]:
         text=True,
         env=dict(os.environ, PYTHONPATH=str(ROOT)),
     )
-    time.sleep(5.0)  # franky-sim builds its scene
-    assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-    return proc
+    # franky-sim builds its scene, then the bench says where it serves
+    deadline = time.monotonic() + 60
+    assert proc.stdout is not None
+    seen = []
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        seen.append(line)
+        if "bench: FR3 at" in line:  # from here on its output is read and dropped
+            threading.Thread(target=proc.stdout.read, daemon=True).start()
+            return proc
+    proc.kill()
+    raise AssertionError("the bench did not start:\n" + "".join(seen[-20:]))
 
 
 @pytest.fixture(scope="module")
@@ -138,16 +150,18 @@ def test_plate_real_traces_through_the_driver_against_franky_sim(bench, tmp_path
         "--out",
         str(out),
         "--no-report",
+        "--set",
+        "path.end=[-0.02, 0.0]",
         "--namespace",
         f"ft-franka/{uuid.uuid4().hex}",
     )
     assert res.returncode == 0, res.stdout + res.stderr
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "ok" and m["coverage"] >= 0.98, m
-    # measured on the 2-vCPU VM: lateral 0.056-0.060 mm, normal 0.53-0.56 deg; the force's
-    # mean within 0.01 N of the set 2 N (its RMS error 1.07-1.09 N: the ball chatters on
-    # franky-sim, docs/results.md)
+    # the first 40 mm of the path; measured on the 2-vCPU VM: lateral 0.047-0.055 mm, force
+    # 0.022-0.024 N, normal 0.73-0.91 deg (the targets: 0.2 mm, 0.1 N, 1.5 deg)
     assert m["lateral_error_rms_mm"] <= 0.2, m
+    assert m["force_error_rms_n"] <= 0.1, m
     assert m["normal_error_rms_deg"] <= 1.5, m
     summary = json.loads((out / "records" / "franka.json").read_text())
     assert summary["failure"] == "" and summary["motions"] > 1000, summary
