@@ -43,7 +43,6 @@ log = logging.getLogger(__name__)
 
 TRUTH_PORT = PORT + 1
 HAND_BODIES = ("hand", "left_finger", "right_finger")
-BENCH_KV = (450.0, 450.0, 350.0, 350.0, 100.0, 100.0, 100.0)
 
 
 @dataclass
@@ -74,6 +73,7 @@ class Bench:
         host: str = "127.0.0.1",
         netft_port: int = PORT,
         truth_port: int = TRUTH_PORT,
+        keep_log: bool = False,
     ) -> None:
         if sc.robot.model != "fr3":
             raise ConfigError("robot.model", "franky-sim simulates an FR3: set robot.model = fr3")
@@ -93,9 +93,7 @@ class Bench:
         probe = sc.probe
         params = RobotParameters(ee_mass=0.73 + probe.mass + probe.ball_mass)
         self.sim = MujocoSimulator()
-        self.robot = self.sim.add_robot(
-            initial_q=tuple(sc.robot.q0), robot_parameters=params, kv=BENCH_KV
-        )
+        self.robot = self.sim.add_robot(initial_q=tuple(sc.robot.q0), robot_parameters=params)
         scene = self.sim.scene
         option = scene.find("option")
         if option is None:
@@ -158,10 +156,11 @@ class Bench:
         self.ft_model = FTSensorModel(sc.sensor, 0.001, sc.seed)
         self.steps = 0
         self._f6 = np.zeros(6)
-        # per step: the robot's time [ms], the wall clock (monotonic, s), the fastest joint's
-        # speed as a share of its limit, the contact's normal force [N] (--log)
+        # per step (``keep_log``, --log): the robot's time [ms], the wall clock (monotonic,
+        # s), the fastest joint's speed as a share of its limit, the contact's normal force [N]
+        self.keep_log = keep_log
         self.motion_log: list[tuple[int, float, float, float]] = []
-        self._dq_limit = build_model(probe, "fr3").velocityLimit.copy()
+        self._dq_limit = model.velocityLimit.copy()
         self.info = BenchInfo(host, self.netft.port, int(self.truth_sock.getsockname()[1]))
 
     # ---------------------------------------------------------------------------------------
@@ -188,10 +187,12 @@ class Bench:
         true_s = -np.concatenate([sd[self.f_adr : self.f_adr + 3], sd[self.t_adr : self.t_adr + 3]])
         self.ft_model.advance()
         self.netft.send(self.ft_model.read(true_s, self.steps * 1e-3))
+        if self.truth_client is None and not self.keep_log:
+            return  # nobody reads the truth: not computed
         truth = self.truth()
-        dq = self.d.qvel[self._dof]
-        share = float(np.max(np.abs(dq) / self._dq_limit))
-        self.motion_log.append((self.steps, time.monotonic(), share, truth.f_n))
+        if self.keep_log:
+            share = float(np.max(np.abs(self.d.qvel[self._dof]) / self._dq_limit))
+            self.motion_log.append((self.steps, time.monotonic(), share, truth.f_n))
         if self.truth_client is not None:
             try:
                 self.truth_sock.sendto(truth.encode(), self.truth_client)
@@ -252,7 +253,7 @@ class Bench:
 
 def main(sc: Scenario, host: str = "127.0.0.1", log_file: str = "") -> int:
     """Serve until SIGINT/SIGTERM; ``log_file``: the per-step motion log (npz) at exit."""
-    bench = Bench(sc, host)
+    bench = Bench(sc, host, keep_log=bool(log_file))
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame: object) -> None:

@@ -71,12 +71,12 @@ class FrankaCore:
         return np.concatenate([R @ raw[:3], R @ raw[3:]])
 
     def _period_samples(self, wrenches: list[np.ndarray], n: int) -> list[np.ndarray]:
-        """``n`` samples for the period's ``n`` servo ticks, oldest first, from the backlog
-        of what came (a sample that arrives just after a state goes out is the next
+        """``n`` readings (sensor frame) for the period's ``n`` servo ticks, oldest first,
+        from the backlog of what came (a sample that arrives just after a state goes out is the next
         period's first, not lost). Fewer than ``n`` (a slower sensor, lost records): the
         period's first ticks hold the last sample (``held_samples``); a backlog beyond two
         periods' worth (a faster sensor) keeps its newest (``dropped_samples``)."""
-        self._backlog.extend(self.sensor_wrench(np.asarray(w, dtype=float)) for w in wrenches)
+        self._backlog.extend(wrenches)
         while len(self._backlog) > n + 2 * self.control_ticks:
             self._backlog.popleft()
             self.dropped_samples += 1
@@ -93,27 +93,33 @@ class FrankaCore:
         robot_ms: int,
         q: np.ndarray,
         dq: np.ndarray,
-        wrenches: list[np.ndarray],
+        wrenches: list[np.ndarray] | None,
         stale: bool = False,
         late_commands: int = 0,
         command_latency_us: float = -1.0,
         robot_mode: str = "",
         robot_errors: str = "",
+        o_f_ext: np.ndarray | None = None,
     ) -> RobotState:
         """The state at the robot's time ``robot_ms``; sets ``fault`` when a limit of the
-        guard (force, workspace box) is exceeded by any sample."""
+        guard (force, workspace box) is exceeded by any sample. ``wrenches``: the sensor's
+        readings since the last state (its measuring frame); None with ``o_f_ext``, the
+        arm's own estimate of the external wrench (``sensor.source = "robot"``)."""
         tick = self.tick_of(robot_ms)
         n = max(1, min(tick - self.tick, 4 * self.control_ticks)) if tick > 0 else 1
         self.tick = tick
         q = np.asarray(q, dtype=float)
-        self.kin.update(q)
-        tip, R_tip = self.kin.tip_pose()
+        tip, R_tip = self.kin.forward(q)  # placements only: no Jacobian is needed here
         R_ws = self.kin.sensor_rotation()
+        if wrenches is None:
+            readings = [self.external_wrench_s(np.asarray(o_f_ext, dtype=float), R_ws)]
+        else:
+            readings = [self.sensor_wrench(np.asarray(w, dtype=float)) for w in wrenches]
         if self.guard is None:
             self.guard = ActuatorGuard(self.sc, tip)
         prev = self._last_tip if self._last_tip is not None else tip
         self._last_tip = tip.copy()
-        ws = self._period_samples(wrenches, n)
+        ws = self._period_samples(readings, n)
         samples_s = np.array(ws)
         samples_w = np.concatenate([samples_s[:, :3] @ R_ws.T, samples_s[:, 3:] @ R_ws.T], 1)
         frac = (np.arange(1, n + 1) / n)[:, None]
@@ -154,17 +160,18 @@ class FrankaCore:
         import pinocchio as pin  # noqa: PLC0415
 
         kin = self.kin
-        pin.framesForwardKinematics(kin.model, kin.data, np.asarray(q, dtype=float))
+        kin.forward(np.asarray(q, dtype=float))
         ours = kin.data.oMf[kin.model.getFrameId(kin.arm.flange)]
         dp = float(np.linalg.norm(np.asarray(O_T_F)[:3, 3] - ours.translation))
-        R = np.asarray(O_T_F)[:3, :3].T @ ours.rotation
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+        angle = float(
+            np.degrees(np.linalg.norm(pin.log3(np.asarray(O_T_F)[:3, :3].T @ ours.rotation)))
+        )
         return dp, angle
 
-    def external_wrench_s(self, o_f_ext: np.ndarray) -> np.ndarray:
+    def external_wrench_s(self, o_f_ext: np.ndarray, R_ws: np.ndarray) -> np.ndarray:
         """``sensor.source = "robot"``: the arm's estimated external wrench on its end
         effector (O_F_ext_hat_K, base frame, libfranka's convention) as the load the tool
-        puts on a sensor at the flange (sensor frame). Not tested on an arm."""
-        R_ws = self.kin.sensor_rotation()
-        f = np.asarray(o_f_ext, dtype=float)
+        puts on a sensor at the flange (sensor frame, ``R_ws`` its rotation in the world).
+        Not tested on an arm."""
+        f = o_f_ext
         return np.concatenate([R_ws.T @ f[:3], R_ws.T @ f[3:]])

@@ -23,6 +23,7 @@ import socket
 import threading
 import time
 from collections import deque
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -176,7 +177,6 @@ class FrankaNode(NodeBase):
         self.failure = ""
         self.late_commands = 0
         self.motions = 0
-        self.errors: list[str] = []
         self.watch_loop()
         self.stage = "connecting"
         self.sensor: NetFTReader | None = None
@@ -238,7 +238,8 @@ class FrankaNode(NodeBase):
             )
 
     # ---------------------------------------------------------------------------------------
-    def _readings(self, s: Any) -> list[np.ndarray]:
+    def _readings(self, s: Any) -> list[np.ndarray] | None:
+        """The Net F/T's records since the last state (None: the arm's own estimate)."""
         if self.sensor is not None:
             got = [w for _, w in self.sensor.take()]
             if (
@@ -252,7 +253,7 @@ class FrankaNode(NodeBase):
                     kind="sensor",
                 )
             return got
-        return [self.core.external_wrench_s(np.asarray(s.O_F_ext_hat_K))]
+        return None
 
     def publish(self, s: Any, stale: bool) -> None:
         robot_ms = int(s.time.to_msec())
@@ -265,6 +266,7 @@ class FrankaNode(NodeBase):
             late_commands=self.late_commands,
             robot_mode=_mode_name(s),
             robot_errors=_errors_text(s),
+            o_f_ext=None if self.sensor is not None else np.asarray(s.O_F_ext_hat_K),
         )
         payload = state.encode()
         if self.record is not None:
@@ -273,8 +275,6 @@ class FrankaNode(NodeBase):
         if self.truth is not None:
             t = self.truth.at(robot_ms)
             if t is not None:
-                from dataclasses import replace  # noqa: PLC0415
-
                 tp = replace(t, tick=state.tick, stamp=state.stamp).encode()
                 if self.record is not None:
                     self.record.append(tp)
@@ -304,8 +304,8 @@ class FrankaNode(NodeBase):
         end the run naming why."""
         try:
             self._move(np.zeros(7))
-            self.robot.join_motion(timeout=1.0) if hasattr(self.robot, "join_motion") else None
-        except Exception:  # noqa: BLE001 - stopping anyway
+            self.robot.join_motion(timeout=1.0)  # at rest before the process lets go of it
+        except Exception:  # noqa: BLE001 - refused or errored: libfranka stops the arm itself
             pass
         self._fail(reason, kind, who)
 
@@ -377,7 +377,6 @@ class FrankaNode(NodeBase):
             self.summary = {
                 "ticks": self.core.tick,
                 "loop_wall_s": time.monotonic() - t_start,
-                "late_ticks": 0,
                 "late_commands": self.late_commands,
                 "motions": self.motions,
                 "clamped": self.core.clamped_count,
