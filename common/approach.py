@@ -11,8 +11,9 @@ it and never be under it). Tried in turn, the first clear one wins:
 
 1. the straight joint move to the stand-off point;
 2. via a point ``CLEARANCE_VIA`` up the normal from the stand-off point;
-3. over a clearance plane, as CAM does: rise straight up to ``CLEARANCE_MARGIN`` above the
-   part's highest point, traverse at that height to above the stand-off point (in steps of
+3. over a clearance plane, as CAM does: rise straight up (from beside the part, first
+   ``CLEARANCE_VIA`` out, away from it) to ``CLEARANCE_MARGIN`` above the part's highest
+   point, traverse at that height to above the stand-off point (in steps of
    at most ``TRAVERSE_STEP``, the probe turning to the normal on the way), then descend
    along the normal.
 
@@ -38,6 +39,7 @@ SAMPLES = 40  # tip positions checked along each leg
 CLEARANCE_MARGIN = 0.05  # m above the part's highest point: the clearance plane
 TRAVERSE_STEP = 0.1  # m: the traverse's Cartesian waypoints at most this far apart
 BOX_SLACK = 0.01  # m: the approach stays this far inside the robot's workspace box
+RISE_SLACK = 2e-4  # m: a rise from near the part may dip this much below its start
 
 
 def workspace_box(
@@ -200,6 +202,44 @@ def _timed(kin: ArmKinematics, waypoints: list[np.ndarray], tip_speed: float) ->
     return JointMove(waypoints, durations)
 
 
+def _rise(
+    kin: ArmKinematics, surface: Surface, q_start: np.ndarray, p_start: np.ndarray,
+    axis: np.ndarray, z_cruise: float, limit: float,
+) -> list[np.ndarray]:  # fmt: skip
+    """Waypoints from ``q_start`` up to the cruise height ``z_cruise`` [m]: straight up, or,
+    where that grazes the part (a start beside it, below its top), first
+    ``CLEARANCE_VIA`` straight out, away from the part's middle, then up; KinematicsError
+    naming why neither is clear."""
+    away = p_start[:2] - surface.p_base_wp[:2]
+    size = float(np.linalg.norm(away))
+    away = away / size if size > 1e-9 else np.array([1.0, 0.0])
+    out = np.array([*(p_start[:2] + CLEARANCE_VIA * away), p_start[2]])
+    tried: list[str] = []
+    for route in ([], [out]):
+        points = [*route, np.array([*(route[-1][:2] if route else p_start[:2]), z_cruise])]
+        waypoints = [q_start.copy()]
+        for x in points:
+            try:
+                q = kin.solve_ik(x, axis, waypoints[-1], iterations=400, tol=1e-7)
+            except KinematicsError:
+                tried.append(f"{np.round(x, 3).tolist()} m is out of the arm's reach")
+                break
+            worst = clearance_violation(surface, tip_positions(kin, waypoints[-1], q), limit)
+            if worst is not None:
+                tried.append(
+                    f"it passes {'under' if worst < 0 else 'within'} {abs(worst) * 1e3:.0f} mm "
+                    "of the part's surface"
+                )
+                break
+            waypoints.append(q)
+        else:
+            return waypoints
+    raise KinematicsError(
+        f"the rise to the clearance plane ({z_cruise * 1e3:.0f} mm) is not clear: straight "
+        f"up {tried[0]}; {CLEARANCE_VIA * 1e3:.0f} mm out first, {tried[-1]}"
+    )
+
+
 def _over_clearance_plane(
     kin: ArmKinematics, surface: Surface, q_start: np.ndarray, q_goal: np.ndarray,
     x_standoff: np.ndarray, n0: np.ndarray, limit: float,
@@ -222,13 +262,16 @@ def _over_clearance_plane(
     else:
         x_above = x_standoff + CLEARANCE_VIA * n0
         x_above[2] = max(x_above[2], z_plane)
-    x_rise = np.array([p_start[0], p_start[1], max(z_plane, float(p_start[2]))])
+    z_cruise = max(z_plane, float(p_start[2]), float(x_above[2]))
+    # a start just above the part may begin closer than the clearance: the rise only
+    # moves away from it, so it is held to the start's own height over the part
+    h_start = clearance_violation(surface, p_start[None, :], limit)
+    rise_limit = limit if h_start is None else max(h_start - RISE_SLACK, 0.0)
+    rise = _rise(kin, surface, q_start, p_start, axis_start, z_cruise, rise_limit)
+    x_rise = kin.forward(rise[-1])[0]
     span = float(np.linalg.norm(x_above[:2] - x_rise[:2]))
     steps = max(int(np.ceil(span / TRAVERSE_STEP)), 1)
-    z_cruise = max(x_rise[2], x_above[2])
-    legs: list[tuple[str, np.ndarray, np.ndarray]] = [
-        ("the rise", np.array([x_rise[0], x_rise[1], z_cruise]), axis_start)
-    ]
+    legs: list[tuple[str, np.ndarray, np.ndarray]] = []
     for i in range(1, steps + 1):
         s = i / steps
         xy = (1 - s) * x_rise[:2] + s * x_above[:2]
@@ -236,7 +279,7 @@ def _over_clearance_plane(
             ("the traverse", np.array([xy[0], xy[1], z_cruise]), _blend_axis(axis_start, -n0, s))
         )
     legs.append(("the descent", x_above, -n0))
-    waypoints = [q_start.copy()]
+    waypoints = [q_start.copy(), *rise[1:]]
     for name, x, axis in legs:
         try:
             q = kin.solve_ik(x, axis, waypoints[-1], iterations=400, tol=1e-7)

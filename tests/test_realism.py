@@ -284,6 +284,44 @@ def test_a_part_above_the_start_is_reached_over_a_clearance_plane() -> None:
     assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98
 
 
+def _heights_over_part(sc: Scenario, kin, path, move) -> list[float]:  # type: ignore[no-untyped-def]
+    """The ball's heights [m] over the nominal part along the approach, where over it."""
+    out = []
+    for t in np.linspace(0.0, move.duration, 600):
+        p, _ = kin.forward(move.at(float(t))[0])
+        w = path.surface.to_wp(p)
+        if path.surface.contains_xy(w[0], w[1]):
+            out.append(float(w[2] - path.surface.height(w[0], w[1])))
+    return out
+
+
+@pytest.mark.parametrize(
+    "seed, how",
+    [(6, "the start just over a sine part, closer than the clearance"),
+     (7, "the start beside a mesh part, below its top, at its edge")],
+)  # fmt: skip
+def test_an_approach_from_next_to_the_part_rises_clear_of_it(seed: int, how: str) -> None:
+    """Generator seeds 6 and 7 were refused ("the rise over the clearance plane passes
+    within 1 mm / under 4 mm"): from a start just over the part the rise only moves away
+    from it, and from a start beside it the rise first steps out, away from the part; both
+    then trace."""
+    sc = random_scenario(seed)
+    kin, path, move = _approach(sc)
+    heights = _heights_over_part(sc, kin, path, move)
+    p0 = kin.forward(np.array(sc.robot.q0))[0]
+    w0 = path.surface.to_wp(p0)
+    start_h = (
+        float(w0[2] - path.surface.height(w0[0], w0[1]))
+        if path.surface.contains_xy(w0[0], w0[1])
+        else None
+    )
+    floor = sc.probe.radius if start_h is None else min(sc.probe.radius, start_h - 5e-4)
+    assert heights and min(heights) >= floor, (how, min(heights), floor)
+    m, failure = _metrics(sc)
+    assert failure is None, failure
+    assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98
+
+
 def test_the_approach_stays_inside_the_robot_s_workspace_box() -> None:
     """A tilted cylinder low beside the start (generator seed 9006): the straight joint
     move to it swung the tip 100 mm up, out of the robot's workspace box, and the robot
