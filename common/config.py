@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 
 PATH_KINDS = ("line", "polyline", "sine", "raster", "csv")
 MODES = ("lockstep", "realtime")
-ESTIMATOR_METHODS = ("model", "fit", "friction", "tangent", "raw")
+ESTIMATOR_METHODS = ("model", "fit", "local", "friction", "tangent", "raw")
 NORMAL_SOURCES = ("estimate", "nominal", "fixed")
 
 
@@ -672,7 +672,15 @@ class EstimatorConfig:
         hi=600.0,
     )
     fit_position_sigma: float = setting(
-        5e-5, "m", "fit: noise of one contact point's height", lo=1e-7, hi=0.01
+        2e-4,
+        "m",
+        "fit: noise of one contact point's height, its errors being slow (the contact's "
+        "sinking, the arm's kinematics), so above the tip's 50 um per sample; chosen on the "
+        "generator's development seeds 0-39, normal error RMS mean (within every target): "
+        "5e-5 m 1.17 deg (17 of 40), 1e-4 1.03 (18), 2e-4 0.99 (20), 5e-4 1.03 (23), "
+        "2e-3 1.10 (22)",
+        lo=1e-7,
+        hi=0.01,
     )
     fit_normal_sigma: float = setting(
         0.1,
@@ -696,6 +704,53 @@ class EstimatorConfig:
         "force anywhere in its cone; 0: the press gives no normal rows)",
         lo=0.0,
         hi=10.0,
+    )
+    local_tilt_sigma: float = setting(
+        0.05, "rad", "local: the prior on the part's slope deviation from its CAD", lo=1e-4, hi=1.0
+    )
+    local_curvature_sigma: float = setting(
+        1.0, "1/m", "local: the prior on the part's curvature deviation", lo=0.0, hi=1e4
+    )
+    local_tilt_walk: float = setting(
+        0.05,
+        "rad/sqrt(m)",
+        "local: how fast the slope deviation may wander along the path",
+        lo=0.0,
+        hi=100.0,
+    )
+    local_curvature_walk: float = setting(
+        1.0,
+        "1/(m sqrt(m))",
+        "local: how fast the curvature deviation may wander along the path",
+        lo=0.0,
+        hi=1e6,
+    )
+    local_mu_walk: float = setting(
+        0.05, "1/sqrt(m)", "local: how fast mu may change along the path", lo=0.0, hi=100.0
+    )
+    local_sink_walk: float = setting(
+        3e-4,
+        "m/sqrt(m)",
+        "local: how fast the contact's sinking into the part (beyond its "
+        "give per newton) may wander along the path: the track's heights tell slopes only over "
+        "longer runs than this",
+        lo=0.0,
+        hi=1.0,
+    )
+    local_height_sigma: float = setting(
+        5e-4,
+        "m",
+        "local: the least noise of one height of the track (its errors are slow: "
+        "the contact's sinking, the arm's kinematics), above the force noise's share",
+        lo=0.0,
+        hi=0.1,
+    )
+    force_noise: float = setting(
+        0.1,
+        "N",
+        "the sensor's force noise per sample until measured from the samples (local)",
+        lo=1e-5,
+        hi=100.0,
     )
     window: int = setting(
         500, "samples", "number of past mu_k in the moving average (eq. 32)", lo=1, hi=100000

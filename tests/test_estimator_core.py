@@ -161,6 +161,6 @@ def test_every_configured_method_is_a_registered_class() -> None:
     assert set(METHODS) == set(ESTIMATOR_METHODS)
     for name, cls in METHODS.items():
         assert issubclass(cls, NormalMethod) and cls.name == name
-        if name != "fit":
+        if name not in ("fit", "local"):  # these need the nominal part
             core = EstimatorCore(EstimatorConfig(method=name), PROBE, 1e-3)
             assert type(core.method) is cls

@@ -22,6 +22,7 @@ from common.config import (
     SensorConfig,
     WorldConfig,
     load_scenario,
+    scenario_from_dict,
     scenario_to_toml,
 )
 from common.errors import ConfigError, KinematicsError, PathError
@@ -425,14 +426,44 @@ def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None
 
 def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
     """plate_real (tilted 2 deg, drifting sensor): the traced contact points pin the plane,
-    so the normal no longer rests on the drifting force. Measured: fit 0.26 deg (0.087 with
-    MuJoCo's softer friction), nominal 1.97 deg."""
+    so the normal does not rest on the drifting force alone. Measured: fit 0.53 deg (0.26
+    with the contact points weighed as 50 um each, which the generator's curved parts did
+    not bear), model 0.90, nominal 1.97 deg."""
     fit, f0 = _metrics(load_scenario("plate_real"))
     model, f1 = _metrics(load_scenario("plate_real", ["estimator.method=model"]))
     assert f0 is None and f1 is None
-    assert fit["normal_error_rms_deg"] <= 0.35
-    assert fit["normal_error_rms_deg"] <= model["normal_error_rms_deg"] / 3
-    assert fit["lateral_error_rms_mm"] <= 0.03  # measured 0.009
+    assert fit["normal_error_rms_deg"] <= 0.8
+    assert fit["normal_error_rms_deg"] <= 0.8 * model["normal_error_rms_deg"]
+    assert fit["lateral_error_rms_mm"] <= 0.045  # measured 0.015
+
+
+def test_the_local_method_follows_a_warped_plate_beyond_its_cad() -> None:
+    """Generator seed 23: a plate warped as a sine of a few millimetres, its CAD flat. The
+    local method (a Kalman filter on the part's deviation from its CAD, from the ball's
+    track and the force) measured 0.51 deg, the rigid fit 0.77, the nominal normal 1.27."""
+    data = random_scenario_dict(23)
+    data["estimator"] = {**data.get("estimator", {}), "method": "local"}
+    local, f0 = _metrics(scenario_from_dict(data))
+    assert f0 is None
+    assert local["normal_error_rms_deg"] <= 0.9
+    assert local["force_error_rms_n"] <= 0.08  # measured 0.040
+    assert local["no_contact_ticks"] == 0 and local["coverage"] >= 0.98
+
+
+def test_the_tangent_basis_is_carried_by_the_minimal_rotation() -> None:
+    """The local method's tangent basis follows the nominal normal as it turns: still
+    orthonormal and perpendicular to the new normal, and a direction perpendicular to both
+    normals (the turn's axis) is kept."""
+    from services.estimator.local import transport
+
+    m_old = np.array([0.0, 0.0, 1.0])
+    B = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]])
+    m_new = np.array([np.sin(0.2), 0.0, np.cos(0.2)])  # turned 0.2 rad about y
+    B2 = transport(B, m_old, m_new)
+    assert np.allclose(B2.T @ B2, np.eye(2), atol=1e-12)
+    assert np.allclose(B2.T @ m_new, 0.0, atol=1e-12)
+    assert np.allclose(B2[:, 1], [0.0, 1.0, 0.0], atol=1e-12)  # the turn's axis
+    assert np.allclose(B2[:, 0], [np.cos(0.2), 0.0, -np.sin(0.2)], atol=1e-12)
 
 
 # --- the generator -------------------------------------------------------------------------
@@ -494,10 +525,10 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 # on CAD mesh parts): lateral [mm], force [N] and normal [deg] error RMS, measured by
 # `python benchmarks/bench_generator.py --first 0 --count 4` (2026-12-18)
 GENERATED_MEASURED = {
-    0: (0.0258, 0.0308, 0.419),
-    1: (0.0276, 0.0417, 0.468),
-    2: (0.1258, 0.0905, 2.110),
-    3: (0.0944, 0.0444, 1.821),
+    0: (0.0280, 0.0300, 0.467),
+    1: (0.0270, 0.0430, 0.481),
+    2: (0.0950, 0.0960, 1.626),
+    3: (0.1030, 0.0410, 1.498),
 }
 
 
@@ -505,7 +536,8 @@ GENERATED_MEASURED = {
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
     Seeds 2 and 3 (mesh parts: a sine path at 39 mm/s across the fillet, a line over it)
-    miss the normal target (2.1, 1.8 deg) and seed 2 the lateral and force ones too, with the
+    miss the normal target (1.6, 1.5 deg), seed 2 the force one and seed 3 the lateral one
+    too (0.103 mm), with the
     friction simulated as set (Coulomb's, static friction holding what the press left
     tangentially), see docs/results.md; benchmarks/bench_generator.py runs the held-out
     seeds and reports every miss."""

@@ -59,7 +59,7 @@ class EstimatorCore:
         self.dt = dt
         self.tool = ToolModel(probe)
         self._com_acc = ComAcceleration(self.tool, probe.length, dt)
-        self.state = EstimatorState(cfg, dt, probe.radius)
+        self.state = EstimatorState(cfg, dt, probe.radius, probe.stiffness)
         self.method: NormalMethod = make_method(self.state, workpiece)
         # only Algorithm 1 (and the methods built on it) needs mu first
         self.state.warmup = int(round(cfg.warmup / dt)) if self.method.needs_mu else 0
@@ -88,7 +88,8 @@ class EstimatorCore:
         for i in range(n):
             sample = Sample(
                 tick=state.tick - n + 1 + i, stamp=state.stamp - (n - 1 - i) * self.dt,
-                wrench_w=state.samples_wrench_w[i], tip_pos_w=state.samples_tip_pos_w[i],
+                wrench_w=state.samples_wrench_w[i], wrench_s=state.samples_wrench_s[i],
+                tip_pos_w=state.samples_tip_pos_w[i],
                 tip_rot_w=state.samples_tip_rot_w[i],
             )  # fmt: skip
             acc = (

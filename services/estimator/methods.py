@@ -214,6 +214,29 @@ class ModelResidual(Algorithm1):
         return st.estimate(state, n_raw, f_s, f_n, valid)
 
 
+class NominalPart:
+    """Closest point and outward normal of the nominal part (base frame), the last few
+    answers kept: the samples of one state share their contact point (the controller's
+    status is per control period)."""
+
+    def __init__(self, surface: Surface) -> None:
+        self.surface = surface
+        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = p.tobytes()
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        srf = self.surface
+        q_wp, m_wp = srf.closest_point_normal_wp(srf.to_wp(p))
+        out = (srf.to_base(q_wp), srf.R_base_wp @ m_wp)
+        if len(self._cache) >= 8:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = out
+        return out
+
+
 # "fit": the prior on the part's pose error (a fixture or vision localisation leaves a few mm
 # and a few deg: docs/realism.md), which also pins what the traced points cannot tell (on a
 # sphere, rotations about its centre; on a plane, in-plane motions)
@@ -249,29 +272,13 @@ class PoseFit(Algorithm1):
         if workpiece is None:
             raise ConfigError("estimator.method", "'fit' needs the nominal workpiece")
         self.surface = Surface(workpiece)
+        self._nominal = NominalPart(self.surface)
         self._A = np.zeros((6, 6))  # information matrix of the part's pose error
         self._b = np.zeros(6)
         self.pose_error = np.zeros(6)  # translation [m], rotation vector [rad] (base frame)
         self._S: np.ndarray | None = None
-        self._cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         mem = self.cfg.fit_memory
         self._forget = math.exp(-st.dt / mem) if mem > 0 else 0.0
-
-    def _nominal(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Closest point and outward normal of the nominal part to ``p`` (base frame); the
-        last few answers are kept, since the samples of one state share their contact
-        point (the controller's status is per control period)."""
-        key = p.tobytes()
-        hit = self._cache.get(key)
-        if hit is not None:
-            return hit
-        srf = self.surface
-        q_wp, m_wp = srf.closest_point_normal_wp(srf.to_wp(p))
-        out = (srf.to_base(q_wp), srf.R_base_wp @ m_wp)
-        if len(self._cache) >= 8:
-            self._cache.pop(next(iter(self._cache)))
-        self._cache[key] = out
-        return out
 
     def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
         st, cfg = self.st, self.cfg
@@ -333,8 +340,8 @@ class PoseFit(Algorithm1):
                             step[sl] *= limit / size
                     x = self.pose_error + step
                 self.pose_error = x
-        t, w = self.pose_error[:3], self.pose_error[3:]
-        shift = t + cross3(w, r_q)
+        t_, w = self.pose_error[:3], self.pose_error[3:]
+        shift = t_ + cross3(w, r_q)
         _, m_back = self._nominal(ball - shift)
         st.n_hat = rotate(m_back, w)
         return st.estimate(state, n_raw, f_s, f_n, valid)
@@ -348,3 +355,7 @@ def rotate(v: np.ndarray, w: np.ndarray) -> np.ndarray:
     k = w / theta
     c, s = math.cos(theta), math.sin(theta)
     return v * c + cross3(k, v) * s + k * float(np.dot(k, v)) * (1.0 - c)
+
+
+# the method measuring the shape, in its own module (it registers itself on import)
+from services.estimator import local as _local  # noqa: E402, F401

@@ -21,17 +21,23 @@ class Sample(NamedTuple):
     tick: int
     stamp: float  # s
     wrench_w: np.ndarray  # N, N m: the reading in the world frame (gravity not removed)
+    wrench_s: np.ndarray  # N, N m: the reading as the sensor gave it (a held sample repeats)
     tip_pos_w: np.ndarray  # m
     tip_rot_w: np.ndarray
 
 
 class EstimatorState:
-    """What the methods read and write each tick; ``dt`` [s], ``radius`` [m] of the ball."""
+    """What the methods read and write each tick; ``dt`` [s], ``radius`` [m] of the ball,
+    ``stiffness`` [N/m] of its tip along the probe axis."""
 
-    def __init__(self, cfg: EstimatorConfig, dt: float, radius: float) -> None:
+    def __init__(
+        self, cfg: EstimatorConfig, dt: float, radius: float, stiffness: float = 2000.0
+    ) -> None:
         self.cfg = cfg
         self.dt = dt
         self.radius = radius
+        self.stiffness = stiffness
+        self.stiffness_inv = 1.0 / stiffness
         m = cfg.window
         if cfg.weights == "uniform":
             w = np.ones(m)

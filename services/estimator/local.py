@@ -1,0 +1,265 @@
+"""``estimator.method = "local"``: the part's local deviation from its CAD, measured.
+
+The real surface near the contact is the nominal one (``[workpiece]``) raised by a height
+``e`` along the nominal normal ``m``; its slope ``g`` (a vector in the tangent plane) tilts
+the real normal to ``n = (m - g) / ||m - g||`` and its change along the path ``k = dg/ds``
+follows the real part's other curvature. A Kalman filter over the travelled arc length
+``s`` estimates ``x = [e, g (2), k (2), mu, c, p]`` from what contact tells, each with the
+noise it has:
+
+- **the ball centre's height** above the nominal offset surface, ``z = e - c f_n + p``,
+  from the joint angles and the tip's spring deflection (force / stiffness): along the
+  motion this track gives the slope free of friction and of any bias in the force's
+  direction. The ball also sinks into the part: ``c`` [m/N] per newton (learnt in the
+  press, where the load ramps at rest) and a slow remainder ``p`` that wanders by
+  ``local_sink_walk`` (and is let go while the contact starts to slide, where it sinks
+  anew); the height's noise is the force noise's share, at least ``local_height_sigma``;
+- **the force's tilt** in the tangent plane, ``y = B^T f / (f . m) = -g - mu u`` (Coulomb
+  friction opposes the slip ``u``, taken from the kinematics: the ball's travel and the
+  probe's turn): across the slip it is the slope itself, along it the slope plus mu, so
+  the filter learns mu where the track pins the slope; its noise is the force noise over
+  the normal force. At rest it tells nothing (static friction may tilt it anywhere inside
+  its cone): only sliding samples count, once the contact has slid ``SETTLE_M``;
+- **the CAD as the prior**: zero deviation, with ``local_tilt_sigma`` and
+  ``local_curvature_sigma``; the deviation may change along the path by random walks of
+  ``local_tilt_walk`` and ``local_curvature_walk`` per square-root metre travelled, mu by
+  ``local_mu_walk`` (its prior: the nominal part's friction). Where the measurements agree
+  with the CAD the estimate stays on it; where they do not, the filter follows them with
+  the lag their noise allows.
+
+The force noise is measured, not assumed: the spread of successive new sensor samples
+(``force_noise`` until the first ones). A sample the sensor holds (it runs slower than the
+servo) is one measurement, not several. The tangent basis ``B`` is carried along the
+nominal normal as it turns (the minimal rotation), so the slope keeps its meaning.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.errors import ConfigError
+from common.geometry import cross3, norm3, perpendicular_basis
+from common.messages import Estimate
+from common.surfaces import Surface
+from services.estimator.methods import NominalPart, NormalMethod, Tick, register
+from services.estimator.state import EstimatorState
+
+E_PRIOR_M = 0.005  # m: the first height, before any is measured (a fixture's error)
+MU_PRIOR = 0.3  # the friction coefficient's prior spread about the nominal part's
+NOISE_TAU_S = 1.0  # s: memory of the force-noise estimate
+GATE_CHI2 = 25.0  # a force tilt this unlikely (2 dof) is an impact or an edge: dropped
+KINEMATIC_SIGMA_M = 2e-6  # m: the joint angles' own share of the height's noise
+C_PRIOR = 1e-3  # m/N: the part's own give under load (beyond the tip's spring), a priori
+SLIP_TAU_S = 0.02  # s: memory of the slip direction (the friction force's direction)
+SETTLE_M = 0.002  # m: slid before the contact's sinking and friction have settled
+NX = 8  # the state: height, slope (2), curvature (2), mu, give, sink
+
+
+def transport(B: np.ndarray, m_old: np.ndarray, m_new: np.ndarray) -> np.ndarray:
+    """The tangent basis ``B`` (3x2, perpendicular to ``m_old``) turned by the minimal
+    rotation taking ``m_old`` to ``m_new``, then made orthonormal to ``m_new`` again."""
+    v = cross3(m_old, m_new)
+    c = float(np.dot(m_old, m_new))
+    if c < -0.9:  # a flip: no minimal rotation to speak of
+        return perpendicular_basis(m_new)
+    vB = np.cross(v, B.T).T
+    B = B + vB + np.cross(v, vB.T).T / (1.0 + c)
+    b1 = B[:, 0] - float(np.dot(B[:, 0], m_new)) * m_new
+    b1 /= norm3(b1)
+    b2 = cross3(m_new, b1)
+    return np.stack([b1, b2], axis=1)
+
+
+@register("local")
+class LocalDeviation(NormalMethod):
+    """A Kalman filter on the part's local height, slope and curvature deviation from the
+    CAD, and on mu, from the ball's track and the force (module docstring)."""
+
+    needs_mu = False  # mu is one of the filter's states
+
+    def __init__(self, st: EstimatorState, workpiece) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(st, workpiece)
+        if workpiece is None:
+            raise ConfigError("estimator.method", "'local' needs the nominal workpiece")
+        self._nominal = NominalPart(Surface(workpiece))
+        # mu's prior: the estimator's own mu0 if set, else the nominal part's friction
+        cfg = self.cfg
+        self.mu_prior = cfg.mu0 if cfg.mu0 > 0 else float(workpiece.friction)
+        self._q_diag = np.array(
+            [0.0] + [cfg.local_tilt_walk**2] * 2 + [cfg.local_curvature_walk**2] * 2
+            + [cfg.local_mu_walk**2, 0.0, cfg.local_sink_walk**2]
+        )  # fmt: skip  # per metre travelled
+        self._noise_var = cfg.force_noise**2  # N^2 per axis, refined by measurement
+        self._slip_keep = math.exp(-st.dt / SLIP_TAU_S)
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = np.zeros(NX)
+        self.P: np.ndarray | None = None  # NX x NX
+        self.B: np.ndarray | None = None
+        self.m: np.ndarray | None = None
+        self._ball_prev: np.ndarray | None = None
+        self._delta = np.zeros(2)  # m: tangent travel since the last filter step
+        self._slip = np.zeros(2)  # m: the contact's recent slip (tangent basis), decaying
+        self._rot_prev: np.ndarray | None = None
+        self._slid = 0.0  # m: slid since the contact last started to slip
+        self._wrench_prev: np.ndarray | None = None
+        self._f_new_prev: np.ndarray | None = None
+        self._tick_new_prev = -1
+
+    @property
+    def mu(self) -> float:
+        return min(max(float(self.x[5]), 0.0), self.cfg.mu_max)
+
+    @property
+    def force_noise(self) -> float:
+        """The measured force noise [N per axis] of one sensor sample."""
+        return math.sqrt(self._noise_var)
+
+    def normal_force(self, t: Tick) -> np.ndarray:
+        """Algorithm 1's friction-compensated force with the filter's mu (what the state
+        reports as the raw normal; the filter reads the force itself)."""
+        f_s = t.f_s
+        if not t.moving:
+            return f_s
+        st = self.st
+        u = t.v_hat / t.speed
+        f_v = float(np.dot(f_s, u))
+        f_perp_norm = float(norm3(f_s - f_v * u))
+        if f_perp_norm > 1e-9:
+            st.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
+        st.mu_bar = self.mu
+        return f_s + self.mu * f_perp_norm * u
+
+    # --- the filter ---------------------------------------------------------------------
+    def _predict(self) -> None:
+        d = self._delta
+        ds = float(math.hypot(d[0], d[1]))
+        if ds == 0.0 or self.P is None:
+            return
+        F = np.eye(NX)
+        F[0, 1:3] = d
+        F[0, 3:5] = 0.5 * ds * d
+        F[1, 3] = F[2, 4] = ds
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + np.diag(self._q_diag * ds)
+        self._delta = np.zeros(2)
+
+    def _correct(self, H: np.ndarray, y: np.ndarray, R: np.ndarray, gate: bool) -> bool:
+        P = self.P
+        assert P is not None
+        S = H @ P @ H.T + R
+        nu = y - H @ self.x
+        Sinv = np.linalg.inv(S)
+        if gate and float(nu @ Sinv @ nu) > GATE_CHI2:
+            return False
+        K = P @ H.T @ Sinv
+        self.x = self.x + K @ nu
+        IKH = np.eye(NX) - K @ H
+        self.P = IKH @ P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric, positive
+        return True
+
+    def _measure_noise(self, t: Tick) -> None:
+        """The spread of successive new samples: var(f_k - f_(k-1)) = 2 sigma^2 per axis
+        (the true force moves little between two samples); outliers (an impact) skipped."""
+        f = t.f_s
+        tick = t.state.tick
+        prev = self._f_new_prev
+        if prev is not None and tick - self._tick_new_prev <= 20:
+            d2 = float(np.dot(f - prev, f - prev)) / 6.0
+            if d2 < 25.0 * self._noise_var:
+                spacing = (tick - self._tick_new_prev) * self.st.dt
+                a = min(spacing / NOISE_TAU_S, 1.0)
+                self._noise_var += a * (d2 - self._noise_var)
+        self._f_new_prev = f.copy()
+        self._tick_new_prev = tick
+
+    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
+        st, cfg = self.st, self.cfg
+        state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
+        if status is None or phase not in ("press", "trace", "retract"):
+            self.reset()
+            st.hold_reference(status)
+            return st.estimate(state, n_raw, f_s, f_n, False)
+        # the nominal part where the controller's ball centre is (once per control period)
+        q, m = self._nominal(status.x_cnt_hat + st.radius * status.n_used)
+        if self.B is None or self.m is None:
+            self.B = perpendicular_basis(m)
+        elif m is not self.m:
+            self.B = transport(self.B, self.m, m)
+        self.m = m
+        B = self.B
+        # this sample's ball centre: the nominal tip less the spring's deflection
+        a = state.tip_rot_w[:, 2]
+        ball = state.tip_pos_w + (float(np.dot(f_s, a)) / st.stiffness) * a
+        R_tip = state.tip_rot_w
+        if self._ball_prev is not None and self._rot_prev is not None:
+            step = ball - self._ball_prev
+            self._delta += B.T @ step
+            # the probe's own point at the contact slips by the ball's travel less its turn
+            dR = R_tip @ self._rot_prev.T
+            turn = 0.5 * np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+            slip = step - st.radius * cross3(turn, st.n_hat)
+            self._slip = self._slip * self._slip_keep + B.T @ slip
+            if self._slip_direction() is None or phase != "trace":
+                self._slid = 0.0
+            else:
+                self._slid += float(norm3(slip))
+        self._ball_prev = ball
+        self._rot_prev = R_tip
+        new = self._wrench_prev is None or not np.array_equal(state.wrench_s, self._wrench_prev)
+        self._wrench_prev = state.wrench_s
+        valid = False
+        if new and t.loaded and phase in ("press", "trace"):
+            self._measure_noise(t)
+            sigma_f = self.force_noise
+            z_h = float(np.dot(ball - q, m)) - st.radius
+            if self.P is None:  # the first contact: the CAD as the prior, the height measured
+                self.x = np.array([z_h, 0.0, 0.0, 0.0, 0.0, self.mu_prior, 0.0, 0.0])
+                self.P = np.diag(
+                    [E_PRIOR_M**2] + [cfg.local_tilt_sigma**2] * 2
+                    + [cfg.local_curvature_sigma**2] * 2 + [MU_PRIOR**2, C_PRIOR**2, 0.0]
+                )  # fmt: skip
+                self._delta = np.zeros(2)
+            if phase == "press":  # at rest: the height only changes with the load
+                self._delta = np.zeros(2)
+            self._predict()
+            f_m = float(np.dot(f_s, m))
+            give = st.stiffness_inv + max(float(self.x[6]), 0.0)
+            sigma_h = max(math.hypot(sigma_f * give, KINEMATIC_SIGMA_M), cfg.local_height_sigma)
+            H_h = np.zeros((1, NX))
+            H_h[0, 0] = 1.0
+            H_h[0, 6] = -f_m
+            H_h[0, 7] = 1.0
+            settling = self._slid < SETTLE_M
+            if settling:  # the contact sinks anew as it starts to slide: no slope from it
+                self.P[7, :] = self.P[:, 7] = 0.0
+                self.P[7, 7] = E_PRIOR_M**2
+            self._correct(H_h, np.array([z_h]), np.array([[sigma_h**2]]), gate=False)
+            if f_m > cfg.f_min:
+                y = B.T @ f_s / f_m
+                H = np.zeros((2, NX))
+                H[0, 1] = H[1, 2] = -1.0
+                d = self._slip_direction()
+                if d is not None and phase == "trace" and not settling:  # friction -mu u
+                    H[:, 5] = -d
+                    R = np.eye(2) * (sigma_f / f_m) ** 2
+                    valid = self._correct(H, y, R, gate=True)
+                    if not valid:
+                        st.rejected += 1
+        g = self.x[1:3]
+        n = m - B @ g
+        st.n_hat = n / norm3(n)
+        return st.estimate(state, n_raw, f_s, f_n, valid)
+
+    def _slip_direction(self) -> np.ndarray | None:
+        """The contact point's slip direction in the tangent basis, from the kinematics
+        (the ball's travel and the probe's turn, over ``SLIP_TAU_S``), or None while it
+        slips slower than ``v_eps`` (at rest, or still sticking)."""
+        D = self._slip
+        size = math.hypot(float(D[0]), float(D[1]))
+        if size < self.cfg.v_eps * SLIP_TAU_S:
+            return None
+        return D / size
