@@ -652,10 +652,12 @@ class EstimatorConfig:
     """Algorithm 1 and the safety gates where the paper is silent (docs/design.md)."""
 
     method: str = setting(
-        "fit",
+        "local",
         "",
-        "the normal from contact: the nominal part moved by a rigid motion fitted "
-        "to the contact points and Algorithm 1's normals (fit), Algorithm 1's normal as a "
+        "the normal from contact: the part's local deviation from its CAD measured by a "
+        "Kalman filter on the ball's track and the force (local), the nominal part moved by a "
+        "rigid motion fitted to the contact points and Algorithm 1's normals (fit), "
+        "Algorithm 1's normal as a "
         "low-passed deviation from the nominal one (model), Algorithm 1 (friction), the "
         "force less its component along the slip (tangent), f_s / ||f_s|| (raw)",
         choices=ESTIMATOR_METHODS,
@@ -738,12 +740,21 @@ class EstimatorConfig:
         hi=1.0,
     )
     local_height_sigma: float = setting(
-        5e-4,
+        2e-4,
         "m",
         "local: the least noise of one height of the track (its errors are slow: "
         "the contact's sinking, the arm's kinematics), above the force noise's share",
         lo=0.0,
         hi=0.1,
+    )
+    local_output_tau: float = setting(
+        1.6,
+        "s",
+        "local: low-pass of the slope passed on to the controller (its own noise would stir "
+        "the motion it measures; chosen on the generator's development seeds 0-39, within "
+        "every target: none 8 of 40, 0.1 s 22, 0.2 s 22, 0.4 s 24, 0.8 s 24, 1.6 s 29)",
+        lo=0.0,
+        hi=10.0,
     )
     force_noise: float = setting(
         0.1,

@@ -93,6 +93,8 @@ class LocalDeviation(NormalMethod):
         )  # fmt: skip  # per metre travelled
         self._noise_var = cfg.force_noise**2  # N^2 per axis, refined by measurement
         self._slip_keep = math.exp(-st.dt / SLIP_TAU_S)
+        tau = cfg.local_output_tau
+        self._out_alpha = st.dt / (tau + st.dt) if tau > 0 else 1.0
         self.reset()
 
     def reset(self) -> None:
@@ -105,6 +107,7 @@ class LocalDeviation(NormalMethod):
         self._slip = np.zeros(2)  # m: the contact's recent slip (tangent basis), decaying
         self._rot_prev: np.ndarray | None = None
         self._slid = 0.0  # m: slid since the contact last started to slip
+        self._g_out: np.ndarray | None = None  # the slope passed on (world, low-passed)
         self._wrench_prev: np.ndarray | None = None
         self._f_new_prev: np.ndarray | None = None
         self._tick_new_prev = -1
@@ -249,8 +252,15 @@ class LocalDeviation(NormalMethod):
                     valid = self._correct(H, y, R, gate=True)
                     if not valid:
                         st.rejected += 1
-        g = self.x[1:3]
-        n = m - B @ g
+        # the slope's estimate, low-passed over local_output_tau: the filter's own noise,
+        # passed on to the controller, would stir the motion it measures
+        G = B @ self.x[1:3]
+        if self._g_out is None:
+            self._g_out = G
+        else:
+            self._g_out = self._g_out - float(np.dot(self._g_out, m)) * m
+            self._g_out = self._g_out + self._out_alpha * (G - self._g_out)
+        n = m - self._g_out
         st.n_hat = n / norm3(n)
         return st.estimate(state, n_raw, f_s, f_n, valid)
 
