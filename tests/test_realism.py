@@ -22,7 +22,6 @@ from common.config import (
     SensorConfig,
     WorldConfig,
     load_scenario,
-    scenario_from_dict,
     scenario_to_toml,
 )
 from common.errors import ConfigError, KinematicsError, PathError
@@ -410,8 +409,9 @@ def test_matrix_to_rpy_inverts_rpy_to_matrix() -> None:
 # --- estimation and the baselines -----------------------------------------------------------
 def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None:
     """dome_real: 2 deg turned, 2 mm high, 0.1 N noise, 1 N bias, drift, 500 Hz, 2 ms delay,
-    1 % loss. Measured: lateral 0.038 mm, force 0.036 N, normal 0.58 deg, probe alignment
-    0.78 deg; nominal normal 2.05 deg (3.5x)."""
+    1 % loss. Measured (the default estimator, local): lateral 0.052 mm, force 0.035 N,
+    normal 0.85 deg, probe alignment 1.10 deg; nominal normal 2.05 deg (2.4x; the fit
+    0.57 deg)."""
     sc = load_scenario("dome_real")
     est, f0 = _metrics(sc)
     assert f0 is None
@@ -421,7 +421,7 @@ def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None
     assert est["no_contact_ticks"] == 0 and est["coverage"] >= 0.98
     assert est["alignment_rms_deg"] <= 2.5
     nominal, _ = _metrics(load_scenario("dome_real", ["task.normal_source=nominal"]))
-    assert nominal["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
+    assert nominal["normal_error_rms_deg"] >= 2 * est["normal_error_rms_deg"]
 
 
 def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
@@ -429,7 +429,7 @@ def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
     so the normal does not rest on the drifting force alone. Measured: fit 0.53 deg (0.26
     with the contact points weighed as 50 um each, which the generator's curved parts did
     not bear), model 0.90, nominal 1.97 deg."""
-    fit, f0 = _metrics(load_scenario("plate_real"))
+    fit, f0 = _metrics(load_scenario("plate_real", ["estimator.method=fit"]))
     model, f1 = _metrics(load_scenario("plate_real", ["estimator.method=model"]))
     assert f0 is None and f1 is None
     assert fit["normal_error_rms_deg"] <= 0.8
@@ -437,16 +437,16 @@ def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
     assert fit["lateral_error_rms_mm"] <= 0.045  # measured 0.015
 
 
-def test_the_local_method_follows_a_warped_plate_beyond_its_cad() -> None:
-    """Generator seed 23: a plate warped as a sine of a few millimetres, its CAD flat. The
-    local method (a Kalman filter on the part's deviation from its CAD, from the ball's
-    track and the force) measured 0.51 deg, the rigid fit 0.77, the nominal normal 1.27."""
-    data = random_scenario_dict(23)
-    data["estimator"] = {**data.get("estimator", {}), "method": "local"}
-    local, f0 = _metrics(scenario_from_dict(data))
+def test_the_local_method_follows_a_reshaped_dome_beyond_its_cad() -> None:
+    """Generator seed 12: the real dome another shape than its CAD (wider and flatter). The
+    local method, the default (a Kalman filter on the part's deviation from its CAD, from
+    the ball's track and the force), measured 0.55 deg, lateral 0.049 mm, force 0.047 N;
+    the rigid pose fit 1.95 deg, 0.148 mm, 0.061 N."""
+    local, f0 = _metrics(random_scenario(12))
     assert f0 is None
-    assert local["normal_error_rms_deg"] <= 0.9
-    assert local["force_error_rms_n"] <= 0.08  # measured 0.040
+    assert local["normal_error_rms_deg"] <= 1.0
+    assert local["lateral_error_rms_mm"] <= 0.1
+    assert local["force_error_rms_n"] <= 0.1
     assert local["no_contact_ticks"] == 0 and local["coverage"] >= 0.98
 
 
@@ -525,19 +525,18 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 # on CAD mesh parts): lateral [mm], force [N] and normal [deg] error RMS, measured by
 # `python benchmarks/bench_generator.py --first 0 --count 4` (2026-12-18)
 GENERATED_MEASURED = {
-    0: (0.0280, 0.0300, 0.467),
-    1: (0.0270, 0.0430, 0.481),
-    2: (0.0950, 0.0960, 1.626),
-    3: (0.1030, 0.0410, 1.498),
+    0: (0.0394, 0.0314, 0.691),
+    1: (0.0194, 0.0411, 0.330),
+    2: (0.0619, 0.1113, 1.592),
+    3: (0.0577, 0.0374, 0.724),
 }
 
 
 @pytest.mark.parametrize("seed", sorted(GENERATED_MEASURED))
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
-    Seeds 2 and 3 (mesh parts: a sine path at 39 mm/s across the fillet, a line over it)
-    miss the normal target (1.6, 1.5 deg), seed 2 the force one and seed 3 the lateral one
-    too (0.103 mm), with the
+    Seed 2 (a mesh part: a sine path at 39 mm/s across the fillet) misses the normal and
+    force targets (1.6 deg, 0.11 N), with the
     friction simulated as set (Coulomb's, static friction holding what the press left
     tangentially), see docs/results.md; benchmarks/bench_generator.py runs the held-out
     seeds and reports every miss."""

@@ -155,7 +155,7 @@ def test_replay_reproduces_the_estimators_samples_exactly(recorded: Path, tmp_pa
     original = json.loads((recorded / "metrics.json").read_text())
     assert fig["estimator_normal_error_rms_deg"] < 3 * original["normal_error_rms_deg"] + 0.1
     est = np.loadtxt(out / "estimates.csv", delimiter=",", skiprows=1)
-    assert est.shape == (n, 14)
+    assert est.shape == (answered, 14)  # a row per state replayed
     rec_samples = read_samples_csv(recorded / "samples.csv")
     new_samples = read_samples_csv(out / "samples.csv")
     for col in ("mu_hat", "f_n_hat", "n_raw_x", "n_raw_z", "x_cnt", "f_n_true"):
