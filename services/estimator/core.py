@@ -45,6 +45,7 @@ from common.config import EstimatorConfig, ProbeConfig, WorkpieceConfig
 from common.geometry import norm3
 from common.messages import ControllerStatus, Estimate, RobotState
 from common.tool import ComAcceleration, ToolModel
+from services.estimator import local as _local  # noqa: F401 (registers "local")
 from services.estimator.methods import NormalMethod, Tick, make_method
 from services.estimator.state import EstimatorState, Sample
 

@@ -10,7 +10,8 @@ does the rest (the tool's physics, the tick's inputs):
   gated Algorithm 1 normal, or the nominal part corrected by what was learnt.
 
 A new method is a subclass with ``@register("name")`` (and its name in
-``common.config.ESTIMATOR_METHODS``, which validates scenarios without importing services).
+``common.config.ESTIMATOR_METHODS``, which validates scenarios without importing services);
+one in a module of its own (``local.py``) is imported by the core, which registers it.
 """
 
 from __future__ import annotations
@@ -355,7 +356,3 @@ def rotate(v: np.ndarray, w: np.ndarray) -> np.ndarray:
     k = w / theta
     c, s = math.cos(theta), math.sin(theta)
     return v * c + cross3(k, v) * s + k * float(np.dot(k, v)) * (1.0 - c)
-
-
-# the method measuring the shape, in its own module (it registers itself on import)
-from services.estimator import local as _local  # noqa: E402, F401
