@@ -43,7 +43,7 @@ from common.errors import ConfigError
 from common.geometry import cross3, norm3, perpendicular_basis
 from common.messages import Estimate
 from common.surfaces import Surface
-from services.estimator.methods import NominalPart, NormalMethod, Tick, register
+from services.estimator.methods import NominalPart, NormalMethod, Tick, register, split_slip
 from services.estimator.state import EstimatorState
 
 E_PRIOR_M = 0.005  # m: the first height, before any is measured (a fixture's error)
@@ -128,13 +128,11 @@ class LocalDeviation(NormalMethod):
         if not t.moving:
             return f_s
         st = self.st
-        u = t.v_hat / t.speed
-        f_v = float(np.dot(f_s, u))
-        f_perp_norm = float(norm3(f_s - f_v * u))
-        if f_perp_norm > 1e-9:
-            st.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
+        slip = split_slip(t, self.cfg.mu_max)
+        if slip.mu_k is not None:
+            st.mu_k = slip.mu_k
         st.mu_bar = self.mu
-        return f_s + self.mu * f_perp_norm * u
+        return f_s + self.mu * slip.f_perp_norm * slip.u
 
     # --- the filter ---------------------------------------------------------------------
     def _predict(self) -> None:

@@ -46,6 +46,26 @@ class Tick(NamedTuple):
     loaded: bool  # ||f_s|| > estimator.f_min
 
 
+class Slip(NamedTuple):
+    """A sliding sample's force split along and across the slip (eqs. 28-31, 38)."""
+
+    u: np.ndarray  # the slip's direction (unit, world)
+    f_v: float  # N: the force along it
+    f_perp: np.ndarray  # N, world: the force across it, (I - u u^T) f_s
+    f_perp_norm: float  # N
+    mu_k: float | None  # -f_v / ||f_perp|| in [0, mu_max] (friction opposes the slip)
+
+
+def split_slip(t: Tick, mu_max: float) -> Slip:
+    """The force of a moving sample ``t`` split along its slip ``t.v_hat``."""
+    u = t.v_hat / t.speed
+    f_v = float(np.dot(t.f_s, u))
+    f_perp = t.f_s - f_v * u
+    f_perp_norm = float(norm3(f_perp))
+    mu_k = min(max(-f_v / f_perp_norm, 0.0), mu_max) if f_perp_norm > 1e-9 else None
+    return Slip(u, f_v, f_perp, f_perp_norm, mu_k)
+
+
 def register(name: str):  # type: ignore[no-untyped-def]
     def deco(cls: type[NormalMethod]) -> type[NormalMethod]:
         cls.name = name
@@ -122,13 +142,10 @@ class Algorithm1(NormalMethod):
             return f_s  # step 6; the gate in update keeps it from tilting the estimate
         st = self.st
         st.mu_bar = st.window_mean()
-        u = t.v_hat / t.speed
-        f_v = float(np.dot(f_s, u))
-        f_perp = f_s - f_v * u
-        f_perp_norm = float(norm3(f_perp))
-        f_tau = -st.mu_bar * f_perp_norm * u
-        if t.in_trace and t.loaded and f_perp_norm > 1e-9:
-            st.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
+        slip = split_slip(t, self.cfg.mu_max)
+        f_tau = -st.mu_bar * slip.f_perp_norm * slip.u
+        if t.in_trace and t.loaded and slip.mu_k is not None:
+            st.mu_k = slip.mu_k
             st.push(st.mu_k)
         return f_s - f_tau
 
@@ -147,15 +164,12 @@ class Tangent(NormalMethod):
         # along it: the force with its component along the slip removed is normal to the
         # surface whatever mu is (and whatever bias is left along the slip).
         st = self.st
-        u = t.v_hat / t.speed
-        f_v = float(np.dot(f_s, u))
-        f_n_vec = f_s - f_v * u
-        f_perp_norm = float(norm3(f_n_vec))
-        if t.in_trace and t.loaded and f_perp_norm > 1e-9:
-            st.mu_k = min(max(-f_v / f_perp_norm, 0.0), self.cfg.mu_max)
+        slip = split_slip(t, self.cfg.mu_max)
+        if t.in_trace and t.loaded and slip.mu_k is not None:
+            st.mu_k = slip.mu_k
             st.push(st.mu_k)
             st.mu_bar = st.window_mean()
-        return f_n_vec
+        return slip.f_perp
 
 
 @register("raw")
