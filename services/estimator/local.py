@@ -39,6 +39,7 @@ import math
 
 import numpy as np
 
+from common.config import WorkpieceConfig
 from common.errors import ConfigError
 from common.geometry import cross3, norm3, perpendicular_basis
 from common.messages import Estimate
@@ -79,7 +80,7 @@ class LocalDeviation(NormalMethod):
 
     needs_mu = False  # mu is one of the filter's states
 
-    def __init__(self, st: EstimatorState, workpiece) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, st: EstimatorState, workpiece: WorkpieceConfig | None) -> None:
         super().__init__(st, workpiece)
         if workpiece is None:
             raise ConfigError("estimator.method", "'local' needs the nominal workpiece")
