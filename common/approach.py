@@ -202,6 +202,24 @@ def _timed(kin: ArmKinematics, waypoints: list[np.ndarray], tip_speed: float) ->
     return JointMove(waypoints, durations)
 
 
+def _clear_leg(
+    kin: ArmKinematics, surface: Surface, q_from: np.ndarray, x: np.ndarray,
+    axis: np.ndarray, limit: float,
+) -> tuple[np.ndarray | None, str]:  # fmt: skip
+    """The configuration with the ball at ``x`` [m], the probe along ``axis``, reached from
+    ``q_from`` by a joint move whose ball stays ``limit`` over the part: (q, ""), or (None,
+    why not: out of reach, or how close to the part the move passes)."""
+    try:
+        q = kin.solve_ik(x, axis, q_from, iterations=400, tol=1e-7)
+    except KinematicsError:
+        return None, f"{np.round(x, 3).tolist()} m is out of the arm's reach"
+    worst = clearance_violation(surface, tip_positions(kin, q_from, q), limit)
+    if worst is not None:
+        side = "under" if worst < 0 else "within"
+        return None, f"it passes {side} {abs(worst) * 1e3:.0f} mm of the part's surface"
+    return q, ""
+
+
 def _rise(
     kin: ArmKinematics, surface: Surface, q_start: np.ndarray, p_start: np.ndarray,
     axis: np.ndarray, z_cruise: float, limit: float,
@@ -219,17 +237,9 @@ def _rise(
         points = [*route, np.array([*(route[-1][:2] if route else p_start[:2]), z_cruise])]
         waypoints = [q_start.copy()]
         for x in points:
-            try:
-                q = kin.solve_ik(x, axis, waypoints[-1], iterations=400, tol=1e-7)
-            except KinematicsError:
-                tried.append(f"{np.round(x, 3).tolist()} m is out of the arm's reach")
-                break
-            worst = clearance_violation(surface, tip_positions(kin, waypoints[-1], q), limit)
-            if worst is not None:
-                tried.append(
-                    f"it passes {'under' if worst < 0 else 'within'} {abs(worst) * 1e3:.0f} mm "
-                    "of the part's surface"
-                )
+            q, why = _clear_leg(kin, surface, waypoints[-1], x, axis, limit)
+            if q is None:
+                tried.append(why)
                 break
             waypoints.append(q)
         else:
@@ -281,19 +291,11 @@ def _over_clearance_plane(
     legs.append(("the descent", x_above, -n0))
     waypoints = [q_start.copy(), *rise[1:]]
     for name, x, axis in legs:
-        try:
-            q = kin.solve_ik(x, axis, waypoints[-1], iterations=400, tol=1e-7)
-        except KinematicsError:
+        q, why = _clear_leg(kin, surface, waypoints[-1], x, axis, limit)
+        if q is None:
             raise KinematicsError(
                 f"{name} over the clearance plane ({z_plane * 1e3:.0f} mm, "
-                f"{CLEARANCE_MARGIN * 1e3:.0f} mm above the part's top) leaves the arm's "
-                f"reach at {np.round(x, 3).tolist()} m"
-            ) from None
-        worst = clearance_violation(surface, tip_positions(kin, waypoints[-1], q), limit)
-        if worst is not None:
-            raise KinematicsError(
-                f"{name} over the clearance plane passes {'under' if worst < 0 else 'within'} "
-                f"{abs(worst) * 1e3:.0f} mm of the part's surface"
+                f"{CLEARANCE_MARGIN * 1e3:.0f} mm above the part's top) is not clear: {why}"
             )
         waypoints.append(q)
     worst = clearance_violation(

@@ -98,6 +98,13 @@ class ComAcceleration:
         return (c2 - 2.0 * c1 + c0) / (self.dt * self.dt)
 
 
+def tip_deflection(f_s_w: np.ndarray, axis_w: np.ndarray, stiffness: float) -> float:
+    """The ball tip's spring deflection [m] under the surface force ``f_s_w`` [N, world]:
+    its share along the probe axis ``axis_w`` (flange to tip) over the tip's ``stiffness``
+    [N/m]. The ball centre is the nominal (undeflected) tip less this along the axis."""
+    return -float(np.dot(f_s_w, axis_w)) / stiffness
+
+
 class Tare:
     """Running estimate of the sensor offset from readings in free air at rest.
 

@@ -35,7 +35,7 @@ from common.messages import (
     now_ns,
 )
 from common.surfaces import Surface
-from common.tool import ComAcceleration, ToolModel
+from common.tool import ComAcceleration, ToolModel, tip_deflection
 from services.controller.law import HybridLaw, LowPass
 from services.controller.monitors import CollisionMonitor, EstimateAgeMonitor, ForceMonitor
 from services.controller.phases import CONTACT_FILTER_TAU, PHASES, Motion, Phase
@@ -246,9 +246,7 @@ class ControllerCore:
         f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, st.offset_s, acc)
         # before the tare the reading holds the unknown offset: no deflection estimate
         deflection = (
-            -float(np.dot(f_s, J.a)) / self.k_probe
-            if (cfg.compensate_deflection and tared)
-            else 0.0
+            tip_deflection(f_s, J.a, self.k_probe) if (cfg.compensate_deflection and tared) else 0.0
         )
         x_ee = p_tip - deflection * J.a  # ball centre estimate
         return TickData(tick, state, q, J, f_s, x_ee, self.predict(tick, est), sp)

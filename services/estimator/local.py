@@ -44,6 +44,7 @@ from common.errors import ConfigError
 from common.geometry import cross3, norm3, perpendicular_basis
 from common.messages import Estimate
 from common.surfaces import Surface
+from common.tool import tip_deflection
 from services.estimator.methods import NominalPart, NormalMethod, Tick, register, split_slip
 from services.estimator.state import EstimatorState
 
@@ -96,6 +97,7 @@ class LocalDeviation(NormalMethod):
         self._slip_keep = math.exp(-st.dt / SLIP_TAU_S)
         tau = cfg.local_output_tau
         self._out_alpha = st.dt / (tau + st.dt) if tau > 0 else 1.0
+        self._eye = np.eye(NX)
         self.reset()
 
     def reset(self) -> None:
@@ -141,7 +143,7 @@ class LocalDeviation(NormalMethod):
         ds = float(math.hypot(d[0], d[1]))
         if ds == 0.0 or self.P is None:
             return
-        F = np.eye(NX)
+        F = self._eye.copy()
         F[0, 1:3] = d
         F[0, 3:5] = 0.5 * ds * d
         F[1, 3] = F[2, 4] = ds
@@ -159,7 +161,7 @@ class LocalDeviation(NormalMethod):
             return False
         K = P @ H.T @ Sinv
         self.x = self.x + K @ nu
-        IKH = np.eye(NX) - K @ H
+        IKH = self._eye - K @ H
         self.P = IKH @ P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric, positive
         return True
 
@@ -195,8 +197,9 @@ class LocalDeviation(NormalMethod):
         B = self.B
         # this sample's ball centre: the nominal tip less the spring's deflection
         a = state.tip_rot_w[:, 2]
-        ball = state.tip_pos_w + (float(np.dot(f_s, a)) / st.stiffness) * a
+        ball = state.tip_pos_w - tip_deflection(f_s, a, st.stiffness) * a
         R_tip = state.tip_rot_w
+        slid_step = 0.0
         if self._ball_prev is not None and self._rot_prev is not None:
             step = ball - self._ball_prev
             self._delta += B.T @ step
@@ -205,10 +208,9 @@ class LocalDeviation(NormalMethod):
             turn = 0.5 * np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
             slip = step - st.radius * cross3(turn, st.n_hat)
             self._slip = self._slip * self._slip_keep + B.T @ slip
-            if self._slip_direction() is None or phase != "trace":
-                self._slid = 0.0
-            else:
-                self._slid += float(norm3(slip))
+            slid_step = float(norm3(slip))
+        d = self._slip_direction()  # None at rest
+        self._slid = 0.0 if d is None or phase != "trace" else self._slid + slid_step
         self._ball_prev = ball
         self._rot_prev = R_tip
         new = self._wrench_prev is None or not np.array_equal(state.wrench_s, self._wrench_prev)
@@ -229,7 +231,7 @@ class LocalDeviation(NormalMethod):
                 self._delta = np.zeros(2)
             self._predict()
             f_m = float(np.dot(f_s, m))
-            give = st.stiffness_inv + max(float(self.x[6]), 0.0)
+            give = 1.0 / st.stiffness + max(float(self.x[6]), 0.0)
             sigma_h = max(math.hypot(sigma_f * give, KINEMATIC_SIGMA_M), cfg.local_height_sigma)
             H_h = np.zeros((1, NX))
             H_h[0, 0] = 1.0
@@ -244,7 +246,6 @@ class LocalDeviation(NormalMethod):
                 y = B.T @ f_s / f_m
                 H = np.zeros((2, NX))
                 H[0, 1] = H[1, 2] = -1.0
-                d = self._slip_direction()
                 if d is not None and phase == "trace" and not settling:  # friction -mu u
                     H[:, 5] = -d
                     R = np.eye(2) * (sigma_f / f_m) ** 2

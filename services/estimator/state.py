@@ -30,14 +30,11 @@ class EstimatorState:
     """What the methods read and write each tick; ``dt`` [s], ``radius`` [m] of the ball,
     ``stiffness`` [N/m] of its tip along the probe axis."""
 
-    def __init__(
-        self, cfg: EstimatorConfig, dt: float, radius: float, stiffness: float = 2000.0
-    ) -> None:
+    def __init__(self, cfg: EstimatorConfig, dt: float, radius: float, stiffness: float) -> None:
         self.cfg = cfg
         self.dt = dt
         self.radius = radius
         self.stiffness = stiffness
-        self.stiffness_inv = 1.0 / stiffness
         m = cfg.window
         if cfg.weights == "uniform":
             w = np.ones(m)

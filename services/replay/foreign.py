@@ -41,7 +41,7 @@ from common.geometry import angle_between_deg
 from common.kinematics import ArmKinematics
 from common.messages import ControllerStatus, RobotState
 from common.surfaces import Surface
-from common.tool import Tare, ToolModel
+from common.tool import Tare, ToolModel, tip_deflection
 
 JOINT_SCHEMA = "sensor_msgs/msg/JointState"
 WRENCH_SCHEMA = "geometry_msgs/msg/WrenchStamped"
@@ -321,7 +321,7 @@ def _contacts(
     for st in states:
         f = tool.surface_force_w(st.wrench_w, st.tip_rot_w, offset, None)
         a = st.tip_rot_w[:, 2]
-        ball = st.tip_pos_w + (float(np.dot(f, a)) / k_probe) * a  # deflection along -a
+        ball = st.tip_pos_w - tip_deflection(f, a, k_probe) * a
         _, m_wp = surface.closest_point_normal_wp(surface.to_wp(ball))
         m = surface.R_base_wp @ m_wp
         cnt.append(ball - r * m)
