@@ -37,7 +37,7 @@ def job(args: tuple[int, list[str]]) -> dict[str, Any]:
     seed, overrides = args
     data = random_scenario_dict(seed)
     how, _ = start_pose(data["workpiece"], seed)
-    shape, _ = shape_error(data["workpiece"], seed)
+    shape, _ = shape_error(data["workpiece"], seed, data["path"])
     wp = data["workpiece"]
     label = f"{seed} {wp['kind']} {data['path']['kind']} start {how}"
     label += f", {shape}" if shape else ""

@@ -62,7 +62,7 @@ def _check_joint_limits(q0: tuple[float, ...], arm: str = "panda") -> None:
         )
 
 
-PART_KEYS = ("kind", "position", "rpy", "friction")  # the keys every kind has
+PART_KEYS = ("kind", "position", "rpy", "friction", "bump")  # the keys every kind has
 
 
 def part_params_class(kind: str, prefix: str = "workpiece.") -> type[PartParams]:
@@ -97,11 +97,26 @@ class WorkpieceConfig:
         (0.0, 0.0, 0.0), "rad", "roll, pitch, yaw of the workpiece frame", lo=-math.pi, hi=math.pi
     )
     friction: float = setting(0.3, "", "Coulomb friction coefficient", lo=0.0, hi=2.0)
+    bump: tuple[float, float, float, float] = setting(
+        (0.0, 0.0, 0.0, 0.0),
+        "m",
+        "a smooth bump (height > 0) or dent (< 0) on the surface, mostly a [world] key (a "
+        "feature the CAD has not): [x, y, height, radius], its centre in the part frame's xy; "
+        "height 0: none (common/surfaces/bump.py)",
+        allowed="radius > 0 and |height| < radius / 4 when height != 0",
+    )
     params: PartParams | None = None
 
     def __post_init__(self) -> None:
         cls = part_params_class(self.kind)
         check_keys(self, "workpiece.")
+        _, _, bump_h, bump_r = self.bump
+        if bump_h != 0.0 and not (bump_r > 0.0 and abs(bump_h) < bump_r / 4):
+            raise ConfigError(
+                "workpiece.bump",
+                f"a bump needs radius > 0 and |height| < radius / 4, got height {bump_h} m, "
+                f"radius {bump_r} m",
+            )
         if self.params is None:
             object.__setattr__(self, "params", cls())
         elif type(self.params) is not cls:

@@ -166,16 +166,28 @@ FRANKA_READY = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)  # rad: Franka's re
 SHAPE_SHARE = 0.5  # of the seeds whose real part differs in shape from its CAD
 
 
-def shape_error(workpiece: dict[str, Any], seed: int) -> tuple[str, dict[str, Any]]:
+def shape_error(
+    workpiece: dict[str, Any], seed: int, path: dict[str, Any] | None = None
+) -> tuple[str, dict[str, Any]]:
     """(what, [world] keys) of a seed's shape error, from its own stream: for half the seeds
     the real part is another shape than its CAD (a dome 10 % wider or 15 % higher or flatter,
-    a cylinder's radius within 3 %, a sine 12 % higher or lower and 5 % longer or shorter, a
-    flat plate warped as a sine of 0.5-2 mm over 100-300 mm); ("", {}) for the rest and for
-    mesh parts (their real mesh is their CAD)."""
+    or, for half of those, a bump or dent of 0.3-1 mm and 12-30 mm radius where the path
+    crosses it; a cylinder's radius within 3 %; a sine 12 % higher or lower and 5 % longer or
+    shorter; a flat plate warped as a sine of 0.5-2 mm over 100-300 mm; a mesh part scaled by
+    0.97-1.03 across and 0.9-1.1 in height, the real mesh another than its CAD); ("", {}) for
+    the rest. ``path``: the seed's [path] table (where a bump goes; None: the part's middle)."""
     rng = np.random.default_rng([seed, 0x5A4E])
-    if rng.uniform() >= SHAPE_SHARE or workpiece["kind"] == "mesh":
+    if rng.uniform() >= SHAPE_SHARE:
         return "", {}
     kind = workpiece["kind"]
+    if kind == "mesh":
+        own = np.random.default_rng([seed, 0x3E5])
+        sxy = own.uniform(0.97, 1.03, size=2)
+        sz = own.uniform(0.9, 1.1)
+        return "mesh scaled", {"scale": [round(float(v), 5) for v in (*sxy, sz)]}
+    if kind == "dome" and np.random.default_rng([seed, 0xB0B]).uniform() < 0.5:
+        bump = _bump(seed, path)
+        return ("dome bump" if bump[2] > 0 else "dome dent"), {"bump": bump}
     if kind == "dome":
         r = workpiece["radius"] * rng.uniform(0.9, 1.1)
         h = min(workpiece["height"] * rng.uniform(0.85, 1.15), 0.95 * r)
@@ -193,6 +205,31 @@ def shape_error(workpiece: dict[str, Any], seed: int) -> tuple[str, dict[str, An
         "kind": "sine", "amplitude": round(rng.uniform(0.0005, 0.002), 6),
         "wavelength": round(rng.uniform(0.1, 0.3), 4),
     }  # fmt: skip
+
+
+def _bump(seed: int, path: dict[str, Any] | None) -> list[float]:
+    """A bump (or, for half, a dent) of 0.3-1 mm and 12-30 mm radius centred on a random
+    point of the path's straight span (start to end, or its first to last corner), 0-5 mm
+    aside of it, from its own stream: [x, y, height, radius] of ``workpiece.bump``."""
+    rng = np.random.default_rng([seed, 0xB0C])
+    radius = rng.uniform(0.012, 0.03)
+    height = rng.uniform(0.0003, 0.001) * (1.0 if rng.uniform() < 0.5 else -1.0)
+    if path is None:
+        a = b = np.zeros(2)
+    elif "points" in path:
+        a, b = np.asarray(path["points"][0], float), np.asarray(path["points"][-1], float)
+    else:
+        a, b = np.asarray(path["start"], float), np.asarray(path["end"], float)
+    c = a + rng.uniform(0.25, 0.75) * (b - a)
+    d = b - a
+    side = np.array([-d[1], d[0]]) / max(float(np.linalg.norm(d)), 1e-9)
+    c = c + side * rng.uniform(-0.005, 0.005)
+    return [
+        round(float(c[0]), 5),
+        round(float(c[1]), 5),
+        round(float(height), 6),
+        round(float(radius), 5),
+    ]
 
 
 START_KINDS = ("above", "default", "ready", "beside")
@@ -233,7 +270,7 @@ def random_scenario_dict(seed: int) -> dict[str, Any]:
         "task": {"force": round(rng.uniform(1.0, 5.0), 2)},
     }
     data.update(realistic_cell(rng, workpiece))
-    data["world"].update(shape_error(workpiece, seed)[1])
+    data["world"].update(shape_error(workpiece, seed, data["path"])[1])
     _, q0 = start_pose(workpiece, seed)
     if q0 is not None:
         data["robot"]["q0"] = q0

@@ -58,6 +58,7 @@ class PartConfig(Protocol):
     position: Vec3
     rpy: Vec3
     friction: float
+    bump: tuple[float, float, float, float]
     params: PartParams | None
 
 

@@ -97,7 +97,8 @@ def test_each_kind_owns_its_keys() -> None:
     dome = load_scenario("dome_arc").workpiece
     assert dome.params == DomeParams(radius=0.15, height=0.05)
     assert dome.flat() == {"kind": "dome", "position": (0.55, 0.0, 0.1), "rpy": (0.0, 0.0, 0.0),
-                           "friction": 0.3, "radius": 0.15, "height": 0.05}  # fmt: skip
+                           "friction": 0.3, "bump": (0.0, 0.0, 0.0, 0.0), "radius": 0.15,
+                           "height": 0.05}  # fmt: skip
     plate = load_scenario("plate_line").workpiece
     sine = plate.replace(kind="sine", amplitude=0.002)
     assert sine.params == SineParams(size=plate.params.size, amplitude=0.002)  # size kept

@@ -82,6 +82,24 @@ def test_units_relative_files_and_refusals(tmp_path: Path) -> None:
     assert r.returncode == 2 and "workpiece.file" in r.stderr, r.stderr
 
 
+def test_a_world_scale_makes_the_real_mesh_another_shape_than_its_cad(tmp_path: Path) -> None:
+    """``scale`` stretches the file's mesh about the part frame's origin (in [world]: the
+    real part is another shape than its CAD): heights and normals of the scaled dome are
+    the stretched sphere's; a factor out of range is refused naming the key."""
+    V, F = parts.tessellated_dome(0.15, 0.05, 0.002)
+    parts.write(tmp_path / "dome.ply", V, F)
+    sx, sy, sz = 1.02, 0.98, 1.1
+    cad = Surface(_dome(str(tmp_path / "dome.ply")))
+    real = Surface(_dome(str(tmp_path / "dome.ply"), scale=[sx, sy, sz]))
+    for x, y in [(0.0, 0.0), (0.03, -0.02), (-0.05, 0.04)]:
+        assert real.height(x, y) == pytest.approx(sz * cad.height(x / sx, y / sy), abs=2e-5)
+        n_cad = cad.normal_wp(x / sx, y / sy)
+        n = np.array([n_cad[0] / sx, n_cad[1] / sy, n_cad[2] / sz])  # normals: inverse scale
+        assert angle_between_deg(real.normal_wp(x, y), n / np.linalg.norm(n)) < 0.05
+    with pytest.raises(ConfigError, match="workpiece.scale"):
+        _dome(str(tmp_path / "dome.ply"), scale=[1.0, 1.0, 0.0])
+
+
 def test_closed_parts_trace_their_top_and_open_ones_their_sheet() -> None:
     panel = make_shape(load_scenario("panel_raster").workpiece)
     blade = make_shape(load_scenario("blade_line").workpiece)

@@ -491,7 +491,7 @@ def test_generator_draws_real_parts_of_another_shape_and_starts_of_every_kind() 
     shapes, starts = set(), set()
     for s in range(80):
         data = random_scenario_dict(s)
-        what, keys = generate.shape_error(data["workpiece"], s)
+        what, keys = generate.shape_error(data["workpiece"], s, data["path"])
         starts.add(generate.start_pose(data["workpiece"], s)[0])
         sc = random_scenario(s)
         nominal, real = sc.workpiece, sc.world_workpiece
@@ -502,10 +502,22 @@ def test_generator_draws_real_parts_of_another_shape_and_starts_of_every_kind() 
         if what == "plate warped":
             assert nominal.kind == "plane" and real.kind == "sine"
             assert 0.0005 <= real.params.amplitude <= 0.002
+        elif what in ("dome bump", "dome dent"):
+            assert real.params == nominal.params and nominal.bump[2] == 0.0
+            x, y, height, radius = real.bump
+            assert 0.0003 <= abs(height) <= 0.001 and 0.012 <= radius <= 0.03
+            assert (height > 0) == (what == "dome bump")
+            assert Surface(real).shape.has_proxy  # a bump touches through the proxy
+        elif what == "mesh scaled":
+            assert real.params.file == nominal.params.file
+            assert real.params.scale != nominal.params.scale == (1.0, 1.0, 1.0)
         else:
             assert real.kind == nominal.kind and real.params != nominal.params
         assert data["path"] == random_scenario_dict(s)["path"]
-    assert shapes == {"dome reshaped", "cylinder radius", "sine reshaped", "plate warped"}
+    assert shapes == {
+        "dome reshaped", "dome bump", "dome dent", "cylinder radius", "sine reshaped",
+        "plate warped", "mesh scaled",
+    }  # fmt: skip
     assert starts == set(generate.START_KINDS)
 
 
@@ -522,21 +534,22 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 
 
 # the first four seeds (a dome and a plane from Franka's ready pose and the default start, two
-# on CAD mesh parts): lateral [mm], force [N] and normal [deg] error RMS, measured by
+# mesh parts whose real mesh is their CAD scaled by 1-10 %): lateral [mm], force [N] and
+# normal [deg] error RMS, measured by
 # `python benchmarks/bench_generator.py --first 0 --count 4` (2026-12-18)
 GENERATED_MEASURED = {
     0: (0.0394, 0.0314, 0.691),
     1: (0.0194, 0.0411, 0.330),
-    2: (0.0619, 0.1113, 1.592),
-    3: (0.0577, 0.0374, 0.724),
+    2: (0.0622, 0.1102, 1.472),
+    3: (0.0526, 0.0391, 0.779),
 }
 
 
 @pytest.mark.parametrize("seed", sorted(GENERATED_MEASURED))
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
-    Seed 2 (a mesh part: a sine path at 39 mm/s across the fillet) misses the normal and
-    force targets (1.6 deg, 0.11 N), with the
+    Seed 2 (a mesh part, its real mesh 10 % higher than its CAD: a sine path at 39 mm/s
+    across the fillet) misses the normal and force targets (1.5 deg, 0.11 N), with the
     friction simulated as set (Coulomb's, static friction holding what the press left
     tangentially), see docs/results.md; benchmarks/bench_generator.py runs the held-out
     seeds and reports every miss."""

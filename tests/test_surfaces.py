@@ -126,6 +126,83 @@ def test_dashboard_mesh_and_extent_cover_the_surface(kind: str) -> None:
             assert abs(w[2] - s.height(w[0], w[1])) < 1e-9
 
 
+BUMP = (0.01, -0.005, 0.0008, 0.02)  # m: x, y, height, radius (a dent: height < 0)
+
+
+@pytest.mark.parametrize("height", [BUMP[2], -BUMP[2]])
+@pytest.mark.parametrize("kind", KINDS)
+def test_a_bump_on_any_kind_is_a_smooth_height_field_with_its_closest_points(
+    kind: str, height: float
+) -> None:
+    """``workpiece.bump`` raises (or sinks) any kind's surface by the cosine window: its
+    full height at the centre, nothing from its rim on, the normal the bumped height
+    field's, closest points recovered along it, and the contact through the proxy."""
+    bump = (BUMP[0], BUMP[1], height, BUMP[3])
+    plain, bumped = Surface(_cfg(kind)), Surface(_cfg(kind, bump=bump))
+    assert bumped.shape.has_proxy
+    x0, y0 = BUMP[0], BUMP[1]
+    assert bumped.height(x0, y0) - plain.height(x0, y0) == pytest.approx(height, abs=1e-12)
+    for ang in np.linspace(0.0, 2 * math.pi, 7):
+        x, y = x0 + BUMP[3] * math.cos(ang), y0 + BUMP[3] * math.sin(ang)
+        assert bumped.height(x, y) == pytest.approx(plain.height(x, y), abs=1e-12)
+    e, tol = 1e-6, NORMAL_TOL.get(kind, 1e-6)
+    near = [
+        (x0 + r * math.cos(a), y0 + r * math.sin(a))
+        for r in (0.0, 0.004, 0.01, 0.016)
+        for a in np.linspace(0.3, 2 * math.pi, 5)
+    ]
+    for x, y in near:
+        n = bumped.normal_wp(x, y)
+        dzdx = (bumped.height(x + e, y) - bumped.height(x - e, y)) / (2 * e)
+        dzdy = (bumped.height(x, y + e) - bumped.height(x, y - e)) / (2 * e)
+        g = np.array([-dzdx, -dzdy, 1.0])
+        assert np.allclose(n, g / np.linalg.norm(g), atol=tol), (x, y)
+        p = np.array([x, y, bumped.height(x, y)])
+        for d in (-0.002, 0.003):
+            q, nq = bumped.closest_point_normal_wp(p + d * n)
+            assert np.allclose(q, p, atol=POINT_TOL.get(kind, 1e-9)), (x, y, d)
+            assert np.allclose(nq, n, atol=1e-3 if kind == "mesh" else 1e-8)
+
+
+def test_a_bump_steeper_than_allowed_is_refused_naming_the_key() -> None:
+    with pytest.raises(Exception, match=r"workpiece.bump.*radius / 4"):
+        WorkpieceConfig.make(kind="plane", bump=[0.0, 0.0, 0.006, 0.02])
+    with pytest.raises(Exception, match="world.bump"):
+        from common.config import scenario_from_dict
+
+        scenario_from_dict({"world": {"bump": [0.0, 0.0, 0.001, 0.0]}})
+
+
+def test_the_simulated_ball_touches_a_bump_where_the_bumped_surface_is() -> None:
+    """Pressed on a world dome with a bump, MuJoCo's contact (the proxy) lies on the bumped
+    surface with its normal, not on the CAD's sphere (up to 3.6 deg apart there)."""
+    from common.config import Scenario, SensorConfig, WorldConfig
+    from common.geometry import angle_between_deg
+    from tests.helpers import Presser
+
+    wp = WorkpieceConfig.make(kind="dome", rpy=(0.1, -0.15, 0.4))
+    bump = list(BUMP)
+    sc = Scenario(
+        workpiece=wp, world=WorldConfig.make(bump=bump),
+        sensor=SensorConfig(noise=0.0, torque_noise=0.0),
+    )  # fmt: skip
+    pr = Presser(sc)
+    real, cad = Surface(sc.world_workpiece), Surface(wp)
+    worst = apart = 0.0
+    for r, a in [(0.0, 0.0), (0.008, 0.5), (0.012, 2.5)]:
+        xy = (BUMP[0] + r * math.cos(a), BUMP[1] + r * math.sin(a))
+        p = real.to_base(np.array([xy[0], xy[1], real.height(*xy)]))
+        n = real.R_base_wp @ real.normal_wp(*xy)
+        pr.hold(pr.place(p, n), n, 250)
+        t = pr.sim.truth()
+        assert t.in_contact and 0.5 < t.f_n < 4.0
+        w = real.to_wp(t.contact_pos_w)
+        assert abs(w[2] - real.height(w[0], w[1])) < 5e-6
+        worst = max(worst, angle_between_deg(pr.sim.mujoco_contact_normal(), t.normal_w))
+        apart = max(apart, angle_between_deg(t.normal_w, cad.normal_base_at(t.contact_pos_w)))
+    assert worst < 0.02 and apart > 2.0  # deg
+
+
 def test_make_shape_refuses_unknown_kinds() -> None:
 
     cfg = WorkpieceConfig().replace(kind="plane")

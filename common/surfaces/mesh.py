@@ -199,7 +199,9 @@ def _angle_weighted_normals(V: np.ndarray, F: np.ndarray, fn: np.ndarray) -> np.
 
 
 @functools.lru_cache(maxsize=8)
-def _load(path: str, unit: str, mtime_ns: int) -> MeshData:
+def _load(
+    path: str, unit: str, mtime_ns: int, factors: tuple[float, float, float] = (1.0, 1.0, 1.0)
+) -> MeshData:
     import trimesh
 
     try:
@@ -208,7 +210,7 @@ def _load(path: str, unit: str, mtime_ns: int) -> MeshData:
         raise ConfigError("workpiece.file", f"cannot read mesh {path}: {exc}") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise ConfigError("workpiece.file", f"{path} holds no triangles")
-    scale = {"m": 1.0, "mm": 1e-3}[unit]
+    scale = {"m": 1.0, "mm": 1e-3}[unit] * np.asarray(factors, dtype=float)
     return MeshData(np.asarray(mesh.vertices) * scale, np.asarray(mesh.faces), source=path)
 
 
@@ -219,6 +221,11 @@ class MeshParams(PartParams):
         allowed="required (mesh)",
     )  # fmt: skip
     unit: str = setting("m", "", "mesh: the file's length unit", choices=MESH_UNITS)
+    scale: tuple[float, float, float] = setting(
+        (1.0, 1.0, 1.0), "", "mesh: factors on the file's x, y, z about the part frame's "
+        "origin (a [world] scale other than the CAD's: a real part of another shape)",
+        lo=0.1, hi=10.0,
+    )  # fmt: skip
     collision: str = setting(
         "proxy", "", "sine, mesh: MuJoCo contact by a tangent box placed each tick (proxy) "
         "or by the surface's own chords or prisms (facets)", choices=COLLISIONS,
@@ -236,7 +243,7 @@ def load_mesh(cfg: MeshParams) -> MeshData:
         raise ConfigError("workpiece.file", "kind 'mesh' needs workpiece.file (STL, OBJ or PLY)")
     if not os.path.isfile(path):
         raise ConfigError("workpiece.file", f"no such mesh file: {path}")
-    return _load(str(Path(path).resolve()), cfg.unit, os.stat(path).st_mtime_ns)
+    return _load(str(Path(path).resolve()), cfg.unit, os.stat(path).st_mtime_ns, cfg.scale)
 
 
 class _Local:

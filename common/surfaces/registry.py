@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from common.errors import ConfigError
 from common.surfaces.base import Shape
+from common.surfaces.bump import Bumped
 from common.surfaces.cylinder import Cylinder
 from common.surfaces.dome import Dome
 from common.surfaces.mesh import Mesh
@@ -27,4 +28,7 @@ def make_shape(cfg: PartConfig) -> Shape:
         raise ConfigError(
             "workpiece.kind", f"unknown kind {cfg.kind!r}; known: {', '.join(REGISTRY)}"
         ) from None
-    return cls(cfg)
+    shape = cls(cfg)
+    if cfg.bump[2] != 0.0:
+        return Bumped(shape, cfg.bump)
+    return shape
