@@ -233,6 +233,63 @@ def test_a_bad_address_is_named_never_a_hang(tmp_path: Path) -> None:
     assert time.monotonic() - t0 < 20  # measured 4.4 s on the 2-vCPU VM (target 10 s)
 
 
+class OlderFirmware:
+    """An arm's FCI that speaks another protocol version than this libfranka: it answers
+    libfranka's Connect (a 12-byte header, then its version and UDP port) with status
+    kIncompatibleLibraryVersion (1) and its own version, as a robot with older system
+    software does, on ``host``:1337."""
+
+    def __init__(self, host: str, version: int = 9) -> None:
+        self.srv = socket.socket()
+        self.srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.srv.bind((host, 1337))
+        self.srv.listen(1)
+        self.srv.settimeout(60.0)
+        self.version, self.client_version = version, -1
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        import struct
+
+        try:
+            conn, _ = self.srv.accept()
+        except OSError:
+            return
+        with conn:
+            command, command_id, size = struct.unpack("<III", conn.recv(12))
+            assert command == 0  # Connect
+            self.client_version = struct.unpack("<HH", conn.recv(size - 12)[:4])[0]
+            conn.sendall(
+                struct.pack("<III", command, command_id, 12 + 8)
+                + struct.pack("<BH5x", 1, self.version)  # status (uint8), version (uint16)
+            )
+            time.sleep(2.0)
+
+    def close(self) -> None:
+        self.srv.close()
+
+
+@pytest.mark.realtime
+def test_a_robot_of_another_protocol_version_is_named(tmp_path: Path) -> None:
+    """Older system software on the arm: the run ends within seconds, exit 1 or 2, naming
+    the address and libfranka's incompatible version (the robot's and its own)."""
+    robot = OlderFirmware("127.0.0.78")
+    t0 = time.monotonic()
+    try:
+        res = _cli("run", "plate_real", "--robot", "franka", "--robot-address", "127.0.0.78",
+                   "--set", "robot.model=fr3", "--ft", f"netft://127.0.0.1:{_free_udp()}",
+                   "--out", str(tmp_path / "run"), "--no-report",
+                   "--namespace", f"ft-franka/{uuid.uuid4().hex}")  # fmt: skip
+    finally:
+        robot.close()
+    out = res.stdout + res.stderr
+    assert res.returncode in (1, 2), out
+    assert "127.0.0.78" in out and "Incompatible library version" in out, out
+    assert "server version: 9" in out, out
+    assert robot.client_version > 0  # libfranka did connect and name its own version
+    assert time.monotonic() - t0 < 20  # target 10 s
+
+
 @pytest.mark.realtime
 def test_an_address_that_never_answers_is_named_in_seconds(tmp_path: Path) -> None:
     t0 = time.monotonic()
