@@ -788,6 +788,15 @@ class EstimatorConfig:
         choices=("uniform", "linear"),
     )
     v_eps: float = setting(0.002, "m/s", "velocity threshold of Algorithm 1", non_negative=True)
+    v_eps_share: float = setting(
+        0.25,
+        "",
+        "the velocity threshold is at most this share of path.speed: a trace planned slower "
+        "than v_eps still slides (at 2.1 mm/s with v_eps 2 mm/s the friction compensation "
+        "was off most of the time: the raw normal 7 deg off along the path; 0: v_eps alone)",
+        lo=0.0,
+        hi=1.0,
+    )
     mu0: float = setting(0.0, "", "initial mu estimate filling the window", lo=0.0, hi=2.0)
     mu_max: float = setting(1.5, "", "mu_k clipped to [0, mu_max]", lo=0.0, hi=5.0)
     f_min: float = setting(0.5, "N", "no update below this contact force", non_negative=True)

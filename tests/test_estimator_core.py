@@ -82,6 +82,29 @@ def test_model_method_learns_the_part_error_with_less_noise() -> None:
     assert errors["model"] < 0.6 * errors["friction"]  # measured 0.15 vs 0.42 deg
 
 
+def test_a_trace_planned_slower_than_v_eps_still_slides() -> None:
+    """The slip threshold is at most a quarter of the planned speed: sliding at 1.5 mm/s on
+    a path planned at 2 mm/s, Algorithm 1 compensates the friction (the raw normal of a
+    2 mm/s threshold is the force's, off by the friction angle: 16.7 deg at mu 0.3)."""
+    n_true = np.array([np.sin(0.2), 0.0, np.cos(0.2)])
+    t = np.cross(n_true, [0.0, 1.0, 0.0])
+    t /= np.linalg.norm(t)
+    friction = EstimatorConfig(method="friction")
+    assert EstimatorCore(friction, PROBE, 1e-3, path_speed=0.015).state.v_eps == 0.002
+    assert EstimatorCore(
+        EstimatorConfig(method="friction", v_eps_share=0.0), PROBE, 1e-3, path_speed=0.002
+    ).state.v_eps == 0.002  # fmt: skip
+    errors = {}
+    for speed in (None, 0.002):
+        core = EstimatorCore(EstimatorConfig(method="friction"), PROBE, 1e-3, path_speed=speed)
+        for k in range(800):
+            f = 2.0 * n_true - 0.3 * 2.0 * t
+            est = core.update(state_with_force(k, f), status(k - 1, 0.0015 * t, "trace"))
+        errors[speed] = angle_between_deg(est.n_raw, n_true)
+    assert core.state.v_eps == pytest.approx(0.0005)
+    assert errors[0.002] < 0.1 and errors[None] > 15.0, errors  # deg
+
+
 def test_fit_method_needs_the_nominal_part() -> None:
     with pytest.raises(ConfigError, match="estimator.method"):
         EstimatorCore(EstimatorConfig(method="fit"), PROBE, 1e-3)

@@ -53,14 +53,18 @@ from services.estimator.state import EstimatorState, Sample
 class EstimatorCore:
     def __init__(
         self, cfg: EstimatorConfig, probe: ProbeConfig, dt: float,
-        workpiece: WorkpieceConfig | None = None,
+        workpiece: WorkpieceConfig | None = None, path_speed: float | None = None,
     ) -> None:  # fmt: skip
-        """``workpiece``: the nominal part (what the estimator is told), for "fit"."""
+        """``workpiece``: the nominal part (what the estimator is told), for "fit";
+        ``path_speed`` [m/s]: the planned speed (``path.speed``), which bounds the slip
+        threshold (``estimator.v_eps_share``; None: ``v_eps`` alone)."""
         self.cfg = cfg
         self.dt = dt
         self.tool = ToolModel(probe)
         self._com_acc = ComAcceleration(self.tool, probe.length, dt)
         self.state = EstimatorState(cfg, dt, probe.radius, probe.stiffness)
+        if path_speed is not None and cfg.v_eps_share > 0.0:
+            self.state.v_eps = min(cfg.v_eps, cfg.v_eps_share * path_speed)
         self.method: NormalMethod = make_method(self.state, workpiece)
         # only Algorithm 1 (and the methods built on it) needs mu first
         self.state.warmup = int(round(cfg.warmup / dt)) if self.method.needs_mu else 0
@@ -82,7 +86,7 @@ class EstimatorCore:
         else:
             v_hat, phase = np.zeros(3), "approach"
         speed = float(norm3(v_hat))
-        moving = speed > cfg.v_eps
+        moving = speed > self.state.v_eps
         in_trace = phase == "trace"
         n = len(state.samples_wrench_s)
         est: Estimate | None = None

@@ -267,9 +267,9 @@ class LocalDeviation(NormalMethod):
     def _slip_direction(self) -> np.ndarray | None:
         """The contact point's slip direction in the tangent basis, from the kinematics
         (the ball's travel and the probe's turn, over ``SLIP_TAU_S``), or None while it
-        slips slower than ``v_eps`` (at rest, or still sticking)."""
+        slips slower than the slip threshold (at rest, or still sticking)."""
         D = self._slip
         size = math.hypot(float(D[0]), float(D[1]))
-        if size < self.cfg.v_eps * SLIP_TAU_S:
+        if size < self.st.v_eps * SLIP_TAU_S:
             return None
         return D / size

@@ -35,6 +35,7 @@ class EstimatorState:
         self.dt = dt
         self.radius = radius
         self.stiffness = stiffness
+        self.v_eps = cfg.v_eps  # m/s: the slip threshold (the core bounds it by the path's speed)
         m = cfg.window
         if cfg.weights == "uniform":
             w = np.ones(m)
