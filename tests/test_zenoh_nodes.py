@@ -156,7 +156,8 @@ def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str
     """A command that misses its tick is counted and the previous one held; robot.max_late
     missed ticks in a row stop the arm and end the run, naming the limit; a command for a
     tick not simulated yet is refused and counted."""
-    with rig(namespace, "realtime", 5.0, None, max_late=30) as (node, pub, _, thread):
+    # max_late 100 ticks: a loaded 2-vCPU VM stalled this test's own sender for 30 ticks
+    with rig(namespace, "realtime", 5.0, None, max_late=100) as (node, pub, _, thread):
         dq = np.array([0.2, 0, 0, 0, 0, 0, 0])
         t_end = time.monotonic() + 0.3
         ahead_sent = False
@@ -171,15 +172,15 @@ def test_realtime_late_commands_counted_and_a_burst_stops_the_run(namespace: str
         assert ahead_sent
         thread.join(timeout=5)  # no more commands: the burst ends the run
         assert not thread.is_alive()
-        assert node.raised and "robot.max_late = 30" in str(node.raised[0])
+        assert node.raised and "robot.max_late = 100" in str(node.raised[0])
         assert "max_late" in node.failure
         assert node.ahead_commands == 1
-        assert node.late_commands >= 30
+        assert node.late_commands >= 100
         st = node.core.state()
         assert st.stale and abs(st.dq_applied[0]) < 1e-9  # stopped, not holding 0.2 rad/s
         timing = node.timing.arrays()
         got = timing["command_in"] > 0
-        assert got.sum() > 100  # the in-time commands were stamped on arrival
+        assert got.sum() > 50  # the in-time commands (0.3 s of them) stamped on arrival
         lat = timing["command_in"][got] - timing["state_out"][got]
         assert np.all(lat > -1_000_000)  # an answer to tick k arrives after state(k) (1 ms slack)
 
