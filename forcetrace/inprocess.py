@@ -53,10 +53,7 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     scenario = scenario.resolved(planner.path.duration)  # run.max_time = 0: from the plan
     path = planner.path.to_msg()
     sim = SimCore(scenario)
-    est = EstimatorCore(
-        scenario.estimator, scenario.probe, scenario.run.dt, scenario.workpiece,
-        path_speed=scenario.path.speed,
-    )  # fmt: skip
+    est = EstimatorCore.from_scenario(scenario)
     ctl = ControllerCore.from_path(scenario, path)
     samples = Samples()
     sim_rec: list[bytes] = []  # states and truth, in the order robot_sim sends them

@@ -8,15 +8,15 @@ surface at its rim. Its steepest slope is ``pi |height| / (2 radius)`` and its t
 radius of curvature ``2 radius^2 / (pi^2 |height|)`` (at the top of a bump, the bottom of a
 dent: a ball of a larger radius cannot follow a dent).
 
-Contact in MuJoCo goes through the tangent-box proxy of ``common.surfaces.base`` (the kind's
-own geoms stay for the picture only), placed at the closest point of the bumped surface: a
-few Gauss-Newton steps on the height field from the kind's own closest point.
+Contact in MuJoCo goes through the tangent-box proxy of ``common.surfaces.base`` (the part
+has no geoms of its own then, as a sine or mesh part in proxy mode), placed at the closest
+point of the bumped surface: a few Gauss-Newton steps on the height field from the kind's
+own closest point.
 """
 
 from __future__ import annotations
 
 import math
-import re
 
 import numpy as np
 
@@ -100,14 +100,9 @@ class Bumped(Shape):
     def has_proxy(self) -> bool:
         return True
 
-    def mjcf_assets(self) -> list[str]:
-        return self.inner.mjcf_assets()
-
     def mjcf_geoms(self, attrs: str) -> list[str]:
-        """The kind's own geoms, drawn but not touched (the proxy carries the contact)."""
-        shown = re.sub(r'contype="\d+"', 'contype="0"', attrs)
-        shown = re.sub(r'conaffinity="\d+"', 'conaffinity="0"', shown)
-        return self.inner.mjcf_geoms(shown)
+        """None: the proxy carries the contact (as for a sine or mesh part in proxy mode)."""
+        return []
 
     def mesh_axes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         return self.inner.mesh_axes(n)

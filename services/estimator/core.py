@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.config import EstimatorConfig, ProbeConfig, WorkpieceConfig
+from common.config import EstimatorConfig, ProbeConfig, Scenario, WorkpieceConfig
 from common.geometry import norm3
 from common.messages import ControllerStatus, Estimate, RobotState
 from common.tool import ComAcceleration, ToolModel
@@ -68,6 +68,15 @@ class EstimatorCore:
         self.method: NormalMethod = make_method(self.state, workpiece)
         # only Algorithm 1 (and the methods built on it) needs mu first
         self.state.warmup = int(round(cfg.warmup / dt)) if self.method.needs_mu else 0
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> EstimatorCore:
+        """The estimator as a run configures it: told the nominal part and the planned
+        speed (``[workpiece]``, ``path.speed``), nothing of ``[world]``."""
+        return cls(
+            scenario.estimator, scenario.probe, scenario.run.dt, scenario.workpiece,
+            path_speed=scenario.path.speed,
+        )  # fmt: skip
 
     def update(self, state: RobotState, status: ControllerStatus | None) -> Estimate:
         """The estimate of ``state.tick``: Algorithm 1 on every sensor sample the state

@@ -22,10 +22,7 @@ class EstimatorNode(NodeBase):
 
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
-        sc = cfg.scenario
-        self.core = EstimatorCore(
-            sc.estimator, sc.probe, sc.run.dt, sc.workpiece, path_speed=sc.path.speed
-        )
+        self.core = EstimatorCore.from_scenario(cfg.scenario)
         self.states = self.channel(self.keys.robot_state, RobotState)
         self.statuses = self.channel(self.keys.controller_status, ControllerStatus)
         self.pub = self.publisher(self.keys.estimate)
