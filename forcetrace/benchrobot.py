@@ -11,6 +11,12 @@ runs planner, estimator, controller and dashboard unchanged against it through t
 driver. The bench's ground truth (the contact point, normal and force, for the run's
 metrics only) goes to a driver that asks for it on ``--truth HOST:PORT`` (UDP).
 
+franky-sim estimates no external wrench; the bench fills the arm's ``O_F_ext_hat_K`` (the
+wrench the part exerts on the probe, about the flange, in the base frame) from the same
+contacts, with what a real arm's estimate has on top: offsets of up to ~1.5 N and 0.5 N m
+that change with the pose, and 0.1 N of noise (docs/realism.md). The driver's force reflex
+and ``sensor.source = "robot"`` read it.
+
 The hand's bodies stay in franky-sim's FR3 (its server drives the finger joints) but touch
 nothing and are hidden; the contact model is robot_sim's (elliptic cones, impratio, solref).
 """
@@ -42,6 +48,12 @@ from services.robot_sim.model import IMPRATIO, SOLIMP, SOLREF, tool_mjcf
 log = logging.getLogger(__name__)
 
 TRUTH_PORT = PORT + 1
+# the arm's estimate of the external wrench (a real arm's, from its joint torques): offsets
+# that change with the pose [N, N m] (1-2 N and ~0.5 N m seen on Franka arms at rest), noise
+EXT_OFFSET_N = 1.5
+EXT_OFFSET_NM = 0.5
+EXT_NOISE_N = 0.1
+EXT_NOISE_NM = 0.01
 HAND_BODIES = ("hand", "left_finger", "right_finger")
 
 
@@ -94,6 +106,8 @@ class Bench:
         params = RobotParameters(ee_mass=0.73 + probe.mass + probe.ball_mass)
         self.sim = MujocoSimulator()
         self.robot = self.sim.add_robot(initial_q=tuple(sc.robot.q0), robot_parameters=params)
+        self.o_f_ext = (0.0,) * 6  # the arm's estimated external wrench, O_F_ext_hat_K
+        self._estimating(self.robot)
         scene = self.sim.scene
         option = scene.find("option")
         if option is None:
@@ -163,6 +177,40 @@ class Bench:
         self._dq_limit = model.velocityLimit.copy()
         self.info = BenchInfo(host, self.netft.port, int(self.truth_sock.getsockname()[1]))
 
+    def _estimating(self, robot: Any) -> None:
+        """franky-sim's robot made to report ``self.o_f_ext`` as its estimated external
+        wrench (the state the server sends each millisecond)."""
+        base = type(robot)
+        bench = self
+
+        class EstimatingRobot(base):  # type: ignore[misc, valid-type]
+            @property
+            def state(self) -> Any:
+                return base.state.fget(self).replace(O_F_ext_hat_K=bench.o_f_ext)  # type: ignore[attr-defined]
+
+        robot.__class__ = EstimatingRobot
+        self._ext_rng = np.random.default_rng([self.sc.seed, 0xE57])
+        # each axis's offset a sine of a mix of the joint angles (over the workspace it
+        # spans its whole range; over a trace of a few centimetres it changes by tenths)
+        self._ext_phase = self._ext_rng.uniform(0.0, 2.0 * np.pi, 6)
+        self._ext_mix = self._ext_rng.uniform(-1.0, 1.0, (6, 7)) / 3.0
+
+    def external_wrench(self) -> np.ndarray:
+        """The arm's estimate of the part's wrench on the probe [N, N m]: about the flange,
+        base frame, with the pose-dependent offsets and the noise a real arm's has."""
+        d = self.d
+        contacts = probe_contacts(self.m, d, self.ball_geom, {self.wp_body}, self._f6)
+        flange = d.site_xpos[self.ft_site]
+        w = np.zeros(6)
+        for point, _, force in contacts:
+            w[:3] += force
+            w[3:] += np.cross(point - flange, force)
+        q = d.qpos[self._qadr]
+        shape = np.sin(self._ext_mix @ q + self._ext_phase)
+        scale = np.array([EXT_OFFSET_N] * 3 + [EXT_OFFSET_NM] * 3)
+        noise = np.array([EXT_NOISE_N] * 3 + [EXT_NOISE_NM] * 3)
+        return w + scale * shape + noise * self._ext_rng.standard_normal(6)
+
     # ---------------------------------------------------------------------------------------
     def _ids(self) -> None:
         m = self.sim.model
@@ -175,9 +223,9 @@ class Bench:
         self.slide = m.jnt_qposadr[m.joint("tip_slide").id]
         self.f_adr = m.sensor_adr[m.sensor("ft_force").id]
         self.t_adr = m.sensor_adr[m.sensor("ft_torque").id]
-        self._dof = np.array(
-            [m.jnt_dofadr[m.joint(f"robot0_fr3_joint{i}").id] for i in range(1, 8)]
-        )
+        joints = [m.joint(f"robot0_fr3_joint{i}").id for i in range(1, 8)]
+        self._dof = np.array([m.jnt_dofadr[j] for j in joints])
+        self._qadr = np.array([m.jnt_qposadr[j] for j in joints])
 
     def _after_step(self, _sim: Any) -> None:
         # the robot's time as the driver sees it: the id of the state sent after this step
@@ -187,6 +235,7 @@ class Bench:
         true_s = -np.concatenate([sd[self.f_adr : self.f_adr + 3], sd[self.t_adr : self.t_adr + 3]])
         self.ft_model.advance()
         self.netft.send(self.ft_model.read(true_s, self.steps * 1e-3))
+        self.o_f_ext = tuple(float(v) for v in self.external_wrench())
         if self.truth_client is None and not self.keep_log:
             return  # nobody reads the truth: not computed
         truth = self.truth()

@@ -148,10 +148,16 @@ def execute_run(
     rtf = metrics.get("realtime_factor")
     if scenario.mode == "realtime" and isinstance(rtf, float) and rtf < REALTIME_BEHIND:
         # the trace ran on a slower clock than the wall's: the physics saw other speeds
+        counts = [
+            f"{metrics[key]} {what}"
+            for key, what in (("late_commands", "late commands"),
+                              ("overrun_ticks", "servo ticks started late"))
+            if metrics.get(key) is not None
+        ]  # fmt: skip
         log.warning(
-            "real time fell behind the wall clock: real-time factor %.2f (%s late commands, "
-            "%s servo ticks started late); the run's speeds are not the planned ones",
-            rtf, metrics.get("late_commands"), metrics.get("overrun_ticks"),
+            "real time fell behind the wall clock: real-time factor %.2f%s; the run's speeds "
+            "are not the planned ones",
+            rtf, f" ({', '.join(counts)})" if counts else "",
         )  # fmt: skip
     write_run_folder(out, scenario, samples, path, metrics)
     return RunOutcome(

@@ -355,6 +355,61 @@ def test_a_killed_controller_stops_the_arm_within_100_ms(tmp_path: Path) -> None
     assert float(z["f_n"][before].mean()) > 1.5  # it was tracing, in contact
 
 
+@pytest.mark.realtime
+def test_the_arm_s_own_estimate_as_the_sensor_traces(bench, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """``sensor.source = "robot"``: no wrist sensor, the arm's estimated external wrench
+    (the bench's O_F_ext_hat_K: the contact, plus offsets that change with the pose and
+    noise) is the force the estimator and the controller read."""
+    out = tmp_path / "run"
+    res = _cli("run", "plate_real", *FRANKA, "--set", "sensor.source=robot",
+               "--truth", "127.0.0.1:49153", "--out", str(out), "--no-report",
+               "--set", "path.end=[-0.02, 0.0]",
+               "--namespace", f"ft-franka/{uuid.uuid4().hex}")  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "ok" and m["coverage"] >= 0.98 and m["no_contact_ticks"] == 0, m
+    # measured on the 2-vCPU VM: lateral 0.032 mm, force 0.033 N, normal 1.21 deg
+    assert m["lateral_error_rms_mm"] <= 0.1, m
+    assert m["force_error_rms_n"] <= 0.1, m
+    assert m["normal_error_rms_deg"] <= 3.0, m
+    log = (out / "logs" / "franka.log").read_text()
+    assert "Net F/T" not in log, log[-2000:]
+
+
+@pytest.mark.realtime
+def test_the_arm_s_force_reflex_stops_a_press_the_sensor_does_not_see(tmp_path: Path) -> None:
+    """A sensor scale ten times too large (``sensor.counts_per_force``): the wrist sensor
+    reads a tenth of the force, so the controller and the guard see nothing wrong while the
+    probe presses ever harder; the reflex in libfranka's real-time thread (a franky
+    reaction on the arm's own estimate) stops the motion, and the run ends naming it."""
+    log_file = tmp_path / "motion.npz"
+    host = "127.0.0.3"
+    bench_proc = _start_bench("--log", str(log_file), "--host", host)
+    out = tmp_path / "run"
+    try:
+        res = _cli("run", "plate_real", "--robot", "franka", "--robot-address", host,
+                   "--set", "robot.model=fr3", "--ft", f"netft://{host}",
+                   "--set", "sensor.counts_per_force=1e7", "--truth", f"{host}:49153",
+                   "--out", str(out), "--no-report",
+                   "--namespace", f"ft-franka/{uuid.uuid4().hex}")  # fmt: skip
+    finally:
+        bench_proc.terminate()
+        bench_proc.wait(timeout=20)
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "the arm's force reflex stopped the motion" in res.stderr, res.stderr[-2000:]
+    summary = json.loads((out / "records" / "franka.json").read_text())
+    assert summary["reflexes"] >= 1, summary
+    z = np.load(log_file)
+    # the reflex at 13 N (plate_real's 2 N: the guard's 10 N and 3 N for the estimate's
+    # offsets); measured on the 2-vCPU VM: the contact force at most 12.6-13.1 N, every
+    # joint below 1 % of its speed limit 33 ms after the force passed 12 N
+    peak = float(z["f_n"].max())
+    assert 10.0 < peak <= 16.0, peak
+    t_peak = float(z["wall_s"][int(np.argmax(z["f_n"]))])
+    moving = (z["wall_s"] > t_peak + 0.1) & (z["speed_share"] >= 0.01)
+    assert not moving.any(), float(z["wall_s"][moving].min()) - t_peak
+
+
 def _cmdline(pid: str) -> bytes:
     try:
         return Path(f"/proc/{pid}/cmdline").read_bytes()

@@ -38,6 +38,11 @@ from services.franka.core import FrankaCore
 
 log = logging.getLogger(__name__)
 
+# the arm's own force reflex in the real-time thread (a franky reaction on O_F_ext_hat_K, the
+# arm's estimate of the external wrench): at the guard's force limit plus the estimate's own
+# error (offsets of 1-2 N that change with the pose, docs/realism.md), from its value at rest
+# when the driver connected; the guard at the control rate, on the wrist sensor, comes first
+REFLEX_MARGIN_N = 3.0
 CONNECT_TIMEOUT_S = 3.0  # s: franky-sim answers in ~10 ms, a real FCI within a second
 FLANGE_TOLERANCE_M = 1e-3  # the robot's flange pose against robot.model's, at connection
 FLANGE_TOLERANCE_DEG = 0.5
@@ -192,6 +197,7 @@ class FrankaNode(NodeBase):
                     f"{reported}, the scenario says {sc.robot.model!r}",
                 )
             self._check_kinematics()
+            self._arm_reflex()
             log.info("franka: connected to %s", sc.robot.address)
             if sc.sensor.source == "netft":
                 self.sensor = NetFTReader(
@@ -236,6 +242,23 @@ class FrankaNode(NodeBase):
                 f"{self.cfg.scenario.robot.model!r}'s (allowed {FLANGE_TOLERANCE_M * 1e3:g} mm, "
                 f"{FLANGE_TOLERANCE_DEG:g} deg): another arm or description",
             )
+
+    def _arm_reflex(self) -> None:
+        """The condition of the real-time force reflex every motion carries: the arm's
+        estimated external force, less its value at rest now, over ``reflex_limit_n``."""
+        import franky  # noqa: PLC0415
+
+        sc = self.cfg.scenario
+        o = np.asarray(self.robot.state.O_F_ext_hat_K, dtype=float)[:3]
+        self.reflex_limit_n = sc.robot.force_limit(sc.task.force) + REFLEX_MARGIN_N
+        M = franky.Measure
+        fx, fy, fz = M.FORCE_X - float(o[0]), M.FORCE_Y - float(o[1]), M.FORCE_Z - float(o[2])
+        self._reflex_condition = fx * fx + fy * fy + fz * fz > self.reflex_limit_n**2
+        self.reflexes = 0
+
+    def _on_reflex(self, state: Any, *_: Any) -> None:
+        # libfranka's real-time thread: a counter only, the node's loop names it
+        self.reflexes += 1
 
     # ---------------------------------------------------------------------------------------
     def _readings(self, s: Any) -> list[np.ndarray] | None:
@@ -285,10 +308,14 @@ class FrankaNode(NodeBase):
         import franky  # noqa: PLC0415
 
         ms = max(1, int(round(self.cfg.scenario.robot.command_timeout * 1e3)))
+        motion = franky.JointVelocityMotion(dq, duration=franky.Duration(ms))
+        if np.any(dq):  # every motion but a stop carries the reflex
+            stop = franky.JointVelocityMotion(np.zeros(7), duration=franky.Duration(ms))
+            reaction = franky.JointVelocityReaction(self._reflex_condition, stop)
+            reaction.register_callback(self._on_reflex)
+            motion.add_reaction(reaction)
         try:
-            self.robot.move(
-                franky.JointVelocityMotion(dq, duration=franky.Duration(ms)), asynchronous=True
-            )
+            self.robot.move(motion, asynchronous=True)
         except Exception as exc:  # noqa: BLE001 - libfranka's ControlException & co.
             self._fail(f"franka: the motion was refused: {type(exc).__name__}: {exc}", "libfranka")
         self.motions += 1
@@ -358,6 +385,13 @@ class FrankaNode(NodeBase):
                         got_awaited = True
                     if cmd.tick > newest:
                         newest, fresh = cmd.tick, cmd
+                if self.reflexes:
+                    self._stop_arm(
+                        "robot: the arm's force reflex stopped the motion (its estimated "
+                        f"external force over {self.reflex_limit_n:.1f} N: robot.max_force and "
+                        f"{REFLEX_MARGIN_N:g} N for the estimate's offsets)",
+                        kind="limit",
+                    )
                 if fresh is not None:
                     cmd_wall = now
                     self._move(self.core.clamp(fresh.dq))
@@ -383,6 +417,7 @@ class FrankaNode(NodeBase):
                 "held_samples": self.core.held_samples,
                 "dropped_samples": self.core.dropped_samples,
                 "sensor_lost": self.sensor.lost if self.sensor else 0,
+                "reflexes": getattr(self, "reflexes", 0),
                 "failure": self.failure,
             }
 
