@@ -1,9 +1,11 @@
 """The franka driver against the test bench (franky-sim's FR3, the part, the probe, a Net
-F/T stream): ``plate_real`` and ``dome_real`` traced N times each, every run's accuracy,
-libfranka errors and the driver's link figures; then the controller killed mid-trace, how
-fast franky-sim's joints come to rest and the contact force meanwhile.
+F/T stream): ``plate_real`` and ``dome_real`` traced N times each with the Net F/T and N
+times with the arm's own estimated wrench as the sensor (``--ft robot``), every run's
+accuracy, libfranka errors, force reflexes and the driver's link figures; then the
+controller killed mid-trace, how fast franky-sim's joints come to rest and the contact
+force meanwhile.
 
-    python benchmarks/bench_franka.py [--runs 5] [--out FILE]
+    python benchmarks/bench_franka.py [--runs 5] [--sensors netft,robot] [--out FILE]
 
 Writes ``benchmarks/results/franka.json`` (machine, commit, date, command, every row).
 """
@@ -31,7 +33,8 @@ from benchmarks.bench_builtins import commit, machine  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "franka.json"
 FRANKA = ["--robot", "franka", "--robot-address", "127.0.0.1", "--set", "robot.model=fr3",
-          "--ft", "netft://127.0.0.1", "--truth", "127.0.0.1:49153", "--no-report"]  # fmt: skip
+          "--truth", "127.0.0.1:49153", "--no-report"]  # fmt: skip
+FT = {"netft": ["--ft", "netft://127.0.0.1"], "robot": ["--ft", "robot"]}
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
 KEYS = ("lateral_error_rms_mm", "force_error_rms_n", "normal_error_rms_deg", "coverage",
         "no_contact_ticks", "realtime_factor", "late_commands")  # fmt: skip
@@ -50,23 +53,24 @@ def stop(proc: subprocess.Popen[Any]) -> None:
     proc.wait(timeout=20)
 
 
-def one_run(scenario: str, out: Path) -> dict[str, Any]:
+def one_run(scenario: str, out: Path, sensor: str = "netft") -> dict[str, Any]:
     bench = start_bench(scenario)
     try:
         res = subprocess.run(
-            [sys.executable, "-m", "forcetrace", "run", scenario, *FRANKA, "--out", str(out),
-             "--namespace", f"ft-bench/{uuid.uuid4().hex}"],
+            [sys.executable, "-m", "forcetrace", "run", scenario, *FRANKA, *FT[sensor],
+             "--out", str(out), "--namespace", f"ft-bench/{uuid.uuid4().hex}"],
             cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=300,
         )  # fmt: skip
     finally:
         stop(bench)
     m = json.loads((out / "metrics.json").read_text())
     summary = json.loads((out / "records" / "franka.json").read_text())
-    row = {"scenario": scenario, "exit": res.returncode, "status": m["status"],
+    row = {"scenario": scenario, "sensor": sensor, "exit": res.returncode, "status": m["status"],
            "failure": m.get("failure"), **{k: m.get(k) for k in KEYS},
            "motions": summary.get("motions"), "held_samples": summary.get("held_samples"),
            "dropped_samples": summary.get("dropped_samples"),
-           "sensor_lost": summary.get("sensor_lost")}  # fmt: skip
+           "sensor_lost": summary.get("sensor_lost"),
+           "reflexes": summary.get("reflexes")}  # fmt: skip
     text = res.stdout + res.stderr
     row["libfranka_errors"] = text.count("libfranka error")
     row["communication_constraints_violation"] = text.count("communication_constraints")
@@ -81,8 +85,8 @@ def killed_controller(tmp: Path, during: str) -> dict[str, Any]:
     out = tmp / f"killed-{during}"
     ns = f"ft-bench/{uuid.uuid4().hex}"
     run = subprocess.Popen(
-        [sys.executable, "-m", "forcetrace", "run", "plate_real", *FRANKA, "--out", str(out),
-         "--namespace", ns],
+        [sys.executable, "-m", "forcetrace", "run", "plate_real", *FRANKA, *FT["netft"],
+         "--out", str(out), "--namespace", ns],
         cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
@@ -129,16 +133,21 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--sensors", default="netft,robot", help="netft, robot or both")
     ap.add_argument("--killed-only", action="store_true", help="only the killed controller")
     args = ap.parse_args()
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
-        for scenario in () if args.killed_only else ("plate_real", "dome_real"):
-            for i in range(args.runs):
-                row = one_run(scenario, Path(tmp) / f"{scenario}-{i}")
-                rows.append(row)
-                sys.stdout.write(json.dumps(row) + "\n")
-                sys.stdout.flush()
+        sensors = [x for x in args.sensors.split(",") if x]
+        jobs = [] if args.killed_only else [
+            (sc, sensor, i) for sensor in sensors for sc in ("plate_real", "dome_real")
+            for i in range(args.runs)
+        ]  # fmt: skip
+        for scenario, sensor, i in jobs:
+            row = one_run(scenario, Path(tmp) / f"{scenario}-{sensor}-{i}", sensor)
+            rows.append(row)
+            sys.stdout.write(json.dumps(row) + "\n")
+            sys.stdout.flush()
         killed = [killed_controller(Path(tmp), during) for during in ("approach", "trace")]
     sys.stdout.write(json.dumps(killed) + "\n")
     args.out.write_text(json.dumps({
