@@ -657,6 +657,16 @@ class ControllerConfig:
         "the force loop reads the surface's force less the tool's inertial force "
         "m a too, as the estimator does",
     )
+    force_window: float = setting(
+        0.002,
+        "s",
+        "the force loop reads the mean of the sensor samples of this last stretch of servo "
+        "ticks (1 tick: the newest sample; the generator's development seeds 0-39 at 250 Hz: "
+        "1 tick 26 of 40 within every target, force error mean 0.0428 N; 2 ticks 27, 0.0407; "
+        "4 ticks 28, 0.0404, but sine_surface at 100 mm/s 0.1015 N against 0.0941)",
+        lo=0.0,
+        hi=0.1,
+    )
 
     def __post_init__(self) -> None:
         check_keys(self, "controller.")

@@ -94,9 +94,12 @@ def _in_contact_state(ctl: ControllerCore, sim: SimCore, force_w: np.ndarray) ->
     st = sim.state()
     R = st.tip_rot_w
     wrench_s = np.concatenate([R.T @ (force_w + ctl.tool.mass * np.array([0, 0, -9.81])), [0] * 3])
+    wrench_w = np.concatenate([R @ wrench_s[:3], R @ wrench_s[3:]])
+    n = len(st.samples_wrench_s)  # every sample of the state says it
     return dataclasses.replace(
-        st, wrench_s=wrench_s, wrench_w=np.concatenate([R @ wrench_s[:3], R @ wrench_s[3:]])
-    )
+        st, wrench_s=wrench_s, wrench_w=wrench_w,
+        samples_wrench_s=np.tile(wrench_s, (n, 1)), samples_wrench_w=np.tile(wrench_w, (n, 1)),
+    )  # fmt: skip
 
 
 def test_a_force_over_the_limit_retracts_along_the_force_and_fails() -> None:
@@ -360,3 +363,33 @@ def test_the_tare_averages_until_the_offset_is_known_to_its_tolerance(
         assert err <= (0.001 if noise == 0.0 else 0.025)
     else:
         assert 0.6 <= took <= 2.0 and err <= 0.03
+
+
+def test_the_force_loop_reads_the_mean_of_its_window_of_sensor_samples() -> None:
+    """``controller.force_window``: the mean of the samples of the last 2 ms (across states),
+    so at 250 Hz with a 1 kHz sensor the force loop reads sigma / sqrt(2) of one sample's
+    noise; one tick (or a state without samples) is the newest reading itself."""
+    from types import SimpleNamespace
+
+    from services.controller.core import ForceWindow
+
+    rng = np.random.default_rng(3)
+    sigma = 0.1
+    window = ForceWindow(0.002, 0.001)
+    assert window.ticks == 2
+    seen = []
+    for _ in range(4000):
+        samples = np.zeros((4, 6))
+        samples[:, 2] = 2.0 + sigma * rng.standard_normal(4)
+        state = SimpleNamespace(samples_wrench_w=samples, wrench_w=samples[-1])
+        got = window.mean(state)  # type: ignore[arg-type]
+        np.testing.assert_allclose(got, samples[-2:].mean(axis=0))
+        seen.append(got[2])
+    assert abs(float(np.std(seen)) - sigma / np.sqrt(2.0)) < 0.005
+    # across states: at 1 kHz control (one sample a state) the window spans two states
+    a, b = np.full((1, 6), 1.0), np.full((1, 6), 3.0)
+    window.mean(SimpleNamespace(samples_wrench_w=a, wrench_w=a[-1]))  # type: ignore[arg-type]
+    got = window.mean(SimpleNamespace(samples_wrench_w=b, wrench_w=b[-1]))  # type: ignore[arg-type]
+    np.testing.assert_allclose(got, 2.0)
+    one = ForceWindow(0.001, 0.001)
+    np.testing.assert_allclose(one.mean(SimpleNamespace(samples_wrench_w=b, wrench_w=b[-1])), 3.0)  # type: ignore[arg-type]

@@ -19,6 +19,7 @@ desired point, or the first point's nominal normal held.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -75,6 +76,24 @@ class NormalPredictor:
         return n / norm3(n)
 
 
+class ForceWindow:
+    """The mean reading [N, N m; world] of the sensor samples of the last ``window_s``
+    (every sample the states carried, one per servo tick, a held one as often as it is
+    held): at a control rate below the sensor's the force loop then reads less of one
+    sample's noise, at a lag of half the window."""
+
+    def __init__(self, window_s: float, dt: float) -> None:
+        self.ticks = max(1, int(round(window_s / dt)))
+        self._samples: deque[np.ndarray] = deque(maxlen=self.ticks)
+
+    def mean(self, state: RobotState) -> np.ndarray:
+        samples = state.samples_wrench_w
+        if self.ticks == 1 or len(samples) == 0:
+            return state.wrench_w
+        self._samples.extend(samples[-self.ticks :])
+        return np.mean(self._samples, axis=0)
+
+
 class ControllerCore:
     def __init__(
         self,
@@ -94,6 +113,7 @@ class ControllerCore:
         self.kin = ArmKinematics(scenario.probe, scenario.robot.model)
         self.tool = ToolModel(scenario.probe)
         self._com_acc = ComAcceleration(self.tool, scenario.probe.length, self.dt, self.step_ticks)
+        self._force_window = ForceWindow(cfg.force_window, self.dt)
         self.surface = Surface(scenario.workpiece)  # the nominal part: all the controller knows
         self.radius = scenario.probe.radius
         self.k_probe = scenario.probe.stiffness
@@ -243,7 +263,8 @@ class ControllerCore:
         J = Jacobians(J6, J6[:3], J6[3:], R_tip[:, 2])  # a: the probe axis n_ee (world)
         tared = st.phase not in ("approach", "tare")
         acc = self._com_acc.update(tick, state.tip_pos_w, state.tip_rot_w) if cfg.inertia else None
-        f_s = self.tool.surface_force_w(state.wrench_w, state.tip_rot_w, st.offset_s, acc)
+        wrench_w = self._force_window.mean(state)
+        f_s = self.tool.surface_force_w(wrench_w, state.tip_rot_w, st.offset_s, acc)
         # before the tare the reading holds the unknown offset: no deflection estimate
         deflection = (
             tip_deflection(f_s, J.a, self.k_probe) if (cfg.compensate_deflection and tared) else 0.0
