@@ -3,6 +3,8 @@ simulator's and a real arm's driver): contact force and the workspace box."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from common.approach import workspace_box
@@ -26,13 +28,13 @@ class ActuatorGuard:
         self._f_lp = 0.0
 
     def check(self, f_w: np.ndarray, tip_w: np.ndarray) -> str:
-        self._f_lp += self._a * (float(np.linalg.norm(f_w)) - self._f_lp)
+        self._f_lp += self._a * (math.sqrt(float(f_w @ f_w)) - self._f_lp)
         if self._f_lp > self.max_force:
             return (
                 f"contact force {self._f_lp:.1f} N over the robot's limit {self.max_force:.1f} N "
                 "(robot.max_force)"
             )
-        if np.any(tip_w < self.box_lo) or np.any(tip_w > self.box_hi):
+        if (tip_w < self.box_lo).any() or (tip_w > self.box_hi).any():
             return (
                 f"tip {np.round(tip_w, 3).tolist()} m left the workspace box "
                 f"{np.round(self.box_lo, 3).tolist()}..{np.round(self.box_hi, 3).tolist()} m "

@@ -66,9 +66,10 @@ def transport(B: np.ndarray, m_old: np.ndarray, m_new: np.ndarray) -> np.ndarray
     c = float(np.dot(m_old, m_new))
     if c < -0.9:  # a flip: no minimal rotation to speak of
         return perpendicular_basis(m_new)
-    vB = np.cross(v, B.T).T
-    B = B + vB + np.cross(v, vB.T).T / (1.0 + c)
-    b1 = B[:, 0] - float(np.dot(B[:, 0], m_new)) * m_new
+    b = B[:, 0]
+    vb = cross3(v, b)
+    b = b + vb + cross3(v, vb) / (1.0 + c)  # the first column turned (the second is rebuilt)
+    b1 = b - float(np.dot(b, m_new)) * m_new
     b1 /= norm3(b1)
     b2 = cross3(m_new, b1)
     return np.stack([b1, b2], axis=1)
@@ -98,6 +99,7 @@ class LocalDeviation(NormalMethod):
         tau = cfg.local_output_tau
         self._out_alpha = st.dt / (tau + st.dt) if tau > 0 else 1.0
         self._eye = np.eye(NX)
+        self._eye2 = np.eye(2)
         self.reset()
 
     def reset(self) -> None:
@@ -148,7 +150,9 @@ class LocalDeviation(NormalMethod):
         F[0, 3:5] = 0.5 * ds * d
         F[1, 3] = F[2, 4] = ds
         self.x = F @ self.x
-        self.P = F @ self.P @ F.T + np.diag(self._q_diag * ds)
+        P = F @ self.P @ F.T
+        P.flat[:: NX + 1] += self._q_diag * ds  # the random walks over ds, on the diagonal
+        self.P = P
         self._delta = np.zeros(2)
 
     def _correct(self, H: np.ndarray, y: np.ndarray, R: np.ndarray, gate: bool) -> bool:
@@ -156,7 +160,8 @@ class LocalDeviation(NormalMethod):
         assert P is not None
         S = H @ P @ H.T + R
         nu = y - H @ self.x
-        Sinv = np.linalg.inv(S)
+        # a height alone: 1 / S (what the LU solve of a 1x1 gives, to the bit)
+        Sinv = np.array([[1.0 / S[0, 0]]]) if S.shape[0] == 1 else np.linalg.inv(S)
         if gate and float(nu @ Sinv @ nu) > GATE_CHI2:
             return False
         K = P @ H.T @ Sinv
@@ -213,7 +218,7 @@ class LocalDeviation(NormalMethod):
         self._slid = 0.0 if d is None or phase != "trace" else self._slid + slid_step
         self._ball_prev = ball
         self._rot_prev = R_tip
-        new = self._wrench_prev is None or not np.array_equal(state.wrench_s, self._wrench_prev)
+        new = self._wrench_prev is None or not (state.wrench_s == self._wrench_prev).all()
         self._wrench_prev = state.wrench_s
         valid = False
         if new and t.loaded and phase in ("press", "trace"):
@@ -248,7 +253,7 @@ class LocalDeviation(NormalMethod):
                 H[0, 1] = H[1, 2] = -1.0
                 if d is not None and phase == "trace" and not settling:  # friction -mu u
                     H[:, 5] = -d
-                    R = np.eye(2) * (sigma_f / f_m) ** 2
+                    R = self._eye2 * (sigma_f / f_m) ** 2
                     valid = self._correct(H, y, R, gate=True)
                     if not valid:
                         st.rejected += 1

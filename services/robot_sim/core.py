@@ -121,7 +121,7 @@ class SimCore:
 
     def clamp_command(self, dq_cmd: np.ndarray) -> tuple[np.ndarray, bool]:
         """The command clamped to velocity limits and to what keeps q_ref within the limits."""
-        dq = np.clip(dq_cmd, -self.dq_max, self.dq_max)
+        dq = np.minimum(np.maximum(dq_cmd, -self.dq_max), self.dq_max)
         q_next = self.q_ref + dq * self.dt
         over = q_next > self.q_max
         under = q_next < self.q_min
@@ -129,7 +129,7 @@ class SimCore:
             dq = np.where(over, (self.q_max - self.q_ref) / self.dt, dq)
             dq = np.where(under, (self.q_min - self.q_ref) / self.dt, dq)
             dq = np.clip(dq, -self.dq_max, self.dq_max)
-        clamped = not np.array_equal(dq, dq_cmd)
+        clamped = not (dq == dq_cmd).all()
         return dq, clamped
 
     def step(self, dq_cmd: np.ndarray | None, stale: bool = False) -> None:
