@@ -151,15 +151,37 @@ def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Pat
             f"rerun+http://127.0.0.1:{gport}/proxy", safe=""
         )
         # the software-rendered viewer replays what it missed before it follows the run:
-        # shots every 8 s from 15 s on, and the first live one is the view the user sees
-        cmd = ["node", "screenshot.js", url, str(shot), "15000", "6", "8000"]
-        res = subprocess.run(cmd, cwd=BROWSER_DIR, capture_output=True, text=True, timeout=240)
-        assert res.returncode == 0, res.stderr
-        shots = [tmp_path / f"viewer-{i}.png" for i in range(6)]
-        live = [s for s in shots if s.is_file() and not live_view_problems(s)]
+        # shots every 8 s from 15 s on, and the first live one is the view the user sees;
+        # the browser stops at the first live shot of the trace itself (the contact force)
+        n_shots = 6
+        cmd = ["node", "screenshot.js", url, str(shot), "15000", str(n_shots), "8000"]
+        node = subprocess.Popen(
+            cmd, cwd=BROWSER_DIR, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        shots: list[Path] = []
+        live: list[Path] = []
+        contact: list[Path] = []
+        try:
+            assert node.stdout is not None
+            for line in node.stdout:  # "shot I" once screenshot I is written
+                if not line.startswith("shot "):
+                    continue
+                s = tmp_path / f"viewer-{int(line.split()[1])}.png"
+                shots.append(s)
+                if not live_view_problems(s):
+                    live.append(s)
+                    if shows_contact(s):
+                        contact.append(s)
+                        break
+        finally:
+            if node.poll() is None:
+                node.terminate()
+            _, node_err = node.communicate(timeout=60)
+        assert shots, f"the browser took no screenshot: {node_err[-2000:]}"
+        if not contact:  # every shot taken: the browser itself must have worked
+            assert node.returncode == 0 and len(shots) == n_shots, node_err[-2000:]
         shot = live[0] if live else shots[-1]
         # the one to look at: the last that shows the trace itself (the approach shows none)
-        contact = [s for s in live if shows_contact(s)]
         shutil.copy(
             contact[-1] if contact else shot, ROOT / "tests" / "browser" / "last_screenshot.png"
         )

@@ -1,6 +1,7 @@
 // Open the Rerun web viewer in Debian's headless Chromium and save screenshots.
 // Usage: node screenshot.js URL OUT.png WAIT_MS [SHOTS] [EVERY_MS]
-// With SHOTS > 1 the screenshots are OUT-0.png, OUT-1.png, ... EVERY_MS apart.
+// With SHOTS > 1 the screenshots are OUT-0.png, OUT-1.png, ... EVERY_MS apart; "shot I" is
+// printed once each is written (the caller may stop the browser once it has what it needs).
 const { chromium } = require("playwright-core");
 
 (async () => {
@@ -26,6 +27,7 @@ const { chromium } = require("playwright-core");
   for (let i = 0; i < n; i++) {
     if (i > 0) await page.waitForTimeout(Number(everyMs || 5000));
     await page.screenshot({ path: n > 1 ? out.replace(/\.png$/, `-${i}.png`) : out });
+    console.log(`shot ${i}`);
   }
   await browser.close();
 })().catch((err) => {
