@@ -70,7 +70,8 @@ MEASURED = json.loads((ROOT / "benchmarks" / "results" / "builtins.json").read_t
 
 @pytest.mark.parametrize("name", BUILTINS)
 def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
-    out = run_scenario(name)
+    """In-process (the distributed run gives the same samples to the bit: the test below)."""
+    out = run_scenario(name, inprocess=True)
     m = metrics(out)
     ref = MEASURED[name]
     for key in ("lateral_error_rms_mm", "alignment_rms_deg", "force_error_rms_n",
@@ -79,18 +80,40 @@ def test_builtin_scenarios_meet_the_accuracy_bar(name: str) -> None:
     assert m["no_contact_ticks"] == 0, m
     assert m["coverage"] >= 0.98, m
     assert m["status"] == "ok" and m["failure"] is None
-    assert m["transport"] == "zenoh"
-    # State(k) -> Command(k) from robot_sim's stamps, every tick but the hand-shake
-    assert 0 < m["latency_p50_us"] <= m["latency_p99_us"] <= m["latency_max_us"], m
-    # every control period but tick 0's (and the last)
-    step = round(m["control_period_s"] / 0.001)
-    assert m["latency_ticks"] >= m["total_ticks"] // step - 2, m
     cols = read_samples_csv(out / "samples.csv")
     assert list(cols)[: len(CONTRACT_COLUMNS)] == CONTRACT_COLUMNS
     assert set(cols["phase"]) >= {"approach", "tare", "seek", "press", "trace", "retract", "done"}
     assert (out / "scenario.toml").is_file() and "[workpiece]" in (
         out / "scenario.toml"
     ).read_text()
+
+
+# an analytic part, and a CAD mesh (every service loads the part itself)
+@pytest.mark.parametrize("name", ["dome_arc", "fillet_cross"])
+def test_distributed_runs_give_the_in_process_samples(name: str) -> None:
+    """Every service its own process over Zenoh, in lockstep: the in-process run's samples
+    (to the CSV's precision), the accuracy bar met, the loop's latency measured."""
+    out = run_scenario(name)
+    m = metrics(out)
+    assert m["status"] == "ok" and m["failure"] is None, m
+    assert m["transport"] == "zenoh"
+    for key in ("lateral_error_rms_mm", "force_error_rms_n", "normal_error_rms_deg"):
+        assert m[key] <= 3 * MEASURED[name][key], (key, m)
+    # State(k) -> Command(k) from robot_sim's stamps, every tick but the hand-shake
+    assert 0 < m["latency_p50_us"] <= m["latency_p99_us"] <= m["latency_max_us"], m
+    # every control period but tick 0's (and the last)
+    step = round(m["control_period_s"] / 0.001)
+    assert m["latency_ticks"] >= m["total_ticks"] // step - 2, m
+    a = read_samples_csv(out / "samples.csv")
+    b = read_samples_csv(run_scenario(name, inprocess=True) / "samples.csv")
+    assert len(a["t"]) == len(b["t"]) > 1250  # a row per control period
+    assert (a["phase"] == b["phase"]).all()
+    for key in a:
+        if key == "phase":
+            continue
+        assert np.array_equal(np.isnan(a[key]), np.isnan(b[key])), key
+        diff = np.nanmax(np.abs(a[key] - b[key])) if len(a[key]) else 0.0
+        assert diff <= 1e-9, (key, diff)
 
 
 def test_a_raster_covers_the_dome_crown_in_process() -> None:
@@ -167,27 +190,16 @@ def test_fixed_normal_baseline_is_at_least_3x_worse(name: str) -> None:
     believes it is. Over the apex that offset lies along the path, so the distance to the
     path *curve* cannot see it (docs/cli.md); the distance to the desired point of the same tick
     (tracking error) does, and so do the normal and force errors."""
-    est = metrics(run_scenario(name))
+    est = metrics(run_scenario(name, inprocess=True))
     # Held 45 deg off the true normal at the end of the arc, the fixed normal presses up to
     # 8.9 N where 2 N is wanted, and the controller's force limit (7 N) rightly ends that run
     # (exit 1); to measure the baseline over the whole path the limit is lifted here.
-    fixed = metrics(run_scenario(name, "task.normal_update=false", "controller.max_force=30"))
+    fixed = metrics(
+        run_scenario(name, "task.normal_update=false", "controller.max_force=30", inprocess=True)
+    )
     assert fixed["tracking_error_rms_mm"] >= 3 * est["tracking_error_rms_mm"], (fixed, est)
     assert fixed["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
     assert fixed["force_error_rms_n"] >= 3 * est["force_error_rms_n"]
-
-
-def test_inprocess_and_distributed_give_identical_samples() -> None:
-    a = read_samples_csv(run_scenario("dome_arc") / "samples.csv")
-    b = read_samples_csv(run_scenario("dome_arc", inprocess=True) / "samples.csv")
-    assert len(a["t"]) == len(b["t"]) > 1250  # a row per control period
-    assert (a["phase"] == b["phase"]).all()
-    for key in a:
-        if key == "phase":
-            continue
-        assert np.array_equal(np.isnan(a[key]), np.isnan(b[key])), key
-        diff = np.nanmax(np.abs(a[key] - b[key])) if len(a[key]) else 0.0
-        assert diff <= 1e-9, (key, diff)
 
 
 def test_bad_scenario_exits_2_naming_the_key(tmp_path: Path) -> None:
@@ -425,7 +437,7 @@ def test_a_noisy_biased_sensor_still_traces(tmp_path: Path) -> None:
     """0.15 N noise and a 1 N bias (the cases that hung in press and cost 20 % force)."""
     out = run_scenario(
         "dome_arc", "sensor.noise=0.15", "sensor.bias=[0.3, -0.2, 0.5, 0.0, 0.0, 0.0]",
-        "path.end=[-0.02, 0.0]",
+        "path.end=[-0.02, 0.0]", inprocess=True,
     )  # fmt: skip
     m = metrics(out)
     assert m["status"] == "ok" and m["no_contact_ticks"] == 0
