@@ -94,7 +94,7 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(out),
-         "--namespace", ns, "--no-report", "--set", "path.speed=0.005"],
+         "--namespace", ns, "--no-report", "--set", "path.speed=0.01"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     deadline = time.monotonic() + 60
@@ -105,7 +105,8 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
         ]
         time.sleep(0.1)
     assert dash
-    time.sleep(4.0)  # well into the run (~24 s of trace: many seconds of wall time)
+    time.sleep(4.0)  # well into the run (~12 s of trace: many seconds of wall time)
+    assert proc.poll() is None, "the run ended before the dashboard was killed"
     os.kill(dash[0], signal.SIGKILL)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err

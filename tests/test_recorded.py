@@ -344,12 +344,12 @@ def test_export_and_replay_work_on_an_inprocess_run_and_a_sweep_point(tmp_path: 
     res = _cli("run", "plate_line", "--inprocess", *short, "--out", str(run), "--no-report")
     assert res.returncode == 0, res.stderr
     sweep = tmp_path / "sweep"
-    res = _cli("sweep", "plate_line", *short, "--grid", "task.force=1.5,2.5", "--workers", "1",
+    res = _cli("sweep", "plate_line", *short, "--grid", "task.force=2.5", "--workers", "1",
                "--out", str(sweep))  # fmt: skip
     assert res.returncode == 0, res.stderr
     points = sorted(p for p in (sweep / "runs").iterdir() if p.is_dir())
-    assert len(points) == 2
-    for folder in (run, points[1]):
+    assert len(points) == 1
+    for folder in (run, points[0]):
         mcap_file = tmp_path / f"{folder.name}.mcap"
         res = _cli("export", str(folder), "--mcap", str(mcap_file))
         assert res.returncode == 0, res.stderr

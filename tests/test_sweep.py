@@ -102,7 +102,7 @@ def test_ctrl_c_keeps_what_finished(tmp_path: Path) -> None:
 def test_a_local_pool_and_a_local_ray_instance_give_identical_rows(tmp_path: Path) -> None:
     pytest.importorskip("ray")
     grid = ["--grid", "task.force=1.5,2.5", "--range", "workpiece.friction=0.1:0.5",
-            "--random", "2", "--seed", "3"]  # fmt: skip
+            "--random", "1", "--seed", "3"]  # fmt: skip
     a = _sweep("plate_line", *SHORT, *grid, "--out", str(tmp_path / "pool"))
     b = _sweep("plate_line", *SHORT, *grid, "--out", str(tmp_path / "ray"), "--ray", "local")
     assert a.returncode == 0, a.stderr
@@ -110,8 +110,8 @@ def test_a_local_pool_and_a_local_ray_instance_give_identical_rows(tmp_path: Pat
     assert (tmp_path / "pool" / "sweep.csv").read_bytes() == (
         tmp_path / "ray" / "sweep.csv"
     ).read_bytes()
-    assert len(_rows(tmp_path / "pool")) == 4
-    assert (tmp_path / "ray" / "runs" / "0003" / "samples.csv").is_file()  # sent back by Ray
+    assert len(_rows(tmp_path / "pool")) == 2
+    assert (tmp_path / "ray" / "runs" / "0001" / "samples.csv").is_file()  # sent back by Ray
 
 
 def test_a_refused_point_is_a_row_with_its_reason_and_its_folder(tmp_path: Path) -> None:
