@@ -27,11 +27,14 @@ browser-deps:
 	  echo "playwright-core not installed: the browser test will be skipped"
 
 # two workers (a test file to each) for everything in lockstep or without a clock, then the
-# tests that run against the wall clock, alone on the machine
-test: $(STAMP) browser-deps
-	$(VENV)/bin/ruff check .
-	$(VENV)/bin/ruff format --check .
-	$(PY) -m pytest -q -n 2 --dist loadfile -m "not realtime"
+# tests that run against the wall clock, alone on the machine; the browser's packages
+# (downloads, mostly waiting on the network) install meanwhile, for the real-time tests only
+test:
+	@$(MAKE) --no-print-directory browser-deps > .browser-deps.log 2>&1 & \
+	$(MAKE) --no-print-directory $(STAMP) && \
+	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check . && \
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not realtime"; rc=$$?; \
+	wait; cat .browser-deps.log; rm -f .browser-deps.log; exit $$rc
 	$(PY) -m pytest -q -m realtime
 
 # the pure cores and in-process Zenoh (no service spawned): a few minutes
