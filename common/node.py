@@ -414,7 +414,8 @@ class NodeBase:
         def handler(signum: int, _frame: object) -> None:
             log.info("%s: signal %d, stopping", self.service, signum)
             self.stop_event.set()
-            raise NodeStop
+            if not self.saving:  # once its loop is over the node finishes its record
+                raise NodeStop
 
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, handler)
@@ -422,6 +423,7 @@ class NodeBase:
             self._signals_installed = True
 
     timing: Timing | None = None  # per-tick stamps, saved beside the record
+    saving = False  # the loop is over: a stop signal no longer interrupts (serve)
 
     _flushed = 0  # entries of self.record already appended to <service>.msgpack.part
 
@@ -578,10 +580,18 @@ def serve(node: NodeBase) -> int:
             node.note_cause(exc.reason, exc.who, exc.kind)
         raise
     finally:
-        node.stop_event.set()
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        # a stop that comes as the loop ends (the launcher's, once the trace is done) must
+        # not cut the record short: from here a signal only sets the stop event
+        while True:
+            try:
+                node.saving = True
+                node.stop_event.set()
+                if threading.current_thread() is threading.main_thread():
+                    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+                    signal.signal(signal.SIGINT, signal.SIG_IGN)
+                break
+            except NodeStop:  # raised before ``saving`` was set
+                continue
         node.save_record()
         node.close()
 

@@ -80,7 +80,11 @@ REMOTE_RECORDED = {
     "estimator": "estimate",
     "controller": "controller_status",
 }
-STOP_GRACE_S = 1.5
+STOP_GRACE_S = 1.5  # s: services asked to stop (a failure, Ctrl-C) before they are killed
+# s: the same once the trace is done: each service is writing its record (seconds on a
+# loaded machine); one killed then leaves only what it flushed, and robot_sim's summary
+# (loop time, late commands) and stamps (latency) are lost
+DONE_GRACE_S = 15.0
 START_TIMEOUT_S = 60.0  # imports and model builds on a loaded machine
 LAUNCHER_MODE = "router"  # see Launcher.__init__
 
@@ -268,6 +272,7 @@ class DistributedResult:
     interrupted: bool = False
     sim_summary: dict = field(default_factory=dict)  # what robot_sim wrote at exit
     failure: RunFailed | None = None  # why the run did not complete (None: it did)
+    killed: list[str] = field(default_factory=list)  # services that did not exit when asked
 
 
 class Launcher:
@@ -348,6 +353,7 @@ class Launcher:
         self.dashboard = dashboard
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self.optional: set[str] = set()
+        self.killed: list[str] = []  # services killed at the shutdown (did not exit when asked)
         self.logs: dict[str, Path] = {}
         self._stop = threading.Event()
 
@@ -404,16 +410,24 @@ class Launcher:
         msg = RunControl(tick=0, stamp=0.0, wall_ns=now_ns(), command="stop").encode()
         session.put(self.keys.run_control, msg)
 
-    def _shutdown(self, session: zenoh.Session) -> None:
-        """Ask every service to stop, then terminate and kill what is left."""
-        deadline = time.monotonic() + STOP_GRACE_S
+    def _shutdown(self, session: zenoh.Session, grace_s: float = STOP_GRACE_S) -> None:
+        """Ask every service to stop, for ``grace_s`` [s], then terminate and kill what is
+        left (named in ``self.killed`` and the log)."""
+        t0 = time.monotonic()
+        deadline = t0 + grace_s
         while time.monotonic() < deadline:
             if all(p.poll() is not None for p in self.procs.values()):
                 break
             self._send_stop(session)
             time.sleep(0.05)
-        for p in self.procs.values():
+        for name, p in self.procs.items():
             if p.poll() is None:
+                log.warning(
+                    "%s did not exit within %.1f s of the stop: terminated (its record is what "
+                    "it flushed)", name, time.monotonic() - t0,
+                )  # fmt: skip
+                if name not in self.optional:
+                    self.killed.append(name)
                 p.terminate()
         deadline = time.monotonic() + 0.5
         for p in self.procs.values():
@@ -438,6 +452,7 @@ class Launcher:
         rec = Recorder(known=self.services, clock=self.clock)
         subs = rec.subscribe(session, self.keys, remote=self.remote)
         t0 = time.monotonic()
+        grace = STOP_GRACE_S
         try:
             if self.dashboard is not None:
                 self._spawn("dashboard", scenario_file)
@@ -446,8 +461,10 @@ class Launcher:
                 self._spawn(name, scenario_file)
             failure, interrupted = self._supervise(rec)
             t_end = time.monotonic()
+            if failure is None and not interrupted:  # done: the services write their records
+                grace = DONE_GRACE_S
         finally:
-            self._shutdown(session)
+            self._shutdown(session, grace)
             for s in subs:
                 s.undeclare()
             session.close()
@@ -572,6 +589,7 @@ class Launcher:
         return DistributedResult(
             samples=samples, path=path, wall_s=loop_s, late_ticks=self._late_ticks(),
             sim_summary=self._sim_summary(), interrupted=interrupted, failure=failure,
+            killed=list(self.killed),
         )  # fmt: skip
 
     def _summary(self, service: str) -> dict:

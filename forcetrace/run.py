@@ -138,6 +138,8 @@ def execute_run(
         late = res.late_ticks if scenario.mode == "realtime" else None
         failure = str(res.failure) if res.failure is not None else None
         link = transport_metrics(out / "records", scenario.mode, res.sim_summary, scenario.run.dt)
+        if res.killed:  # their records end at their last flush: what they measured is lost
+            link["killed_services"] = res.killed
     metrics = compute_metrics(samples_columns(samples), path, scenario.run.dt, wall, late)
     metrics.update(link)
     metrics["mode"] = scenario.mode

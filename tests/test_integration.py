@@ -97,6 +97,7 @@ def test_distributed_runs_give_the_in_process_samples(name: str) -> None:
     m = metrics(out)
     assert m["status"] == "ok" and m["failure"] is None, m
     assert m["transport"] == "zenoh"
+    assert "killed_services" not in m, m  # every service wrote its record and its stamps
     for key in ("lateral_error_rms_mm", "force_error_rms_n", "normal_error_rms_deg"):
         assert m[key] <= 3 * MEASURED[name][key], (key, m)
     # State(k) -> Command(k) from robot_sim's stamps, every tick but the hand-shake

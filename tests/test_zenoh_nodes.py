@@ -332,3 +332,50 @@ def test_a_real_time_drain_accounts_for_every_payload_of_a_backlog(namespace: st
             u()
         client.close()
         server.close()
+
+
+def test_a_stop_that_comes_as_the_loop_ends_does_not_cut_the_record_short(
+    namespace: str, tmp_path
+) -> None:  # type: ignore[no-untyped-def]
+    """The launcher's stop, once the trace is done, may reach a node just as its loop ends
+    (its signal handled inside serve's clean-up): the node still writes its record and its
+    summary, instead of being killed half-way with neither."""
+    import os
+    import signal
+
+    from common.node import NodeBase, serve
+
+    class EndsThenStopped(NodeBase):
+        service = "planner"  # a role the test's open session may take
+
+        def run(self) -> int:
+            self.record = [b"sample"]
+            self.summary = {"ticks": 1}
+            return 0
+
+    class StopAtTheEnd(threading.Event):
+        """The stop event, whose first setting (serve's clean-up, once run() returned)
+        brings the launcher's stop signal with it."""
+
+        sent = False
+
+        def set(self) -> None:
+            super().set()
+            if not self.sent:
+                self.sent = True
+                os.kill(os.getpid(), signal.SIGTERM)
+
+    cfg = dataclasses.replace(node_config(namespace, "lockstep", 1.0), record_dir=str(tmp_path))
+    server, _client = sessions()
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        node = EndsThenStopped(cfg, server)
+        node.stop_event = StopAtTheEnd()
+        serve(node)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        server.close()
+        _client.close()
+    assert (tmp_path / "planner.json").is_file()
+    assert (tmp_path / "planner.msgpack").is_file()
