@@ -237,13 +237,16 @@ class DashboardCore:
         for entity, col in self._cols.items():
             if not col.times:
                 continue
-            columns = col.archetype.columns(**{k: np.asarray(v) for k, v in col.fields.items()})
+            # the rows leave the buffer before they are sent: a stop that interrupts the
+            # send (the node's signal) can lose this batch, never send it twice
+            times, fields = col.times, col.fields
+            col.times, col.fields = [], {}
+            columns = col.archetype.columns(**{k: np.asarray(v) for k, v in fields.items()})
             self.rec.send_columns(
                 entity,
-                indexes=[rr.TimeColumn("sim_time", duration=np.asarray(col.times))],
+                indexes=[rr.TimeColumn("sim_time", duration=np.asarray(times))],
                 columns=columns,
             )
-            col.times, col.fields = [], {}
         if len(self.trace) > self._trace_logged:
             self._trace_logged = len(self.trace)
             self.rec.set_time("sim_time", duration=self._last_t)
