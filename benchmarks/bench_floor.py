@@ -11,13 +11,19 @@ take in-process (measured here first, in the same run: ``--measure``), it gives 
 Python-and-Zenoh loop of this shape can do on the host; with zero work, the cost of the
 messages and wake-ups alone.
 
-    .venv/bin/python benchmarks/bench_floor.py            # ~2 min
+    .venv/bin/python benchmarks/bench_floor.py            # ~6 min, at 1 kHz of control
+    .venv/bin/python benchmarks/bench_floor.py --rate 250 # at the real-time default rate
     .venv/bin/python benchmarks/bench_floor.py --ticks 20000
 
-Prints, per variant, the lockstep tick time and real-time factor, and in real time (1 kHz by
-the wall clock, the command due before the next tick) the State -> Command latency p50/p99
-and the share of late commands, next to the targets (RTF >= 2; p99 <= 500 us, <= 10 late
-ticks per 10^5).
+``--rate`` [Hz] sets the control period of everything measured: the cores' work per period
+(``run.control_rate``), the floor's tick, and the services' runs; the last line compares the
+services with the three-process floor of the cores' work (target: within 1.5x in late
+commands and p99).
+
+Prints, per variant, the lockstep tick time and real-time factor, and in real time (the
+control period by the wall clock, the command due before the next period) the State ->
+Command latency p50/p99 and the share of late commands, next to the targets (RTF >= 3;
+p99 <= 40 % of the period, <= 10 late periods per 10^5).
 """
 
 from __future__ import annotations
@@ -203,7 +209,7 @@ def socket_main(role: str, spec: dict) -> None:
             busy(work["sim"])
             puts[k] = time.time_ns()
             sock.sendall(payload(k, STATE_BYTES))
-            next_t += 1e-3
+            next_t += spec.get("period_s", 1e-3)
         th.join(timeout=1.0)
         lat = [got[k] - puts[k] for k in puts if k in got]
     write_result(spec, lat, time.perf_counter() - t0, late)
@@ -274,7 +280,7 @@ def role_main(role: str, spec: dict) -> None:
                 puts[k] = time.time_ns()
                 pub.put(payload(k, STATE_BYTES))
                 busy(work["sim_after"])
-                next_t += 1e-3
+                next_t += spec.get("period_s", 1e-3)
             time.sleep(0.05)
             while arrivals:
                 t_arr, kk = arrivals.popleft()
@@ -336,7 +342,13 @@ def role_main(role: str, spec: dict) -> None:
 
 
 def run_variant(
-    mode: str, work: dict, estimator: bool | str, ticks: int, pin: bool = True, est_cpu: str = ""
+    mode: str,
+    work: dict,
+    estimator: bool | str,
+    ticks: int,
+    pin: bool = True,
+    est_cpu: str = "",
+    period_s: float = 1e-3,
 ) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         spec = {
@@ -344,6 +356,7 @@ def run_variant(
             "ns": f"floor/{os.getpid()}/{time.time_ns()}",
             "work": work, "ticks": ticks, "mode": mode, "estimator": estimator,
             "pin": pin, "out": str(Path(tmp) / "out.json"), "est_cpu": est_cpu,
+            "period_s": period_s,
         }  # fmt: skip
         if estimator is False or estimator == "socket":
             del spec["ports"]["est"]
@@ -378,9 +391,9 @@ def run_variant(
         return json.loads(Path(spec["out"]).read_text())
 
 
-def measure_cores() -> dict:
-    """The services' cores in-process on dome_arc: median us per tick (ControllerCore.update,
-    EstimatorCore.update, SimCore.step + state/truth encoding)."""
+def measure_cores(rate: float) -> dict:
+    """The services' cores in-process on dome_arc at ``rate`` [Hz] of control: median us per
+    control period (ControllerCore.update, EstimatorCore.update, SimCore.step_period)."""
     import numpy as np
 
     from common.config import load_scenario
@@ -405,28 +418,34 @@ def measure_cores() -> dict:
 
     wrap(ControllerCore, "update", "ctl")
     wrap(EstimatorCore, "update", "est")
-    wrap(SimCore, "step", "sim")
+    wrap(SimCore, "step_period", "sim")
+    sc = load_scenario("dome_arc", [f"run.control_rate={rate:g}"])
     with tempfile.TemporaryDirectory() as tmp:
-        m = execute_run(load_scenario("dome_arc"), Path(tmp) / "r", inprocess=True).metrics
-    for cls, name in ((ControllerCore, "update"), (EstimatorCore, "update"), (SimCore, "step")):
+        m = execute_run(sc, Path(tmp) / "r", inprocess=True).metrics
+    for cls, name in ((ControllerCore, "update"), (EstimatorCore, "update"),
+                      (SimCore, "step_period")):  # fmt: skip
         setattr(cls, name, getattr(cls, name).__wrapped__)
     out = {k: float(np.median(v)) / 1e3 for k, v in ts.items()}
     out["rtf"] = float(m["realtime_factor"])
     return out
 
 
-def services(reps: int) -> tuple[float, float, float, float]:
-    """The services themselves on dome_arc (no dashboard, as the floor has none): lockstep
-    real-time factor; real time p50, p99 [us] and late commands per 10^5 ticks."""
+def services(reps: int, rate: float) -> tuple[float, float, float, float]:
+    """The services themselves on dome_arc at ``rate`` [Hz] of control (no dashboard, as the
+    floor has none): lockstep real-time factor; real time p50, p99 [us] and late commands
+    per 10^5 control periods."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from bench_loop import distributed, med
 
-    ls = [distributed("dome_arc", [], {}) for _ in range(reps)]
-    rt = [distributed("dome_arc", ["mode=realtime"], {}) for _ in range(reps)]
+    rate_set = [f"run.control_rate={rate:g}"]
+    ls = [distributed("dome_arc", rate_set, {}) for _ in range(reps)]
+    rt = [distributed("dome_arc", [*rate_set, "mode=realtime"], {}) for _ in range(reps)]
     bad = [f"{m.get('mode')}: {m.get('failure')}" for m in ls + rt if m.get("status") != "ok"]
     if bad:  # a failed run's figures are not the services' speed: name it, print no number
         raise SystemExit("bench_floor: a run of the services failed: " + "; ".join(bad))
-    late = sum(m["late_commands"] for m in rt) / sum(m["total_ticks"] for m in rt) * 1e5
+    # the runs' ticks are servo ticks (1 ms): control periods = ticks / servo ticks a period
+    periods = sum(m["total_ticks"] / round(m["control_period_s"] / 1e-3) for m in rt)
+    late = sum(m["late_commands"] for m in rt) / periods * 1e5
     return (med(ls, "realtime_factor"), med(rt, "latency_p50_us"), med(rt, "latency_p99_us"), late)
 
 
@@ -436,11 +455,13 @@ def main() -> None:
     ap.add_argument("--spec", default=None)
     ap.add_argument("--ticks", type=int, default=10000)
     ap.add_argument("--reps", type=int, default=2)
+    ap.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz]")
     args = ap.parse_args()
     if args.role:
         role_main(args.role, json.loads(args.spec))
         return
-    cores = measure_cores()
+    period_us = 1e6 / args.rate
+    cores = measure_cores(args.rate)
     # message handling around each core, measured separately (encode/decode ~7-14 us each)
     codec = 25.0
     work_real = {
@@ -450,10 +471,11 @@ def main() -> None:
     zero = dict.fromkeys(work_real, 0.0)
     rtf_ip = cores.pop("rtf")
     out(
-        "in-process medians on dome_arc [us]: "
+        f"control rate {args.rate:g} Hz; in-process medians on dome_arc [us a period]: "
         + ", ".join(f"{k} {v:.0f}" for k, v in cores.items())
         + f"; in-process chain (sim + controller + estimator) {sum(cores.values()):.0f} us a "
-        f"tick; in-process real-time factor {rtf_ip:.2f} (50 % of it: {rtf_ip / 2:.2f})"
+        f"period of {period_us:.0f}; in-process real-time factor {rtf_ip:.2f} "
+        f"(50 % of it: {rtf_ip / 2:.2f})"
     )
     variants = [
         ("2 processes, one plain TCP socket (no Zenoh), no work", zero, "socket"),
@@ -473,25 +495,37 @@ def main() -> None:
     out("| variant | lockstep tick [us] | lockstep RTF | real time p50 [us] | p99 [us] | "
           "late per 10^5 |")  # fmt: skip
     out("|---|---|---|---|---|---|")
+    floor: tuple[float, float] | None = None  # the three processes with the cores' work
     for name, work, est, *cpu in variants:
         ec = cpu[0] if cpu else ""
-        ls = [run_variant("lockstep", work, est, args.ticks, est_cpu=ec) for _ in range(args.reps)]
-        rt = [run_variant("realtime", work, est, args.ticks, est_cpu=ec) for _ in range(args.reps)]
+        kw = {"est_cpu": ec, "period_s": period_us / 1e6}
+        ls = [run_variant("lockstep", work, est, args.ticks, **kw) for _ in range(args.reps)]
+        rt = [run_variant("realtime", work, est, args.ticks, **kw) for _ in range(args.reps)]
         tick = statistics.median(r["tick_us"] for r in ls)
         late = sum(r["late"] for r in rt) / sum(r["ticks"] for r in rt) * 1e5
+        p99 = statistics.median(r["p99_us"] for r in rt)
+        if name == "3 processes (estimator beside), the cores' work":
+            floor = (late, p99)
         out(
-            f"| {name} | {tick:.0f} | {1000 / tick:.2f} | "
-            f"{statistics.median(r['p50_us'] for r in rt):.0f} | "
-            f"{statistics.median(r['p99_us'] for r in rt):.0f} | {late:.0f} |",
+            f"| {name} | {tick:.0f} | {period_us / tick:.2f} | "
+            f"{statistics.median(r['p50_us'] for r in rt):.0f} | {p99:.0f} | {late:.0f} |",
         )
-    rtf, p50, p99, late = services(args.reps)
+    rtf, p50, p99, late = services(args.reps, args.rate)
     out(
-        f"| the services (forcetrace run dome_arc, no dashboard) | {1000 / rtf:.0f} | "
+        f"| the services (forcetrace run dome_arc, no dashboard) | {period_us / rtf:.0f} | "
         f"{rtf:.2f} | {p50:.0f} | {p99:.0f} | {late:.0f} |"
     )
+    if floor is not None:
+        f_late, f_p99 = floor
+        ratio = (late / f_late) if f_late > 0 else (0.0 if late == 0 else float("inf"))
+        out(
+            f"\nthe services against the three-process floor: late commands {late:.0f} vs "
+            f"{f_late:.0f} per 10^5 ({ratio:.2f}x), p99 {p99:.0f} vs {f_p99:.0f} us "
+            f"({p99 / f_p99:.2f}x); target within 1.5x"
+        )
     out(
-        "\ntargets: lockstep RTF >= 2 and >= 50 % of in-process; real time p99 <= 500 us, "
-        "<= 10 late per 10^5"
+        f"targets: lockstep RTF >= 3 and >= 50 % of in-process; real time p99 <= "
+        f"{0.4 * period_us:.0f} us (40 % of the period), <= 10 late per 10^5"
     )
 
 
