@@ -764,6 +764,15 @@ class EstimatorConfig:
         lo=0.0,
         hi=1.0,
     )
+    local_force_drift: float = setting(
+        0.01,
+        "N/sqrt(s)",
+        "local: the sensor's force drift after its tare (a random walk, per axis; a "
+        "datasheet's or a measured figure): the force's tilt carries it as a bias the filter "
+        "estimates beside the slope (0: the sensor does not drift)",
+        lo=0.0,
+        hi=10.0,
+    )
     local_height_sigma: float = setting(
         2e-4,
         "m",

@@ -4,7 +4,7 @@ The real surface near the contact is the nominal one (``[workpiece]``) raised by
 ``e`` along the nominal normal ``m``; its slope ``g`` (a vector in the tangent plane) tilts
 the real normal to ``n = (m - g) / ||m - g||`` and its change along the path ``k = dg/ds``
 follows the real part's other curvature. A Kalman filter over the travelled arc length
-``s`` estimates ``x = [e, g (2), k (2), mu, c, p]`` from what contact tells, each with the
+``s`` estimates ``x = [e, g (2), k (2), mu, c, p, b (2)]`` from what contact tells, each with the
 noise it has:
 
 - **the ball centre's height** above the nominal offset surface, ``z = e - c f_n + p``,
@@ -20,6 +20,10 @@ noise it has:
   the filter learns mu where the track pins the slope; its noise is the force noise over
   the normal force. At rest it tells nothing (static friction may tilt it anywhere inside
   its cone): only sliding samples count, once the contact has slid ``SETTLE_M``;
+- **the sensor's drift since its tare** ``b`` [N] (tangent basis): a random walk of
+  ``local_force_drift`` per square-root second, zero at the tare, seen in the force's tilt
+  as ``b / (f . m)``: over a long trace it grows past the force's noise, and the filter
+  weighs it against the slope by their variances instead of reading it as the part's;
 - **the CAD as the prior**: zero deviation, with ``local_tilt_sigma`` and
   ``local_curvature_sigma``; the deviation may change along the path by random walks of
   ``local_tilt_walk`` and ``local_curvature_walk`` per square-root metre travelled, mu by
@@ -56,7 +60,7 @@ KINEMATIC_SIGMA_M = 2e-6  # m: the joint angles' own share of the height's noise
 C_PRIOR = 1e-3  # m/N: the part's own give under load (beyond the tip's spring), a priori
 SLIP_TAU_S = 0.02  # s: memory of the slip direction (the friction force's direction)
 SETTLE_M = 0.002  # m: slid before the contact's sinking and friction have settled
-NX = 8  # the state: height, slope (2), curvature (2), mu, give, sink
+NX = 10  # the state: height, slope (2), curvature (2), mu, give, sink, sensor drift (2)
 
 
 def transport(B: np.ndarray, m_old: np.ndarray, m_new: np.ndarray) -> np.ndarray:
@@ -92,9 +96,10 @@ class LocalDeviation(NormalMethod):
         self.mu_prior = cfg.mu0 if cfg.mu0 > 0 else float(workpiece.friction)
         self._q_diag = np.array(
             [0.0] + [cfg.local_tilt_walk**2] * 2 + [cfg.local_curvature_walk**2] * 2
-            + [cfg.local_mu_walk**2, 0.0, cfg.local_sink_walk**2]
-        )  # fmt: skip  # per metre travelled
+            + [cfg.local_mu_walk**2, 0.0, cfg.local_sink_walk**2, 0.0, 0.0]
+        )  # fmt: skip  # per metre travelled (the drift walks in time: _drift)
         self._noise_var = cfg.force_noise**2  # N^2 per axis, refined by measurement
+        self._drift_var_rate = cfg.local_force_drift**2  # N^2/s: the drift's walk
         self._slip_keep = math.exp(-st.dt / SLIP_TAU_S)
         tau = cfg.local_output_tau
         self._out_alpha = st.dt / (tau + st.dt) if tau > 0 else 1.0
@@ -116,6 +121,7 @@ class LocalDeviation(NormalMethod):
         self._wrench_prev: np.ndarray | None = None
         self._f_new_prev: np.ndarray | None = None
         self._tick_new_prev = -1
+        self._tick_filter = -1  # the servo tick of the filter's last step (the drift's clock)
 
     @property
     def mu(self) -> float:
@@ -140,6 +146,14 @@ class LocalDeviation(NormalMethod):
         return f_s + self.mu * slip.f_perp_norm * slip.u
 
     # --- the filter ---------------------------------------------------------------------
+    def _drift(self, tick: int) -> None:
+        """The drift's walk since the filter's last step (time, not travel)."""
+        if self.P is not None and self._tick_filter >= 0 and self._drift_var_rate > 0:
+            q = self._drift_var_rate * (tick - self._tick_filter) * self.st.dt
+            self.P[8, 8] += q
+            self.P[9, 9] += q
+        self._tick_filter = tick
+
     def _predict(self) -> None:
         d = self._delta
         ds = float(math.hypot(d[0], d[1]))
@@ -226,14 +240,17 @@ class LocalDeviation(NormalMethod):
             sigma_f = self.force_noise
             z_h = float(np.dot(ball - q, m)) - st.radius
             if self.P is None:  # the first contact: the CAD as the prior, the height measured
-                self.x = np.array([z_h, 0.0, 0.0, 0.0, 0.0, self.mu_prior, 0.0, 0.0])
+                self.x = np.array([z_h, 0.0, 0.0, 0.0, 0.0, self.mu_prior, 0.0, 0.0, 0.0, 0.0])
                 self.P = np.diag(
                     [E_PRIOR_M**2] + [cfg.local_tilt_sigma**2] * 2
                     + [cfg.local_curvature_sigma**2] * 2 + [MU_PRIOR**2, C_PRIOR**2, 0.0]
+                    + [0.0, 0.0]  # the drift: none at the first contact (the tare just before)
                 )  # fmt: skip
                 self._delta = np.zeros(2)
+                self._tick_filter = state.tick
             if phase == "press":  # at rest: the height only changes with the load
                 self._delta = np.zeros(2)
+            self._drift(state.tick)
             self._predict()
             f_m = float(np.dot(f_s, m))
             give = 1.0 / st.stiffness + max(float(self.x[6]), 0.0)
@@ -251,6 +268,11 @@ class LocalDeviation(NormalMethod):
                 y = B.T @ f_s / f_m
                 H = np.zeros((2, NX))
                 H[0, 1] = H[1, 2] = -1.0
+                # the drift tilts the force as the slope does, by 1 / the set force: by the
+                # measured one, its noise would tell mu from the drift where nothing does
+                # (errors in variables: mu pulled to zero)
+                f_ref = status.f_des if status.f_des > cfg.f_min else f_m
+                H[0, 8] = H[1, 9] = 1.0 / f_ref
                 if d is not None and phase == "trace" and not settling:  # friction -mu u
                     H[:, 5] = -d
                     R = self._eye2 * (sigma_f / f_m) ** 2
