@@ -129,7 +129,7 @@ class DashboardNode(NodeBase):
         the recording streams to."""
         grpc_port = args.grpc_port or free_port()
         web_port = args.web_port or 9090
-        exe = str(Path(sys.executable).parent / "rerun")
+        exe = rerun_binary()
         cmd = [exe, "--serve-web", "--bind", args.bind, "--port", str(grpc_port),
                "--web-viewer-port", str(web_port), "--server-memory-limit", "512MiB"]  # fmt: skip
         env = dict(os.environ, RERUN_ANALYTICS="0")
@@ -151,6 +151,21 @@ class DashboardNode(NodeBase):
                 self.server.wait(timeout=3)
             except subprocess.TimeoutExpired:
                 self.server.kill()
+
+
+def rerun_binary() -> str:
+    """The Rerun viewer's own binary (rerun-sdk's ``rerun_cli`` package), not the ``rerun``
+    console script: that script runs the binary as a child of its own, which a stopped or
+    killed dashboard would leave behind serving its ports."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    return str(Path(sys.executable).parent / "rerun")
 
 
 def main(argv: list[str] | None = None) -> int:

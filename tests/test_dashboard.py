@@ -155,3 +155,44 @@ def _all_with(marker: str) -> list[int]:
             except OSError:
                 pass
     return pids
+
+
+def _viewer_servers(grpc_port: int) -> list[int]:
+    """Processes serving Rerun's web viewer on ``grpc_port``."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"--serve-web" in cmd and str(grpc_port).encode() in cmd:
+            pids.append(int(entry.name))
+    return pids
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])
+def test_a_stopped_or_killed_dashboard_leaves_no_viewer_server(tmp_path: Path, how: int) -> None:
+    """The web viewer's server (Rerun's binary, a child of the dashboard) goes with the
+    dashboard, stopped or killed: nothing is left serving its ports."""
+    grpc_port, web_port = free_port(), free_port()
+    auth = str(Secrets.create(tmp_path / "secrets").directory)
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    dash = subprocess.Popen(
+        [sys.executable, "-m", "dashboards", "--namespace", f"ft-dv/{uuid.uuid4().hex}",
+         "--scenario", "plate_line", "--serve", "--grpc-port", str(grpc_port),
+         "--web-port", str(web_port), "--auth", auth, "--log-level", "WARNING"],
+        cwd=ROOT, env=env,
+    )  # fmt: skip
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not _viewer_servers(grpc_port):
+        time.sleep(0.1)
+    assert _viewer_servers(grpc_port), "the viewer's server never started"
+    time.sleep(1.0)
+    dash.send_signal(how)
+    dash.wait(timeout=30)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and _viewer_servers(grpc_port):
+        time.sleep(0.1)
+    assert _viewer_servers(grpc_port) == [], "the viewer's server outlived the dashboard"
