@@ -412,8 +412,10 @@ class NodeBase:
 
     def install_signal_handlers(self) -> None:
         def handler(signum: int, _frame: object) -> None:
+            # no stop_event.set() here: the main thread may hold the event's lock (inside
+            # its own stop_event.wait()), and setting it from the handler would deadlock;
+            # the exception ends the loop, serve() sets the event
             log.info("%s: signal %d, stopping", self.service, signum)
-            self.stop_event.set()
             if not self.saving:  # once its loop is over the node finishes its record
                 raise NodeStop
 

@@ -379,3 +379,44 @@ def test_a_stop_that_comes_as_the_loop_ends_does_not_cut_the_record_short(
         _client.close()
     assert (tmp_path / "planner.json").is_file()
     assert (tmp_path / "planner.msgpack").is_file()
+
+
+def test_a_stop_signal_while_the_node_holds_its_stop_event_does_not_deadlock(
+    namespace: str,
+) -> None:
+    """A node's loop waits on its own stop event (the planner: ``stop_event.wait(0.5)``);
+    a stop signal handled while that wait holds the event's lock must end the loop at
+    once, not wait for the lock the same thread holds (the planner hung until killed)."""
+    import os
+    import signal
+
+    from common.node import NodeBase
+
+    class Waits(NodeBase):
+        service = "planner"
+
+    server, client = sessions()
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    cond = None
+    release = None
+    try:
+        node = Waits(node_config(namespace, "lockstep", 1.0), server)
+        node.install_signal_handlers()
+        cond = node.stop_event._cond  # the lock Event.wait() holds around its checks
+        release = threading.Timer(2.0, cond.release)  # frees a handler that blocked on it
+        t0 = time.monotonic()
+        with pytest.raises(NodeStop):
+            cond.acquire()
+            release.start()
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(3.0)  # the handler runs here
+        assert time.monotonic() - t0 < 1.0
+    finally:
+        if release is not None:
+            release.cancel()
+        if cond is not None and cond._lock.locked():  # type: ignore[attr-defined]
+            cond.release()
+        for s, h in previous.items():
+            signal.signal(s, h)
+        server.close()
+        client.close()
