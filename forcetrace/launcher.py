@@ -240,10 +240,14 @@ class Recorder:
                 return f"{s}: no heartbeat for {now - self.beat_time[s]:.1f} s"
             if s in TICKING and s != self.clock and sim_moved:
                 if now - self.tick_time.get(s, now) > stall:
+                    # the one furthest behind holds up the others (a frozen controller
+                    # stops the estimator that waits for its status a period later): named
+                    behind = [t for t in services if t in TICKING and t != self.clock]
+                    s = min(behind, key=lambda t: self.heartbeats.get(t, -2))
                     return (
                         f"{s}: stuck at tick {self.heartbeats.get(s)} for "
-                        f"{now - self.tick_time[s]:.1f} s while {self.clock} went on to tick "
-                        f"{self.heartbeats.get(self.clock)}"
+                        f"{now - self.tick_time.get(s, now):.1f} s while {self.clock} went on "
+                        f"to tick {self.heartbeats.get(self.clock)}"
                     )
         return None
 

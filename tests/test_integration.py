@@ -443,3 +443,22 @@ def test_a_noisy_biased_sensor_still_traces(tmp_path: Path) -> None:
     m = metrics(out)
     assert m["status"] == "ok" and m["no_contact_ticks"] == 0
     assert m["force_error_rms_n"] < 0.08  # measured 0.024 N (the noise alone)
+
+
+def test_a_stalled_loop_names_the_service_furthest_behind() -> None:
+    """In lockstep a frozen controller stops the estimator too (it waits for the
+    controller's status): the one furthest behind is named, whichever went quiet first."""
+    import time as _time
+
+    from forcetrace.launcher import Recorder
+
+    services = ("planner", "estimator", "controller", "robot_sim")
+    rec = Recorder(known=services, clock="robot_sim")
+    now = _time.monotonic()
+    for s, tick, moved, beat in (("planner", -1, now, now), ("estimator", 2016, now - 2.5, now),
+                                 ("controller", 2008, now - 2.2, now - 2.2),
+                                 ("robot_sim", 2016, now - 0.1, now)):  # fmt: skip
+        rec.heartbeats[s], rec.tick_time[s], rec.beat_time[s] = tick, moved, beat
+        rec.stages[s] = "running"
+    said = rec.silent_service(services, 2.4)
+    assert said is not None and said.startswith("controller: stuck at tick 2008"), said
