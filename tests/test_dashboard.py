@@ -185,13 +185,18 @@ def test_a_stopped_or_killed_dashboard_leaves_no_viewer_server(tmp_path: Path, h
          "--web-port", str(web_port), "--auth", auth, "--log-level", "WARNING"],
         cwd=ROOT, env=env,
     )  # fmt: skip
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and not _viewer_servers(grpc_port):
-        time.sleep(0.1)
-    assert _viewer_servers(grpc_port), "the viewer's server never started"
-    time.sleep(1.0)
-    dash.send_signal(how)
-    dash.wait(timeout=30)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not _viewer_servers(grpc_port):
+            time.sleep(0.1)
+        assert _viewer_servers(grpc_port), "the viewer's server never started"
+        time.sleep(1.0)
+        dash.send_signal(how)
+        dash.wait(timeout=30)
+    finally:
+        if dash.poll() is None:  # a failed check leaves nothing running
+            dash.kill()
+            dash.wait()
     deadline = time.monotonic() + 5
     while time.monotonic() < deadline and _viewer_servers(grpc_port):
         time.sleep(0.1)
