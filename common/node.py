@@ -583,7 +583,7 @@ def serve(node: NodeBase) -> int:
         raise
     finally:
         # a stop that comes as the loop ends (the launcher's, once the trace is done) must
-        # not cut the record short: from here a signal only sets the stop event
+        # not cut the record short: once ``saving`` is set a signal raises nothing
         while True:
             try:
                 node.saving = True

@@ -242,8 +242,7 @@ class Recorder:
                 if now - self.tick_time.get(s, now) > stall:
                     # the one furthest behind holds up the others (a frozen controller
                     # stops the estimator that waits for its status a period later): named
-                    behind = [t for t in services if t in TICKING and t != self.clock]
-                    s = min(behind, key=lambda t: self.heartbeats.get(t, -2))
+                    s = self.stalled_service(tuple(t for t in services if t != self.clock))
                     return (
                         f"{s}: stuck at tick {self.heartbeats.get(s)} for "
                         f"{now - self.tick_time.get(s, now):.1f} s while {self.clock} went on "

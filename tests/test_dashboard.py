@@ -20,7 +20,7 @@ import pytest
 from common.runfolder import point_to_polyline, read_samples_csv
 from common.security import Secrets
 from common.transport import free_port
-from tests.test_integration import ROOT, _procs_with, cli
+from tests.test_integration import ROOT, _procs_with, cli, command_lines
 
 pytestmark = pytest.mark.integration
 RERUN = Path(sys.executable).parent / "rerun"
@@ -159,17 +159,10 @@ def _all_with(marker: str) -> list[int]:
 
 def _viewer_servers(grpc_port: int) -> list[int]:
     """Processes serving Rerun's web viewer on ``grpc_port``."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            cmd = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"--serve-web" in cmd and str(grpc_port).encode() in cmd:
-            pids.append(int(entry.name))
-    return pids
+    return [
+        pid for pid, cmd in command_lines()
+        if "--serve-web" in cmd.split() and str(grpc_port) in cmd.split()
+    ]  # fmt: skip
 
 
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL])

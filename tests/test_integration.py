@@ -234,8 +234,9 @@ def test_bad_scenario_exits_2_naming_the_key(tmp_path: Path) -> None:
     assert res.returncode == 1 and "refused before it started" in res.stderr, res.stderr
 
 
-def _procs_with(marker: str) -> list[int]:
-    pids = []
+def command_lines() -> list[tuple[int, str]]:
+    """(pid, command line with its arguments joined by spaces) of every process."""
+    out = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
@@ -243,9 +244,15 @@ def _procs_with(marker: str) -> list[int]:
             cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
-        if marker in cmd and "-m services." in cmd and "forcetrace" not in cmd:
-            pids.append(int(entry.name))
-    return pids
+        out.append((int(entry.name), cmd))
+    return out
+
+
+def _procs_with(marker: str) -> list[int]:
+    return [
+        pid for pid, cmd in command_lines()
+        if marker in cmd and "-m services." in cmd and "forcetrace" not in cmd
+    ]  # fmt: skip
 
 
 def _start(tmp_path: Path, *extra: str) -> tuple[subprocess.Popen[str], str, Path]:
