@@ -25,7 +25,9 @@ from common.errors import MessageError
 
 SCHEMA_VERSION = 2
 # "failed": terminal, like "done", after a phase could not complete (the reason goes with it)
-PHASES = ("approach", "tare", "seek", "press", "trace", "retract", "done", "failed")
+PHASES = (
+    "approach", "tare", "seek", "press", "trace", "lift", "retract", "done", "failed",
+)  # fmt: skip
 TERMINAL_PHASES = ("done", "failed")
 
 M = TypeVar("M", bound="Message")
@@ -422,6 +424,8 @@ class PathMsg(Message):
     v: np.ndarray = arr((-1,))  # m/s, planned speed at each sample (>= 0)
     duration: float = 0.0  # s, trace duration at the planned speed profile
     start_normal: np.ndarray = arr((3,))
+    # m, arc lengths where the trace lifts off for a re-tare in the air (increasing)
+    retare_s: np.ndarray = field(default_factory=lambda: np.zeros(0), metadata={"shape": (-1,)})
 
     def check(self) -> None:
         n = len(self.s)
@@ -441,6 +445,11 @@ class PathMsg(Message):
             raise MessageError(name, "t", "must start at 0 and increase strictly")
         if np.any(self.v < 0):
             raise MessageError(name, "v", "speeds must be >= 0")
+        r = self.retare_s
+        if len(r) and (np.any(np.diff(r) <= 0) or r[0] <= 0.0 or r[-1] >= self.s[-1]):
+            raise MessageError(
+                name, "retare_s", "must increase strictly inside the path (0, its length)"
+            )
         if np.any(np.abs(np.linalg.norm(self.normals, axis=1) - 1.0) > 1e-6):
             raise MessageError(name, "normals", "must be unit vectors")
 

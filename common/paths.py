@@ -212,6 +212,38 @@ def turn_accel_per_speed2(normals: np.ndarray, s: np.ndarray, window: float) -> 
     return beta
 
 
+RETARE_WINDOW = 0.25  # share of controller.retare_interval either side of a due lift searched
+RETARE_TURN = 20.0  # 1/m: a turn this sharp (radius 50 mm) is a corner worth waiting for
+
+
+def retare_points(
+    s: np.ndarray, t: np.ndarray, curvature: np.ndarray, interval: float
+) -> np.ndarray:
+    """Arc lengths [m] of the lifts for a re-tare every ``interval`` [s] of trace (``t``
+    [s]: the samples' planned times): each at the sharpest turn (``curvature`` [1/m]; a
+    raster's line change, a polyline's corner) within ``RETARE_WINDOW`` x ``interval`` of
+    its due time, else at the due time; none within that window of the trace's end (the
+    drift then has no time to grow)."""
+    if interval <= 0.0 or len(s) < 3:
+        return np.zeros(0)
+    duration = float(t[-1])
+    window = RETARE_WINDOW * interval
+    lifts: list[float] = []
+    last = 0.0
+    while last + interval < duration - window:
+        due = last + interval
+        near = np.flatnonzero((t >= due - window) & (t <= due + window))
+        near = near[(near > 0) & (near < len(s) - 1)]
+        if len(near) == 0:
+            break
+        k = int(near[np.argmax(curvature[near])])
+        if curvature[k] < RETARE_TURN:  # no corner near: lift when due
+            k = int(near[np.argmin(np.abs(t[near] - due))])
+        lifts.append(float(s[k]))
+        last = float(t[k])
+    return np.asarray(lifts, dtype=float)
+
+
 class PlannedPath:
     """A path resampled by arc length on the nominal surface, base frame."""
 
@@ -248,6 +280,12 @@ class PlannedPath:
         self.profile = SpeedProfile.plan(self.s, self.curvature, cfg.speed, cfg.accel, v_turn)
         self.speed_note = self._speed_note(cfg, v_turn)
         self.duration = self.profile.duration
+        self.retare_s = retare_points(
+            self.s, self.profile.t, self.curvature, scenario.controller.retare_interval
+        )
+        if len(self.retare_s):
+            at = ", ".join(f"{x * 1e3:.0f}" for x in self.retare_s)
+            self.speed_note += f"; lifts for a re-tare at s = {at} mm"
         self.resolution = float(self.s[1] - self.s[0])
 
     def _speed_note(self, cfg: PathConfig, v_turn: np.ndarray | None) -> str:
@@ -310,5 +348,5 @@ class PlannedPath:
             tick=0, stamp=0.0, wall_ns=now_ns(), points=self.points.copy(),
             normals=self.normals.copy(), s=self.s.copy(), t=self.profile.t.copy(),
             v=self.profile.v.copy(), duration=float(self.duration),
-            start_normal=self.normals[0].copy(),
+            start_normal=self.normals[0].copy(), retare_s=self.retare_s.copy(),
         )  # fmt: skip

@@ -199,11 +199,23 @@ def _coverage(points: np.ndarray, normals: np.ndarray, path: PathMsg, tol: float
 
 def _trace_span(cols: dict[str, np.ndarray], trace: np.ndarray, step: int) -> float:
     """Servo ticks from the first trace row to the last (rows x ``step`` without a tick
-    column)."""
+    column), less the ticks spent off the part between (lifts for a re-tare)."""
     ticks = cols.get("tick")
     if ticks is None or not trace.any():
         return float(max(int(trace.sum()) - 1, 0) * step)
-    return float(ticks[trace].max() - ticks[trace].min())
+    idx = np.flatnonzero(trace)
+    span = float(ticks[idx[-1]] - ticks[idx[0]])
+    away = ~trace[idx[0] : idx[-1] + 1]
+    if away.any():  # a row lasts until the next one's tick; the last row is the trace's
+        steps = np.diff(ticks[idx[0] : idx[-1] + 1])
+        span -= float(steps[away[:-1]].sum())
+    return span
+
+
+def lift_count(phase: np.ndarray) -> int:
+    """How many times the trace lifted off for a re-tare (rows entering ``lift``)."""
+    lift = phase == "lift"
+    return int(np.count_nonzero(lift[1:] & ~lift[:-1]) + (1 if len(lift) and lift[0] else 0))
 
 
 def row_ticks(t: np.ndarray, dt: float) -> int:
@@ -290,6 +302,7 @@ def compute_metrics(
         # the trace's simulated duration from its ticks (a real-time run may lack a row)
         trace_time_s=float(_trace_span(cols, trace, step) * dt + dt_row),
         planned_trace_time_s=float(path.duration),
+        retares=lift_count(cols["phase"]),
         planned_speed_peak_mm_s=float(np.max(path.v) * 1e3) if len(path.v) else 0.0,
         sim_time_s=float(len(cols["t"]) * dt_row),
     )

@@ -393,3 +393,77 @@ def test_the_force_loop_reads_the_mean_of_its_window_of_sensor_samples() -> None
     np.testing.assert_allclose(got, 2.0)
     one = ForceWindow(0.001, 0.001)
     np.testing.assert_allclose(one.mean(SimpleNamespace(samples_wrench_w=b, wrench_w=b[-1])), 3.0)  # type: ignore[arg-type]
+
+
+def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes_on() -> None:
+    """controller.retare_interval 2.5 s on plate_line (8.2 s): 1 s into the trace the
+    sensor's offset steps by 0.2 N along its axis (a drift, unknown to all). Until the first
+    lift the true force is off by it; each lift tares the sensor in the air again and the
+    trace resumes at the path point it left: the force back on its set-point, the estimated
+    normal as before (the estimator keeps what it learnt of the part), the trace's clock
+    held (its duration as planned), no contact lost, the path covered."""
+    from common.runfolder import Samples, compute_metrics, samples_columns
+    from forcetrace.inprocess import RunResult, run_failure
+    from services.estimator.core import EstimatorCore
+
+    sc = load_scenario("plate_line", ["controller.retare_interval=2.5"])
+    planner = PlannerCore(sc)
+    sc = sc.resolved(planner.path.duration)
+    path = planner.path.to_msg()
+    assert len(path.retare_s) == 3
+    sim, est, ctl = SimCore(sc), EstimatorCore.from_scenario(sc), ControllerCore.from_path(sc, path)
+    samples = Samples()
+    status = estimate = None
+    stepped = False
+    kept: list[tuple[np.ndarray, np.ndarray]] = []  # the local filter's state: lift, tare
+    lifted: np.ndarray | None = None
+    while sim.tick < round(sc.run.max_time / sc.run.dt):
+        state, truth = sim.state(), sim.truth()
+        cmd, new_status = ctl.update(state, estimate)
+        estimate = est.update(state, status)
+        if status is not None and status.phase == "trace" and new_status.phase == "lift":
+            lifted = est.method.x.copy()  # type: ignore[attr-defined]
+        if lifted is not None and status is not None and status.phase == "tare":
+            kept.append((lifted, est.method.x.copy()))  # type: ignore[attr-defined]
+            lifted = None
+        status = new_status
+        samples.add(truth, estimate, status)
+        if status.phase in ("done", "failed"):
+            break
+        if not stepped and status.phase == "trace" and state.tick - ctl.trace_tick > 1000:
+            sim.sensor._bias = sim.sensor._bias + np.array([0.0, 0.0, 0.2, 0.0, 0.0, 0.0])
+            stepped = True
+        sim.step_period(cmd.dq)
+    res = RunResult(samples=samples, path=path, wall_s=1.0, failure=run_failure(status, 1e9))
+    assert res.failure is None and status.phase == "done", status.fault
+    c = samples_columns(samples)
+    m = compute_metrics(c, path, sc.run.dt)
+    assert m["retares"] == 3
+    assert m["trace_time_s"] == pytest.approx(m["planned_trace_time_s"], rel=0.01)
+    assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.99
+    trace = c["phase"] == "trace"
+    rows = np.flatnonzero(trace)
+    segments = np.split(rows, np.flatnonzero(np.diff(rows) > 1) + 1)
+    assert len(segments) == 4
+    f_err = c["f_n_true"] - c["f_des"]
+    n_err = np.array([
+        angle_between_deg(np.array([c[f"n_true_{a}"][k] for a in "xyz"]),
+                          np.array([c[f"n_hat_{a}"][k] for a in "xyz"]))
+        for k in rows
+    ])  # fmt: skip
+    n_err = dict(zip(rows.tolist(), n_err))
+    first = segments[0]
+    late = first[c["tick"][first] - c["tick"][first[0]] > 1500]  # the step's settled effect
+    # measured: +0.197 N before the first lift; after each re-tare within 0.006 N
+    assert abs(float(np.mean(f_err[late])) - 0.2) < 0.02
+    for seg in segments[1:]:
+        assert abs(float(np.mean(f_err[seg]))) < 0.02
+        # measured: the normal within 0.03-0.16 deg in the first half second after touching
+        # down
+        head = seg[: int(0.5 / sc.run.control_dt)]
+        assert max(n_err[k] for k in head) < 0.5
+    # the local filter kept the part's height, slope, curvature, mu and give over each lift
+    # and zeroed the sensor's drift at the re-tare
+    assert len(kept) == 3
+    for before, during in kept:
+        assert np.array_equal(before[:8], during[:8]) and not during[8:].any()

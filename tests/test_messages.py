@@ -172,6 +172,9 @@ def _path(n: int = 5, **override: object) -> dict:
         ({"t": np.array([0.0, 1.0, 0.5, 2.0, 3.0])}, "t"),
         ({"v": -np.ones(5)}, "v"),
         ({"normals": np.ones((5, 3))}, "normals"),  # not unit
+        ({"retare_s": np.array([1.0, 0.5])}, "retare_s"),  # not increasing
+        ({"retare_s": np.array([0.0])}, "retare_s"),  # at the start: no trace to resume
+        ({"retare_s": np.array([99.0])}, "retare_s"),  # beyond the end
     ],
 )
 def test_an_inconsistent_trajectory_is_rejected_on_decode(override: dict, field: str) -> None:

@@ -211,3 +211,30 @@ def test_speed_profile_bounds_the_probes_turn_acceleration() -> None:
     dome = PlannerCore(load_scenario("dome_arc", ["path.speed=0.1"]), check_reach=False).path
     assert not dome.profile.turn_limited
     assert dome.profile.v.max() == pytest.approx(0.1)
+
+
+def test_re_tares_are_planned_at_the_line_changes_of_a_raster_or_when_due() -> None:
+    """controller.retare_interval: on a raster the lifts wait for a line change (the
+    sharpest turn within a quarter interval of the due time), on a straight line they come
+    when due; none within a quarter interval of the end; 0 plans none."""
+    sc = load_scenario("panel_raster")  # 19.3 s, its line changes at ~2, 7, 12 and 17 s
+    sc = sc.replace(controller=dataclasses.replace(sc.controller, retare_interval=6.0))
+    path = PlannerCore(sc).path
+    t = np.interp(path.retare_s, path.s, path.profile.t)
+    assert len(path.retare_s) == 2
+    gaps = np.diff(np.concatenate([[0.0], t]))
+    assert np.all(np.abs(gaps - 6.0) <= 1.5 + 1e-9)
+    k = np.searchsorted(path.s, path.retare_s)
+    assert np.all(path.curvature[k] > 150.0)  # at a turn of the raster (radius 5 mm)
+    assert path.duration - t[-1] > 1.5
+    msg = path.to_msg()
+    assert np.array_equal(msg.retare_s, path.retare_s)
+
+    line = load_scenario("plate_line")
+    line = line.replace(controller=dataclasses.replace(line.controller, retare_interval=2.0))
+    p = PlannerCore(line).path
+    t = np.interp(p.retare_s, p.s, p.profile.t)
+    assert np.allclose(np.diff(np.concatenate([[0.0], t])), 2.0, atol=p.resolution / 0.005)
+    assert p.duration - t[-1] > 0.5
+    off = line.replace(controller=dataclasses.replace(line.controller, retare_interval=0.0))
+    assert len(PlannerCore(off).path.retare_s) == 0

@@ -127,7 +127,11 @@ class ControllerCore:
         self.trace_limit = (
             1.2 * trace_duration + cfg.trace_time_margin if trace_duration is not None else None
         )
-        self.st = ControllerState(retract_normal=self.n0, q_posture=self.q0.copy())
+        self.st = ControllerState(
+            retract_normal=self.n0, q_posture=self.q0.copy(), touch_point=self.x0.copy(),
+            touch_normal=self.n0.copy(), touch_nominal=self.n0.copy(),
+        )  # fmt: skip
+        self.retare_s = np.zeros(0)  # m: where the trace lifts off for a re-tare
         self.phases: dict[str, Phase] = {name: cls() for name, cls in PHASES.items()}
         # the force limit in contact: beyond it the probe is stuck or on the wrong side
         max_force = cfg.max_force or max(3.0 * self.f_des, self.f_des + 5.0)
@@ -153,6 +157,7 @@ class ControllerCore:
         setpoint messages)."""
         core = cls(scenario, path.points[0], path.start_normal, path.duration)
         core.reference.follow(path)
+        core.retare_s = np.asarray(path.retare_s, dtype=float).copy()
         return core
 
     # --- the phase machine ------------------------------------------------------------------
@@ -289,13 +294,13 @@ class ControllerCore:
         s.f_n = float(np.dot(s.f_s, n))
         s.in_trace = in_trace = self.st.phase == "trace" and s.sp is not None
         self.reference.update_feedforward(s.sp if in_trace else None)
-        s.x_des = s.sp.x_des if in_trace else self.x0  # type: ignore[union-attr]
+        s.x_des = s.sp.x_des if in_trace else self.st.touch_point  # type: ignore[union-attr]
         held = self.st.estimate_held
         s.v_path = s.sp.v_des if in_trace and not held else np.zeros(3)  # type: ignore[union-attr]
 
     def _solve(self, s: TickData, motion: Motion) -> np.ndarray:
         phase = self.st.phase
-        n_align = self.n0 if phase in ("approach", "seek", "press") else s.n
+        n_align = self.st.touch_normal if phase in ("approach", "seek", "press") else s.n
         return self.solver.solve(
             s.q, s.J, s.n, motion.v_total, n_align, self.st.q_posture, self.reference.omega_ff,
             phase,
@@ -320,6 +325,6 @@ class ControllerCore:
             v_contact=v_contact, v_measured=v_measured, f_des=self.f_des,
             trace_tick=st.trace_tick, alignment_deg=angle_between_deg(s.J.a, -np.asarray(n)),
             wrench_offset_s=st.offset_s.copy(), fault=st.fault,
-            n_nom=np.asarray(sp.n_nom if s.in_trace else self.n0, dtype=float).copy(),  # type: ignore[union-attr]
+            n_nom=np.asarray(sp.n_nom if s.in_trace else st.touch_nominal, dtype=float).copy(),  # type: ignore[union-attr]
         )  # fmt: skip
         return cmd, status

@@ -15,7 +15,10 @@ point's velocity for the solver) and moves the controller on by ``ctl.enter(name
   threshold, within ``seek_distance`` beyond the nominal surface.
 - ``press``: hold the point until the low-passed normal force stays within the tolerance for
   ``settle_time``.
-- ``trace``: hybrid force-motion along the path (:mod:`.law`), until the planner says done.
+- ``trace``: hybrid force-motion along the path (:mod:`.law`), until the planner says done;
+  at each of the path's planned re-tare points (``controller.retare_interval``) it goes to
+- ``lift``: up along the normal by ``approach_offset``, the trace's clock held; then tare,
+  seek and press again at the same path point, and the trace resumes.
 - ``retract``: along the normal, then ``done`` (or ``failed`` after a fault).
 """
 
@@ -104,8 +107,10 @@ class Phase:
         return Motion(None, np.zeros(3), np.zeros(3))
 
     def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
-        """The normal N of eq. 13 in this phase (``est_n``: the estimate brought to now)."""
-        return ctl.n0
+        """The normal N of eq. 13 in this phase (``est_n``: the estimate brought to now):
+        the one the probe touches down along (the path's start normal, or where a lift
+        left the trace)."""
+        return ctl.st.touch_normal
 
     def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
         """A contact phase's checks once this tick's command is known."""
@@ -172,11 +177,13 @@ class TarePhase(Phase):
 
     def __init__(self) -> None:
         self.tare: Tare | None = None
+        self._entered = -1  # the phase tick this tare began at (a re-tare starts anew)
 
     def run(self, ctl: Host, s: TickData) -> Motion:
         cfg, tick, state = ctl.cfg, s.tick, s.state
-        if self.tare is None:
+        if self.tare is None or self._entered != ctl.st.phase_tick:
             self.tare = Tare(ctl.tool)
+            self._entered = ctl.st.phase_tick
         t = ctl.elapsed(tick)
         n = len(state.samples_wrench_s)  # every sensor sample of the period, oldest first
         for i in range(n):
@@ -233,7 +240,7 @@ class Seek(ContactPhase):
         v_adm = -v_adm_n * n
         threshold = max(cfg.contact_force, 5.0 * ctl.filtered_threshold(CONTACT_FILTER_TAU))
         start = ctl.st.seek_from if ctl.st.seek_from is not None else x_ee
-        travel = float(np.dot(start - x_ee, ctl.n0))
+        travel = float(np.dot(start - x_ee, ctl.st.touch_normal))
         seek_time_max = 2.0 * (cfg.approach_offset + cfg.seek_distance) / cfg.seek_speed + 2.0
         if f_contact > min(threshold, 0.5 * ctl.f_des + 0.25):
             ctl.enter("press", tick)
@@ -287,7 +294,10 @@ class Press(ContactPhase):
             self.settled_since = tick
         elif (tick - self.settled_since) * ctl.dt >= cfg.settle_time:
             ctl.enter("trace", tick)
-            ctl.st.trace_tick = tick
+            if ctl.st.trace_tick < 0:
+                ctl.st.trace_tick = tick
+            else:  # back from a re-tare: the trace's clock resumes where the lift left it
+                ctl.reference.resume(tick, tick - ctl.st.lift_tick)
         if ctl.phase == "press" and ctl.elapsed(tick) > cfg.press_time_max:
             ctl.fail(
                 tick, f"press: the normal force did not settle within "
@@ -309,7 +319,22 @@ class Trace(ContactPhase):
         return ctl.n0
 
     def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
-        tick, sp = s.tick, s.sp
+        tick, sp, st = s.tick, s.sp, ctl.st
+        if (
+            sp is not None
+            and not sp.done
+            and st.retare_next < len(ctl.retare_s)
+            and sp.s >= ctl.retare_s[st.retare_next]
+        ):
+            st.retare_next += 1
+            st.lift_tick = tick
+            st.touch_point = np.asarray(sp.x_des, dtype=float).copy()
+            st.touch_normal = np.asarray(s.n, dtype=float).copy()
+            st.touch_nominal = np.asarray(sp.n_nom, dtype=float).copy()
+            st.retract_from = s.x_ee.copy()
+            st.retract_normal = st.touch_normal
+            ctl.enter("lift", tick)
+            return
         if sp is not None and sp.done:
             gap = ctl.reference.end_point - s.x_cnt_hat
             short = float(norm3(gap - float(np.dot(gap, s.n)) * s.n))  # along the surface
@@ -322,15 +347,47 @@ class Trace(ContactPhase):
             ctl.st.retract_from = s.x_ee.copy()
             ctl.st.retract_normal = np.asarray(s.n, dtype=float).copy()
             ctl.enter("retract", tick)
-        elif (
-            ctl.trace_limit is not None
-            and ctl.elapsed(tick) - ctl.reference.time_debt_ticks * ctl.dt > ctl.trace_limit
-        ):
-            planned = (ctl.trace_limit - ctl.cfg.trace_time_margin) / 1.2
+        elif ctl.trace_limit is not None:
+            # the trace's own time: since it began, less the clock's holds and lifts
+            t = (tick - st.trace_tick - ctl.reference.time_debt_ticks) * ctl.dt
+            if t > ctl.trace_limit:
+                planned = (ctl.trace_limit - ctl.cfg.trace_time_margin) / 1.2
+                ctl.fail(
+                    tick, f"trace: not done after {t:.1f} s (planned {planned:.1f} s)",
+                    s.x_ee, s.n,
+                )  # fmt: skip
+
+
+@register
+class Lift(Phase):
+    """Off the part for a re-tare: the ball centre rises ``approach_offset`` along the
+    normal from where the trace left off (the trace's clock held), then ``tare`` measures
+    the sensor's offset in the air again, ``seek`` and ``press`` touch down at the same path
+    point and the trace resumes."""
+
+    name = "lift"
+    in_contact = True  # it starts in contact: a fault retracts
+
+    def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
+        return ctl.st.touch_normal
+
+    def run(self, ctl: Host, s: TickData) -> Motion:
+        cfg, tick, st = ctl.cfg, s.tick, ctl.st
+        assert st.retract_from is not None
+        target = st.retract_from + st.touch_normal * cfg.approach_offset
+        e = target - s.x_ee
+        v_des = capped(cfg.k_ee * e, cfg.approach_speed)
+        if norm3(e) < cfg.approach_tolerance:
+            st.hold_q = s.q.copy()
+            st.seek_from = s.x_ee.copy()
+            ctl.enter("tare" if cfg.tare else "seek", tick)
+        elif ctl.elapsed(tick) > cfg.retract_time_max:
             ctl.fail(
-                tick, f"trace: not done after {ctl.elapsed(tick):.1f} s (planned "
-                f"{planned:.1f} s)", s.x_ee, s.n,
+                tick, f"lift: {norm3(e) * 1e3:.1f} mm short of the re-tare point after "
+                f"{ctl.elapsed(tick):.1f} s ({ctl.joint_at_limit(s.q)})", s.x_ee,
+                st.touch_normal,
             )  # fmt: skip
+        return Motion(None, v_des, v_des)
 
 
 class Away(Phase):

@@ -54,6 +54,12 @@ class TraceReference:
         self._traj_time = t
         return self.trajectory.setpoint_at(tick, t)
 
+    def resume(self, tick: int, away_ticks: int) -> None:
+        """The trace goes on at ``tick`` after ``away_ticks`` off the part (a lift for a
+        re-tare): its clock was held all that time."""
+        self.time_debt_ticks += away_ticks
+        self.last_tick = tick
+
     def update_feedforward(self, sp: Setpoint | None) -> None:
         """omega_ff = n x dn/dt of the nominal normal along the path (zero out of the trace).
 

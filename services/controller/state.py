@@ -26,6 +26,13 @@ class ControllerState:
     hold_q: np.ndarray | None = None  # rad, held during the tare
     seek_from: np.ndarray | None = None  # m, the ball centre where the seek began
     retract_from: np.ndarray | None = None  # m, the ball centre where the retract began
+    # the point and normal the next seek touches down at: the path's start, then (after a
+    # lift for a re-tare) the path point the trace left off at
+    touch_point: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m
+    touch_normal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    touch_nominal: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    lift_tick: int = -1  # the tick the last lift began (-1: none)
+    retare_next: int = 0  # the index of the next planned lift
     robot_held: bool = False  # the robot held the arm (a stale-command stop) this tick
     estimate_held: bool = False  # the motion is held for a late estimate this tick
 

@@ -50,7 +50,7 @@ from common.messages import Estimate
 from common.surfaces import Surface
 from common.tool import tip_deflection
 from services.estimator.methods import NominalPart, NormalMethod, Tick, register, split_slip
-from services.estimator.state import EstimatorState
+from services.estimator.state import EstimatorState, resuming
 
 E_PRIOR_M = 0.005  # m: the first height, before any is measured (a fixture's error)
 MU_PRIOR = 0.3  # the friction coefficient's prior spread about the nominal part's
@@ -122,6 +122,24 @@ class LocalDeviation(NormalMethod):
         self._f_new_prev: np.ndarray | None = None
         self._tick_new_prev = -1
         self._tick_filter = -1  # the servo tick of the filter's last step (the drift's clock)
+
+    def away(self) -> None:
+        """Off the part for a re-tare: the part's height, slope, curvature, mu and give are
+        kept; the track restarts where the ball touches down again; the drift is zero at
+        the new tare (exactly known), and walks from the first sample after it."""
+        self._ball_prev = None
+        self._rot_prev = None
+        self._delta = np.zeros(2)
+        self._slip = np.zeros(2)
+        self._slid = 0.0
+        self._wrench_prev = None
+        self._f_new_prev = None
+        self._tick_new_prev = -1
+        self._tick_filter = -1
+        self.x[8:10] = 0.0
+        if self.P is not None:
+            self.P[8:10, :] = 0.0
+            self.P[:, 8:10] = 0.0
 
     @property
     def mu(self) -> float:
@@ -203,7 +221,10 @@ class LocalDeviation(NormalMethod):
         st, cfg = self.st, self.cfg
         state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
         if status is None or phase not in ("press", "trace", "retract"):
-            self.reset()
+            if resuming(status) and self.P is not None:
+                self.away()
+            else:
+                self.reset()
             st.hold_reference(status)
             return st.estimate(state, n_raw, f_s, f_n, False)
         # the nominal part where the controller's ball centre is (once per control period)

@@ -27,7 +27,7 @@ from common.errors import ConfigError
 from common.geometry import cross3, norm3, perpendicular_basis, skew
 from common.messages import ControllerStatus, Estimate
 from common.surfaces import Surface
-from services.estimator.state import EstimatorState, Sample
+from services.estimator.state import EstimatorState, Sample, resuming
 
 METHODS: dict[str, type[NormalMethod]] = {}
 
@@ -220,7 +220,7 @@ class ModelResidual(Algorithm1):
                 valid = True
             elif loaded and moving and learnt:
                 st.rejected += 1
-        elif phase not in ("trace", "retract", "done", "failed"):
+        elif phase not in ("trace", "retract", "done", "failed") and not resuming(status):
             self.deviation = np.zeros(3)
         if phase in ("trace", "retract"):
             st.n_hat = rotate(n_nom, self.deviation)
@@ -301,10 +301,11 @@ class PoseFit(Algorithm1):
         loaded, moving = t.loaded, t.moving
         valid = False
         if status is None or phase not in ("press", "trace", "retract"):
-            self._A[:] = 0.0
-            self._b[:] = 0.0
-            self.pose_error = np.zeros(6)
-            self._S = None
+            if not resuming(status):  # a lift for a re-tare keeps the fit
+                self._A[:] = 0.0
+                self._b[:] = 0.0
+                self.pose_error = np.zeros(6)
+                self._S = None
             st.hold_reference(status)
             return st.estimate(state, n_raw, f_s, f_n, valid)
         srf = self.surface

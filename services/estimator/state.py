@@ -26,6 +26,15 @@ class Sample(NamedTuple):
     tip_rot_w: np.ndarray
 
 
+AWAY_PHASES = ("lift", "tare", "seek")  # off the part between two stretches of one trace
+
+
+def resuming(status: ControllerStatus | None) -> bool:
+    """The trace has begun and the probe is off the part for a re-tare (it comes back to
+    the same part): what the methods learnt of the part is kept meanwhile."""
+    return status is not None and status.trace_tick >= 0 and status.phase in AWAY_PHASES
+
+
 class EstimatorState:
     """What the methods read and write each tick; ``dt`` [s], ``radius`` [m] of the ball,
     ``stiffness`` [N/m] of its tip along the probe axis."""
