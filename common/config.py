@@ -650,7 +650,7 @@ class ControllerConfig:
         "normal, the sensor is tared in the air again and the trace resumes where it left "
         "(the trace's clock held meanwhile); the planner puts each lift at the path's "
         "sharpest turn near the due time (a raster's line change). A sensor drifting "
-        "0.01 N/sqrt(s) drifts 0.03 N RMS over 20 s; 0: never",
+        "0.01 N/sqrt(s) drifts 0.03 N RMS over 20 s; 0 (or tare = false): never",
         zero_ok=True,
         lo=1.0,
         hi=86400.0,

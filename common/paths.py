@@ -280,8 +280,9 @@ class PlannedPath:
         self.profile = SpeedProfile.plan(self.s, self.curvature, cfg.speed, cfg.accel, v_turn)
         self.speed_note = self._speed_note(cfg, v_turn)
         self.duration = self.profile.duration
-        self.retare_s = retare_points(
-            self.s, self.profile.t, self.curvature, scenario.controller.retare_interval
+        ctl = scenario.controller
+        self.retare_s = retare_points(  # no tare at all (controller.tare off): no re-tare
+            self.s, self.profile.t, self.curvature, ctl.retare_interval if ctl.tare else 0.0
         )
         if len(self.retare_s):
             at = ", ".join(f"{x * 1e3:.0f}" for x in self.retare_s)

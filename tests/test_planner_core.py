@@ -216,7 +216,7 @@ def test_speed_profile_bounds_the_probes_turn_acceleration() -> None:
 def test_re_tares_are_planned_at_the_line_changes_of_a_raster_or_when_due() -> None:
     """controller.retare_interval: on a raster the lifts wait for a line change (the
     sharpest turn within a quarter interval of the due time), on a straight line they come
-    when due; none within a quarter interval of the end; 0 plans none."""
+    when due; none within a quarter interval of the end; 0 (or no tare at all) plans none."""
     sc = load_scenario("panel_raster")  # 19.3 s, its line changes at ~2, 7, 12 and 17 s
     sc = sc.replace(controller=dataclasses.replace(sc.controller, retare_interval=6.0))
     path = PlannerCore(sc).path
@@ -238,3 +238,5 @@ def test_re_tares_are_planned_at_the_line_changes_of_a_raster_or_when_due() -> N
     assert p.duration - t[-1] > 0.5
     off = line.replace(controller=dataclasses.replace(line.controller, retare_interval=0.0))
     assert len(PlannerCore(off).path.retare_s) == 0
+    untared = line.replace(controller=dataclasses.replace(line.controller, tare=False))
+    assert len(PlannerCore(untared).path.retare_s) == 0  # a sensor never tared: no lift
