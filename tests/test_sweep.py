@@ -80,21 +80,23 @@ def test_failed_points_are_rows_and_do_not_stop_the_sweep(tmp_path: Path) -> Non
 def test_ctrl_c_keeps_what_finished(tmp_path: Path) -> None:
     out = tmp_path / "s"
     env = dict(os.environ, RERUN_ANALYTICS="0")
+    forces = ",".join(f"{1.0 + 0.25 * i:g}" for i in range(16))  # 16 points: minutes of work
     proc = subprocess.Popen(
         [sys.executable, "-m", "forcetrace", "sweep", "plate_line", *SHORT, "--workers", "1",
-         "--grid", "task.force=1.0,1.5,2.0,2.5,3.0,3.5,4.0,4.5", "--out", str(out)],
+         "--grid", f"task.force={forces}", "--out", str(out)],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     assert proc.stderr is not None
-    line = proc.stderr.readline()  # the first "[1/8] ..." line: one point finished
+    seen = [proc.stderr.readline()]  # up to the first "[1/16] ..." line: one point finished
     deadline = time.monotonic() + 120
-    while "[1/8]" not in line and time.monotonic() < deadline:
-        line = proc.stderr.readline()
+    while "[1/16]" not in seen[-1] and seen[-1] and time.monotonic() < deadline:
+        seen.append(proc.stderr.readline())
+    assert proc.poll() is None, f"the sweep ended before Ctrl-C: {''.join(seen)}"
     proc.send_signal(signal.SIGINT)
-    proc.communicate(timeout=120)
-    assert proc.returncode == 130
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, "".join(seen) + stderr + stdout
     rows = _rows(out)
-    assert 1 <= len(rows) < 8
+    assert 1 <= len(rows) < 16
     assert "(interrupted)" in (out / "sweep.md").read_text()
 
 

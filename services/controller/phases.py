@@ -358,6 +358,17 @@ class Trace(ContactPhase):
                 )  # fmt: skip
 
 
+def move_off(
+    ctl: Host, s: TickData, normal: np.ndarray, distance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Off the part: the ball centre's error [m] to the point ``distance`` along ``normal``
+    from where it left the part (``retract_from``), and the velocity toward it [m/s],
+    capped at the approach speed."""
+    assert ctl.st.retract_from is not None
+    e = ctl.st.retract_from + normal * distance - s.x_ee
+    return e, capped(ctl.cfg.k_ee * e, ctl.cfg.approach_speed)
+
+
 @register
 class Lift(Phase):
     """Off the part for a re-tare: the ball centre rises ``approach_offset`` along the
@@ -373,10 +384,7 @@ class Lift(Phase):
 
     def run(self, ctl: Host, s: TickData) -> Motion:
         cfg, tick, st = ctl.cfg, s.tick, ctl.st
-        assert st.retract_from is not None
-        target = st.retract_from + st.touch_normal * cfg.approach_offset
-        e = target - s.x_ee
-        v_des = capped(cfg.k_ee * e, cfg.approach_speed)
+        e, v_des = move_off(ctl, s, st.touch_normal, cfg.approach_offset)
         if norm3(e) < cfg.approach_tolerance:
             st.hold_q = s.q.copy()
             st.seek_from = s.x_ee.copy()
@@ -404,10 +412,7 @@ class Retract(Away):
 
     def run(self, ctl: Host, s: TickData) -> Motion:
         cfg, tick, st = ctl.cfg, s.tick, ctl.st
-        assert st.retract_from is not None
-        target = st.retract_from + st.retract_normal * cfg.retract_distance
-        e = target - s.x_ee
-        v_des = capped(cfg.k_ee * e, cfg.approach_speed)
+        e, v_des = move_off(ctl, s, st.retract_normal, cfg.retract_distance)
         if norm3(e) < RETRACT_TOLERANCE:
             ctl.enter("failed" if st.fault else "done", tick)
         elif ctl.elapsed(tick) > cfg.retract_time_max:
