@@ -401,7 +401,8 @@ def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes
     lift the true force is off by it; each lift tares the sensor in the air again and the
     trace resumes at the path point it left: the force back on its set-point, the estimated
     normal as before (the estimator keeps what it learnt of the part), the trace's clock
-    held (its duration as planned), no contact lost, the path covered."""
+    held (its duration as planned, each resume's ramp from rest besides), no first-contact
+    spike at a touch-down, no contact lost, the path covered."""
     from common.runfolder import Samples, compute_metrics, samples_columns
     from forcetrace.inprocess import RunResult, run_failure
     from services.estimator.core import EstimatorCore
@@ -439,7 +440,10 @@ def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes
     c = samples_columns(samples)
     m = compute_metrics(c, path, sc.run.dt)
     assert m["retares"] == 3
-    assert m["trace_time_s"] == pytest.approx(m["planned_trace_time_s"], rel=0.01)
+    # the clock held over each lift, then back to speed from rest at path.accel: each
+    # resume lags v / (2 a) behind the plan (measured 8.376 s against 8.150 + 3 x 0.075)
+    ramp_lag = sc.path.speed / (2.0 * sc.path.accel)
+    assert m["trace_time_s"] == pytest.approx(m["planned_trace_time_s"] + 3 * ramp_lag, rel=0.01)
     assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.99
     trace = c["phase"] == "trace"
     rows = np.flatnonzero(trace)
@@ -458,10 +462,20 @@ def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes
     assert abs(float(np.mean(f_err[late])) - 0.2) < 0.02
     for seg in segments[1:]:
         assert abs(float(np.mean(f_err[seg]))) < 0.02
+        # measured: 0.03-0.04 N at most in the first half second (0.08-0.11 N when the
+        # trace's speed came back at once; the touch-down pressed from 10 mm up at 2x f_des
+        # when the contact test's filters still held the trace's force)
+        assert float(np.max(np.abs(f_err[seg[: int(0.5 / sc.run.control_dt)]]))) < 0.1
         # measured: the normal within 0.03-0.16 deg in the first half second after touching
         # down
         head = seg[: int(0.5 / sc.run.control_dt)]
         assert max(n_err[k] for k in head) < 0.5
+    # each touch-down presses like the first (measured: +0.33 N over f_des at most, each)
+    press = np.flatnonzero(c["phase"] == "press")
+    presses = np.split(press, np.flatnonzero(np.diff(press) > 1) + 1)
+    assert len(presses) == 4
+    peaks = [float(np.max(f_err[p])) for p in presses]
+    assert max(peaks[1:]) < 1.5 * peaks[0] + 0.05, peaks
     # the local filter kept the part's height, slope, curvature, mu and give over each lift
     # and zeroed the sensor's drift at the re-tare
     assert len(kept) == 3

@@ -147,6 +147,7 @@ class ControllerCore:
         self.law = HybridLaw(cfg, self.dt_c, self.f_des, feedback_speed_max)
         self.solver = Solver(cfg, self.kin, self.radius)
         self.reference = TraceReference(cfg, self.dt, self.dt_c)
+        self.reference.accel = scenario.path.accel
         self.predict = NormalPredictor(
             cfg.predict_estimate, max(PREDICT_MAX_TICKS, self.step_ticks)
         )

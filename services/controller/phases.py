@@ -388,6 +388,10 @@ class Lift(Phase):
         if norm3(e) < cfg.approach_tolerance:
             st.hold_q = s.q.copy()
             st.seek_from = s.x_ee.copy()
+            # the contact test's filters start again in the air (they held the trace's
+            # force: the seek took that for a touch and pressed from 10 mm up, 2x f_des)
+            ctl.f_contact.reset()
+            ctl.f_settle.reset()
             ctl.enter("tare" if cfg.tare else "seek", tick)
         elif ctl.elapsed(tick) > cfg.retract_time_max:
             ctl.fail(

@@ -28,6 +28,9 @@ class TraceReference:
         self._traj_time: float | None = None  # s into the trajectory of this tick's setpoint
         self._align_half_t = 0.0  # s, half the feed-forward's window
         self._n_nom_prev: np.ndarray | None = None
+        self.accel = 0.0  # m/s^2: the path's acceleration bound (a resume's ramp from rest)
+        self._ramp: tuple[int, int] | None = None  # (tick, ticks): a resume's clock ramp
+        self._clock_t: float | None = None  # s: the trace clock's last time (kept off the part)
 
     def follow(self, path: PathMsg) -> None:
         """Interpolate ``path`` (the controller then needs no per-tick setpoint messages)."""
@@ -51,14 +54,37 @@ class TraceReference:
         t = (tick - trace_tick) * self.dt
         if self.time_debt_ticks:
             t -= self.time_debt_ticks * self.dt
-        self._traj_time = t
-        return self.trajectory.setpoint_at(tick, t)
+        rate = 1.0
+        if self._ramp is not None:  # resuming from rest: k ticks in, the clock at k^2 / 2R
+            start, ramp = self._ramp
+            k = tick - start
+            if k < ramp:
+                t -= (k - 0.5 * k * k / ramp) * self.dt
+                rate = k / ramp
+            else:  # up to speed: the ramp's lag stays on the clock
+                self.time_debt_ticks += 0.5 * ramp
+                t -= 0.5 * ramp * self.dt
+                self._ramp = None
+        self._traj_time = self._clock_t = t
+        sp = self.trajectory.setpoint_at(tick, t)
+        if rate != 1.0:
+            sp = Setpoint.unchecked(
+                tick=sp.tick, stamp=sp.stamp, wall_ns=sp.wall_ns, x_des=sp.x_des,
+                v_des=sp.v_des * rate, n_nom=sp.n_nom, s=sp.s, length=sp.length, done=sp.done,
+            )  # fmt: skip
+        return sp
 
     def resume(self, tick: int, away_ticks: int) -> None:
         """The trace goes on at ``tick`` after ``away_ticks`` off the part (a lift for a
-        re-tare): its clock was held all that time."""
+        re-tare): its clock was held all that time, and it starts again from rest, its rate
+        rising to the path's over the planned speed there / ``accel`` (as the trace's start
+        is planned from rest: a step to the path's speed drags the contact behind it)."""
         self.time_debt_ticks += away_ticks
         self.last_tick = tick
+        if self.trajectory is not None and self._clock_t is not None:
+            v = self.trajectory.profile.at(self._clock_t)[1]
+            ramp = int(round(v / self.accel / self.dt)) if self.accel > 0 else 0
+            self._ramp = (tick, ramp) if ramp > 0 else None
 
     def update_feedforward(self, sp: Setpoint | None) -> None:
         """omega_ff = n x dn/dt of the nominal normal along the path (zero out of the trace).
