@@ -146,8 +146,7 @@ class ControllerCore:
         feedback_speed_max = max(0.5 * scenario.path.speed, 0.002)  # m/s
         self.law = HybridLaw(cfg, self.dt_c, self.f_des, feedback_speed_max)
         self.solver = Solver(cfg, self.kin, self.radius)
-        self.reference = TraceReference(cfg, self.dt, self.dt_c)
-        self.reference.accel = scenario.path.accel
+        self.reference = TraceReference(cfg, self.dt, self.dt_c, scenario.path.accel)
         self.predict = NormalPredictor(
             cfg.predict_estimate, max(PREDICT_MAX_TICKS, self.step_ticks)
         )

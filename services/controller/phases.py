@@ -297,7 +297,7 @@ class Press(ContactPhase):
             if ctl.st.trace_tick < 0:
                 ctl.st.trace_tick = tick
             else:  # back from a re-tare: the trace's clock resumes where the lift left it
-                ctl.reference.resume(tick, tick - ctl.st.lift_tick)
+                ctl.reference.resume(tick, ctl.st.trace_tick, tick - ctl.st.lift_tick)
         if ctl.phase == "press" and ctl.elapsed(tick) > cfg.press_time_max:
             ctl.fail(
                 tick, f"press: the normal force did not settle within "
@@ -377,10 +377,7 @@ class Lift(Phase):
     point and the trace resumes."""
 
     name = "lift"
-    in_contact = True  # it starts in contact: a fault retracts
-
-    def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
-        return ctl.st.touch_normal
+    in_contact = True  # it starts in contact: a fault retracts (its normal: Phase's)
 
     def run(self, ctl: Host, s: TickData) -> Motion:
         cfg, tick, st = ctl.cfg, s.tick, ctl.st

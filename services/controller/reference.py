@@ -14,9 +14,12 @@ from common.trajectory import Trajectory
 class TraceReference:
     """``trajectory``: the planner's timed path (None: setpoints are given per tick)."""
 
-    def __init__(self, cfg: ControllerConfig, dt: float, dt_c: float | None = None) -> None:
+    def __init__(
+        self, cfg: ControllerConfig, dt: float, dt_c: float | None = None, accel: float = 0.0
+    ) -> None:
         """``dt`` [s]: the servo tick (the trajectory's clock); ``dt_c`` [s]: the control
-        period (what the feed-forward steps by; default ``dt``)."""
+        period (what the feed-forward steps by; default ``dt``); ``accel`` [m/s^2]: the
+        path's acceleration bound, a resume's ramp from rest (0: none)."""
         self.cfg = cfg
         self.dt = dt
         self.dt_c = dt if dt_c is None else dt_c
@@ -28,9 +31,8 @@ class TraceReference:
         self._traj_time: float | None = None  # s into the trajectory of this tick's setpoint
         self._align_half_t = 0.0  # s, half the feed-forward's window
         self._n_nom_prev: np.ndarray | None = None
-        self.accel = 0.0  # m/s^2: the path's acceleration bound (a resume's ramp from rest)
+        self.accel = accel
         self._ramp: tuple[int, int] | None = None  # (tick, ticks): a resume's clock ramp
-        self._clock_t: float | None = None  # s: the trace clock's last time (kept off the part)
 
     def follow(self, path: PathMsg) -> None:
         """Interpolate ``path`` (the controller then needs no per-tick setpoint messages)."""
@@ -65,7 +67,7 @@ class TraceReference:
                 self.time_debt_ticks += 0.5 * ramp
                 t -= 0.5 * ramp * self.dt
                 self._ramp = None
-        self._traj_time = self._clock_t = t
+        self._traj_time = t
         sp = self.trajectory.setpoint_at(tick, t)
         if rate != 1.0:
             sp = Setpoint.unchecked(
@@ -74,15 +76,17 @@ class TraceReference:
             )  # fmt: skip
         return sp
 
-    def resume(self, tick: int, away_ticks: int) -> None:
-        """The trace goes on at ``tick`` after ``away_ticks`` off the part (a lift for a
-        re-tare): its clock was held all that time, and it starts again from rest, its rate
-        rising to the path's over the planned speed there / ``accel`` (as the trace's start
-        is planned from rest: a step to the path's speed drags the contact behind it)."""
+    def resume(self, tick: int, trace_tick: int, away_ticks: int) -> None:
+        """The trace (begun at ``trace_tick``) goes on at ``tick`` after ``away_ticks`` off
+        the part (a lift for a re-tare): its clock was held all that time, and it starts
+        again from rest, its rate rising to the path's over the planned speed there /
+        ``accel`` (as the trace's start is planned from rest: a step to the path's speed
+        drags the contact behind it)."""
         self.time_debt_ticks += away_ticks
         self.last_tick = tick
-        if self.trajectory is not None and self._clock_t is not None:
-            v = self.trajectory.profile.at(self._clock_t)[1]
+        if self.trajectory is not None:
+            t = (tick - trace_tick - self.time_debt_ticks) * self.dt  # where the lift left it
+            v = self.trajectory.profile.at(t)[1]
             ramp = int(round(v / self.accel / self.dt)) if self.accel > 0 else 0
             self._ramp = (tick, ramp) if ramp > 0 else None
 

@@ -112,12 +112,16 @@ class LocalDeviation(NormalMethod):
         self.P: np.ndarray | None = None  # NX x NX
         self.B: np.ndarray | None = None
         self.m: np.ndarray | None = None
+        self._g_out: np.ndarray | None = None  # the slope passed on (world, low-passed)
+        self._restart_track()
+
+    def _restart_track(self) -> None:
+        """The contact's track from the next sample on: no travel, slip or sample before."""
         self._ball_prev: np.ndarray | None = None
         self._delta = np.zeros(2)  # m: tangent travel since the last filter step
         self._slip = np.zeros(2)  # m: the contact's recent slip (tangent basis), decaying
         self._rot_prev: np.ndarray | None = None
         self._slid = 0.0  # m: slid since the contact last started to slip
-        self._g_out: np.ndarray | None = None  # the slope passed on (world, low-passed)
         self._wrench_prev: np.ndarray | None = None
         self._f_new_prev: np.ndarray | None = None
         self._tick_new_prev = -1
@@ -127,15 +131,7 @@ class LocalDeviation(NormalMethod):
         """Off the part for a re-tare: the part's height, slope, curvature, mu and give are
         kept; the track restarts where the ball touches down again; the drift is zero at
         the new tare (exactly known), and walks from the first sample after it."""
-        self._ball_prev = None
-        self._rot_prev = None
-        self._delta = np.zeros(2)
-        self._slip = np.zeros(2)
-        self._slid = 0.0
-        self._wrench_prev = None
-        self._f_new_prev = None
-        self._tick_new_prev = -1
-        self._tick_filter = -1
+        self._restart_track()
         self.x[8:10] = 0.0
         if self.P is not None:
             self.P[8:10, :] = 0.0
