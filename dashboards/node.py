@@ -14,17 +14,21 @@ import argparse
 import logging
 import math
 import os
+import re
 import subprocess
 import sys
+import threading
 import time
 import urllib.parse
+from collections import deque
 from pathlib import Path
+from typing import Any
 
 import rerun as rr
 import zenoh
 
 from common.config import load_scenario
-from common.errors import ForcetraceError, MessageError
+from common.errors import ForcetraceError, MessageError, ServiceError
 from common.keys import Keys, default_namespace
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
 from common.node import (
@@ -44,6 +48,9 @@ log = logging.getLogger(__name__)
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 IDLE_FLUSH_S = 0.3  # s without telemetry after which the buffered rows are sent
+SERVER_START_S = 20.0  # s the web viewer's server may take to say it listens (a loaded machine)
+# its line saying so: "Listening for gRPC connections on ... rerun+http://HOST:PORT/relay"
+SERVER_LISTENING = re.compile(r"Listening for gRPC connections.*?rerun\+https?://[^/\s`]+/(\w+)")
 TYPES = {
     "state": RobotState,
     "truth": GroundTruth,
@@ -62,7 +69,7 @@ class DashboardNode(NodeBase):
         if args.save:
             sinks.append(rr.FileSink(args.save))
         url = None
-        self.server: subprocess.Popen[bytes] | None = None
+        self.server: subprocess.Popen[str] | None = None
         if args.serve:
             url = self._serve_web(args)
         if args.spawn:
@@ -134,15 +141,49 @@ class DashboardNode(NodeBase):
                "--web-viewer-port", str(web_port), "--server-memory-limit", "512MiB"]  # fmt: skip
         env = dict(os.environ, RERUN_ANALYTICS="0")
         self.server = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            preexec_fn=die_with_parent, env=env,
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            preexec_fn=die_with_parent, env=env, text=True, errors="replace",
         )  # fmt: skip
         self.track(self._stop_server)
+        endpoint = self._server_endpoint()
         host = "127.0.0.1" if args.bind in ("127.0.0.1", "0.0.0.0", "::") else args.bind
-        self.grpc_url = f"rerun+http://{host}:{grpc_port}/proxy"
+        self.grpc_url = f"rerun+http://{host}:{grpc_port}/{endpoint}"
         log.info("web viewer: http://%s:%s/?url=%s", host, web_port,
                  urllib.parse.quote(self.grpc_url, safe=""))  # fmt: skip
         return self.grpc_url
+
+    def _server_endpoint(self) -> str:
+        """Wait until the viewer's server says it listens for gRPC (a viewer opened before
+        fails to fetch and does not retry), and return the endpoint it names (``relay``
+        in Rerun 0.47, ``proxy`` before). Its output is drained for good by a thread (the
+        last lines kept for an error); a server that exits first is a ServiceError."""
+        assert self.server is not None and self.server.stdout is not None
+        found: list[str] = []
+        ready = threading.Event()
+        self._server_tail: deque[str] = deque(maxlen=20)
+
+        def drain(stream: Any) -> None:
+            for line in stream:
+                self._server_tail.append(line.rstrip())
+                m = SERVER_LISTENING.search(line)
+                if m and not ready.is_set():
+                    found.append(m.group(1))
+                    ready.set()
+            ready.set()  # the server's output ended: it exited
+
+        threading.Thread(target=drain, args=(self.server.stdout,), daemon=True).start()
+        ready.wait(SERVER_START_S)
+        if found:
+            return found[0]
+        if self.server.poll() is not None:
+            raise ServiceError(
+                f"dashboard: the web viewer's server ({self.server.args[0]}) exited "
+                f"{self.server.returncode}: {' | '.join(self._server_tail)}",
+                kind="viewer",
+            )
+        log.warning("the web viewer's server did not say it listens within %.0f s; "
+                    "assuming its gRPC endpoint is /proxy", SERVER_START_S)  # fmt: skip
+        return "proxy"
 
     def _stop_server(self) -> None:
         if self.server is not None and self.server.poll() is None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -16,7 +17,6 @@ import sys
 import time
 import uuid
 from pathlib import Path
-from urllib.parse import quote
 
 import numpy as np
 import pytest
@@ -132,24 +132,30 @@ def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Pat
          "--set", "mode=realtime", "--set", "path.speed=0.005"],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
+    dash_log = tmp_path / "dashboard.log"
     dash = subprocess.Popen(
         [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "dome_real",
          "--serve", "--grpc-port", str(gport), "--web-port", str(wport),
-         "--connect", f"tcp/127.0.0.1:{zport}", "--log-level", "WARNING", "--auth", auth],
-        cwd=ROOT, env=env,
+         "--connect", f"tcp/127.0.0.1:{zport}", "--log-level", "INFO", "--auth", auth],
+        cwd=ROOT, env=env, stderr=dash_log.open("w"),
     )  # fmt: skip
     shot = tmp_path / "viewer.png"
     try:
-        time.sleep(6.0)  # the run is under way and the viewer is served
+        t0 = time.monotonic()
+        url = ""  # the one the dashboard prints, as a user opens it
+        while not url and time.monotonic() - t0 < 60 and dash.poll() is None:
+            time.sleep(0.2)
+            found = re.search(r"web viewer: (http://\S+)", dash_log.read_text())
+            url = found.group(1) if found else ""
+        assert url, dash_log.read_text()[-3000:]
+        assert url.startswith(f"http://127.0.0.1:{wport}/?url="), url
+        time.sleep(max(6.0 - (time.monotonic() - t0), 0.0))  # the run is under way
         # the viewer and its proxy listen on loopback only
         for port in (gport, wport):
             addrs = listening_addresses(port)
             assert addrs and addrs <= {"0100007F", "00000000000000000000000001000000"}, (
                 port, addrs,
             )  # fmt: skip
-        url = f"http://127.0.0.1:{wport}/?url=" + quote(
-            f"rerun+http://127.0.0.1:{gport}/proxy", safe=""
-        )
         # the software-rendered viewer replays what it missed before it follows the run:
         # shots every 8 s from 15 s on, and the first live one is the view the user sees;
         # the browser stops at the first live shot of the trace itself (the contact force)

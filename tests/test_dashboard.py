@@ -194,3 +194,27 @@ def test_a_stopped_or_killed_dashboard_leaves_no_viewer_server(tmp_path: Path, h
     while time.monotonic() < deadline and _viewer_servers(grpc_port):
         time.sleep(0.1)
     assert _viewer_servers(grpc_port) == [], "the viewer's server outlived the dashboard"
+
+
+def test_the_viewer_url_names_the_endpoint_its_server_announces_a_dead_server_is_named() -> None:
+    """The dashboard waits for the web viewer's server to say it listens (a page opened
+    before fails to fetch and never retries) and takes the gRPC endpoint from that line
+    (Rerun 0.47: /relay, before: /proxy); a server that exits first fails with its output."""
+    import types
+
+    from common.errors import ServiceError
+    from dashboards.node import DashboardNode
+
+    def serving(script: str) -> types.SimpleNamespace:
+        return types.SimpleNamespace(server=subprocess.Popen(
+            ["sh", "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        ))  # fmt: skip
+
+    line = ("INFO re_relay_server: Listening for gRPC connections on 127.0.0.1:4. Connect "
+            "by running `rerun --connect rerun+http://127.0.0.1:4/relay`")  # fmt: skip
+    node = serving(f"echo 'Telemetry initialized'; echo '{line}'; sleep 5")
+    assert DashboardNode._server_endpoint(node) == "relay"  # type: ignore[arg-type]
+    node.server.kill()
+    dead = serving("echo 'Error: address already in use'; exit 3")
+    with pytest.raises(ServiceError, match="exited 3: Error: address already in use"):
+        DashboardNode._server_endpoint(dead)  # type: ignore[arg-type]
