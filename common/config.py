@@ -809,6 +809,20 @@ class EstimatorConfig:
         lo=1e-5,
         hi=100.0,
     )
+    torque: bool = setting(
+        True,
+        "",
+        "the contact force across the probe from the torque reading too (its moment over "
+        "the lever to the contact point), fused with the force channels' by their measured "
+        "noises (services/estimator/torque.py)",
+    )
+    torque_noise: float = setting(
+        0.01,
+        "N m",
+        "the sensor's torque noise per sample until measured from the samples (torque)",
+        lo=1e-7,
+        hi=10.0,
+    )
     window: int = setting(
         500, "samples", "number of past mu_k in the moving average (eq. 32)", lo=1, hi=100000
     )

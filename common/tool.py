@@ -62,6 +62,35 @@ class ToolModel:
             f = f + self.mass * com_acc_w
         return f
 
+    def surface_moment_w(
+        self, wrench_w: np.ndarray, R_ws: np.ndarray, offset_s: np.ndarray | None = None,
+        com_acc_w: np.ndarray | None = None,
+    ) -> np.ndarray:  # fmt: skip
+        """Moment of the surface's force about the sensor's origin [N m, world] from a
+        reading: the torque less the tared offset and the moment of the tool's weight (and
+        of its inertial force, ``com_acc_w``), as :meth:`surface_force_w` does for the force
+        (m a = f + m g - load, and about the origin c x m a = p x f + c x m g - tau)."""
+        c_w = R_ws @ self.com_s  # the sensor's origin -> the tool's centre of mass
+        g = GRAVITY_W if com_acc_w is None else GRAVITY_W - com_acc_w
+        tau = wrench_w[3:] - cross3(c_w, self.mass * g)
+        if offset_s is not None:
+            tau = tau - R_ws @ offset_s[3:]
+        return tau
+
+    @staticmethod
+    def force_across_lever(moment_w: np.ndarray, lever_w: np.ndarray) -> np.ndarray:
+        """The part of a force across ``lever_w`` [N, world] from its moment ``moment_w`` about
+        the lever's start (``lever_w``: to where the force acts): with m = p x f,
+        m x p = |p|^2 f - (p . f) p."""
+        return cross3(moment_w, lever_w) / float(np.dot(lever_w, lever_w))
+
+    def contact_lever_w(
+        self, R_ws: np.ndarray, length: float, deflection: float, normal_w: np.ndarray
+    ) -> np.ndarray:
+        """The sensor's origin -> the contact point [m, world]: along the probe axis to the
+        ball centre (``length`` less the tip's spring ``deflection``), then ``-r n``."""
+        return R_ws[:, 2] * (length - deflection) + self.lever(normal_w, self.radius)
+
     def com_w(self, tip_pos_w: np.ndarray, R_ws: np.ndarray, length: float) -> np.ndarray:
         """The tool's centre of mass [m, world] from the state's tip pose (the tip sits
         ``length`` along the sensor's z)."""

@@ -16,8 +16,27 @@ PROBE = ProbeConfig()
 TOOL = PROBE.mass + PROBE.ball_mass
 
 
-def state_with_force(tick: int, f_surface: np.ndarray) -> RobotState:
-    wrench_w = np.concatenate([f_surface + TOOL * GRAVITY_W, np.zeros(3)])
+def state_with_force(
+    tick: int, f_surface: np.ndarray, n: np.ndarray | None = None,
+    force_noise: np.ndarray | None = None, torque_noise: np.ndarray | None = None,
+) -> RobotState:  # fmt: skip
+    """The reading of a probe pointing up the world's z (sensor at -length z, tip at the
+    origin) pushed by ``f_surface`` [N] at the contact point below the ball along the
+    outward normal ``n`` (default: the force's direction): the force and its moment about
+    the sensor, with the tool's weight, and each channel's noise if given."""
+    f_surface = np.asarray(f_surface, float)
+    n = f_surface / np.linalg.norm(f_surface) if n is None else np.asarray(n, float)
+    z = np.array([0.0, 0.0, 1.0])
+    deflection = -float(f_surface @ z) / PROBE.stiffness
+    lever = z * (PROBE.length - deflection) - PROBE.radius * n
+    com = z * (PROBE.mass * PROBE.length / 2 + PROBE.ball_mass * PROBE.length) / TOOL
+    moment = np.cross(lever, f_surface) + np.cross(com, TOOL * GRAVITY_W)
+    if torque_noise is not None:
+        moment = moment + torque_noise
+    force = f_surface + TOOL * GRAVITY_W
+    if force_noise is not None:
+        force = force + force_noise
+    wrench_w = np.concatenate([force, moment])
     z7 = np.zeros(7)
     return RobotState.single(tick=tick, stamp=tick * 1e-3, wall_ns=0, q=z7, dq=z7, dq_applied=z7,
                       wrench_s=wrench_w.copy(), wrench_w=wrench_w, tip_pos_w=np.zeros(3),
@@ -50,9 +69,11 @@ def run(
     est = None
     errors = []
     for k in range(ticks):
-        f = 2.0 * n_true - mu * 2.0 * t + rng.standard_normal(3) * noise
+        f = 2.0 * n_true - mu * 2.0 * t
+        f_noise = rng.standard_normal(3) * noise
+        state = state_with_force(k, f, n_true, force_noise=f_noise)
         phase = "press" if k < 10 else "trace"  # as in a run: pressed first, then tracing
-        est = core.update(state_with_force(k, f), status(k - 1, v, phase, n_ref=n_nom))
+        est = core.update(state, status(k - 1, v, phase, n_ref=n_nom))
         if k >= ticks // 2:
             errors.append(angle_between_deg(est.n_hat, n_true))
     core.error_rms_deg = float(np.sqrt(np.mean(np.square(errors))))
@@ -121,7 +142,9 @@ def test_tangent_method_needs_no_mu() -> None:
 
 def test_raw_method_is_biased_by_the_friction_angle() -> None:
     n_true = np.array([0.0, 0.0, 1.0])
-    _, est = run(EstimatorConfig(method="raw"), n_true, 0.3, 1500, noise=0.0)
+    # the force channels alone: the torque's lateral force needs the contact point, which
+    # a normal 17 deg off places 1.5 mm astray (0.4 deg more or less of the bias)
+    _, est = run(EstimatorConfig(method="raw", torque=False), n_true, 0.3, 1500, noise=0.0)
     assert angle_between_deg(est.n_hat, n_true) == pytest.approx(
         np.degrees(np.arctan(0.3)), abs=0.2
     )
@@ -187,3 +210,36 @@ def test_every_configured_method_is_a_registered_class() -> None:
         if name not in ("fit", "local"):  # these need the nominal part
             core = EstimatorCore(EstimatorConfig(method=name), PROBE, 1e-3)
             assert type(core.method) is cls
+
+
+@pytest.mark.parametrize("torque", [False, True])
+def test_the_torque_reads_the_force_across_the_probe_past_a_drift_of_the_force_channels(
+    torque: bool,
+) -> None:
+    """Sliding with Coulomb friction while the force channels drifted 0.06 N across the slip
+    since the tare (noise 0.1 N; the torque channels 5 mN m, no drift): the force alone
+    tilts the normal by atan(0.06 / 2 N) = 1.7 deg; the torque's share of the lateral force,
+    weighed by the two measured noises ((0.1)^2 against (0.005 N m / 0.105 m)^2: 0.8),
+    takes most of it away."""
+    rng = np.random.default_rng(3)
+    n_true = np.array([0.0, 0.0, 1.0])
+    u = np.array([1.0, 0.0, 0.0])  # the slip
+    drift = np.array([0.0, 0.06, 0.0])  # N, across the slip
+    core = EstimatorCore(EstimatorConfig(method="friction", torque=torque), PROBE, 1e-3)
+    errors = []
+    for k in range(3000):
+        f = 2.0 * n_true - 0.3 * 2.0 * u
+        state = state_with_force(
+            k, f, n_true, force_noise=drift + rng.standard_normal(3) * 0.1,
+            torque_noise=rng.standard_normal(3) * 0.005,
+        )  # fmt: skip
+        est = core.update(state, status(k - 1, 0.015 * u, "press" if k < 10 else "trace"))
+        if k >= 1500:
+            errors.append(angle_between_deg(est.n_hat, n_true))
+    err = float(np.mean(errors))
+    if torque:
+        assert core.lateral is not None
+        assert core.lateral.weight == pytest.approx(0.8, abs=0.08)  # measured: 0.77
+        assert err < 0.8  # measured: 0.48 deg
+    else:
+        assert err == pytest.approx(np.degrees(np.arctan(0.03)), abs=0.3)  # measured: 1.7

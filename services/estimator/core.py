@@ -48,6 +48,7 @@ from common.tool import ComAcceleration, ToolModel
 from services.estimator import local as _local  # noqa: F401 (registers "local")
 from services.estimator.methods import NormalMethod, Tick, make_method
 from services.estimator.state import EstimatorState, Sample
+from services.estimator.torque import LateralForce
 
 
 class EstimatorCore:
@@ -65,6 +66,12 @@ class EstimatorCore:
         self.state = EstimatorState(cfg, dt, probe.radius, probe.stiffness)
         if path_speed is not None and cfg.v_eps_share > 0.0:
             self.state.v_eps = min(cfg.v_eps, cfg.v_eps_share * path_speed)
+        self.lateral = (
+            LateralForce(self.tool, probe.length, probe.stiffness, dt, cfg.force_noise,
+                         cfg.torque_noise)
+            if cfg.torque
+            else None
+        )  # fmt: skip
         self.method: NormalMethod = make_method(self.state, workpiece)
         # only Algorithm 1 (and the methods built on it) needs mu first
         self.state.warmup = int(round(cfg.warmup / dt)) if self.method.needs_mu else 0
@@ -112,6 +119,11 @@ class EstimatorCore:
                 else None
             )
             f_s = self.tool.surface_force_w(sample.wrench_w, sample.tip_rot_w, offset, acc)
+            if self.lateral is not None:
+                f_s = self.lateral(
+                    sample.tick, sample.wrench_s, sample.wrench_w, sample.tip_rot_w, f_s,
+                    offset, acc, self.state.n_hat,
+                )  # fmt: skip
             loaded = float(norm3(f_s)) > cfg.f_min
             t = Tick(sample, status, phase, f_s, v_hat, speed, moving, in_trace, loaded)
             f_n_vec = self.method.normal_force(t)

@@ -32,9 +32,12 @@ noise it has:
   the lag their noise allows.
 
 The force noise is measured, not assumed: the spread of successive new sensor samples
-(``force_noise`` until the first ones). A sample the sensor holds (it runs slower than the
-servo) is one measurement, not several. The tangent basis ``B`` is carried along the
-nominal normal as it turns (the minimal rotation), so the slope keeps its meaning.
+(``force_noise`` until the first ones), along the nominal normal (the height's share) and
+in the tangent plane (the tilt's) apart, since the force across the probe is also read from
+the torque (services/estimator/torque.py) and is the quieter part. A sample the sensor
+holds (it runs slower than the servo) is one measurement, not several. The tangent basis
+``B`` is carried along the nominal normal as it turns (the minimal rotation), so the slope
+keeps its meaning.
 """
 
 from __future__ import annotations
@@ -51,10 +54,10 @@ from common.surfaces import Surface
 from common.tool import tip_deflection
 from services.estimator.methods import NominalPart, NormalMethod, Tick, register, split_slip
 from services.estimator.state import EstimatorState, resuming
+from services.estimator.torque import NoiseMeter
 
 E_PRIOR_M = 0.005  # m: the first height, before any is measured (a fixture's error)
 MU_PRIOR = 0.3  # the friction coefficient's prior spread about the nominal part's
-NOISE_TAU_S = 1.0  # s: memory of the force-noise estimate
 GATE_CHI2 = 25.0  # a force tilt this unlikely (2 dof) is an impact or an edge: dropped
 KINEMATIC_SIGMA_M = 2e-6  # m: the joint angles' own share of the height's noise
 C_PRIOR = 1e-3  # m/N: the part's own give under load (beyond the tip's spring), a priori
@@ -98,7 +101,9 @@ class LocalDeviation(NormalMethod):
             [0.0] + [cfg.local_tilt_walk**2] * 2 + [cfg.local_curvature_walk**2] * 2
             + [cfg.local_mu_walk**2, 0.0, cfg.local_sink_walk**2, 0.0, 0.0]
         )  # fmt: skip  # per metre travelled (the drift walks in time: _drift)
-        self._noise_var = cfg.force_noise**2  # N^2 per axis, refined by measurement
+        # N^2 per axis, refined by measurement: along the nominal normal, in its tangent plane
+        self._noise_along = NoiseMeter(cfg.force_noise**2, st.dt, 1)
+        self._noise_across = NoiseMeter(cfg.force_noise**2, st.dt, 2)
         self._drift_var_rate = cfg.local_force_drift**2  # N^2/s: the drift's walk
         self._slip_keep = math.exp(-st.dt / SLIP_TAU_S)
         tau = cfg.local_output_tau
@@ -123,8 +128,8 @@ class LocalDeviation(NormalMethod):
         self._rot_prev: np.ndarray | None = None
         self._slid = 0.0  # m: slid since the contact last started to slip
         self._wrench_prev: np.ndarray | None = None
-        self._f_new_prev: np.ndarray | None = None
-        self._tick_new_prev = -1
+        self._noise_along.restart()
+        self._noise_across.restart()
         self._tick_filter = -1  # the servo tick of the filter's last step (the drift's clock)
 
     def away(self) -> None:
@@ -142,9 +147,10 @@ class LocalDeviation(NormalMethod):
         return min(max(float(self.x[5]), 0.0), self.cfg.mu_max)
 
     @property
-    def force_noise(self) -> float:
-        """The measured force noise [N per axis] of one sensor sample."""
-        return math.sqrt(self._noise_var)
+    def force_noise(self) -> tuple[float, float]:
+        """The measured force noise [N per axis] of one sensor sample: along the nominal
+        normal, across it."""
+        return self._noise_along.sigma, self._noise_across.sigma
 
     def normal_force(self, t: Tick) -> np.ndarray:
         """Algorithm 1's friction-compensated force with the filter's mu (what the state
@@ -198,21 +204,6 @@ class LocalDeviation(NormalMethod):
         self.P = IKH @ P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric, positive
         return True
 
-    def _measure_noise(self, t: Tick) -> None:
-        """The spread of successive new samples: var(f_k - f_(k-1)) = 2 sigma^2 per axis
-        (the true force moves little between two samples); outliers (an impact) skipped."""
-        f = t.f_s
-        tick = t.state.tick
-        prev = self._f_new_prev
-        if prev is not None and tick - self._tick_new_prev <= 20:
-            d2 = float(np.dot(f - prev, f - prev)) / 6.0
-            if d2 < 25.0 * self._noise_var:
-                spacing = (tick - self._tick_new_prev) * self.st.dt
-                a = min(spacing / NOISE_TAU_S, 1.0)
-                self._noise_var += a * (d2 - self._noise_var)
-        self._f_new_prev = f.copy()
-        self._tick_new_prev = tick
-
     def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
         st, cfg = self.st, self.cfg
         state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
@@ -253,8 +244,9 @@ class LocalDeviation(NormalMethod):
         self._wrench_prev = state.wrench_s
         valid = False
         if new and t.loaded and phase in ("press", "trace"):
-            self._measure_noise(t)
-            sigma_f = self.force_noise
+            self._noise_along.add(np.array([float(np.dot(f_s, m))]), state.tick)
+            self._noise_across.add(B.T @ f_s, state.tick)
+            sigma_along, sigma_f = self.force_noise
             z_h = float(np.dot(ball - q, m)) - st.radius
             if self.P is None:  # the first contact: the CAD as the prior, the height measured
                 self.x = np.array([z_h, 0.0, 0.0, 0.0, 0.0, self.mu_prior, 0.0, 0.0, 0.0, 0.0])
@@ -271,7 +263,7 @@ class LocalDeviation(NormalMethod):
             self._predict()
             f_m = float(np.dot(f_s, m))
             give = 1.0 / st.stiffness + max(float(self.x[6]), 0.0)
-            sigma_h = max(math.hypot(sigma_f * give, KINEMATIC_SIGMA_M), cfg.local_height_sigma)
+            sigma_h = max(math.hypot(sigma_along * give, KINEMATIC_SIGMA_M), cfg.local_height_sigma)
             H_h = np.zeros((1, NX))
             H_h[0, 0] = 1.0
             H_h[0, 6] = -f_m
