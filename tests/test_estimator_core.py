@@ -243,3 +243,51 @@ def test_the_torque_reads_the_force_across_the_probe_past_a_drift_of_the_force_c
         assert err < 0.8  # measured: 0.48 deg
     else:
         assert err == pytest.approx(np.degrees(np.arctan(0.03)), abs=0.3)  # measured: 1.7
+
+
+def test_on_the_simulated_arm_the_torque_keeps_the_normal_where_the_force_channels_drifted() -> (
+    None
+):
+    """Real MuJoCo and Panda, plate_line with a realistic sensor's noise (0.05 N, 2 mN m):
+    half a second into the trace the force channels' offset steps 0.1 N across the probe
+    (a drift, unknown to all; the torque channels unchanged). With the force channels
+    alone the normal leans by it (measured 2.1 deg over the trace's second half); with the
+    torque's share (its weight measured 0.86) 0.25 deg."""
+    from common.config import load_scenario
+    from services.controller.core import ControllerCore
+    from services.planner.core import PlannerCore
+    from services.robot_sim.core import SimCore
+
+    errors = {}
+    for torque in (False, True):
+        sets = ["sensor.noise=0.05", "sensor.torque_noise=0.002"]
+        sc = load_scenario("plate_line", [*sets, f"estimator.torque={str(torque).lower()}"])
+        planner = PlannerCore(sc)
+        sc = sc.resolved(planner.path.duration)
+        path = planner.path.to_msg()
+        sim, core = SimCore(sc), EstimatorCore.from_scenario(sc)
+        ctl = ControllerCore.from_path(sc, path)
+        status = est = None
+        stepped = False
+        late: list[float] = []
+        while sim.tick < round(sc.run.max_time / sc.run.dt):
+            state, truth = sim.state(), sim.truth()
+            cmd, new_status = ctl.update(state, est)
+            est = core.update(state, status)
+            status = new_status
+            if status.phase in ("done", "failed"):
+                break
+            if status.phase == "trace":
+                k = state.tick - ctl.trace_tick
+                if not stepped and k > 500:
+                    sim.sensor._bias = sim.sensor._bias + np.array([0.1, 0, 0, 0, 0, 0])
+                    stepped = True
+                if k > 4000 and truth.in_contact:
+                    late.append(angle_between_deg(truth.normal_w, est.n_hat))
+            sim.step_period(cmd.dq)
+        assert status.phase == "done" and stepped and len(late) > 500, status.fault
+        errors[torque] = float(np.mean(late))
+        if torque:
+            assert core.lateral is not None and 0.6 < core.lateral.weight < 0.95  # 0.86
+    assert errors[False] > 1.4  # measured 2.1 deg: the check sees the drift
+    assert errors[True] < 0.75  # measured 0.25 deg
