@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import select
 import shutil
 import subprocess
 import sys
@@ -70,6 +71,52 @@ def default_affinity(cpus: set[int] | None = None) -> str:
     parts = [f"controller:{ctl}", f"robot_sim:{sim if sim is not None else others}"]
     parts += [f"{s}:{others}" for s in ("estimator", "planner", "dashboard")]
     return ",".join(parts)
+
+
+# A real-time run keeps the controller's CPU from idling: a process that spins at
+# SCHED_IDLE (it runs only when nothing else on that CPU wants to) pinned there, what a robot
+# PC does with idle=poll or its C-states off. On this 2-vCPU VM an idle vCPU is halted and
+# each state then wakes the controller on a cold CPU: its update took 690-790 us at p50
+# against 480-490 us with the spinner, the state's hop 370-390 us against 230-260
+# (docs/results.md). FORCETRACE_WARM=0: none.
+WARM_CODE = """
+import os, sys
+os.sched_setaffinity(0, {int(sys.argv[1])})
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+print("idle", flush=True)
+while True:
+    pass
+"""
+
+
+def warm_cpu(affinity: str, service: str = "controller") -> int | None:
+    """The CPU ``affinity`` (``FORCETRACE_AFFINITY``'s form) pins ``service`` to alone, if
+    any: the one a real-time run keeps warm."""
+    for item in filter(None, affinity.split(",")):
+        name, _, cpus = item.partition(":")
+        if name == service and cpus.isdigit():
+            return int(cpus)
+    return None
+
+
+def start_warmer(cpu: int, timeout_s: float = 5.0) -> subprocess.Popen[bytes] | None:
+    """The idle spinner on ``cpu``, once it says it spins at SCHED_IDLE there; None where
+    that is not allowed (or the CPU is not there): it is ended, and nothing spins at a
+    priority that could take a service's time."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WARM_CODE, str(cpu)], stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, preexec_fn=die_with_parent,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+    line = proc.stdout.readline() if ready else b""
+    proc.stdout.close()
+    if line.strip() == b"idle":
+        return proc
+    proc.kill()
+    proc.wait()
+    log.info("no idle spinner on CPU %d: the controller's CPU may idle", cpu)
+    return None
 
 
 SERVICES = ("planner", "estimator", "controller", "robot_sim")
@@ -440,6 +487,19 @@ class Launcher:
                 p.kill()
                 p.wait()
 
+    warmer: subprocess.Popen[bytes] | None = None  # the idle spinner of a real-time run
+
+    def _start_warmer(self) -> None:
+        if (
+            self.scenario.mode != "realtime"
+            or "controller" not in self.local
+            or os.environ.get("FORCETRACE_WARM", "1") == "0"
+        ):
+            return
+        cpu = warm_cpu(os.environ.get("FORCETRACE_AFFINITY") or default_affinity())
+        if cpu is not None:
+            self.warmer = start_warmer(cpu)
+
     def request_stop(self) -> None:
         self._stop.set()
 
@@ -462,12 +522,16 @@ class Launcher:
                 self.optional.add("dashboard")
             for name in self.local:
                 self._spawn(name, scenario_file)
+            self._start_warmer()
             failure, interrupted = self._supervise(rec)
             t_end = time.monotonic()
             if failure is None and not interrupted:  # done: the services write their records
                 grace = DONE_GRACE_S
         finally:
             self._shutdown(session, grace)
+            if self.warmer is not None:
+                self.warmer.kill()
+                self.warmer.wait()
             for s in subs:
                 s.undeclare()
             session.close()

@@ -374,6 +374,28 @@ def test_a_killed_launcher_leaves_no_orphans(tmp_path: Path) -> None:
     assert _wait_gone(ns, 5.0) == []
 
 
+def test_a_real_time_run_keeps_the_controller_s_cpu_warm_at_idle_priority() -> None:
+    """The idle spinner: on the CPU the affinity gives the controller alone, at SCHED_IDLE
+    (it takes no time any service wants), ended with its parent's kill."""
+    from forcetrace.launcher import default_affinity, start_warmer, warm_cpu
+
+    assert warm_cpu("controller:1,robot_sim:0,estimator:0") == 1
+    assert warm_cpu("controller:0+1,robot_sim:0") is None  # not a CPU of its own
+    assert warm_cpu("") is None
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) >= 2:
+        assert warm_cpu(default_affinity()) == cpus[-1]
+    proc = start_warmer(cpus[-1])
+    assert proc is not None
+    try:
+        assert os.sched_getscheduler(proc.pid) == os.SCHED_IDLE
+        assert os.sched_getaffinity(proc.pid) == {cpus[-1]}
+    finally:
+        proc.kill()
+        proc.wait()
+    assert start_warmer(max(cpus) + 64) is None  # a CPU not there: it exits, nothing spins
+
+
 @pytest.mark.realtime
 def test_realtime_run_keeps_the_clock() -> None:
     out = run_scenario("plate_line", "mode=realtime", "path.end=[-0.03, 0.0]")
