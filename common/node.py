@@ -554,17 +554,29 @@ def tune_process(service: str, realtime: bool = False) -> None:
     pin_process(service)
 
 
-def pin_process(service: str) -> None:
-    """Pin this process to the CPUs ``FORCETRACE_AFFINITY`` (``service:cpu+cpu,...``) gives
-    ``service`` (the launcher sets a default: forcetrace.launcher.default_affinity)."""
-    spec = os.environ.get("FORCETRACE_AFFINITY", "")
+def affinity_cpus(spec: str, service: str) -> set[int] | None:
+    """The CPUs an affinity ``spec`` (``FORCETRACE_AFFINITY``'s ``service:cpu+cpu,...``)
+    gives ``service``, None if it names none; ValueError naming a bad item of it."""
     for item in filter(None, spec.split(",")):
         name, _, cpus = item.partition(":")
         if name == service and cpus:
             try:
-                os.sched_setaffinity(0, {int(c) for c in cpus.split("+")})
-            except (OSError, ValueError) as exc:
-                log.warning("%s: FORCETRACE_AFFINITY %r not applied: %s", service, item, exc)
+                return {int(c) for c in cpus.split("+")}
+            except ValueError:
+                raise ValueError(f"{item!r}: CPUs must be integers joined by '+'") from None
+    return None
+
+
+def pin_process(service: str) -> None:
+    """Pin this process to the CPUs ``FORCETRACE_AFFINITY`` (``service:cpu+cpu,...``) gives
+    ``service`` (the launcher sets a default: forcetrace.launcher.default_affinity)."""
+    spec = os.environ.get("FORCETRACE_AFFINITY", "")
+    try:
+        cpus = affinity_cpus(spec, service)
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
+    except (OSError, ValueError) as exc:
+        log.warning("%s: FORCETRACE_AFFINITY %r not applied: %s", service, spec, exc)
 
 
 def serve(node: NodeBase) -> int:

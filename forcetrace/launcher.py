@@ -40,7 +40,7 @@ from common.messages import (
     RunControl,
     now_ns,
 )
-from common.node import die_with_parent
+from common.node import affinity_cpus, die_with_parent
 from common.records import assemble_samples
 from common.runfolder import Samples
 from common.security import Secrets
@@ -90,13 +90,13 @@ while True:
 
 
 def warm_cpu(affinity: str, service: str = "controller") -> int | None:
-    """The CPU ``affinity`` (``FORCETRACE_AFFINITY``'s form) pins ``service`` to alone, if
-    any: the one a real-time run keeps warm."""
-    for item in filter(None, affinity.split(",")):
-        name, _, cpus = item.partition(":")
-        if name == service and cpus.isdigit():
-            return int(cpus)
-    return None
+    """The one CPU ``affinity`` (``FORCETRACE_AFFINITY``'s form) pins ``service`` to, if it
+    names exactly one: the one a real-time run keeps warm."""
+    try:
+        cpus = affinity_cpus(affinity, service)
+    except ValueError:
+        return None
+    return next(iter(cpus)) if cpus is not None and len(cpus) == 1 else None
 
 
 def start_warmer(cpu: int, timeout_s: float = 5.0) -> subprocess.Popen[bytes] | None:

@@ -88,8 +88,7 @@ class LateralForce:
         deflection = tip_deflection(f_s, R_ws[:, 2], self.stiffness)
         lever = self.tool.contact_lever_w(R_ws, self.length, deflection, normal_w)
         along = lever / norm3(lever)
-        f_along = float(np.dot(f_s, along)) * along
-        lat_f = f_s - f_along
+        lat_f = f_s - float(np.dot(f_s, along)) * along
         moment = self.tool.surface_moment_w(wrench_w, R_ws, offset_s, com_acc_w)
         lat_t = ToolModel.force_across_lever(moment, lever)
         prev = self._wrench_prev
@@ -97,5 +96,6 @@ class LateralForce:
             self.force.add(lat_f, tick)
             self.torque.add(lat_t, tick)
         self._wrench_prev = wrench_s
-        w = self.weight = self.force.var / (self.force.var + self.torque.var)
-        return f_along + lat_f + w * (lat_t - lat_f)
+        total = self.force.var + self.torque.var
+        w = self.weight = self.force.var / total if total > 0.0 else 0.0
+        return f_s + w * (lat_t - lat_f)
