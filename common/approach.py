@@ -3,7 +3,13 @@
 Pure (numpy + the kinematics): the controller executes it, and the planner plans the same
 move before anything starts, so a start the arm cannot leave safely is refused (exit 2).
 
-The stand-off configuration comes from limit-aware IK; the move is minimum-jerk in joint
+The stand-off configuration comes from limit-aware IK; when the path's tip targets are
+given, it must also leave the joints room along the path: tracked from it continuously (IK
+seeded by the previous point, as the controller's self-motion follows), the smallest
+distance of any joint from its limit must reach ``PATH_MARGIN``, else other stand-off
+configurations (seeded IK from ``STANDOFF_CANDIDATES`` random starts) are tried, the nearest
+with that room first, then the roomiest (an elbow folded against its limit at the start can
+leave none a few centimetres on). The move is minimum-jerk in joint
 space (a box: no joint limit can be crossed), timed so that the peak joint speed stays
 within ``JOINT_SPEED_SHARE`` of each limit and the peak tip speed within the approach
 speed. Each leg is checked against the nominal part (the ball must stay ``clearance`` above
@@ -40,6 +46,9 @@ CLEARANCE_MARGIN = 0.05  # m above the part's highest point: the clearance plane
 TRAVERSE_STEP = 0.1  # m: the traverse's Cartesian waypoints at most this far apart
 BOX_SLACK = 0.01  # m: the approach stays this far inside the robot's workspace box
 RISE_SLACK = 2e-4  # m: a rise from near the part may dip this much below its start
+PATH_CHECKS = 12  # path points tracked from a stand-off configuration
+PATH_MARGIN = 0.08  # rad: the joint room along the path that a stand-off configuration needs
+STANDOFF_CANDIDATES = 12  # seeded IK starts when the nearest stand-off configuration has none
 
 
 def workspace_box(
@@ -127,21 +136,104 @@ def move_time(kin: ArmKinematics, q_a: np.ndarray, q_b: np.ndarray, tip_speed: f
     return max(t_joint, 1.875 * length / tip_speed, 0.2)
 
 
+def path_targets(
+    points: np.ndarray, normals: np.ndarray, radius: float, count: int = PATH_CHECKS
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(ball centre [m], probe axis) at ``count`` points spread along a path of surface
+    ``points`` [m] and unit ``normals`` (world): the poses the trace asks of the arm."""
+    points, normals = np.asarray(points, dtype=float), np.asarray(normals, dtype=float)
+    idx = np.unique(np.linspace(0, len(points) - 1, count).astype(int))
+    return [(points[i] + radius * normals[i], -normals[i]) for i in idx]
+
+
+def joint_margin(kin: ArmKinematics, q: np.ndarray) -> float:
+    """The smallest distance [rad] of any joint of ``q`` from its limit."""
+    return float(np.min(np.minimum(q - kin.q_min, kin.q_max - q)))
+
+
+def path_margin(
+    kin: ArmKinematics, q: np.ndarray, targets: list[tuple[np.ndarray, np.ndarray]]
+) -> float:
+    """The smallest joint margin [rad] while the tip tracks ``targets`` continuously from
+    ``q`` (each IK seeded by the previous solution, no restarts); -inf where one is lost."""
+    worst = joint_margin(kin, q)
+    for x, axis in targets:
+        q_next = kin.follow_ik(x, axis, q)
+        if q_next is None:
+            return -np.inf
+        q = q_next
+        worst = min(worst, joint_margin(kin, q))
+    return worst
+
+
+def standoff_configurations(
+    kin: ArmKinematics, x_standoff: np.ndarray, n0: np.ndarray, q_start: np.ndarray,
+    targets: list[tuple[np.ndarray, np.ndarray]] | None,
+) -> list[np.ndarray]:  # fmt: skip
+    """Stand-off configurations (ball at ``x_standoff`` [m], probe along -n0) in the order
+    to try them: the one IK reaches from ``q_start`` alone if the path leaves it
+    ``PATH_MARGIN`` of joint room (or no path is given); else seeded alternatives too,
+    those with the room nearest ``q_start`` first, then the rest roomiest first.
+    KinematicsError if IK reaches the stand-off pose from nowhere."""
+    q_near = kin.solve_ik(x_standoff, -n0, q_start, iterations=400, tol=1e-9)
+    if targets is None:
+        return [q_near]
+    margin = path_margin(kin, q_near, targets)
+    if margin >= PATH_MARGIN:
+        return [q_near]
+    rng = np.random.default_rng(0)
+    scored = [(margin, q_near)]
+    for _ in range(STANDOFF_CANDIDATES):
+        try:
+            q = kin.solve_ik(
+                x_standoff, -n0, rng.uniform(kin.q_min, kin.q_max), iterations=400, tol=1e-9,
+                starts=0,
+            )  # fmt: skip
+        except KinematicsError:
+            continue
+        scored.append((path_margin(kin, q, targets), q))
+    roomy = sorted(
+        (float(np.linalg.norm(q - q_start)), i) for i, (m, q) in enumerate(scored)
+        if m >= PATH_MARGIN
+    )  # fmt: skip
+    rest = sorted((-m, i) for i, (m, _) in enumerate(scored) if m < PATH_MARGIN)
+    return [scored[i][1] for _, i in roomy] + [scored[i][1] for _, i in rest]
+
+
 def plan_approach(
     kin: ArmKinematics, surface: Surface, q_start: np.ndarray, x_standoff: np.ndarray,
     n0: np.ndarray, radius: float, offset: float, tip_speed: float,
     workspace_margin: float | None = None,
+    targets: list[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> JointMove:  # fmt: skip
     """The joint move from ``q_start`` to the stand-off pose (ball centre ``x_standoff``,
-    probe along -n0), inside the workspace box of ``workspace_margin`` (None: no box);
-    KinematicsError naming why there is none."""
+    probe along -n0), inside the workspace box of ``workspace_margin`` (None: no box), to a
+    configuration that leaves the joints room along the path's ``targets``
+    (:func:`path_targets`; None: the nearest configuration); KinematicsError naming why
+    there is none."""
     q_start = np.asarray(q_start, dtype=float)
-    q_goal = kin.solve_ik(x_standoff, -n0, q_start, iterations=400, tol=1e-9)
     limit = radius + 0.5 * offset
     box = None
     if workspace_margin is not None:
         lo, hi = workspace_box(surface, kin.forward(q_start)[0], workspace_margin)
         box = (lo + BOX_SLACK, hi - BOX_SLACK)
+    first_error: KinematicsError | None = None
+    for q_goal in standoff_configurations(kin, x_standoff, n0, q_start, targets):
+        try:
+            return _plan_to(kin, surface, q_start, q_goal, x_standoff, n0, limit, box, tip_speed)
+        except KinematicsError as exc:
+            first_error = first_error or exc
+    assert first_error is not None
+    raise first_error
+
+
+def _plan_to(
+    kin: ArmKinematics, surface: Surface, q_start: np.ndarray, q_goal: np.ndarray,
+    x_standoff: np.ndarray, n0: np.ndarray, limit: float,
+    box: tuple[np.ndarray, np.ndarray] | None, tip_speed: float,
+) -> JointMove:  # fmt: skip
+    """The clear move from ``q_start`` to the stand-off configuration ``q_goal``: direct,
+    via a point up the normal, or over the clearance plane."""
     direct = tip_positions(kin, q_start, q_goal)
     if clearance_violation(surface, direct, limit, arrival=SAMPLES // 10) is None:
         return _timed(kin, _inside(kin, [q_start.copy(), q_goal], box), tip_speed)

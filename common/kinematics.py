@@ -211,6 +211,14 @@ class ArmKinematics:
             f"{best:.2e})"
         )
 
+    def follow_ik(
+        self, p_target: np.ndarray, axis_target: np.ndarray, q_prev: np.ndarray,
+        iterations: int = 300, tol: float = 1e-7,
+    ) -> np.ndarray | None:  # fmt: skip
+        """:meth:`solve_ik` from ``q_prev`` alone (no restarts): the configuration a motion
+        continuing from ``q_prev`` reaches, or None where it is lost."""
+        return self._ik_from(p_target, axis_target, q_prev, q_prev, iterations, tol)[0]
+
     def _ik_from(
         self,
         p_target: np.ndarray,

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.approach import plan_approach
+from common.approach import path_targets, plan_approach
 from common.config import PathConfig, Scenario
 from common.errors import KinematicsError, PathError
 from common.kinematics import ArmKinematics
@@ -323,6 +323,7 @@ class PlannedPath:
             move = plan_approach(
                 kin, self.surface, q, standoff, self.normals[0], r, ctl.approach_offset,
                 ctl.approach_speed, scenario.robot.workspace_margin,
+                path_targets(self.points, self.normals, r),
             )  # fmt: skip
         except KinematicsError as exc:
             if "did not converge" in str(exc):

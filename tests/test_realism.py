@@ -14,8 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import generate
-from common.approach import CLEARANCE_MARGIN, plan_approach, workspace_box
+from common import approach, generate
+from common.approach import (
+    CLEARANCE_MARGIN,
+    PATH_MARGIN,
+    path_margin,
+    path_targets,
+    plan_approach,
+    workspace_box,
+)
 from common.config import (
     RobotConfig,
     Scenario,
@@ -257,6 +264,7 @@ def _approach(sc: Scenario):  # type: ignore[no-untyped-def]
     move = plan_approach(
         kin, path.surface, np.array(sc.robot.q0), standoff, path.normals[0], r,
         ctl.approach_offset, ctl.approach_speed, sc.robot.workspace_margin,
+        path_targets(path.points, path.normals, r),
     )  # fmt: skip
     return kin, path, move
 
@@ -345,11 +353,34 @@ def test_the_approach_stays_inside_the_robot_s_workspace_box() -> None:
     assert m["no_contact_ticks"] == 0 and m["coverage"] > 0.98
 
 
-def test_a_trace_the_arm_cannot_finish_fails_naming_the_joint() -> None:
-    """Generator seed 9039 (a plate turned 1.5 rad and tilted, the path near its edge): the
-    planner's reach check passes, but following the path the arm reaches a joint limit and
-    the trace's clock runs out with the probe 8 mm short. That is a failure named so, not a
-    trace that ends well and a retract that fails (as it read before)."""
+def test_the_stand_off_configuration_leaves_the_joints_room_along_the_path() -> None:
+    """Generator seed 9039 (a plate turned 1.5 rad and tilted, near the base): the
+    configuration IK reaches from the start folds the elbow to 1.1 deg of its limit along
+    the path, and the trace ran into it 6.5 mm short of the end. The approach now goes to a
+    stand-off configuration that leaves every joint PATH_MARGIN of room along the path, and
+    the trace runs within every target (measured 0.004 mm, 0.017 N, 0.07 deg)."""
+    sc = random_scenario(9039)
+    kin, path, move = _approach(sc)
+    targets = path_targets(path.points, path.normals, sc.probe.radius)
+    standoff = path.points[0] + path.normals[0] * (sc.probe.radius + sc.controller.approach_offset)
+    q_near = kin.solve_ik(standoff, -path.normals[0], np.array(sc.robot.q0), iterations=400)
+    assert path_margin(kin, q_near, targets) < math.radians(2.0)  # measured 1.1 deg
+    assert path_margin(kin, move.waypoints[-1], targets) >= PATH_MARGIN
+    m, failure = _metrics(sc)
+    assert failure is None, failure
+    assert m["coverage"] > 0.99 and m["no_contact_ticks"] == 0
+    assert m["lateral_error_rms_mm"] < 0.012 and m["force_error_rms_n"] < 0.05
+    assert m["normal_error_rms_deg"] < 0.2
+
+
+def test_a_trace_the_arm_cannot_finish_fails_naming_the_joint(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Seed 9039 again, the stand-off configuration the one nearest the start whatever room
+    it leaves: following the path the arm reaches a joint limit and the trace's clock runs
+    out short of the end. That is a failure named so, not a trace that ends well and a
+    retract that fails."""
+    monkeypatch.setattr(approach, "PATH_MARGIN", -math.inf)
     sc = random_scenario(9039)
     _, failure = _metrics(sc)
     assert failure is not None and "short of the path's end" in failure, failure

@@ -23,6 +23,7 @@ from collections import deque
 
 import numpy as np
 
+from common.approach import path_targets
 from common.config import Scenario
 from common.geometry import angle_between_deg, cross3, norm3
 from common.kinematics import ArmKinematics
@@ -132,6 +133,9 @@ class ControllerCore:
             touch_normal=self.n0.copy(), touch_nominal=self.n0.copy(),
         )  # fmt: skip
         self.retare_s = np.zeros(0)  # m: where the trace lifts off for a re-tare
+        # (ball centre, axis) along the path: the stand-off configuration must leave the
+        # joints room for them (None: the configuration nearest the start)
+        self.path_targets: list[tuple[np.ndarray, np.ndarray]] | None = None
         self.phases: dict[str, Phase] = {name: cls() for name, cls in PHASES.items()}
         # the force limit in contact: beyond it the probe is stuck or on the wrong side
         max_force = cfg.max_force or max(3.0 * self.f_des, self.f_des + 5.0)
@@ -158,6 +162,7 @@ class ControllerCore:
         core = cls(scenario, path.points[0], path.start_normal, path.duration)
         core.reference.follow(path)
         core.retare_s = np.asarray(path.retare_s, dtype=float).copy()
+        core.path_targets = path_targets(path.points, path.normals, core.radius)
         return core
 
     # --- the phase machine ------------------------------------------------------------------

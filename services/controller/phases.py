@@ -71,6 +71,7 @@ class Host(Protocol):
     surface: Surface
     x_standoff: np.ndarray
     workspace_margin: float
+    path_targets: list[tuple[np.ndarray, np.ndarray]] | None
     n0: np.ndarray
     radius: float
     f_des: float
@@ -132,7 +133,7 @@ class Approach(Phase):
             move = plan_approach(
                 ctl.kin, ctl.surface, np.asarray(q, dtype=float), ctl.x_standoff, ctl.n0,
                 ctl.radius, ctl.cfg.approach_offset, ctl.cfg.approach_speed,
-                ctl.workspace_margin,
+                ctl.workspace_margin, ctl.path_targets,
             )  # fmt: skip
         except KinematicsError as exc:
             self.plan_error = str(exc)
