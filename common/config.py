@@ -627,6 +627,16 @@ class ControllerConfig:
         hi=1.0,
     )
     tare_time_max: float = setting(2.0, "s", "the longest tare", lo=0.01, hi=30.0)
+    seek_tare_tau: float = setting(
+        0.4,
+        "s",
+        "the tared offset follows the sensor on through the seek, in the air (a drift "
+        "between the tare and the touch removed): an exponential average of this time "
+        "constant over the readings at least 0.1 s old; sigma sqrt(dt) / drift is best "
+        "(docs/design.md); 0: the tare's offset is kept",
+        lo=0.0,
+        hi=30.0,
+    )
     seek_distance: float = setting(
         0.03, "m", "beyond the stand-off point searched before giving up", lo=0.001, hi=0.2
     )

@@ -17,6 +17,7 @@ controller's task Jacobian and the velocities of the contact point use one defin
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -186,3 +187,35 @@ class Tare:
         mean = self._sum[:3] / self.count
         var = np.maximum(self._sum2 / self.count - mean * mean, 0.0)
         return math.sqrt(float(var.mean()) * self.count / (self.count - 1))
+
+
+class TrackedTare:
+    """The tared offset carried on through a move in free air (the seek), so that it
+    follows a drifting sensor up to the touch.
+
+    Each reading less the tool's weight is pulled into the offset by an exponential
+    average of time constant ``tau`` [s] once it is ``lag`` [s] old: a touch's force rising
+    in the readings before it is detected never enters the offset. For a random-walk drift
+    q [N/sqrt(s)] under white noise sigma [N] sampled every dt [s], the average with the
+    least error has tau = sigma sqrt(dt) / q (0.09 N at 500 Hz, 0.01 N/sqrt(s): 0.4 s).
+    """
+
+    def __init__(
+        self, tool: ToolModel, offset_s: np.ndarray, tau: float, lag: float, dt: float
+    ) -> None:
+        self.tool = tool
+        self._offset = np.array(offset_s, dtype=float)
+        self._alpha = min(dt / tau, 1.0)
+        self._lag = max(int(round(lag / dt)), 0)
+        self._pending: deque[np.ndarray] = deque()
+
+    def add(self, wrench_s: np.ndarray, R_ws: np.ndarray) -> None:
+        """One reading [N, N m, sensor frame] with the sensor's orientation ``R_ws``."""
+        self._pending.append(np.asarray(wrench_s, dtype=float) - self.tool.weight_load_s(R_ws))
+        while len(self._pending) > self._lag:
+            self._offset += self._alpha * (self._pending.popleft() - self._offset)
+
+    @property
+    def offset_s(self) -> np.ndarray:
+        """The offset [N, N m, sensor frame] from the readings at least ``lag`` old."""
+        return self._offset.copy()

@@ -37,7 +37,7 @@ from common.geometry import angle_between_deg, matrix_to_rpy, rpy_to_matrix
 from common.kinematics import ArmKinematics
 from common.runfolder import compute_metrics, lateral_error, samples_columns
 from common.surfaces import Surface
-from common.tool import Tare, ToolModel
+from common.tool import Tare, ToolModel, TrackedTare
 from forcetrace.inprocess import run_inprocess
 from services.planner.core import PlannerCore
 from services.robot_sim.core import SimCore
@@ -180,6 +180,47 @@ def test_tare_removes_bias_for_every_later_orientation() -> None:
     assert np.linalg.norm(np.mean(forces, axis=0)) < 0.02
     untared = tool.surface_force_w(st.wrench_w, st.tip_rot_w)
     assert np.linalg.norm(untared) > 2.0  # without the tare the bias would be "contact"
+
+
+def test_the_tracked_tare_follows_the_drift_to_the_touch_and_leaves_the_touch_out() -> None:
+    """The sensor of the generator's realistic draws (0.09 N noise at 500 Hz, 0.01 N/sqrt(s)
+    drift), held still for a 0.3 s tare (the second half averaged), then 1.2 s of seek in
+    the air: the offset's error at the touch over 60 sensor seeds, the tare's alone
+    against the tare tracked through the seek (tau 0.4 s). Then a touch ramping up over
+    the last 0.1 s never enters the tracked offset."""
+    tool = ToolModel(Scenario().probe)
+    R = np.eye(3)
+    load = tool.weight_load_s(R)
+    cfg = SensorConfig(noise=0.09, torque_noise=0.0, bias=(0.0,) * 6, drift=0.01, rate=500.0)
+    dt, errs_tare, errs_tracked = 0.001, [], []
+    for seed in range(60):
+        sensor = FTSensorModel(cfg, dt, seed=seed)
+        tare = Tare(tool)
+        k = 0
+        for _ in range(300):
+            reading = sensor.read(load, k * dt)
+            if k >= 150:
+                tare.add(reading, R)
+            sensor.advance()
+            k += 1
+        tracked = TrackedTare(tool, tare.offset_s, 0.4, 0.1, dt)
+        for _ in range(1200):
+            tracked.add(sensor.read(load, k * dt), R)
+            sensor.advance()
+            k += 1
+        truth = sensor.drift[2]
+        errs_tare.append(tare.offset_s[2] - truth)
+        errs_tracked.append(tracked.offset_s[2] - truth)
+    rms_tare = float(np.sqrt(np.mean(np.square(errs_tare))))
+    rms_tracked = float(np.sqrt(np.mean(np.square(errs_tracked))))
+    # measured 0.0165 N and 0.0069 N
+    assert rms_tracked < 0.6 * rms_tare, (rms_tracked, rms_tare)
+    assert rms_tracked < 0.011
+    quiet = TrackedTare(tool, np.zeros(6), 0.4, 0.1, dt)
+    for i in range(1000):
+        touch = np.array([0.0, 0.0, max(i - 900, 0) * 0.05, 0.0, 0.0, 0.0])
+        quiet.add(load + touch, R)
+    assert np.allclose(quiet.offset_s, 0.0, atol=1e-12)
 
 
 def test_a_large_bias_leaves_no_visible_force_error() -> None:

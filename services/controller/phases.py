@@ -35,13 +35,16 @@ from common.geometry import angle_between_deg, capped, norm3
 from common.kinematics import ArmKinematics
 from common.messages import Setpoint
 from common.surfaces import Surface
-from common.tool import Tare, ToolModel
+from common.tool import Tare, ToolModel, TrackedTare
 from services.controller.law import HybridLaw, LawTerms, LowPass
 from services.controller.reference import TraceReference
 from services.controller.state import ControllerState, TickData
 
 JOINT_TRACK_GAIN = 10.0  # 1/s, joint-space moves: feedback on the reference
 CONTACT_FILTER_TAU = 0.01  # s, low-pass of the normal force for the contact test
+SEEK_TARE_LAG = (
+    0.1  # s: a reading this old enters the seek's tracked offset (a touch is detected sooner)
+)
 RETRACT_TOLERANCE = 5e-4  # m
 # m: the contact point this near the path's end, along the surface, when the trace's clock ends
 TRACE_END_TOLERANCE = 2e-3
@@ -233,7 +236,26 @@ class ContactPhase(Phase):
 
 @register
 class Seek(ContactPhase):
+    """Toward the part along the touch normal until the force rises; the tared offset
+    follows the sensor meanwhile (``controller.seek_tare_tau``), the probe still in the air."""
+
     name = "seek"
+
+    def __init__(self) -> None:
+        self.tracker: TrackedTare | None = None
+        self._entered = -1  # the phase tick this seek began at
+
+    def run(self, ctl: Host, s: TickData) -> Motion:
+        tau = ctl.cfg.seek_tare_tau
+        if tau > 0.0 and ctl.cfg.tare:
+            if self.tracker is None or self._entered != ctl.st.phase_tick:
+                self.tracker = TrackedTare(ctl.tool, ctl.st.offset_s, tau, SEEK_TARE_LAG, ctl.dt)
+                self._entered = ctl.st.phase_tick
+            state = s.state
+            for i in range(len(state.samples_wrench_s)):
+                self.tracker.add(state.samples_wrench_s[i], state.samples_tip_rot_w[i])
+            ctl.st.offset_s = self.tracker.offset_s
+        return super().run(ctl, s)
 
     def admittance(self, ctl: Host, s: TickData, terms: LawTerms, f_contact: float) -> Any:
         cfg, tick, x_ee, n = ctl.cfg, s.tick, s.x_ee, s.n
