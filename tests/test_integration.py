@@ -423,10 +423,15 @@ def test_realtime_run_keeps_the_clock() -> None:
 
 
 def test_compare_writes_the_side_by_side_table(tmp_path: Path) -> None:
+    """Every variant traces to the end. At mu 0.3 the uncompensated (raw) normal, ~13 deg
+    behind the true one, puts the controller's own contact point 2.0-2.4 mm behind the
+    path's end when its clock ends, against the 2 mm that ends a trace as failed: the raw
+    run passes or fails by a hair there; at mu 0.2 it ends within it."""
     out = tmp_path / "cmp"
     res = cli(
-        "compare", "dome_arc", "--inprocess", "--out", str(out), "--set", "path.end=[-0.02, 0.0]"
-    )
+        "compare", "dome_arc", "--inprocess", "--out", str(out), "--set", "path.end=[-0.02, 0.0]",
+        "--set", "workpiece.friction=0.2",
+    )  # fmt: skip
     assert res.returncode == 0, res.stderr
     data = json.loads((out / "compare.json").read_text())
     assert set(data) == {

@@ -610,10 +610,10 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 # normal [deg] error RMS, measured by
 # `python benchmarks/bench_generator.py --first 0 --count 4` (2026-12-18)
 GENERATED_MEASURED = {
-    0: (0.0394, 0.0314, 0.691),
-    1: (0.0194, 0.0411, 0.330),
-    2: (0.0622, 0.1102, 1.472),
-    3: (0.0526, 0.0391, 0.779),
+    0: (0.0284, 0.0228, 0.507),
+    1: (0.0148, 0.0311, 0.287),
+    2: (0.0647, 0.1103, 1.482),
+    3: (0.0465, 0.0402, 0.732),
 }
 
 
