@@ -71,10 +71,19 @@ def main() -> int:
         f"{len(shaped)} within every target; seeds {seeds[0]}-{seeds[-1]}, "
         f"{time.perf_counter() - t0:.0f} s"
     )
+    peaks = [(r["touch_force_peak_ratio"], r["seed"]) for r in rows
+             if r.get("touch_force_peak_ratio") is not None]  # fmt: skip
+    if peaks:
+        worst, worst_seed = max(peaks)
+        over = sum(1 for p, _ in peaks if p > 1.2)
+        summary += (
+            f"\nfirst contact: the true force's peak in seek and press at most {worst:.2f} x "
+            f"the set force (seed {worst_seed}), {over} of {len(peaks)} over 1.2"
+        )
     sys.stdout.write(table(rows, "generator") + "\n" + summary + "\n")
     keep = ("label", "seed", "kind", "start", "shape", "force", "refused", "failure",
             "lateral_error_rms_mm", "force_error_rms_n", "normal_error_rms_deg",
-            "no_contact_ticks", "coverage")  # fmt: skip
+            "no_contact_ticks", "coverage", "touch_force_peak_ratio")  # fmt: skip
     args.out.write_text(json.dumps({
         "machine": machine(), "commit": commit(), "date": dt.date.today().isoformat(),
         "command": " ".join(["python benchmarks/bench_generator.py", *sys.argv[1:]]),

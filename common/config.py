@@ -591,16 +591,23 @@ class ControllerConfig:
     press_rate: float = setting(
         25.0,
         "N/s",
-        "press: the force set-point rises from the touch's force to task.force at most this "
-        "fast, the admittance speed capped at seek_speed meanwhile, so the first contact "
-        "does not overshoot (0: a step)",
+        "press: the force set-point rises from the touch's force to task.force along a "
+        "minimum-jerk curve at most this fast, its rate fed forward through the tip's "
+        "spring, the force integral held and the admittance speed capped at seek_speed "
+        "meanwhile, so the first contact does not overshoot (0: a step)",
         non_negative=True,
     )
     settle_tau: float = setting(
         0.05, "s", "low-pass on the normal force for the settle test", lo=0.0, hi=1.0
     )
     settle_tolerance: float = setting(
-        0.1, "", "fraction of task.force the filtered force must stay within", lo=0.01, hi=0.5
+        0.05,
+        "",
+        "fraction of task.force the filtered force must stay within (0.1 started the trace "
+        "with the force loop's integral still settling: 2 N plate_line 0.042 against "
+        "0.015 N)",
+        lo=0.01,
+        hi=0.5,
     )
     max_force: float = setting(
         0.0,

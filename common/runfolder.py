@@ -305,6 +305,7 @@ def compute_metrics(
         retares=lift_count(cols["phase"]),
         planned_speed_peak_mm_s=float(np.max(path.v) * 1e3) if len(path.v) else 0.0,
         sim_time_s=float(len(cols["t"]) * dt_row),
+        touch_force_peak_ratio=touch_peak_ratio(cols, trace),
     )
     if wall_s is not None and wall_s > 0:
         m["wall_time_s"] = float(wall_s)
@@ -312,6 +313,17 @@ def compute_metrics(
     if late_ticks is not None:
         m["late_ticks"] = int(late_ticks)
     return m
+
+
+def touch_peak_ratio(cols: dict[str, np.ndarray], trace: np.ndarray) -> float | None:
+    """The largest true normal force while touching down (``seek`` and ``press``, a
+    re-tare's touch-downs too) over the trace's set force: 1.2 is a 20 % overshoot (None
+    without a trace or a touch-down row)."""
+    touch = np.isin(cols["phase"], ("seek", "press"))
+    if not touch.any() or not trace.any():
+        return None
+    f_task = float(np.max(cols["f_des"][trace]))
+    return float(np.max(cols["f_n_true"][touch])) / f_task if f_task > 0 else None
 
 
 def write_run_folder(

@@ -155,6 +155,35 @@ def test_ground_truth_is_the_analytic_contact_of_the_world_part(kind: str) -> No
     assert angle_between_deg(truth.normal_w, n_nom) > 0.5  # the model is not the world
 
 
+def test_a_start_resting_on_the_simulated_part_is_told(caplog: pytest.LogCaptureFixture) -> None:
+    """The real plate 7 mm above the start ball's bottom (an arm left resting on its
+    part): robot_sim says so, how deep and what the tip's spring takes, and starts; a
+    start clear of the part says nothing."""
+    with caplog.at_level("WARNING", logger="services.robot_sim.core"):
+        sim = SimCore(load_scenario("plate_line", ["world.position=[0.55, 0.0, 0.157]"]))
+    assert sim.start_penetration == pytest.approx(0.007, abs=0.001)
+    assert "starts 7.0 mm inside the simulated part" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="services.robot_sim.core"):
+        assert SimCore(load_scenario("plate_line")).start_penetration == 0.0
+    assert "inside the simulated part" not in caplog.text
+
+
+def test_a_cylinder_part_ends_flat_at_its_length() -> None:
+    """Generator seed 9055: the default start's ball sits 28 mm beyond the end of a 175 mm
+    radius cylinder, under its top. Simulated as a capsule, the cap reached it (30 mm deep
+    at the start, 15 N at tick 16, the run failed); a cylinder ends where its length does:
+    no contact at the start, and the trace runs within every target (measured 0.014 mm,
+    0.018 N, 0.61 deg)."""
+    sc = random_scenario(9055)
+    sim = SimCore(sc)
+    assert not sim.truth().in_contact and sim.start_penetration == 0.0
+    m, failure = _metrics(sc)
+    assert failure is None, failure
+    assert m["lateral_error_rms_mm"] < 0.045 and m["force_error_rms_n"] < 0.05
+    assert m["normal_error_rms_deg"] < 1.0
+
+
 # --- the tool model and the tare ------------------------------------------------------------
 def test_tare_removes_bias_for_every_later_orientation() -> None:
     sc = Scenario(sensor=SensorConfig(noise=0.05, bias=(1.5, -2.0, 1.8, 0.04, -0.05, 0.03)))
@@ -279,14 +308,16 @@ def test_turned_sine_part_is_approached_within_the_limits() -> None:
 
 
 @pytest.mark.parametrize(
-    ("name", "force", "peak_measured"), [("plate_line", 20.0, 1.06), ("plate_line", 2.0, 1.17)]
+    ("name", "force", "peak_measured"), [("plate_line", 20.0, 1.10), ("plate_line", 2.0, 1.058)]
 )
 def test_the_first_contact_does_not_overshoot(
     name: str, force: float, peak_measured: float
 ) -> None:
-    """The press ramps its set-point (controller.press_rate) with the admittance speed capped:
-    the peak normal force of seek and press within 20 % of the set force (measured 6 % at
-    20 N, 17 % at 2 N; a step gave 50 % at 20 N)."""
+    """The press raises its set-point along a minimum-jerk curve (controller.press_rate),
+    its rate fed forward, the force integral held, the admittance speed capped: the peak
+    normal force of seek and press within 20 % of the set force (measured 10 % at 20 N,
+    5.8 % at 2 N; a linear rise with the integral running 6 % and 17 %, and 20-23 % on 14
+    of 38 held-out generator seeds; a step gave 50 % at 20 N)."""
     sc = load_scenario(name, [f"task.force={force}", "path.end=[-0.05, 0.0]"])
     r = run_inprocess(sc)
     assert r.failure is None, r.failure
@@ -294,6 +325,9 @@ def test_the_first_contact_does_not_overshoot(
     touch = np.isin(cols["phase"], ["seek", "press"])
     peak = float(np.max(cols["f_n_true"][touch])) / force
     assert peak <= min(1.2, 1.0 + 1.5 * (peak_measured - 1.0)), peak
+    # the figure the run's metrics (and bench_generator) report
+    m = compute_metrics(cols, r.path, sc.run.dt, r.wall_s)
+    assert m["touch_force_peak_ratio"] == pytest.approx(peak, rel=1e-12)
 
 
 # --- reach ----------------------------------------------------------------------------------
@@ -610,10 +644,10 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 # normal [deg] error RMS, measured by
 # `python benchmarks/bench_generator.py --first 0 --count 4` (2026-12-18)
 GENERATED_MEASURED = {
-    0: (0.0284, 0.0228, 0.507),
-    1: (0.0148, 0.0311, 0.287),
-    2: (0.0647, 0.1103, 1.482),
-    3: (0.0465, 0.0402, 0.732),
+    0: (0.0280, 0.0228, 0.516),
+    1: (0.0156, 0.0299, 0.284),
+    2: (0.0623, 0.1019, 1.469),
+    3: (0.0454, 0.0400, 0.715),
 }
 
 

@@ -55,9 +55,10 @@ class Cylinder(Shape):
 
     def mjcf_geoms(self, attrs: str) -> list[str]:
         r, half = self.p.radius, self.p.length / 2
-        # a capsule along y: its cylindrical part is exactly the cylinder for |y| <= length/2
+        # a cylinder along y, its ends flat at |y| = length/2 (a capsule's caps would reach
+        # a radius beyond them: a start beside the part's end was inside the simulated part)
         return [
-            f'<geom name="wp0" type="capsule" size="{r} {half}" pos="0 0 {-r}" '
+            f'<geom name="wp0" type="cylinder" size="{r} {half}" pos="0 0 {-r}" '
             f'quat="{fmt(_quat_x90())}" {attrs}/>'
         ]
 

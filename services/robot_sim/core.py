@@ -33,6 +33,7 @@ from services.robot_sim.model import build_mjcf
 
 log = logging.getLogger(__name__)
 
+START_PENETRATION = 1e-4  # m: a ball deeper than this in the part at the start is warned of
 LIMIT_MARGIN = 0.01  # rad kept free inside each joint limit
 MAX_TRACKING_ERROR = 0.05  # rad, the joint reference never runs further ahead than this
 
@@ -108,11 +109,33 @@ class SimCore:
         mujoco.mj_forward(m, self.data)
         self._place_proxy()
         mujoco.mj_forward(m, self.data)
+        self.start_penetration = 0.0  # m: how deep the ball starts in the part (0: clear)
+        self._check_start_clear()
         self.guard = ActuatorGuard(scenario, self.data.site_xpos[self._tip_site].copy())
         self.fault = ""  # why the robot stopped itself ("" while it has not)
         self._retract_ticks = 0
         self._retract_v = np.zeros(3)
         self._record_sample()
+
+    def _check_start_clear(self) -> None:
+        """A warning if the ball starts inside the simulated part (an arm left resting on
+        its part: the tip's spring takes the load and the approach lifts off; a start
+        deeper than the spring allows trips the force limit at once, named so)."""
+        m, d = self.model, self.data
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if self._ball_geom not in (c.geom1, c.geom2):
+                continue
+            other = c.geom2 if c.geom1 == self._ball_geom else c.geom1
+            if int(m.geom_bodyid[other]) in self._wp_bodies and c.dist < -START_PENETRATION:
+                self.start_penetration = max(self.start_penetration, -float(c.dist))
+        if self.start_penetration > 0.0:
+            log.warning(
+                "the probe's ball starts %.1f mm inside the simulated part ([world]); the "
+                "tip's spring takes %.1f N until the approach lifts it (robot.q0)",
+                self.start_penetration * 1e3,
+                self.start_penetration * self.scenario.probe.stiffness,
+            )
 
     # ---------------------------------------------------------------------------------------
     @property
