@@ -71,7 +71,7 @@ def _blend_axis(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
     return axis / size if size > 1e-6 else np.asarray(b, dtype=float)
 
 
-def _min_jerk(tau: float) -> tuple[float, float]:
+def min_jerk(tau: float) -> tuple[float, float]:
     """(s, ds/dtau) of the minimum-jerk profile on [0, 1]."""
     tau = min(max(tau, 0.0), 1.0)
     return (
@@ -95,7 +95,7 @@ class JointMove:
         """(q_ref [rad], dq_ref [rad/s]) at ``t`` s after the start."""
         for q_a, q_b, T in zip(self.waypoints[:-1], self.waypoints[1:], self.durations):
             if t <= T:
-                s, ds = _min_jerk(t / T)
+                s, ds = min_jerk(t / T)
                 return q_a + s * (q_b - q_a), (ds / T) * (q_b - q_a)
             t -= T
         return self.waypoints[-1].copy(), np.zeros_like(self.waypoints[-1])

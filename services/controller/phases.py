@@ -28,7 +28,7 @@ from typing import Any, ClassVar, NamedTuple, Protocol
 
 import numpy as np
 
-from common.approach import JointMove, plan_approach
+from common.approach import JointMove, min_jerk, plan_approach
 from common.config import ControllerConfig
 from common.errors import KinematicsError
 from common.geometry import angle_between_deg, capped, norm3
@@ -42,9 +42,7 @@ from services.controller.state import ControllerState, TickData
 
 JOINT_TRACK_GAIN = 10.0  # 1/s, joint-space moves: feedback on the reference
 CONTACT_FILTER_TAU = 0.01  # s, low-pass of the normal force for the contact test
-SEEK_TARE_LAG = (
-    0.1  # s: a reading this old enters the seek's tracked offset (a touch is detected sooner)
-)
+SEEK_TARE_LAG = 0.1  # s: readings this old enter the seek's tracked offset
 RETRACT_TOLERANCE = 5e-4  # m
 # m: the contact point this near the path's end, along the surface, when the trace's clock ends
 TRACE_END_TOLERANCE = 2e-3
@@ -309,8 +307,7 @@ class Press(ContactPhase):
         t = ctl.elapsed(s.tick)
         if t >= T:
             return ctl.f_des
-        tau = t / T
-        return self.f_entry + (ctl.f_des - self.f_entry) * tau**3 * (10 - 15 * tau + 6 * tau**2)
+        return self.f_entry + (ctl.f_des - self.f_entry) * min_jerk(t / T)[0]
 
     def admittance(self, ctl: Host, s: TickData, terms: LawTerms, f_contact: float) -> Any:
         """The admittance as in the trace once the set-point is reached; while it rises,
@@ -320,8 +317,7 @@ class Press(ContactPhase):
         if not self.ramping(ctl, s.tick):
             return super().admittance(ctl, s, terms, f_contact)
         T = self.ramp_time(ctl)
-        tau = ctl.elapsed(s.tick) / T
-        rate = (ctl.f_des - self.f_entry) / T * 30.0 * tau**2 * (1.0 - tau) ** 2  # N/s
+        rate = (ctl.f_des - self.f_entry) / T * min_jerk(ctl.elapsed(s.tick) / T)[1]  # N/s
         v_adm = terms.v_adm - (rate / ctl.k_probe) * s.n
         speed = float(np.linalg.norm(v_adm))
         cap = ctl.cfg.seek_speed
