@@ -24,6 +24,7 @@ class ActuatorGuard:
         self.box_lo, self.box_hi = workspace_box(
             Surface(scenario.workpiece), tip_start_w, rc.workspace_margin
         )
+        self._box = (self.box_lo.tolist(), self.box_hi.tolist())
         self._a = scenario.run.dt / (FORCE_TAU + scenario.run.dt)
         self._f_lp = 0.0
 
@@ -34,7 +35,9 @@ class ActuatorGuard:
                 f"contact force {self._f_lp:.1f} N over the robot's limit {self.max_force:.1f} N "
                 "(robot.max_force)"
             )
-        if (tip_w < self.box_lo).any() or (tip_w > self.box_hi).any():
+        x, y, z = tip_w.tolist()  # (floats: a fraction of the cost of array reductions)
+        (x0, y0, z0), (x1, y1, z1) = self._box
+        if not (x0 <= x <= x1 and y0 <= y <= y1 and z0 <= z <= z1):
             return (
                 f"tip {np.round(tip_w, 3).tolist()} m left the workspace box "
                 f"{np.round(self.box_lo, 3).tolist()}..{np.round(self.box_hi, 3).tolist()} m "

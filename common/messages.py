@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
@@ -33,11 +34,25 @@ TERMINAL_PHASES = ("done", "failed")
 M = TypeVar("M", bound="Message")
 MAX_TICK = 2**40  # 35 years at 1 kHz: a larger tick is garbage, not a tick
 _F64 = np.dtype(np.float64)
+_F64_NATIVE = np.zeros(1).dtype  # the dtype object numpy gives float64 arrays
 
 
 def arr(shape: tuple[int, ...]) -> Any:
     """A float64 array field of fixed ``shape`` (-1: any length along that axis)."""
     return field(metadata={"shape": shape})
+
+
+if sys.byteorder == "little":
+
+    def _le_bytes(v: np.ndarray) -> bytes:
+        """An array's elements as little-endian float64 bytes, C order (native float64, as
+        every checked message holds: no converted copy first)."""
+        return v.tobytes() if v.dtype is _F64_NATIVE else v.astype("<f8").tobytes()
+
+else:  # pragma: no cover - big-endian hosts
+
+    def _le_bytes(v: np.ndarray) -> bytes:
+        return v.astype("<f8").tobytes()
 
 
 def now_ns() -> int:
@@ -146,9 +161,10 @@ class Message:
 
     def encode(self) -> bytes:
         out: dict[str, Any] = {"_t": type(self).__name__, "_v": SCHEMA_VERSION}
+        d = self.__dict__
         for fname, _tp, shape in self._fields_spec():
-            v = getattr(self, fname)
-            out[fname] = [list(v.shape), v.astype("<f8").tobytes()] if shape is not None else v
+            v = d[fname]
+            out[fname] = [list(v.shape), _le_bytes(v)] if shape is not None else v
         return msgpack.packb(out, use_bin_type=True)
 
     @classmethod

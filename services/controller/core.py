@@ -19,7 +19,6 @@ desired point, or the first point's nominal normal held.
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 
@@ -85,14 +84,23 @@ class ForceWindow:
 
     def __init__(self, window_s: float, dt: float) -> None:
         self.ticks = max(1, int(round(window_s / dt)))
-        self._samples: deque[np.ndarray] = deque(maxlen=self.ticks)
+        # the window's samples, oldest first, in the last ``_count`` rows (a shifted buffer:
+        # the same rows in the same order as a deque's, a fraction of its cost to average)
+        self._buf = np.zeros((self.ticks, 6))
+        self._count = 0
 
     def mean(self, state: RobotState) -> np.ndarray:
         samples = state.samples_wrench_w
         if self.ticks == 1 or len(samples) == 0:
             return state.wrench_w
-        self._samples.extend(samples[-self.ticks :])
-        return np.mean(self._samples, axis=0)
+        new = samples[-self.ticks :]
+        k = len(new)
+        buf = self._buf
+        if k < self.ticks:
+            buf[:-k] = buf[k:]
+        buf[-k:] = new
+        self._count = n = min(self._count + k, self.ticks)
+        return np.add.reduce(buf[-n:], axis=0) / n  # np.mean's sum and division
 
 
 class ControllerCore:

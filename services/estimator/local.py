@@ -127,7 +127,7 @@ class LocalDeviation(NormalMethod):
         self._slip = np.zeros(2)  # m: the contact's recent slip (tangent basis), decaying
         self._rot_prev: np.ndarray | None = None
         self._slid = 0.0  # m: slid since the contact last started to slip
-        self._wrench_prev: np.ndarray | None = None
+        self._wrench_prev = b""  # the last sample's bytes (none)
         self._noise_along.restart()
         self._noise_across.restart()
         self._tick_filter = -1  # the servo tick of the filter's last step (the drift's clock)
@@ -240,8 +240,9 @@ class LocalDeviation(NormalMethod):
         self._slid = 0.0 if d is None or phase != "trace" else self._slid + slid_step
         self._ball_prev = ball
         self._rot_prev = R_tip
-        new = self._wrench_prev is None or not (state.wrench_s == self._wrench_prev).all()
-        self._wrench_prev = state.wrench_s
+        raw = state.wrench_s.tobytes()  # a held sample repeats the same bytes
+        new = raw != self._wrench_prev
+        self._wrench_prev = raw
         valid = False
         if new and t.loaded and phase in ("press", "trace"):
             self._noise_along.add(np.array([float(np.dot(f_s, m))]), state.tick)

@@ -74,7 +74,7 @@ class LateralForce:
         self.tool, self.length, self.stiffness = tool, length, stiffness
         self.force = NoiseMeter(force_noise**2, dt, 2)
         self.torque = NoiseMeter((torque_noise / length) ** 2, dt, 2)  # as a force [N^2]
-        self._wrench_prev: np.ndarray | None = None
+        self._wrench_prev = b""  # the last sample's bytes (none yet)
         self.weight = 0.5  # the torque's share of the lateral force, last used
 
     def __call__(
@@ -91,11 +91,11 @@ class LateralForce:
         lat_f = f_s - float(np.dot(f_s, along)) * along
         moment = self.tool.surface_moment_w(wrench_w, R_ws, offset_s, com_acc_w)
         lat_t = ToolModel.force_across_lever(moment, lever)
-        prev = self._wrench_prev
-        if prev is None or not (wrench_s == prev).all():  # a new sample (not one held)
+        raw = wrench_s.tobytes()
+        if raw != self._wrench_prev:  # a new sample (a held one repeats the same bytes)
             self.force.add(lat_f, tick)
             self.torque.add(lat_t, tick)
-        self._wrench_prev = wrench_s
+        self._wrench_prev = raw
         total = self.force.var + self.torque.var
         w = self.weight = self.force.var / total if total > 0.0 else 0.0
         return f_s + w * (lat_t - lat_f)

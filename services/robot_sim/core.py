@@ -82,6 +82,8 @@ class SimCore:
         self._ft_force_adr = m.sensor_adr[m.sensor("ft_force").id]
         self._ft_torque_adr = m.sensor_adr[m.sensor("ft_torque").id]
         self._tool_mass = float(m.body_subtreemass[self._probe_body])
+        self._tool_weight_w = self._tool_mass * GRAVITY_W  # N: the probe's weight
+        self._tool_lift_w = -self._tool_weight_w  # N: what the payload compensation holds
         self._kp = scenario.robot.servo_kp
         self._kd = scenario.robot.servo_kd
         self.sensor = FTSensorModel(scenario.sensor, self.dt, scenario.seed)
@@ -148,11 +150,12 @@ class SimCore:
         q_next = self.q_ref + dq * self.dt
         over = q_next > self.q_max
         under = q_next < self.q_min
-        if over.any() or under.any():
+        # (count_nonzero: a fraction of .any()'s cost on 7 joints, 4 servo ticks a period)
+        if np.count_nonzero(over) or np.count_nonzero(under):
             dq = np.where(over, (self.q_max - self.q_ref) / self.dt, dq)
             dq = np.where(under, (self.q_min - self.q_ref) / self.dt, dq)
             dq = np.clip(dq, -self.dq_max, self.dq_max)
-        clamped = not (dq == dq_cmd).all()
+        clamped = bool(np.count_nonzero(dq != dq_cmd))
         return dq, clamped
 
     def step(self, dq_cmd: np.ndarray | None, stale: bool = False) -> None:
@@ -185,8 +188,8 @@ class SimCore:
         dq, clamped = self.clamp_command(dq_gen)
         if clamped:
             self.motion.follow(dq, dq != dq_gen)  # the clamped joints go on from their limit
-        self.q_ref = np.clip(
-            self.q_ref + dq * self.dt, q - MAX_TRACKING_ERROR, q + MAX_TRACKING_ERROR
+        self.q_ref = np.minimum(  # (np.clip's own cost is twice this)
+            np.maximum(self.q_ref + dq * self.dt, q - MAX_TRACKING_ERROR), q + MAX_TRACKING_ERROR
         )
         self.dq_applied = dq
         self.last_clamped = clamped
@@ -197,7 +200,7 @@ class SimCore:
         d.ctrl[:] = self.q_ref + (self._kd / self._kp) * dq
         # payload (probe) gravity compensation on the arm joints, like a configured tool load
         mujoco.mj_jacSubtreeCom(self.model, d, self._jacp, self._probe_body)
-        d.qfrc_applied[:7] = -self._jacp[:, :7].T @ (self._tool_mass * GRAVITY_W)
+        d.qfrc_applied[:7] = self._jacp[:, :7].T @ self._tool_lift_w
         self._place_proxy()
         mujoco.mj_step(self.model, d)
         self.tick += 1
@@ -222,7 +225,7 @@ class SimCore:
         d = self.data
         self._touching.append(self._ball_touches())
         R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
-        wrench_s = self.reading().copy()
+        wrench_s = self.reading()  # a new array each tick (the sensor model's copy)
         wrench_w = np.concatenate([R_ws @ wrench_s[:3], R_ws @ wrench_s[3:]])
         self._samples.append((
             wrench_s, wrench_w, d.site_xpos[self._tip_site].copy(),
@@ -250,7 +253,7 @@ class SimCore:
         minus the tool's weight (low-passed over 5 ms), and the tip position."""
         d = self.data
         R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
-        f_w = R_ws @ self.reading()[:3] - self._tool_mass * GRAVITY_W
+        f_w = R_ws @ self.reading()[:3] - self._tool_weight_w
         tip = d.site_xpos[self._tip_site]
         reason = self.guard.check(f_w, tip)
         if reason:

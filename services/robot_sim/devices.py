@@ -19,6 +19,7 @@ import numpy as np
 from common.config import RobotConfig, SensorConfig
 
 DRIFT_LEVER = 0.05  # m: torque drift [N m/sqrt(s)] = force drift x this (typical 0.1 N / 5 mN m)
+DRAW_BLOCK = 1024  # ticks of the drift's normal draws made at once (the same stream, in order)
 
 
 def _streams(seed: int, n: int) -> list[np.random.Generator]:
@@ -36,6 +37,8 @@ class FTSensorModel:
         step = cfg.drift * math.sqrt(dt)
         self._drift_step = np.array([step] * 3 + [step * DRIFT_LEVER] * 3)
         self._drift = np.zeros(6)
+        self._draws = np.empty((0, 6))
+        self._draw_i = 0
         self.period = 1.0 / cfg.rate
         self._last_sample_index = -1
         self._held = np.zeros(6)
@@ -48,7 +51,11 @@ class FTSensorModel:
     def advance(self) -> None:
         """One loop tick of ``dt`` passes (the drift walks)."""
         if self._drift_step[0] > 0.0:
-            self._drift += self._drift_rng.standard_normal(6) * self._drift_step
+            if self._draw_i == len(self._draws):  # a block of the same draws, one call
+                self._draws = self._drift_rng.standard_normal((DRAW_BLOCK, 6))
+                self._draw_i = 0
+            self._drift += self._draws[self._draw_i] * self._drift_step
+            self._draw_i += 1
 
     def read(self, true_load_s: np.ndarray, time_s: float) -> np.ndarray:
         """The reading at ``time_s``: a new sample if one is due, else the held one."""
@@ -112,6 +119,8 @@ class MotionGenerator:
         self.dt = dt
         self.a_max = np.asarray(ddq_max, dtype=float)
         self.j_max = np.asarray(dddq_max, dtype=float)
+        self._two_j = 2.0 * self.j_max
+        self._j_dt = self.j_max * dt
         self.v = np.zeros(len(self.a_max))  # rad/s, the velocity it commands
         self.a = np.zeros(len(self.a_max))  # rad/s^2
         self.limited = False  # the last tick's target was not reached at once
@@ -127,20 +136,20 @@ class MotionGenerator:
 
     def step(self, target: np.ndarray) -> np.ndarray:
         """The joint velocity [rad/s] for this tick toward ``target`` [rad/s]."""
-        dt, j = self.dt, self.j_max
+        dt, j_dt = self.dt, self._j_dt
         target = np.asarray(target, dtype=float)
         e = target - self.v
         # the acceleration from which the jerk limit brings it to zero exactly at the target
-        a_cap = np.minimum(np.sqrt(2.0 * j * np.abs(e)), self.a_max)
+        a_cap = np.minimum(np.sqrt(self._two_j * np.abs(e)), self.a_max)
         a_direct = e / dt  # reaching the target this tick
-        reach = (np.abs(a_direct) <= a_cap) & (np.abs(a_direct - self.a) <= j * dt)
-        if reach.all():  # the usual case in a trace: the target, exactly
+        reach = (np.abs(a_direct) <= a_cap) & (np.abs(a_direct - self.a) <= j_dt)
+        if np.count_nonzero(reach) == reach.size:  # usual in a trace: the target, exactly
             self.limited = False
             self.a = a_direct
             self.v = target.copy()
             return target.copy()
         a_want = np.sign(e) * np.minimum(np.abs(a_direct), a_cap)
-        a = self.a + np.clip(a_want - self.a, -j * dt, j * dt)
+        a = self.a + np.clip(a_want - self.a, -j_dt, j_dt)
         v = self.v + a * dt
         land = reach | (np.sign(target - v) != np.sign(e))  # reached, or would pass it
         v = np.where(land, target, v)
