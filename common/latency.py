@@ -89,9 +89,11 @@ def node_budget(records: str | os.PathLike[str], skip: int = 200) -> list[tuple[
         ("command hop (controller -> robot_sim)", _stats(s_in - c_out)),
         ("State(k) -> Command(k) (robot_sim)", _stats(s_in - s_out)),
     ]
-    nxt = np.isin(ticks + 1, sim["tick"])
+    # servo ticks between states (the control period: 1 at 1 kHz, 4 at 250 Hz)
+    step = max(int(np.median(np.diff(sim["tick"]))), 1) if len(sim["tick"]) > 1 else 1
+    nxt = np.isin(ticks + step, sim["tick"])
     if nxt.any():
-        s_next = col(sim, "state_out", ticks[nxt] + 1)
+        s_next = col(sim, "state_out", ticks[nxt] + step)
         rows.append(("robot_sim: step + state(k+1)", _stats(s_next - s_in[nxt])))
         rows.append(("tick (State(k) -> State(k+1))", _stats(s_next - s_out[nxt])))
     if est is not None:
@@ -106,7 +108,7 @@ def node_budget(records: str | os.PathLike[str], skip: int = 200) -> list[tuple[
                 ("estimator: encode + put", _stats(e_out - e_done)),
             ]
             # slack: how long before the controller needed Estimate(k) it was out
-            need = et + 1
+            need = et + step
             has = np.isin(need, ctl["tick"])
             if has.any():
                 slack = col(ctl, "state_in", need[has]) - e_out[has]
