@@ -1,4 +1,4 @@
-"""The two clocks measured: the scenarios at 1000, 500 and 250 Hz of control (lockstep,
+"""The two clocks measured: the scenarios at 1000, 500, 250 and 200 Hz of control (lockstep,
 in-process: the same samples as distributed), lockstep distributed against in-process at the
 default rate, and a real-time run of dome_real with the dashboard on for a minute of trace
 against the same scenario in lockstep (both sides of every ratio in this run).
@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_builtins import commit, machine  # noqa: E402
 
-RATES = (1000, 500, 250)
+RATES = (1000, 500, 250, 200)  # 200: the default
 SCENARIOS = ("dome_real", "plate_real", "cylinder_cross", "sine_surface")
 TARGETS = {"lateral_error_rms_mm": 0.1, "force_error_rms_n": 0.05, "normal_error_rms_deg": 1.0}
 RESULTS = ROOT / "benchmarks" / "results" / "rates.json"

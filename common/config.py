@@ -909,10 +909,12 @@ class RunConfig:
         hi=0.01,
     )
     control_rate: float = setting(
-        250.0,
+        200.0,
         "Hz",
         "the controller's and the estimator's rate: a state (with every sensor "
-        "sample since the last) and a command each period; an integer divisor of 1 / dt",
+        "sample since the last) and a command each period; an integer divisor of 1 / dt "
+        "(the default: the highest that keeps its real-time targets with the dashboard on "
+        "a 2-vCPU VM; at 250 Hz p99 State->Command was 46-52 % of the period, docs/results.md)",
         lo=10.0,
         hi=10000.0,
     )

@@ -395,6 +395,26 @@ def test_the_force_loop_reads_the_mean_of_its_window_of_sensor_samples() -> None
     np.testing.assert_allclose(one.mean(SimpleNamespace(samples_wrench_w=b, wrench_w=b[-1])), 3.0)  # type: ignore[arg-type]
 
 
+def test_the_force_window_averages_its_samples_as_a_deque_would_to_the_bit() -> None:
+    """The window is a shifted buffer (a fraction of the cost): over windows of 2-7 ticks and
+    states of 1-5 samples it gives what numpy's mean of the same samples in a deque gives,
+    bit for bit, so a run's force loop is unchanged by how the window is kept."""
+    from collections import deque
+    from types import SimpleNamespace
+
+    from services.controller.core import ForceWindow
+
+    rng = np.random.default_rng(11)
+    for ticks in range(2, 8):
+        window = ForceWindow(ticks * 0.001, 0.001)
+        ref: deque[np.ndarray] = deque(maxlen=ticks)
+        for _ in range(200):
+            samples = rng.standard_normal((int(rng.integers(1, 6)), 6))
+            got = window.mean(SimpleNamespace(samples_wrench_w=samples, wrench_w=samples[-1]))  # type: ignore[arg-type]
+            ref.extend(samples[-ticks:])
+            assert got.tobytes() == np.mean(ref, axis=0).tobytes()
+
+
 def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes_on() -> None:
     """controller.retare_interval 2.5 s on plate_line (8.2 s): 1 s into the trace the
     sensor's offset steps by 0.2 N along its axis (a drift, unknown to all). Until the first
