@@ -159,6 +159,7 @@ class DashboardNode(NodeBase):
         last lines kept for an error); a server that exits first is a ServiceError."""
         assert self.server is not None and self.server.stdout is not None
         found: list[str] = []
+        ended: list[bool] = []
         ready = threading.Event()
         self._server_tail: deque[str] = deque(maxlen=20)
 
@@ -169,12 +170,18 @@ class DashboardNode(NodeBase):
                 if m and not ready.is_set():
                     found.append(m.group(1))
                     ready.set()
-            ready.set()  # the server's output ended: it exited
+            ended.append(True)
+            ready.set()  # the server's output ended: it exited (or is exiting)
 
         threading.Thread(target=drain, args=(self.server.stdout,), daemon=True).start()
         ready.wait(SERVER_START_S)
         if found:
             return found[0]
+        if ended:  # its output closed at its exit: the exit status follows within moments
+            try:
+                self.server.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                pass
         if self.server.poll() is not None:
             raise ServiceError(
                 f"dashboard: the web viewer's server ({self.server.args[0]}) exited "

@@ -157,8 +157,11 @@ def test_tilt_basis_is_orthonormal_and_normal_to_the_axis() -> None:
 
 def test_force_step_response_rise_time_and_overshoot() -> None:
     """The press on a plate, from the contact to the settled force: the normal force rises
-    to 90 % of 2 N in 0.082 s, overshoots by 16 % and is 0.021 N short of 2 N when the trace
-    starts (0.076 s, 15 % with the earlier 4 ms contact time constant; bounds ~3x those)."""
+    to 90 % of 2 N in 0.175-0.178 s at 1000, 500, 250 and 200 Hz, overshoots by 5.4-6.3 %
+    and is within the press's settle tolerance (5 %, 0.1 N) of 2 N over the last 0.1 s before
+    the trace: 0.002 N at 1000-250 Hz, 0.063 N at 200 Hz, where the overshoot's peak stays
+    inside the tolerance once low-passed and the trace starts 0.22 s sooner (bounds ~3x the
+    rise and overshoot; the settled force: the tolerance the press promises)."""
     sc = load_scenario("plate_line", ["sensor.noise=0.0", "sensor.torque_noise=0.0"])
     ctl, planner = _controller(sc)
     sim = SimCore(sc)
@@ -177,9 +180,9 @@ def test_force_step_response_rise_time_and_overshoot() -> None:
     dt = sc.run.control_dt  # a row per control period
     rise = int(np.argmax(step >= 0.9 * 2.0)) * dt
     overshoot = (step.max() - 2.0) / 2.0
-    assert 0.0 < rise < 0.25  # measured 0.084 s (0.082 at 1 kHz)
-    assert overshoot < 0.45  # measured 0.158 (0.163 at 1 kHz)
-    assert abs(step[-int(0.1 / dt) :].mean() - 2.0) < 0.06  # measured 0.020
+    assert 0.0 < rise < 0.5  # measured 0.175 s (0.178 at 1 kHz)
+    assert overshoot < 0.2  # measured 0.054 (0.062 at 1 kHz)
+    assert abs(step[-int(0.1 / dt) :].mean() - 2.0) < sc.controller.settle_tolerance * 2.0
 
 
 def test_sensor_noise_is_unknown_to_the_core() -> None:

@@ -138,7 +138,8 @@ def test_replay_reproduces_the_estimators_samples_exactly(recorded: Path, tmp_pa
     from services.replay.core import Recording
 
     n_status = len(Recording.from_run(recorded).statuses)
-    assert n_status > 1200  # the whole run up to its "done" (a status per control period)
+    # the whole run up to its "done" (a status per control period: 1173 at 200 Hz)
+    assert n_status > 1000
     assert fig["controller_identical_statuses"] == fig["controller_compared_statuses"] == n_status
     # every command against the next state's dq_applied: the last status may have no next
     # state recorded (the run stops robot_sim and the controller in either order)
@@ -340,7 +341,8 @@ def test_export_and_replay_work_on_an_inprocess_run_and_a_sweep_point(tmp_path: 
     from mcap.reader import make_reader
 
     run = tmp_path / "run"
-    short = ["--set", "path.end=[-0.035, 0.0]", "--set", "run.dt=0.002"]
+    short = ["--set", "path.end=[-0.035, 0.0]", "--set", "run.dt=0.002",
+             "--set", "run.control_rate=250"]  # fmt: skip  # (a divisor of the 500 Hz servo)
     res = _cli("run", "plate_line", "--inprocess", *short, "--out", str(run), "--no-report")
     assert res.returncode == 0, res.stderr
     sweep = tmp_path / "sweep"
