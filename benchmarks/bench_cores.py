@@ -65,9 +65,11 @@ def record(name: str, out: Path) -> int:
         rows.append([state.encode(), status.encode() if status else None,
                      prev_estimate.encode() if prev_estimate else None, cmd.encode()])  # fmt: skip
         status = new_status
-        if status.phase in TERMINAL_PHASES or sim.stopped:
+        if status.phase in TERMINAL_PHASES:
             break
         sim.step_period(cmd.dq)
+        if sim.stopped:  # as forcetrace.inprocess.run_inprocess ends (its dataflow, with the
+            break  # commands and the estimate each update was given kept for the replay)
     out.write_bytes(msgpack.packb(rows, use_bin_type=True))
     return len(rows)
 

@@ -51,6 +51,39 @@ def ok(m: dict) -> bool:
     )
 
 
+def fmt(v: float | int | None, spec: str = "") -> str:
+    """``v`` formatted, or "-" where the run did not measure it (never a made-up 0 or nan)."""
+    return "-" if v is None else format(v, spec)
+
+
+def accuracy(r: dict) -> str:
+    """The lateral, force and normal RMS cells of a table row."""
+    return (f"{fmt(r['lateral_error_rms_mm'], '.4f')} | {fmt(r['force_error_rms_n'], '.4f')} | "
+            f"{fmt(r['normal_error_rms_deg'], '.3f')}")  # fmt: skip
+
+
+def pick(how, rows: list[dict], key: str) -> float | None:  # type: ignore[no-untyped-def]
+    """The worst of ``key`` over the rows that measured it (None: none did)."""
+    vals = [r[key] for r in rows if r.get(key) is not None]
+    return how(vals) if vals else None
+
+
+def derived(r: dict, lockstep_trace_s: float) -> dict:
+    """The ratios of a real-time run, each None where a figure it needs is missing."""
+    ticks, period = r["servo_ticks"], r["control_period_s"]
+    out: dict = dict.fromkeys(("late_per_1e5_periods", "overruns_per_1e5_ticks",
+                               "p99_share_of_period", "trace_vs_lockstep"))  # fmt: skip
+    if ticks and period and r["late_commands"] is not None:
+        out["late_per_1e5_periods"] = r["late_commands"] / (ticks * 0.001 / period) * 1e5
+    if ticks and r["overrun_ticks"] is not None:
+        out["overruns_per_1e5_ticks"] = r["overrun_ticks"] / ticks * 1e5
+    if period and r["latency_p99_us"] is not None:
+        out["p99_share_of_period"] = r["latency_p99_us"] / (period * 1e6)
+    if r["trace_time_s"] is not None and lockstep_trace_s:
+        out["trace_vs_lockstep"] = r["trace_time_s"] / lockstep_trace_s - 1
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true")
@@ -93,62 +126,59 @@ def main() -> None:
         say("\nLockstep, dome_real at the default rate (distributed and in-process in turn):\n\n"
             "| run | distributed RTF | in-process RTF | share |\n|---|---|---|---|\n")  # fmt: skip
         for i, r in enumerate(data["lockstep"], 1):
-            say(f"| {i} | {r['distributed_rtf']:.2f} | {r['inprocess_rtf']:.2f} | "
-                f"{r['distributed_rtf'] / r['inprocess_rtf']:.0%} |\n")  # fmt: skip
+            d, p = r["distributed_rtf"], r["inprocess_rtf"]
+            share = d / p if d is not None and p else None
+            say(f"| {i} | {fmt(d, '.2f')} | {fmt(p, '.2f')} | {fmt(share, '.0%')} |\n")
         speed = 0.006 if args.quick else 0.0021  # dome_real's path: ~20 s / ~60 s of trace
         lock = run(tmp, "dome_real", f"path.speed={speed}")
         data["realtime"] = []
         for _ in range(args.runs):
             rt = run(tmp, "dome_real", "mode=realtime", f"path.speed={speed}", inprocess=False)
             r = {k: rt.get(k) for k in (
-                "exit_code", "realtime_factor", "late_commands", "overrun_ticks", "servo_ticks",
-                "latency_p50_us", "latency_p99_us", "trace_time_s", "control_period_s", *TARGETS,
-                "no_contact_ticks",
+                "exit_code", "failure", "realtime_factor", "late_commands", "overrun_ticks",
+                "servo_ticks", "latency_p50_us", "latency_p99_us", "trace_time_s",
+                "control_period_s", *TARGETS, "no_contact_ticks",
             )}  # fmt: skip
             r["lockstep_trace_time_s"] = lock["trace_time_s"]
-            periods = max((r["servo_ticks"] or 0) * 0.001 / r["control_period_s"], 1)
-            r["late_per_1e5_periods"] = (r["late_commands"] or 0) / periods * 1e5
-            r["overruns_per_1e5_ticks"] = (
-                (r["overrun_ticks"] or 0) / max(r["servo_ticks"] or 0, 1) * 1e5
-            )
-            r["p99_share_of_period"] = r["latency_p99_us"] / (r["control_period_s"] * 1e6)
-            r["trace_vs_lockstep"] = r["trace_time_s"] / lock["trace_time_s"] - 1
+            r.update(derived(r, lock["trace_time_s"]))
             data["realtime"].append(r)
         say(
             f"\nReal time, dome_real at {speed * 1e3:g} mm/s with the dashboard (targets: late "
             "<= 10 per 10^5 periods, overruns <= 100 per 10^5 ticks, RTF >= 0.99, p99 <= 40 % "
-            "of the period, trace within 1 % of lockstep's):\n\n"
-            "| run | exit | RTF | late per 10^5 | overruns per 10^5 | p50 / p99 [us] | p99 share "
-            "| trace vs lockstep | lateral [mm] | force [N] | normal [deg] |\n"
+            "of the period, trace within 1 % of lockstep's; - : not measured, the run failed):"
+            "\n\n| run | exit | RTF | late per 10^5 | overruns per 10^5 | p50 / p99 [us] | p99 "
+            "share | trace vs lockstep | lateral [mm] | force [N] | normal [deg] |\n"
             "|---|---|---|---|---|---|---|---|---|---|---|\n"
         )
-        for i, r in enumerate(data["realtime"], 1):
-            say(
-                f"| {i} | {r['exit_code']} | {r['realtime_factor']:.3f} | "
-                f"{r['late_per_1e5_periods']:.0f} ({r['late_commands']}) | "
-                f"{r['overruns_per_1e5_ticks']:.0f} ({r['overrun_ticks']} of {r['servo_ticks']}) | "
-                f"{r['latency_p50_us']:.0f} / {r['latency_p99_us']:.0f} | "
-                f"{r['p99_share_of_period']:.0%} | {r['trace_vs_lockstep']:+.2%} | "
-                f"{r['lateral_error_rms_mm']:.4f} | {r['force_error_rms_n']:.4f} | "
-                f"{r['normal_error_rms_deg']:.3f} |\n"
-            )
         rts = data["realtime"]
+        for i, r in enumerate(rts, 1):
+            say(
+                f"| {i} | {r['exit_code']} | {fmt(r['realtime_factor'], '.3f')} | "
+                f"{fmt(r['late_per_1e5_periods'], '.0f')} ({fmt(r['late_commands'])}) | "
+                f"{fmt(r['overruns_per_1e5_ticks'], '.0f')} ({fmt(r['overrun_ticks'])} of "
+                f"{fmt(r['servo_ticks'])}) | {fmt(r['latency_p50_us'], '.0f')} / "
+                f"{fmt(r['latency_p99_us'], '.0f')} | {fmt(r['p99_share_of_period'], '.0%')} | "
+                f"{fmt(r['trace_vs_lockstep'], '+.2%')} | {accuracy(r)} |\n"
+            )
+        for i, r in enumerate(rts, 1):
+            if r["exit_code"] != 0:
+                say(f"\nrun {i} failed (exit {r['exit_code']}): {r['failure']}\n")
         worst = {
             "exit_code": max(r["exit_code"] for r in rts),
-            "realtime_factor": min(r["realtime_factor"] for r in rts),
-            "late_per_1e5_periods": max(r["late_per_1e5_periods"] for r in rts),
-            "overruns_per_1e5_ticks": max(r["overruns_per_1e5_ticks"] for r in rts),
-            "p99_share_of_period": max(r["p99_share_of_period"] for r in rts),
-            "trace_vs_lockstep": max((r["trace_vs_lockstep"] for r in rts), key=abs),
-            **{k: max(r[k] for r in rts) for k in TARGETS},
+            "realtime_factor": pick(min, rts, "realtime_factor"),
+            "late_per_1e5_periods": pick(max, rts, "late_per_1e5_periods"),
+            "overruns_per_1e5_ticks": pick(max, rts, "overruns_per_1e5_ticks"),
+            "p99_share_of_period": pick(max, rts, "p99_share_of_period"),
+            "trace_vs_lockstep": pick(lambda xs: max(xs, key=abs), rts, "trace_vs_lockstep"),
+            **{k: pick(max, rts, k) for k in TARGETS},
         }
         data["realtime_worst"] = worst
         say(
-            f"| worst | {worst['exit_code']} | {worst['realtime_factor']:.3f} | "
-            f"{worst['late_per_1e5_periods']:.0f} | {worst['overruns_per_1e5_ticks']:.0f} | | "
-            f"{worst['p99_share_of_period']:.0%} | {worst['trace_vs_lockstep']:+.2%} | "
-            f"{worst['lateral_error_rms_mm']:.4f} | {worst['force_error_rms_n']:.4f} | "
-            f"{worst['normal_error_rms_deg']:.3f} |\n"
+            f"| worst | {worst['exit_code']} | {fmt(worst['realtime_factor'], '.3f')} | "
+            f"{fmt(worst['late_per_1e5_periods'], '.0f')} | "
+            f"{fmt(worst['overruns_per_1e5_ticks'], '.0f')} | | "
+            f"{fmt(worst['p99_share_of_period'], '.0%')} | "
+            f"{fmt(worst['trace_vs_lockstep'], '+.2%')} | {accuracy(worst)} |\n"
         )
         say(f"\n(lockstep trace {lock['trace_time_s']:.3f} s)\n")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
@@ -34,7 +33,7 @@ TERMINAL_PHASES = ("done", "failed")
 M = TypeVar("M", bound="Message")
 MAX_TICK = 2**40  # 35 years at 1 kHz: a larger tick is garbage, not a tick
 _F64 = np.dtype(np.float64)
-_F64_NATIVE = np.zeros(1).dtype  # the dtype object numpy gives float64 arrays
+_F64_LE = np.dtype("<f8")  # the wire's; on a little-endian host the very dtype of float64 arrays
 
 
 def arr(shape: tuple[int, ...]) -> Any:
@@ -42,17 +41,10 @@ def arr(shape: tuple[int, ...]) -> Any:
     return field(metadata={"shape": shape})
 
 
-if sys.byteorder == "little":
-
-    def _le_bytes(v: np.ndarray) -> bytes:
-        """An array's elements as little-endian float64 bytes, C order (native float64, as
-        every checked message holds: no converted copy first)."""
-        return v.tobytes() if v.dtype is _F64_NATIVE else v.astype("<f8").tobytes()
-
-else:  # pragma: no cover - big-endian hosts
-
-    def _le_bytes(v: np.ndarray) -> bytes:
-        return v.astype("<f8").tobytes()
+def _le_bytes(v: np.ndarray) -> bytes:
+    """An array's elements as little-endian float64 bytes, C order: as they are when they
+    already are (every checked message's arrays on a little-endian host), else converted."""
+    return v.tobytes() if v.dtype is _F64_LE else v.astype(_F64_LE).tobytes()
 
 
 def now_ns() -> int:
