@@ -322,14 +322,14 @@ class NodeBase:
 
         threading.Thread(target=beat, name=f"{self.service}-heartbeat", daemon=True).start()
 
-    def channel(self, key: str, cls: Any, critical: bool = False) -> Any:
+    def channel(self, key: str, cls: Any, critical: bool = False, sender: str | None = None) -> Any:
         """An input channel: FIFO in lockstep, a ring (newest wins) in real time.
         ``critical``: on the per-tick chain (the controller's state input), where
-        ``run.spin_wait`` polls before blocking in lockstep; other inputs block at once."""
+        ``run.spin_wait`` polls before blocking in lockstep, unless ``sender`` (the service
+        publishing ``key``) is pinned to a CPU of this one's (:func:`spin_wait`); other
+        inputs block at once."""
         sc = self.cfg.scenario
-        # lockstep only: in real time the clock paces the loop, and a poll would take the
-        # CPU from the dashboard or a viewer on the same machine
-        spin = sc.run.spin_wait if critical and sc.mode == "lockstep" else 0.0
+        spin = spin_wait(sc, self.service, sender) if critical else 0.0
         ch = Channel(self.session, key, cls, self.track, ring=sc.mode != "lockstep", spin_s=spin)
         return self.register_input(ch)
 
@@ -565,6 +565,28 @@ def affinity_cpus(spec: str, service: str) -> set[int] | None:
             except ValueError:
                 raise ValueError(f"{item!r}: CPUs must be integers joined by '+'") from None
     return None
+
+
+def shares_cpu(a: str, b: str, spec: str | None = None) -> bool:
+    """Whether the affinity ``spec`` (None: ``FORCETRACE_AFFINITY``) pins services ``a`` and
+    ``b`` to a CPU in common (False where either is not pinned)."""
+    spec = os.environ.get("FORCETRACE_AFFINITY", "") if spec is None else spec
+    try:
+        ca, cb = affinity_cpus(spec, a), affinity_cpus(spec, b)
+    except ValueError:
+        return False
+    return ca is not None and cb is not None and bool(ca & cb)
+
+
+def spin_wait(scenario: Any, service: str, sender: str | None) -> float:
+    """How long [s] ``service`` polls for ``sender``'s next message before it blocks:
+    ``run.spin_wait`` in lockstep, where a blocked thread's wake-up costs ~0.1-0.4 ms per
+    hop on a loaded 2-core machine; 0 in real time (the clock paces the loop, and a poll
+    would take the CPU from the dashboard or a viewer on the same machine) and where the
+    two share a CPU (the poll would take it from the very sender it waits for)."""
+    if scenario.mode != "lockstep" or (sender is not None and shares_cpu(service, sender)):
+        return 0.0
+    return float(scenario.run.spin_wait)
 
 
 def pin_process(service: str) -> None:

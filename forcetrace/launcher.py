@@ -53,18 +53,27 @@ TICKING = ("robot_sim", "controller", "estimator", "replay", "franka")
 ROBOT_SIDES = ("robot_sim", "franka")
 
 
-def default_affinity(cpus: set[int] | None = None) -> str:
-    """CPU pinning for a local run (``FORCETRACE_AFFINITY``, see ``common.node``): the
-    controller on a CPU of its own, the others on the rest; with 4 CPUs or more robot_sim gets
-    one too. The two ends of the per-tick chain then wake on their own warm CPUs, and the
-    estimator fills robot_sim's CPU while robot_sim waits for the command: +28 % lockstep
-    speed on this 2-core machine (benchmarks/bench_loop.py --transport). One CPU: none."""
+def default_affinity(cpus: set[int] | None = None, mode: str = "realtime") -> str:
+    """CPU pinning for a local run (``FORCETRACE_AFFINITY``, see ``common.node``).
+
+    In real time the controller gets a CPU of its own and the others share the rest (with 4
+    CPUs or more robot_sim gets one too): robot_sim servos on its own clock while the
+    controller computes, so the two ends of the per-period chain each wake on a warm CPU of
+    their own, and the estimator fills robot_sim's CPU (+28 % lockstep speed against no
+    pinning on this 2-core machine, benchmarks/bench_loop.py --transport). In lockstep robot_sim
+    and the controller never run at once (each waits for the other's message), so with 2-3
+    CPUs they share one and the estimator, the one service working beside them, gets the
+    rest: the command no longer waits for the estimator to leave robot_sim's CPU
+    (docs/results.md: lockstep distributed at ~93 % of in-process's speed against ~75 %).
+    One CPU: none."""
     cpus = sorted(cpus if cpus is not None else os.sched_getaffinity(0))
     if len(cpus) < 2:
         return ""
     ctl, rest = cpus[-1], cpus[:-1]
     if len(cpus) >= 4:
         sim, rest = rest[-1], rest[:-1]
+    elif mode == "lockstep":
+        sim = ctl
     else:
         sim = None
     others = "+".join(str(c) for c in rest)
@@ -434,7 +443,7 @@ class Launcher:
             ]  # fmt: skip
         fh = self.logs[name].open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        env.setdefault("FORCETRACE_AFFINITY", default_affinity())
+        env.setdefault("FORCETRACE_AFFINITY", default_affinity(mode=self.scenario.mode))
         self.procs[name] = subprocess.Popen(
             cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             preexec_fn=die_with_parent, env=env,

@@ -1,9 +1,11 @@
-"""Zenoh CLI flags and port choice (no sessions opened here)."""
+"""Zenoh CLI flags, port choice and the processes' CPUs (no sessions opened here)."""
 
 from __future__ import annotations
 
 import argparse
 import socket
+
+import pytest
 
 from common.transport import DEFAULT_LISTEN, _ephemeral_range, add_zenoh_args, free_port
 from common.transport import zenoh_args_from as parse
@@ -44,3 +46,49 @@ def test_free_ports_lie_outside_the_ephemeral_range_and_are_bindable() -> None:
         assert not lo <= port <= hi and 10000 <= port <= 32767
     with socket.socket() as s:
         s.bind(("127.0.0.1", ports.pop()))
+
+
+def test_lockstep_pins_robot_sim_beside_the_controller_and_the_estimator_apart() -> None:
+    """In lockstep robot_sim and the controller wait for each other: on 2-3 CPUs they share
+    one and the estimator (with the planner and the dashboard) gets the rest; in real time
+    the controller keeps a CPU of its own; with 4 CPUs robot_sim gets one in both modes."""
+    from common.node import affinity_cpus, shares_cpu
+    from forcetrace.launcher import default_affinity
+
+    two = default_affinity({0, 1}, mode="lockstep")
+    assert affinity_cpus(two, "controller") == affinity_cpus(two, "robot_sim") == {1}
+    assert affinity_cpus(two, "estimator") == affinity_cpus(two, "dashboard") == {0}
+    real = default_affinity({0, 1}, mode="realtime")
+    assert affinity_cpus(real, "controller") == {1}
+    assert affinity_cpus(real, "robot_sim") == affinity_cpus(real, "estimator") == {0}
+    assert shares_cpu("robot_sim", "controller", two)
+    assert not shares_cpu("robot_sim", "controller", real)
+    assert not shares_cpu("robot_sim", "controller", "")  # not pinned: nothing shared
+    for mode in ("lockstep", "realtime"):
+        four = default_affinity({0, 1, 2, 3}, mode=mode)
+        assert affinity_cpus(four, "controller") == {3}
+        assert affinity_cpus(four, "robot_sim") == {2}
+        assert affinity_cpus(four, "estimator") == {0, 1}
+    assert default_affinity({0}, mode="lockstep") == ""
+
+
+def test_a_receiver_polls_only_in_lockstep_and_never_for_a_sender_on_its_own_cpu(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A poll on the CPU the sender needs would delay the very message it waits for."""
+    from common.config import load_scenario
+    from common.node import spin_wait
+
+    lock = load_scenario("plate_line")
+    wait = lock.run.spin_wait
+    assert wait > 0
+    monkeypatch.setenv("FORCETRACE_AFFINITY", "controller:1,robot_sim:0,estimator:0")
+    assert spin_wait(lock, "robot_sim", "controller") == wait
+    assert spin_wait(lock, "controller", "robot_sim") == wait
+    monkeypatch.setenv("FORCETRACE_AFFINITY", "controller:1,robot_sim:1,estimator:0")
+    assert spin_wait(lock, "robot_sim", "controller") == 0.0
+    assert spin_wait(lock, "controller", "robot_sim") == 0.0
+    assert spin_wait(lock, "controller", None) == wait
+    real = load_scenario("plate_line", overrides=["mode=realtime"])
+    monkeypatch.setenv("FORCETRACE_AFFINITY", "")
+    assert spin_wait(real, "robot_sim", "controller") == 0.0

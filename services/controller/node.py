@@ -46,7 +46,9 @@ class ControllerNode(NodeBase):
     def __init__(self, cfg: NodeConfig, session: zenoh.Session | None = None) -> None:
         super().__init__(cfg, session)
         self.lockstep = cfg.scenario.mode == "lockstep"
-        self.states = self.channel(self.keys.robot_state, RobotState, critical=True)
+        self.states = self.channel(
+            self.keys.robot_state, RobotState, critical=True, sender="robot_sim"
+        )
         self.estimates = self.channel(self.keys.estimate, Estimate)
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_cmd = self.publisher(self.keys.robot_command)

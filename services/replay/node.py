@@ -49,7 +49,9 @@ class ReplayNode(NodeBase):
         self.pub_status = self.publisher(self.keys.controller_status)
         self.pub_truth = self.publisher(self.keys.sim_truth)
         self.pub_phase = self.publisher(self.keys.phase)
-        self.estimates = self.channel(self.keys.estimate, Estimate, critical=True)
+        self.estimates = self.channel(
+            self.keys.estimate, Estimate, critical=True, sender="estimator"
+        )
         self.truth_out: list[bytes] = []
         self.status_out: list[bytes] = []
         log.info(

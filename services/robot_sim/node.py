@@ -25,7 +25,7 @@ from common.config import Scenario
 from common.errors import ServiceError
 from common.join import Channel, StampedInbox
 from common.messages import JointVelocityCommand
-from common.node import NodeBase, NodeConfig, Timing, serve, wait_until
+from common.node import NodeBase, NodeConfig, Timing, serve, spin_wait, wait_until
 from common.paths import PlannedPath
 from services.robot_sim.core import SimCore
 
@@ -79,7 +79,7 @@ class SimNode(NodeBase):
                 self.keys.robot_command,
                 JointVelocityCommand,
                 self.track,
-                spin_s=cfg.scenario.run.spin_wait,
+                spin_s=spin_wait(cfg.scenario, "robot_sim", "controller"),
             )  # fmt: skip
             if cfg.scenario.mode == "lockstep"
             else None
