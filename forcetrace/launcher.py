@@ -59,12 +59,12 @@ def default_affinity(cpus: set[int] | None = None, mode: str = "realtime") -> st
     In real time the controller gets a CPU of its own and the others share the rest (with 4
     CPUs or more robot_sim gets one too): robot_sim servos on its own clock while the
     controller computes, so the two ends of the per-period chain each wake on a warm CPU of
-    their own, and the estimator fills robot_sim's CPU (+28 % lockstep speed against no
-    pinning on this 2-core machine, benchmarks/bench_loop.py --transport). In lockstep robot_sim
+    their own, and the estimator fills robot_sim's CPU (in lockstep this layout was +28 % over
+    no pinning on this 2-core machine, benchmarks/bench_loop.py --transport). In lockstep robot_sim
     and the controller never run at once (each waits for the other's message), so with 2-3
     CPUs they share one and the estimator, the one service working beside them, gets the
     rest: the command no longer waits for the estimator to leave robot_sim's CPU
-    (docs/results.md: lockstep distributed at ~93 % of in-process's speed against ~75 %).
+    (docs/results.md: dome_real distributed at 2.49-2.57x real time against 2.08-2.27x).
     One CPU: none."""
     cpus = sorted(cpus if cpus is not None else os.sched_getaffinity(0))
     if len(cpus) < 2:
