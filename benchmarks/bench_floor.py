@@ -50,6 +50,14 @@ STATE_BYTES, COMMAND_BYTES, STATUS_BYTES, ESTIMATE_BYTES = 589, 140, 900, 260
 SPIN_S = 0.002  # the services' run.spin_wait (lockstep receivers on the chain)
 
 
+def _distinct_ports(roles: tuple[str, ...]) -> dict[str, int]:
+    """A free port per role, no two the same (none is bound until the processes start)."""
+    ports: dict[str, int] = {}
+    for role in roles:
+        ports[role] = free_port(exclude=ports.values())
+    return ports
+
+
 def out(*parts: str) -> None:
     sys.stdout.write("".join(parts) + "\n")
     sys.stdout.flush()
@@ -352,7 +360,7 @@ def run_variant(
 ) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         spec = {
-            "ports": {r: free_port() for r in ("sim", "ctl", "est")},
+            "ports": _distinct_ports(("sim", "ctl", "est")),
             "ns": f"floor/{os.getpid()}/{time.time_ns()}",
             "work": work, "ticks": ticks, "mode": mode, "estimator": estimator,
             "pin": pin, "out": str(Path(tmp) / "out.json"), "est_cpu": est_cpu,

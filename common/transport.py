@@ -13,6 +13,7 @@ import logging
 import os
 import random
 import socket
+from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
 import zenoh
@@ -35,7 +36,7 @@ def _ephemeral_range() -> tuple[int, int]:
         return 32768, 60999
 
 
-def free_port(host: str = "127.0.0.1") -> int:
+def free_port(host: str = "127.0.0.1", exclude: Iterable[int] = ()) -> int:
     """A TCP port that is free now and that the kernel will not hand out by itself.
 
     A port chosen for a process that binds it seconds later (a service listening on the
@@ -43,10 +44,17 @@ def free_port(host: str = "127.0.0.1") -> int:
     may give the same number meanwhile to any ``bind(port 0)`` (another process listening on
     ``tcp/127.0.0.1:0``) or to the source port of an outgoing connection, and the service's
     listen fails or its peers reach the wrong process. Ports are drawn at random from
-    10000-32767 minus the ephemeral range and checked by binding them.
+    10000-32767 minus the ephemeral range and checked by binding them. ``exclude``: ports
+    already given out and not bound yet (a launcher choosing one for each of its services:
+    the check by binding cannot see them, and two services given one port collide).
     """
     e_lo, e_hi = _ephemeral_range()
-    candidates = [p for p in range(_FIXED_PORTS[0], _FIXED_PORTS[1] + 1) if not e_lo <= p <= e_hi]
+    taken = set(exclude)
+    candidates = [
+        p
+        for p in range(_FIXED_PORTS[0], _FIXED_PORTS[1] + 1)
+        if not e_lo <= p <= e_hi and p not in taken
+    ]
     rng = random.SystemRandom()
     for _ in range(200):
         port = rng.choice(candidates) if candidates else 0

@@ -392,7 +392,12 @@ class Launcher:
                 name: f"unixsock-stream/{sock_dir}/{name}.sock" for name in self.local
             }
         else:
-            self.service_endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in self.local}
+            taken = [port]  # the launcher's own, then each service's: all distinct
+            for _name in self.local:
+                taken.append(free_port(exclude=taken))
+            self.service_endpoints = {
+                name: f"tcp/127.0.0.1:{p}" for name, p in zip(self.local, taken[1:], strict=True)
+            }
         self.child_zargs = {
             name: ZenohArgs(
                 mode="peer",

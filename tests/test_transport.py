@@ -48,6 +48,19 @@ def test_free_ports_lie_outside_the_ephemeral_range_and_are_bindable() -> None:
         s.bind(("127.0.0.1", ports.pop()))
 
 
+def test_a_port_given_out_and_not_bound_yet_is_never_drawn_again() -> None:
+    """The launcher chooses a port per service before any of them binds: the check by
+    binding cannot see those, so they are excluded by number (two services given one port
+    collide: "Address already in use" in one of them)."""
+    keep = free_port()
+    others = [p for p in range(10000, 32768) if p != keep]
+    assert free_port(exclude=others) == keep  # the one left
+    drawn: list[int] = []
+    for _ in range(30):
+        drawn.append(free_port(exclude=drawn))
+    assert len(set(drawn)) == 30
+
+
 def test_lockstep_pins_robot_sim_beside_the_controller_and_the_estimator_apart() -> None:
     """In lockstep robot_sim and the controller wait for each other: on 2-3 CPUs they share
     one and the estimator (with the planner and the dashboard) gets the rest; in real time
