@@ -106,9 +106,7 @@ class EstimatorCore:
         in_trace = phase == "trace"
         n = len(state.samples_wrench_s)
         est: Estimate | None = None
-        st = self.state
         for i in range(n):
-            st.emit = i == n - 1
             sample = Sample(
                 tick=state.tick - n + 1 + i, stamp=state.stamp - (n - 1 - i) * self.dt,
                 wrench_w=state.samples_wrench_w[i], wrench_s=state.samples_wrench_s[i],

@@ -49,7 +49,7 @@ import numpy as np
 from common.config import WorkpieceConfig
 from common.errors import ConfigError
 from common.geometry import cross3, norm3, perpendicular_basis
-from common.messages import ControllerStatus, Estimate
+from common.messages import Estimate
 from common.surfaces import Surface
 from common.tool import tip_deflection
 from services.estimator.methods import NominalPart, NormalMethod, Tick, register, split_slip
@@ -118,8 +118,6 @@ class LocalDeviation(NormalMethod):
         self.B: np.ndarray | None = None
         self.m: np.ndarray | None = None
         self._g_out: np.ndarray | None = None  # the slope passed on (world, low-passed)
-        self._status_nominal: ControllerStatus | None = None  # the status _qm was taken for
-        self._qm: tuple[np.ndarray, np.ndarray] = (np.zeros(3), np.zeros(3))
         self._restart_track()
 
     def _restart_track(self) -> None:
@@ -206,7 +204,7 @@ class LocalDeviation(NormalMethod):
         self.P = IKH @ P @ IKH.T + K @ R @ K.T  # Joseph form: stays symmetric, positive
         return True
 
-    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate | None:
+    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
         st, cfg = self.st, self.cfg
         state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
         if status is None or phase not in ("press", "trace", "retract"):
@@ -216,12 +214,8 @@ class LocalDeviation(NormalMethod):
                 self.reset()
             st.hold_reference(status)
             return st.estimate(state, n_raw, f_s, f_n, False)
-        # the nominal part where the controller's ball centre is (once per control period:
-        # the samples of a state share its status)
-        if status is not self._status_nominal:
-            self._qm = self._nominal(status.x_cnt_hat + st.radius * status.n_used)
-            self._status_nominal = status
-        q, m = self._qm
+        # the nominal part where the controller's ball centre is (once per control period)
+        q, m = self._nominal(status.x_cnt_hat + st.radius * status.n_used)
         if self.B is None or self.m is None:
             self.B = perpendicular_basis(m)
         elif m is not self.m:

@@ -63,9 +63,6 @@ class EstimatorState:
         self.cos_max = math.cos(math.radians(cfg.max_step_deg))
         self.rejected = 0
         self.warmup = 0  # mu_k samples before the normal is first updated (set by the core)
-        # the output message is built for the last sample of a state only (the one sent):
-        # the core clears this for the samples before it
-        self.emit = True
 
     def window_mean(self) -> float:
         """Weighted mean of the last min(count, m) mu_k, newest weighted by w_1 (eq. 32)."""
@@ -89,11 +86,8 @@ class EstimatorState:
 
     def estimate(
         self, state: Sample, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
-    ) -> Estimate | None:
-        """The output message of this tick (built by this process: not re-validated), None
-        for a sample not the last of its state (``emit``: no message is sent for it)."""
-        if not self.emit:
-            return None
+    ) -> Estimate:
+        """The output message of this tick (built by this process: not re-validated)."""
         return Estimate.unchecked(
             tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
             n_raw=n_raw, f_s_w=f_s, f_n=f_n, mu_bar=float(self.mu_bar),
