@@ -44,18 +44,10 @@ sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
 
-from common.transport import ZenohArgs, free_port, make_config  # noqa: E402
+from common.transport import ZenohArgs, free_ports, make_config  # noqa: E402
 
 STATE_BYTES, COMMAND_BYTES, STATUS_BYTES, ESTIMATE_BYTES = 589, 140, 900, 260
 SPIN_S = 0.002  # the services' run.spin_wait (lockstep receivers on the chain)
-
-
-def _distinct_ports(roles: tuple[str, ...]) -> dict[str, int]:
-    """A free port per role, no two the same (none is bound until the processes start)."""
-    ports: dict[str, int] = {}
-    for role in roles:
-        ports[role] = free_port(exclude=ports.values())
-    return ports
 
 
 def out(*parts: str) -> None:
@@ -360,7 +352,7 @@ def run_variant(
 ) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         spec = {
-            "ports": _distinct_ports(("sim", "ctl", "est")),
+            "ports": dict(zip(("sim", "ctl", "est"), free_ports(3), strict=True)),
             "ns": f"floor/{os.getpid()}/{time.time_ns()}",
             "work": work, "ticks": ticks, "mode": mode, "estimator": estimator,
             "pin": pin, "out": str(Path(tmp) / "out.json"), "est_cpu": est_cpu,

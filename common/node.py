@@ -578,7 +578,7 @@ def shares_cpu(a: str, b: str, spec: str | None = None) -> bool:
     return ca is not None and cb is not None and bool(ca & cb)
 
 
-def spin_wait(scenario: Any, service: str, sender: str | None) -> float:
+def spin_wait(scenario: Scenario, service: str, sender: str | None) -> float:
     """How long [s] ``service`` polls for ``sender``'s next message before it blocks:
     ``run.spin_wait`` in lockstep, where a blocked thread's wake-up costs ~0.1-0.4 ms per
     hop on a loaded 2-core machine; 0 in real time (the clock paces the loop, and a poll

@@ -67,6 +67,15 @@ def free_port(host: str = "127.0.0.1", exclude: Iterable[int] = ()) -> int:
     raise OSError(f"no free TCP port on {host} in {_FIXED_PORTS} outside {e_lo}-{e_hi}")
 
 
+def free_ports(count: int, host: str = "127.0.0.1") -> list[int]:
+    """``count`` ports as :func:`free_port` draws them, no two the same (none is bound until
+    the processes they are for start)."""
+    ports: list[int] = []
+    for _ in range(count):
+        ports.append(free_port(host, exclude=ports))
+    return ports
+
+
 @dataclass(frozen=True)
 class ZenohArgs:
     mode: str = "peer"

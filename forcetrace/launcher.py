@@ -44,7 +44,7 @@ from common.node import affinity_cpus, die_with_parent
 from common.records import assemble_samples
 from common.runfolder import Samples
 from common.security import Secrets
-from common.transport import DEFAULT_LISTEN, ZenohArgs, free_port, open_session
+from common.transport import DEFAULT_LISTEN, ZenohArgs, free_ports, open_session
 
 log = logging.getLogger(__name__)
 # services whose heartbeat tick advances (replay: in place of robot_sim, the run's clock)
@@ -367,7 +367,8 @@ class Launcher:
         self.remote = tuple(remote)
         self.extra_args = extra_args or {}  # a service's own flags (replay: --recording)
         self.log_level = log_level
-        port = free_port()
+        # the launcher's own port and each local service's: all distinct
+        port, *service_ports = free_ports(1 + len(self.local))
         self.endpoint = f"tcp/127.0.0.1:{port}"
         base = zenoh_args or ZenohArgs()
         self._secrets_dir: str | None = None
@@ -392,12 +393,8 @@ class Launcher:
                 name: f"unixsock-stream/{sock_dir}/{name}.sock" for name in self.local
             }
         else:
-            taken = [port]  # the launcher's own, then each service's: all distinct
-            for _name in self.local:
-                taken.append(free_port(exclude=taken))
-            self.service_endpoints = {
-                name: f"tcp/127.0.0.1:{p}" for name, p in zip(self.local, taken[1:], strict=True)
-            }
+            ports = zip(self.local, service_ports, strict=True)
+            self.service_endpoints = {name: f"tcp/127.0.0.1:{p}" for name, p in ports}
         self.child_zargs = {
             name: ZenohArgs(
                 mode="peer",

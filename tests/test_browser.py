@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from common.security import Secrets
-from common.transport import free_port
+from common.transport import free_ports
 from tests.test_integration import ROOT
 
 pytestmark = [pytest.mark.integration, pytest.mark.realtime]
@@ -119,9 +119,7 @@ def test_live_view_problems_tells_a_welcome_page_from_a_live_view(tmp_path: Path
 )  # fmt: skip
 def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Path) -> None:
     ns = f"ft-br/{uuid.uuid4().hex}"
-    zport = free_port()
-    gport = free_port(exclude=[zport])
-    wport = free_port(exclude=[zport, gport])
+    zport, gport, wport = free_ports(3)
     env = dict(os.environ, RERUN_ANALYTICS="0")
     auth = str(Secrets.create(tmp_path / "secrets").directory)
     out = tmp_path / "run"

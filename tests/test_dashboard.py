@@ -19,7 +19,7 @@ import pytest
 
 from common.runfolder import point_to_polyline, read_samples_csv
 from common.security import Secrets
-from common.transport import free_port
+from common.transport import free_port, free_ports
 from tests.test_integration import ROOT, _procs_with, cli, command_lines
 
 pytestmark = pytest.mark.integration
@@ -169,8 +169,7 @@ def _viewer_servers(grpc_port: int) -> list[int]:
 def test_a_stopped_or_killed_dashboard_leaves_no_viewer_server(tmp_path: Path, how: int) -> None:
     """The web viewer's server (Rerun's binary, a child of the dashboard) goes with the
     dashboard, stopped or killed: nothing is left serving its ports."""
-    grpc_port = free_port()
-    web_port = free_port(exclude=[grpc_port])
+    grpc_port, web_port = free_ports(2)
     auth = str(Secrets.create(tmp_path / "secrets").directory)
     env = dict(os.environ, RERUN_ANALYTICS="0")
     dash = subprocess.Popen(

@@ -7,7 +7,13 @@ import socket
 
 import pytest
 
-from common.transport import DEFAULT_LISTEN, _ephemeral_range, add_zenoh_args, free_port
+from common.transport import (
+    DEFAULT_LISTEN,
+    _ephemeral_range,
+    add_zenoh_args,
+    free_port,
+    free_ports,
+)
 from common.transport import zenoh_args_from as parse
 
 
@@ -55,10 +61,7 @@ def test_a_port_given_out_and_not_bound_yet_is_never_drawn_again() -> None:
     keep = free_port()
     others = [p for p in range(10000, 32768) if p != keep]
     assert free_port(exclude=others) == keep  # the one left
-    drawn: list[int] = []
-    for _ in range(30):
-        drawn.append(free_port(exclude=drawn))
-    assert len(set(drawn)) == 30
+    assert len(set(free_ports(30))) == 30
 
 
 def test_lockstep_pins_robot_sim_beside_the_controller_and_the_estimator_apart() -> None:
