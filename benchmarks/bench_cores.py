@@ -12,6 +12,8 @@ same minutes of the machine and a speed change can show that it kept every outpu
     python benchmarks/bench_cores.py                      # ~1 min on a 2-vCPU VM
     python benchmarks/bench_cores.py --against HEAD~1     # A/B against a commit
 
+Exit 1 when, against a commit, any core's outputs differ (each named).
+
 Writes ``benchmarks/results/cores.json`` and prints the table of docs/results.md.
 """
 
@@ -144,7 +146,7 @@ def child(tree: Path, *args: str) -> dict[str, Any]:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
+def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenarios", nargs="+", default=list(SCENARIOS))
     p.add_argument("--against", metavar="REV", help="a commit to replay the same inputs on")
@@ -157,11 +159,11 @@ def main() -> None:
     tree = TREE
     if args.record:
         sys.stdout.write(json.dumps({"periods": record(args.record[0], Path(args.record[1]))}))
-        return
+        return 0
     if args.replay:
         name, core, file = args.replay
         sys.stdout.write(json.dumps(replay(name, core, Path(file), args.reps)) + "\n")
-        return
+        return 0
     from benchmarks.bench_builtins import commit, machine
 
     command = "python benchmarks/bench_cores.py" + (
@@ -204,19 +206,26 @@ def main() -> None:
         head += f" {args.against} [us/period] | speed-up | outputs to the bit |"
         sep += "---|---|---|"
     say(f"\n{head}\n{sep}\n")
+    differ = []
     for row in data["rows"]:
         a = row["this"]
         line = f"| {row['scenario']} | {row['core']} | {a['periods']} | {a['us_per_period']:.0f} |"
         if args.against:
             b = row[args.against]
             same = "same" if a["md5"] == b["md5"] else "DIFFERENT"
+            if same != "same":
+                differ.append(f"{row['scenario']} {row['core']}")
             ratio = b["us_per_period"] / a["us_per_period"]
             line += f" {b['us_per_period']:.0f} | {ratio:.2f}x | {same} |"
         say(line + "\n")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(data, indent=2) + "\n")
     say(f"\n{data['machine']}; commit {data['commit']}, {data['date']}; `{command}`\n")
+    if differ:  # the exit status says it too: a check of the bits that fails when they moved
+        say(f"\noutputs differ from {args.against}'s: {', '.join(differ)}\n")
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
