@@ -7,10 +7,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.errors import ConfigError
+import msgpack
+
+from common.errors import ConfigError, MessageError
 
 DEFAULT_PREFIX = "forcetrace"
 TELEMETRY_EVERY = 20  # ticks: 50 Hz telemetry for dashboards, so they never load the loop
+# telemetry samples per put: a msgpack list of that many payloads every 100 ticks, so a
+# dashboard costs the loop's processes one delivery a topic every 0.1 s of sim time
+TELEMETRY_BATCH = 5
 
 
 def default_namespace(robot_name: str) -> str:
@@ -70,7 +75,8 @@ class Keys:
         return self._k("run/control")
 
     def telemetry(self, topic: str) -> str:
-        """Decimated copies (every TELEMETRY_EVERY ticks) of a per-tick topic, for dashboards."""
+        """Decimated copies (every TELEMETRY_EVERY ticks) of a per-tick topic, for dashboards,
+        TELEMETRY_BATCH to a put (``pack_telemetry``)."""
         return self._k(f"telemetry/{topic}")
 
     @property
@@ -103,7 +109,27 @@ class Keys:
             (self.controller_status, "ControllerStatus", "controller -> estimator, recorder"),
             (self.phase, "PhaseChange", "controller -> launcher, dashboard (on change)"),
             (self.run_control, "RunControl", "launcher -> all"),
-            (self.telemetry_all, "(as the source)", "state/truth/estimate/status every 20 ticks"),
+            (
+                self.telemetry_all,
+                "(as the source)",
+                "every 20th tick of state, truth, estimate, status; 5 a put",
+            ),
             (self.heartbeat_all, "msgpack {service, tick}", "each service, 4 Hz: last tick"),
             (self.alive_all, "liveliness", "one token per running service"),
         ]
+
+
+def pack_telemetry(payloads: list[bytes]) -> bytes:
+    """A telemetry put: the payloads of several samples as one msgpack list."""
+    return msgpack.packb(payloads, use_bin_type=True)
+
+
+def unpack_telemetry(data: bytes) -> list[bytes]:
+    """The payloads of a telemetry put (``MessageError`` if it is not a list of bytes)."""
+    try:
+        out = msgpack.unpackb(data, raw=False)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise MessageError("telemetry", "<payload>", f"not valid msgpack ({exc})") from None
+    if type(out) is not list or any(type(p) is not bytes for p in out):
+        raise MessageError("telemetry", "<payload>", "must be a list of message payloads")
+    return out

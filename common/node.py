@@ -23,7 +23,7 @@ from common.bulk import Reassembler
 from common.config import Scenario, load_scenario
 from common.errors import ConfigError, ForcetraceError, MessageError, NodeStop, ServiceError
 from common.join import Channel, RateLimitedLog
-from common.keys import TELEMETRY_EVERY, Keys, default_namespace
+from common.keys import TELEMETRY_BATCH, TELEMETRY_EVERY, Keys, default_namespace, pack_telemetry
 from common.messages import TERMINAL_PHASES, PhaseChange, RunControl
 from common.records import write_record
 from common.security import role_of
@@ -177,6 +177,27 @@ def load_timing(records: str | os.PathLike[str], service: str) -> dict[str, np.n
 # token goes when their links close: a killed process; a pause keeps it, the command and
 # estimate timeouts catch that); a dashboard or any viewer may come and go
 LOOP_PEERS = ("controller", "estimator", "planner")
+
+
+class TelemetryPublisher:
+    """Every ``every``-th tick's payload, ``batch`` of them to a put (``pack_telemetry``):
+    a dashboard's deliveries cost the loop's processes a put a topic every 0.1 s of sim time
+    instead of every 20 ms."""
+
+    def __init__(self, pub: zenoh.Publisher, every: int, batch: int = TELEMETRY_BATCH) -> None:
+        self.pub, self.every, self.batch = pub, every, batch
+        self.held: list[bytes] = []
+
+    def __call__(self, tick: int, payload: bytes) -> None:
+        if tick % self.every == 0:
+            self.held.append(payload)
+            if len(self.held) >= self.batch:
+                self.flush()
+
+    def flush(self) -> None:
+        if self.held:
+            held, self.held = self.held, []
+            self.pub.put(pack_telemetry(held))
 
 
 class NodeBase:
@@ -387,18 +408,16 @@ class NodeBase:
                 self.resend = ((out, cached),)
             self.last_tick = k
 
-    def telemetry_publisher(self, topic: str):  # type: ignore[no-untyped-def]
-        """A function(tick, payload) that republishes every TELEMETRY_EVERY-th servo tick (a
-        state's at most, at a lower control rate)."""
-        pub = self.publisher(self.keys.telemetry(topic))
+    def telemetry_publisher(self, topic: str) -> TelemetryPublisher:
+        """A function(tick, payload) that keeps every TELEMETRY_EVERY-th servo tick's payload
+        (a state's at most, at a lower control rate) and puts them TELEMETRY_BATCH at a
+        time; what it holds goes out when the node closes."""
         step = self.cfg.scenario.run.control_ticks
-        every = max(TELEMETRY_EVERY // step, 1) * step
-
-        def put(tick: int, payload: bytes) -> None:
-            if tick % every == 0:
-                pub.put(payload)
-
-        return put
+        tele = TelemetryPublisher(
+            self.publisher(self.keys.telemetry(topic)), max(TELEMETRY_EVERY // step, 1) * step
+        )
+        self.track(tele.flush)  # closed newest first: before the publisher is undeclared
+        return tele
 
     def publisher(self, key: str) -> zenoh.Publisher:
         pub = self.session.declare_publisher(key, express=True)

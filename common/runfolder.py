@@ -143,36 +143,74 @@ def point_to_polyline(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return out
 
 
-def lateral_error(points: np.ndarray, normals: np.ndarray, poly: np.ndarray) -> np.ndarray:
+NEAR_M = 0.02  # m: segments within this much of the nearest (3-D) are candidates
+
+
+def lateral_error(
+    points: np.ndarray, normals: np.ndarray, poly: np.ndarray, margin: float | None = None
+) -> np.ndarray:
     """Distance of each point to the polyline measured in the point's tangent plane [m].
 
     The polyline is projected onto the plane through the point normal to its (true) normal,
     and the distance is taken there: a part sitting higher or lower than the nominal one
     moves the trace along the normal, which force control absorbs; what is left is the error
     a user sees on the part. Only segments within 20 mm (3-D) of the nearest are looked at.
+
+    ``margin`` [m]: look only at segments whose bounding boxes come within ``margin`` of the
+    points' box (a few points close together, e.g. a live view's batch); the result is the
+    whole polyline's to the bit, because where a point's nearest segment is not well inside
+    the margin the whole polyline is looked at instead.
     """
     a = poly[:-1]
     ab = poly[1:] - a
+    if margin is not None and len(points):
+        lo, hi = points.min(axis=0) - margin, points.max(axis=0) + margin
+        b = poly[1:]
+        near = ((np.maximum(a, b) >= lo) & (np.minimum(a, b) <= hi)).all(axis=1)
+        if near.any():
+            out, nearest = _lateral_error(points, normals, a[near], ab[near])
+            if float(nearest.max()) + NEAR_M < margin:
+                return out
+    return _lateral_error(points, normals, a, ab)[0]
+
+
+def _lateral_error(
+    points: np.ndarray, normals: np.ndarray, a: np.ndarray, ab: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Tangent-plane distances to the segments ``a .. a + ab`` and each point's 3-D distance
+    to the nearest segment [m]. Component by component: (points x segments) arrays, no
+    reductions over a length-3 axis (numpy's slowest case: 6x)."""
     out = np.empty(len(points))
+    nearest = np.empty(len(points))
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = ab[:, 0], ab[:, 1], ab[:, 2]
+    ab2_3d = np.maximum(bx * bx + by * by + bz * bz, 1e-30)
     chunk = max(1, 1_000_000 // max(len(a), 1))
     for start in range(0, len(points), chunk):
-        p = points[start : start + chunk, None, :]
-        nrm = normals[start : start + chunk, None, :]
-        d_a = a[None] - p  # point -> segment start
-        # project segment starts and directions into the tangent plane
-        d_a = d_a - (d_a * nrm).sum(axis=2, keepdims=True) * nrm
-        ab_t = ab[None] - (ab[None] * nrm).sum(axis=2, keepdims=True) * nrm
-        ab2 = np.maximum((ab_t * ab_t).sum(axis=2), 1e-30)
-        t = np.clip(-(d_a * ab_t).sum(axis=2) / ab2, 0.0, 1.0)
-        d = d_a + t[..., None] * ab_t
-        dist_t = np.sqrt((d * d).sum(axis=2))
+        p = points[start : start + chunk]
+        nrm = normals[start : start + chunk]
+        px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+        nx, ny, nz = nrm[:, 0:1], nrm[:, 1:2], nrm[:, 2:3]
+        # point -> segment start, and the segments' directions, in the tangent plane
+        dx, dy, dz = ax - px, ay - py, az - pz
+        dn = dx * nx + dy * ny + dz * nz
+        dx, dy, dz = dx - dn * nx, dy - dn * ny, dz - dn * nz
+        bn = bx * nx + by * ny + bz * nz
+        tx, ty, tz = bx - bn * nx, by - bn * ny, bz - bn * nz
+        ab2 = np.maximum(tx * tx + ty * ty + tz * tz, 1e-30)
+        t = np.clip(-(dx * tx + dy * ty + dz * tz) / ab2, 0.0, 1.0)
+        ex, ey, ez = dx + t * tx, dy + t * ty, dz + t * tz
+        dist_t = np.sqrt(ex * ex + ey * ey + ez * ez)
         # 3-D distances, to keep far parts of the path (which may project close) out
-        t3 = np.clip(((p - a) * ab).sum(axis=2) / np.maximum((ab * ab).sum(axis=1), 1e-30), 0, 1)
-        d3 = p - (a + t3[..., None] * ab)
-        dist3 = np.sqrt((d3 * d3).sum(axis=2))
-        near = dist3 <= dist3.min(axis=1, keepdims=True) + 0.02
+        qx, qy, qz = px - ax, py - ay, pz - az
+        t3 = np.clip((qx * bx + qy * by + qz * bz) / ab2_3d, 0, 1)
+        ex, ey, ez = px - (ax + t3 * bx), py - (ay + t3 * by), pz - (az + t3 * bz)
+        dist3 = np.sqrt(ex * ex + ey * ey + ez * ez)
+        d_min = dist3.min(axis=1, keepdims=True)
+        near = dist3 <= d_min + NEAR_M
         out[start : start + chunk] = np.where(near, dist_t, np.inf).min(axis=1)
-    return out
+        nearest[start : start + chunk] = d_min[:, 0]
+    return out, nearest
 
 
 def _coverage(points: np.ndarray, normals: np.ndarray, path: PathMsg, tol: float) -> float:

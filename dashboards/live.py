@@ -1,7 +1,8 @@
 """Live Rerun dashboard: a Zenoh subscriber like any other service.
 
-It reads the decimated telemetry topics (``<ns>/telemetry/*``, every 20th tick: the 1 kHz
-stream is recorded in full by the run folder, not by Rerun), so it never loads the loop, and
+It reads the decimated telemetry topics (``<ns>/telemetry/*``, every 20th tick, five samples
+a put: the 1 kHz stream is recorded in full by the run folder, not by Rerun), so it never
+loads the loop, and
 it can start late or die without harm: the path comes from the planner's queryable.
 
 Entity tree (times are the simulation time of each message, timeline ``sim_time``):
@@ -33,6 +34,10 @@ from common.surfaces import Surface
 log = logging.getLogger(__name__)
 
 FLUSH_EVERY = 25  # robot states (telemetry ticks, 20 ms of sim time each) between flushes
+# a batch's lateral errors look at the path's segments this near [m], LATERAL_BATCH points at a
+# time (the segments' box grows with the points': 2 ms for 25 points and 260 segments)
+LATERAL_MARGIN_M = 0.025
+LATERAL_BATCH = 16
 
 
 def blueprint(look_at: tuple[float, float, float] = (0.55, 0.0, 0.1)) -> rrb.Blueprint:
@@ -82,9 +87,13 @@ class DashboardCore:
     """Turns forcetrace messages into Rerun logs (no Zenoh here).
 
     Logging is batched: each message appends rows to per-entity buffers, and every
-    ``flush_every`` robot states (and at :meth:`flush`) each entity goes out as one
-    ``send_columns`` call. One ``rr.log`` per entity and message cost ~70 us of Python each
-    (14 a telemetry tick, 16 % of a core at 50 Hz, measured); batched it is a few per cent.
+    ``flush_every`` robot states (and at :meth:`flush`, which the node also calls on its wall
+    clock) each entity goes out as one ``send_columns`` call. One ``rr.log`` per entity and
+    message cost ~70 us of Python each (14 a telemetry tick, 16 % of a core at 50 Hz,
+    measured); batched it is a few per cent. What is computed from a message (the links'
+    poses, the lateral error) is computed at the flush for the whole batch at once: the arm's
+    kinematics state after state in one loop, the lateral error against the path's segments
+    near the batch only (``lateral_error(margin=...)``: the whole path's figure to the bit).
     The live view lags by at most ``flush_every`` telemetry ticks (0.5 s of sim time).
     """
 
@@ -103,6 +112,10 @@ class DashboardCore:
         self._n_true: dict[int, np.ndarray] = {}
         self._pending = 0
         self._last_t = 0.0
+        self._q: list[np.ndarray] = []  # rad, the batch's joint positions (on_state)
+        self._q_t: list[float] = []
+        # the batch's contact points and true normals (base frame) for the lateral error
+        self._lat: list[tuple[float, np.ndarray, np.ndarray]] = []
         self._cols: dict[str, _Columns] = {
             **{f"world/robot/link{i}": _Columns(rr.Transform3D) for i in range(1, 8)},
             "world/normal/true": _Columns(rr.Arrows3D),
@@ -179,13 +192,8 @@ class DashboardCore:
 
     def on_state(self, msg: RobotState) -> None:
         t = msg.stamp
-        model, data = self.kin.model, self.kin.data
-        pin.forwardKinematics(model, data, msg.q)
-        for i in range(1, 8):
-            M = data.oMi[i]
-            self._cols[f"world/robot/link{i}"].add(
-                t, translation=M.translation.copy(), quaternion=pin.Quaternion(M.rotation).coeffs()
-            )  # xyzw: Rerun converts quaternion columns far faster than 3x3 matrices
+        self._q_t.append(t)
+        self._q.append(msg.q)
         if msg.command_latency_us >= 0 and msg.tick > 1:  # tick 0: the start-up hand-shake
             # the robot's own figure (State(k-1) -> Command(k-1)): metrics.json's latency
             self._cols["plots/latency_ms"].add(t, scalars=msg.command_latency_us / 1e3)
@@ -205,10 +213,40 @@ class DashboardCore:
         self._cols["plots/force/f_n"].add(t, scalars=msg.f_n)
         self.trace.append(p)
         if self.path is not None:
-            # in the true tangent plane (metrics.json's lateral error)
-            d = float(lateral_error(p[None, :], msg.normal_w[None, :], self.path)[0])
-            self._cols["plots/path_error_mm"].add(t, scalars=d * 1e3)
+            self._lat.append((t, p, msg.normal_w))
         self._count("truth")
+
+    def _link_rows(self) -> None:
+        """The batch's joint positions as the links' poses (T_world_link, xyzw quaternions:
+        Rerun converts quaternion columns far faster than 3x3 matrices)."""
+        if not self._q:
+            return
+        model, data = self.kin.model, self.kin.data
+        poses = np.empty((7, len(self._q), 7))  # link, row, [x y z qx qy qz qw]
+        for j, q in enumerate(self._q):
+            pin.forwardKinematics(model, data, q)
+            for i in range(1, 8):
+                poses[i - 1, j] = pin.SE3ToXYZQUAT(data.oMi[i])
+        for i in range(1, 8):
+            col = self._cols[f"world/robot/link{i}"]
+            col.times += self._q_t
+            col.fields.setdefault("translation", []).extend(poses[i - 1, :, :3])
+            col.fields.setdefault("quaternion", []).extend(poses[i - 1, :, 3:])
+        self._q, self._q_t = [], []
+
+    def _lateral_rows(self) -> None:
+        """The batch's lateral errors, in the true tangent plane (metrics.json's)."""
+        if not self._lat or self.path is None:
+            return
+        col = self._cols["plots/path_error_mm"]
+        for i in range(0, len(self._lat), LATERAL_BATCH):  # a few points: a small box
+            rows = self._lat[i : i + LATERAL_BATCH]
+            pts = np.array([p for _, p, _ in rows])
+            normals = np.array([n for _, _, n in rows])
+            d = lateral_error(pts, normals, self.path, margin=LATERAL_MARGIN_M)
+            col.times += [t for t, _, _ in rows]
+            col.fields.setdefault("scalars", []).extend(d * 1e3)
+        self._lat = []
 
     def on_estimate(self, msg: Estimate) -> None:
         self._cols["plots/mu_hat"].add(msg.stamp, scalars=msg.mu_bar)
@@ -234,6 +272,8 @@ class DashboardCore:
     def flush(self) -> None:
         """Send what is buffered: one ``send_columns`` per entity, the trace once."""
         self._pending = 0
+        self._link_rows()
+        self._lateral_rows()
         for entity, col in self._cols.items():
             if not col.times:
                 continue

@@ -29,7 +29,7 @@ import zenoh
 
 from common.config import load_scenario
 from common.errors import ForcetraceError, MessageError, ServiceError
-from common.keys import Keys, default_namespace
+from common.keys import Keys, default_namespace, unpack_telemetry
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
 from common.node import (
     NodeBase,
@@ -48,6 +48,11 @@ log = logging.getLogger(__name__)
 os.environ.setdefault("RERUN_ANALYTICS", "0")
 
 IDLE_FLUSH_S = 0.3  # s without telemetry after which the buffered rows are sent
+# s of wall time between flushes while telemetry flows (a flush's cost is mostly per call: on
+# a replay of dome_real, Rerun's columns and sends cost 240 us a telemetry tick flushed every
+# 25 states, 41 us every 200), and the most robot states held between two
+FLUSH_S = 0.5
+FLUSH_MAX_STATES = 250
 SERVER_START_S = 20.0  # s the web viewer's server may take to say it listens (a loaded machine)
 # its line saying so: "Listening for gRPC connections on ... rerun+http://HOST:PORT/relay"
 SERVER_LISTENING = re.compile(r"Listening for gRPC connections.*?rerun\+https?://[^/\s`]+/(\w+)")
@@ -81,7 +86,7 @@ class DashboardNode(NodeBase):
             sinks.append(rr.GrpcSink(url))
         if sinks:
             self.rec.set_sinks(*sinks)
-        self.core = DashboardCore(cfg.scenario, self.rec)
+        self.core = DashboardCore(cfg.scenario, self.rec, flush_every=FLUSH_MAX_STATES)
         self._sub = self.session.declare_subscriber(
             self.keys.telemetry_all, zenoh.handlers.RingChannel(256)
         )
@@ -100,6 +105,7 @@ class DashboardNode(NodeBase):
     def run(self) -> int:
         last_path_try = 0.0
         last_sample = math.inf
+        last_flush = time.monotonic()
         try:
             while not self.stop_event.is_set():
                 if self.core.path is None and time.monotonic() - last_path_try > 0.5:
@@ -113,17 +119,27 @@ class DashboardNode(NodeBase):
                     time.sleep(0.005)
                     continue
                 last_sample = time.monotonic()
+                if last_sample - last_flush >= FLUSH_S:
+                    self.core.flush()
+                    last_flush = last_sample
                 topic = str(sample.key_expr)[len(self.prefix) :]
                 cls = TYPES.get(topic)
                 if cls is None:
                     continue
                 try:
-                    msg = cls.decode(sample.payload.to_bytes())
+                    payloads = unpack_telemetry(sample.payload.to_bytes())
                 except MessageError as exc:
                     log.warning("dropped bad %s telemetry: %s", topic, exc)
                     continue
-                getattr(self.core, f"on_{topic}")(msg)
-                self.last_tick = msg.tick
+                handle = getattr(self.core, f"on_{topic}")
+                for payload in payloads:
+                    try:
+                        msg = cls.decode(payload)
+                    except MessageError as exc:
+                        log.warning("dropped bad %s telemetry: %s", topic, exc)
+                        continue
+                    handle(msg)
+                    self.last_tick = msg.tick
         finally:
             self.core.flush()
             self.rec.flush()

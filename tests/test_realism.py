@@ -505,6 +505,29 @@ def test_lateral_error_ignores_the_offset_along_the_normal() -> None:
     assert d[0] == pytest.approx(abs(0.0004 * math.cos(0.1) - 0.003 * math.sin(0.1)), rel=1e-6)
 
 
+def test_lateral_error_near_a_few_points_is_the_whole_paths_to_the_bit() -> None:
+    # a raster (lines 5 mm apart, so other lines are within the 20 mm candidates) and a
+    # random walk; batches of a few nearby points, and one far from the path (the margin
+    # does not hold its nearest segment: the whole path is looked at)
+    rng = np.random.default_rng(3)
+    lines = [np.c_[np.linspace(0, 0.1, 200)[:: (-1) ** i], np.full(200, 0.005 * i), np.zeros(200)]
+             for i in range(6)]  # fmt: skip
+    walk = np.cumsum(rng.normal(size=(400, 3)) * 0.002, axis=0)
+    for poly in (np.concatenate(lines), walk):
+        for _ in range(20):
+            centre = poly[rng.integers(len(poly))]
+            pts = centre + rng.normal(size=(16, 3)) * 0.002
+            normals = rng.normal(size=(16, 3))
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+            whole = lateral_error(pts, normals, poly)
+            assert np.array_equal(lateral_error(pts, normals, poly, margin=0.025), whole)
+        far = np.array([poly.mean(axis=0) + [0.0, 0.0, 0.04]])
+        up = np.array([[0.0, 0.0, 1.0]])
+        assert np.array_equal(
+            lateral_error(far, up, poly, margin=0.025), lateral_error(far, up, poly)
+        )
+
+
 def test_matrix_to_rpy_inverts_rpy_to_matrix() -> None:
     rng = np.random.default_rng(0)
     for _ in range(20):

@@ -108,3 +108,29 @@ def test_a_receiver_polls_only_in_lockstep_and_never_for_a_sender_on_its_own_cpu
     real = load_scenario("plate_line", overrides=["mode=realtime"])
     monkeypatch.setenv("FORCETRACE_AFFINITY", "")
     assert spin_wait(real, "robot_sim", "controller") == 0.0
+
+
+def test_telemetry_goes_out_five_samples_a_put_and_what_is_held_at_close() -> None:
+    from common.errors import MessageError
+    from common.keys import TELEMETRY_BATCH, unpack_telemetry
+    from common.node import TelemetryPublisher
+
+    class Pub:
+        def __init__(self) -> None:
+            self.puts: list[bytes] = []
+
+        def put(self, data: bytes) -> None:
+            self.puts.append(data)
+
+    pub = Pub()
+    tele = TelemetryPublisher(pub, every=20)  # type: ignore[arg-type]
+    for tick in range(0, 20 * (2 * TELEMETRY_BATCH + 2), 5):  # a state every 5 servo ticks
+        tele(tick, f"s{tick}".encode())
+    assert len(pub.puts) == 2  # two full batches; two samples held
+    assert unpack_telemetry(pub.puts[0]) == [f"s{20 * i}".encode() for i in range(5)]
+    tele.flush()
+    tele.flush()  # nothing held: no empty put
+    assert [len(unpack_telemetry(p)) for p in pub.puts] == [5, 5, 2]
+    for bad in (b"\xc1", b"\x91\x01"):  # not msgpack; a list of an int
+        with pytest.raises(MessageError, match="telemetry"):
+            unpack_telemetry(bad)
