@@ -16,6 +16,7 @@ TELEMETRY_EVERY = 20  # ticks: 50 Hz telemetry for dashboards, so they never loa
 # telemetry samples per put: a msgpack list of that many payloads every 100 ticks, so a
 # dashboard costs the loop's processes one delivery a topic every 0.1 s of sim time
 TELEMETRY_BATCH = 5
+TELEMETRY_MAX_BYTES = 2500  # and no put over this (common.node.TelemetryPublisher: why)
 
 
 def default_namespace(robot_name: str) -> str:

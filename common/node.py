@@ -23,7 +23,14 @@ from common.bulk import Reassembler
 from common.config import Scenario, load_scenario
 from common.errors import ConfigError, ForcetraceError, MessageError, NodeStop, ServiceError
 from common.join import Channel, RateLimitedLog
-from common.keys import TELEMETRY_BATCH, TELEMETRY_EVERY, Keys, default_namespace, pack_telemetry
+from common.keys import (
+    TELEMETRY_BATCH,
+    TELEMETRY_EVERY,
+    TELEMETRY_MAX_BYTES,
+    Keys,
+    default_namespace,
+    pack_telemetry,
+)
 from common.messages import TERMINAL_PHASES, PhaseChange, RunControl
 from common.records import write_record
 from common.security import role_of
@@ -180,23 +187,34 @@ LOOP_PEERS = ("controller", "estimator", "planner")
 
 
 class TelemetryPublisher:
-    """Every ``every``-th tick's payload, ``batch`` of them to a put (``pack_telemetry``):
-    a dashboard's deliveries cost the loop's processes a put a topic every 0.1 s of sim time
-    instead of every 20 ms."""
+    """Every ``every``-th tick's payload, up to ``batch`` of them to a put
+    (``pack_telemetry``) and no more than ``max_bytes``: a dashboard's deliveries cost the
+    loop's processes fewer puts (a topic of small messages: one every 0.1 s of sim time
+    instead of every 20 ms). The size cap: Zenoh stalls a link's first message over ~3 KB
+    for ~10 ms (measured on loopback TCP, with and without the low-latency transport, once a
+    link), and the stall held the services' other puts too: five 1.7 kB states to a put made
+    2-4 real-time periods late ~0.4 s into every run."""
 
-    def __init__(self, pub: zenoh.Publisher, every: int, batch: int = TELEMETRY_BATCH) -> None:
-        self.pub, self.every, self.batch = pub, every, batch
+    def __init__(
+        self, pub: zenoh.Publisher, every: int, batch: int = TELEMETRY_BATCH,
+        max_bytes: int = TELEMETRY_MAX_BYTES,
+    ) -> None:  # fmt: skip
+        self.pub, self.every, self.batch, self.max_bytes = pub, every, batch, max_bytes
         self.held: list[bytes] = []
+        self._bytes = 0
 
     def __call__(self, tick: int, payload: bytes) -> None:
         if tick % self.every == 0:
+            if self.held and self._bytes + len(payload) > self.max_bytes:
+                self.flush()
             self.held.append(payload)
+            self._bytes += len(payload)
             if len(self.held) >= self.batch:
                 self.flush()
 
     def flush(self) -> None:
         if self.held:
-            held, self.held = self.held, []
+            held, self.held, self._bytes = self.held, [], 0
             self.pub.put(pack_telemetry(held))
 
 

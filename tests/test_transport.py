@@ -110,9 +110,9 @@ def test_a_receiver_polls_only_in_lockstep_and_never_for_a_sender_on_its_own_cpu
     assert spin_wait(real, "robot_sim", "controller") == 0.0
 
 
-def test_telemetry_goes_out_five_samples_a_put_and_what_is_held_at_close() -> None:
+def test_telemetry_goes_out_five_small_samples_a_put_never_a_large_put() -> None:
     from common.errors import MessageError
-    from common.keys import TELEMETRY_BATCH, unpack_telemetry
+    from common.keys import TELEMETRY_BATCH, TELEMETRY_MAX_BYTES, unpack_telemetry
     from common.node import TelemetryPublisher
 
     class Pub:
@@ -126,11 +126,17 @@ def test_telemetry_goes_out_five_samples_a_put_and_what_is_held_at_close() -> No
     tele = TelemetryPublisher(pub, every=20)  # type: ignore[arg-type]
     for tick in range(0, 20 * (2 * TELEMETRY_BATCH + 2), 5):  # a state every 5 servo ticks
         tele(tick, f"s{tick}".encode())
-    assert len(pub.puts) == 2  # two full batches; two samples held
+    assert len(pub.puts) == 2 and len(tele.held) == 2  # two full batches; two held
     assert unpack_telemetry(pub.puts[0]) == [f"s{20 * i}".encode() for i in range(5)]
     tele.flush()
     tele.flush()  # nothing held: no empty put
     assert [len(unpack_telemetry(p)) for p in pub.puts] == [5, 5, 2]
+    # samples of 1.7 kB (a state at 200 Hz): one a put, never over the cap
+    big = TelemetryPublisher(pub := Pub(), every=20)  # type: ignore[arg-type]
+    for tick in range(0, 200, 20):
+        big(tick, bytes(1700))
+    big.flush()
+    assert len(pub.puts) == 10 and max(map(len, pub.puts)) <= TELEMETRY_MAX_BYTES
     for bad in (b"\xc1", b"\x91\x01"):  # not msgpack; a list of an int
         with pytest.raises(MessageError, match="telemetry"):
             unpack_telemetry(bad)
