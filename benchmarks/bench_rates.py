@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -30,14 +31,15 @@ TARGETS = {"lateral_error_rms_mm": 0.1, "force_error_rms_n": 0.05, "normal_error
 RESULTS = ROOT / "benchmarks" / "results" / "rates.json"
 
 
-def run(tmp: Path, name: str, *sets: str, inprocess: bool = True) -> dict:
-    out = tmp / f"{name}-{abs(hash(sets))}-{int(inprocess)}"
+def run(tmp: Path, name: str, *sets: str, inprocess: bool = True, env: dict | None = None) -> dict:
+    out = tmp / f"{name}-{abs(hash(sets))}-{int(inprocess)}-{abs(hash(str(env)))}"
     cmd = [sys.executable, "-m", "forcetrace", "run", name, "--no-report", "--out", str(out),
            "--log-level", "WARNING"]  # fmt: skip
     cmd += ["--inprocess"] if inprocess else []
     for s in sets:
         cmd += ["--set", s]
-    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                         env=dict(os.environ, **(env or {})))  # fmt: skip
     m = json.loads((out / "metrics.json").read_text())
     m["exit_code"] = res.returncode
     return m
@@ -120,15 +122,20 @@ def main() -> None:
         for _ in range(args.runs):
             inp = run(tmp, "dome_real")
             dist = run(tmp, "dome_real", inprocess=False)
+            fifo = run(tmp, "dome_real", inprocess=False, env={"FORCETRACE_PRIORITY": "auto"})
             data["lockstep"].append({
                 "inprocess_rtf": inp["realtime_factor"], "distributed_rtf": dist["realtime_factor"],
+                "distributed_fifo_rtf": fifo["realtime_factor"],
             })  # fmt: skip
-        say("\nLockstep, dome_real at the default rate (distributed and in-process in turn):\n\n"
-            "| run | distributed RTF | in-process RTF | share |\n|---|---|---|---|\n")  # fmt: skip
+        say("\nLockstep, dome_real at the default rate (distributed, in-process and distributed "
+            "at FORCETRACE_PRIORITY=auto in turn):\n\n| run | distributed RTF | in-process RTF "
+            "| share | distributed, auto | its share |\n|---|---|---|---|---|---|\n")  # fmt: skip
         for i, r in enumerate(data["lockstep"], 1):
-            d, p = r["distributed_rtf"], r["inprocess_rtf"]
+            d, p, f = r["distributed_rtf"], r["inprocess_rtf"], r["distributed_fifo_rtf"]
             share = d / p if d is not None and p else None
-            say(f"| {i} | {fmt(d, '.2f')} | {fmt(p, '.2f')} | {fmt(share, '.0%')} |\n")
+            share_f = f / p if f is not None and p else None
+            say(f"| {i} | {fmt(d, '.2f')} | {fmt(p, '.2f')} | {fmt(share, '.0%')} | "
+                f"{fmt(f, '.2f')} | {fmt(share_f, '.0%')} |\n")  # fmt: skip
         speed = 0.006 if args.quick else 0.0021  # dome_real's path: ~20 s / ~60 s of trace
         lock = run(tmp, "dome_real", f"path.speed={speed}")
         data["realtime"] = []

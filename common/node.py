@@ -534,7 +534,7 @@ CRITICAL_SERVICES = ("robot_sim", "controller", "estimator")
 
 
 # real-time priorities: the servo above the controller and the estimator, as on a robot
-FIFO_PRIORITY = {"robot_sim": 20, "controller": 10, "estimator": 10}
+FIFO_PRIORITY = {"robot_sim": 20, "controller": 10, "estimator": 10, "dashboard": 1}
 NICE = {"robot_sim": -15, "controller": -10, "estimator": -10}
 
 
@@ -564,8 +564,11 @@ def tune_process(service: str, realtime: bool = False) -> None:
     measures each): ``FORCETRACE_GC`` = ``freeze`` (default: move everything allocated at
     start-up out of the collector's view, so a collection scans only what the loop made;
     +5-8 % lockstep speed) or ``off`` (no cyclic collection in the loop) or ``default``;
-    ``FORCETRACE_PRIORITY`` = ``fifo``, ``nice`` or ``none`` (default: in real time
-    ``fifo`` where allowed, else ``nice``; in lockstep none); ``FORCETRACE_AFFINITY`` =
+    ``FORCETRACE_PRIORITY`` = ``fifo``, ``nice``, ``auto`` (``fifo`` where allowed, else
+    none, the dashboard too at the lowest real-time priority: what the launcher passes on
+    for one lockstep run at a time, forcetrace.launcher.lockstep_priority) or ``none``
+    (default: in real time ``fifo`` where allowed, else ``nice``; in lockstep none);
+    ``FORCETRACE_AFFINITY`` =
     ``service:cpu+cpu,...`` pins it."""
     mode = os.environ.get("FORCETRACE_GC", "freeze")
     if mode == "freeze":
@@ -577,11 +580,17 @@ def tune_process(service: str, realtime: bool = False) -> None:
         gc.disable()
     set_timer_slack()
     prio = os.environ.get("FORCETRACE_PRIORITY", "")
-    if service in CRITICAL_SERVICES and prio != "none" and (prio or realtime):
-        # the default in real time: SCHED_FIFO where allowed, else nice, else as it is
-        kinds = [prio] if prio else ["fifo", "nice"]
+    # "auto" raises the dashboard too (below the loop, above the rest of the machine): at
+    # the normal priority beside three SCHED_FIFO services it took >10 s to start
+    raise_it = service in CRITICAL_SERVICES or (prio == "auto" and service == "dashboard")
+    if raise_it and prio != "none" and (prio or realtime):
+        # the default in real time: SCHED_FIFO where allowed, else nice, else as it is;
+        # "auto" (the launcher's in lockstep): SCHED_FIFO where allowed, else as it is
+        kinds = ["fifo"] if prio == "auto" else [prio] if prio else ["fifo", "nice"]
         done = next((k for k in kinds if raise_priority(k, service)), None)
-        if done is None:
+        if done is None and prio == "auto":
+            log.info("%s: SCHED_FIFO not allowed: the normal priority", service)
+        elif done is None:
             log.warning(
                 "%s: real-time priority not allowed (%s): it runs at the normal priority, "
                 "so a busy machine delays its loop", service, "/".join(kinds),

@@ -13,6 +13,7 @@ leaves no orphans.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
@@ -80,6 +81,35 @@ def default_affinity(cpus: set[int] | None = None, mode: str = "realtime") -> st
     parts = [f"controller:{ctl}", f"robot_sim:{sim if sim is not None else others}"]
     parts += [f"{s}:{others}" for s in ("estimator", "planner", "dashboard")]
     return ",".join(parts)
+
+
+# FORCETRACE_PRIORITY=auto: a lockstep run's services at SCHED_FIFO where allowed (the
+# dashboard just above the rest of the machine), one run on the machine at a time. They then
+# preempt everything else at once (the dashboard's flushes, the launcher, Zenoh's other
+# threads) and block between their messages, ~1.5 of 2 CPUs. Distributed dome_real at 200 Hz,
+# four triples in turn: 2.15-2.52x at the normal priority, 2.01-2.46x at nice, 3.00-3.28x at
+# SCHED_FIFO (docs/results.md). Not the default: the rest of the machine gets what is left
+# (a dashboard joining such a run late took >10 s to start; the test suite's two workers
+# took 15 % longer, and a test's dashboard missed more than a fifth of its run's start). A second run meanwhile keeps the normal priority: two at SCHED_FIFO
+# would want more than the machine has.
+PRIORITY_LOCK = Path(tempfile.gettempdir()) / "forcetrace-lockstep-priority.lock"
+
+
+def lockstep_priority(lock_path: Path = PRIORITY_LOCK) -> tuple[str, int | None]:
+    """The services' ``FORCETRACE_PRIORITY`` for a lockstep run asked to run at ``auto``,
+    and the descriptor that holds the machine's lock while the run goes on (None: not
+    held): "auto" for the run that got the lock, "none" while another run holds it (or it
+    cannot be opened)."""
+    try:
+        fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o666)
+    except OSError:
+        return "none", None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        return "none", None
+    return "auto", fd
 
 
 # A real-time run keeps the controller's CPU from idling: a process that spins at
@@ -446,6 +476,8 @@ class Launcher:
         fh = self.logs[name].open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env.setdefault("FORCETRACE_AFFINITY", default_affinity(mode=self.scenario.mode))
+        if self._priority:  # FORCETRACE_PRIORITY=auto: this run's answer to it
+            env["FORCETRACE_PRIORITY"] = self._priority
         self.procs[name] = subprocess.Popen(
             cmd, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             preexec_fn=die_with_parent, env=env,
@@ -499,6 +531,8 @@ class Launcher:
                 p.wait()
 
     warmer: subprocess.Popen[bytes] | None = None  # the idle spinner of a real-time run
+    _priority = ""  # the services' FORCETRACE_PRIORITY set by the run ("": theirs)
+    _priority_fd: int | None = None  # holds PRIORITY_LOCK while the run goes on
 
     def _start_warmer(self) -> None:
         if (
@@ -527,6 +561,8 @@ class Launcher:
         subs = rec.subscribe(session, self.keys, remote=self.remote)
         t0 = time.monotonic()
         grace = STOP_GRACE_S
+        if sc.mode == "lockstep" and os.environ.get("FORCETRACE_PRIORITY") == "auto":
+            self._priority, self._priority_fd = lockstep_priority()
         try:
             if self.dashboard is not None:
                 self._spawn("dashboard", scenario_file)
@@ -540,6 +576,9 @@ class Launcher:
                 grace = DONE_GRACE_S
         finally:
             self._shutdown(session, grace)
+            if self._priority_fd is not None:
+                os.close(self._priority_fd)  # the lock goes with it
+                self._priority_fd = None
             if self.warmer is not None:
                 self.warmer.kill()
                 self.warmer.wait()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import socket
+from pathlib import Path
 
 import pytest
 
@@ -140,3 +141,19 @@ def test_telemetry_goes_out_five_small_samples_a_put_never_a_large_put() -> None
     for bad in (b"\xc1", b"\x91\x01"):  # not msgpack; a list of an int
         with pytest.raises(MessageError, match="telemetry"):
             unpack_telemetry(bad)
+
+
+def test_one_lockstep_run_at_a_time_gets_the_real_time_priority(tmp_path: Path) -> None:
+    import os
+
+    from forcetrace.launcher import lockstep_priority
+
+    lock = tmp_path / "priority.lock"
+    first, fd = lockstep_priority(lock)
+    assert first == "auto" and fd is not None
+    assert lockstep_priority(lock) == ("none", None)  # another run meanwhile: the normal one
+    os.close(fd)  # the first run ended
+    again, fd2 = lockstep_priority(lock)
+    assert again == "auto" and fd2 is not None
+    os.close(fd2)
+    assert lockstep_priority(tmp_path / "no" / "such" / "dir") == ("none", None)
