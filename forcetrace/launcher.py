@@ -90,8 +90,9 @@ def default_affinity(cpus: set[int] | None = None, mode: str = "realtime") -> st
 # four triples in turn: 2.15-2.52x at the normal priority, 2.01-2.46x at nice, 3.00-3.28x at
 # SCHED_FIFO (docs/results.md). Not the default: the rest of the machine gets what is left
 # (a dashboard joining such a run late took >10 s to start; the test suite's two workers
-# took 15 % longer, and a test's dashboard missed more than a fifth of its run's start). A second run meanwhile keeps the normal priority: two at SCHED_FIFO
-# would want more than the machine has.
+# took 15 % longer, and a test's dashboard missed more than a fifth of its run's start). A
+# second run meanwhile keeps the normal priority: two at SCHED_FIFO would want more than the
+# machine has.
 PRIORITY_LOCK = Path(tempfile.gettempdir()) / "forcetrace-lockstep-priority.lock"
 
 
