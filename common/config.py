@@ -417,7 +417,12 @@ class RobotConfig:
         allowed="7 angles, 0.01 rad inside the joint limits",
     )
     command_timeout: float = setting(
-        0.015, "s", "a command older than this is replaced by zero velocity", lo=0.002, hi=1.0
+        0.015,
+        "s",
+        "a command older than this is replaced by zero velocity (longer than the control "
+        "period: at 50 Hz or below, raise it)",
+        lo=0.002,
+        hi=1.0,
     )
     servo_kp: float = setting(
         3000.0, "N m/rad", "joint servo tracking the integrated velocity command", positive=True
@@ -987,6 +992,14 @@ class Scenario:
         _check("name", bool(self.name), "must not be empty")
         check_keys(self, "")
         self.world.apply(self.workpiece)  # a bad merged part is refused when loading
+        period = self.run.control_dt
+        _check(
+            "robot.command_timeout", self.robot.command_timeout > period * (1.0 + 1e-9),
+            f"{self.robot.command_timeout:g} s is not longer than the control period "
+            f"{period:g} s (run.control_rate {self.run.control_rate:g} Hz): every command would "
+            f"go stale before the next and the arm stop each period; above {period:g} s, e.g. "
+            f"{1.5 * period:g}",
+        )  # fmt: skip
         f = self.task.force
         limit = self.robot.force_limit(f)
         _check(

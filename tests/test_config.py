@@ -165,3 +165,13 @@ def test_every_key_is_declared_and_the_reference_is_current() -> None:
     doc = (Path(__file__).resolve().parent.parent / "docs" / "scenarios.md").read_text()
     assert doc == reference(), "docs/scenarios.md is stale: python -m common.reference > it"
     assert "`k_adm`" in doc and "| `friction` | `0.3` |  | [0, 2] |" in doc
+
+
+def test_a_command_timeout_within_one_control_period_is_refused_naming_both() -> None:
+    # at 50 Hz the default 15 ms timeout would stop the arm every period (a real-time run
+    # crawled until run.max_time); refused at load, with the value that would do
+    with pytest.raises(ConfigError, match=r"robot.command_timeout.*0.02 s.*run.control_rate 50"):
+        load_scenario("dome_real", ["run.control_rate=50"])
+    sc = load_scenario("dome_real", ["run.control_rate=50", "robot.command_timeout=0.03"])
+    assert sc.run.control_dt == pytest.approx(0.02)
+    assert load_scenario("dome_real", ["run.control_rate=100"]).robot.command_timeout == 0.015
