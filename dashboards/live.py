@@ -82,6 +82,12 @@ class _Columns:
         for k, v in values.items():
             self.fields.setdefault(k, []).append(v)
 
+    def extend(self, times: list[float], **values: np.ndarray) -> None:
+        """Several rows at once: ``times`` and, per component, one row of each array each."""
+        self.times += times
+        for k, v in values.items():
+            self.fields.setdefault(k, []).extend(v)
+
 
 class DashboardCore:
     """Turns forcetrace messages into Rerun logs (no Zenoh here).
@@ -94,7 +100,8 @@ class DashboardCore:
     poses, the lateral error) is computed at the flush for the whole batch at once: the arm's
     kinematics state after state in one loop, the lateral error against the path's segments
     near the batch only (``lateral_error(margin=...)``: the whole path's figure to the bit).
-    The live view lags by at most ``flush_every`` telemetry ticks (0.5 s of sim time).
+    The live view lags by at most ``flush_every`` robot states (the node flushes sooner, every
+    0.5 s of its wall clock: dashboards/node.py).
     """
 
     def __init__(
@@ -228,10 +235,9 @@ class DashboardCore:
             for i in range(1, 8):
                 poses[i - 1, j] = pin.SE3ToXYZQUAT(data.oMi[i])
         for i in range(1, 8):
-            col = self._cols[f"world/robot/link{i}"]
-            col.times += self._q_t
-            col.fields.setdefault("translation", []).extend(poses[i - 1, :, :3])
-            col.fields.setdefault("quaternion", []).extend(poses[i - 1, :, 3:])
+            self._cols[f"world/robot/link{i}"].extend(
+                self._q_t, translation=poses[i - 1, :, :3], quaternion=poses[i - 1, :, 3:]
+            )
         self._q, self._q_t = [], []
 
     def _lateral_rows(self) -> None:
@@ -244,8 +250,7 @@ class DashboardCore:
             pts = np.array([p for _, p, _ in rows])
             normals = np.array([n for _, _, n in rows])
             d = lateral_error(pts, normals, self.path, margin=LATERAL_MARGIN_M)
-            col.times += [t for t, _, _ in rows]
-            col.fields.setdefault("scalars", []).extend(d * 1e3)
+            col.extend([t for t, _, _ in rows], scalars=d * 1e3)
         self._lat = []
 
     def on_estimate(self, msg: Estimate) -> None:
