@@ -126,6 +126,11 @@ def main() -> None:
             data["lockstep"].append({
                 "inprocess_rtf": inp["realtime_factor"], "distributed_rtf": dist["realtime_factor"],
                 "distributed_fifo_rtf": fifo["realtime_factor"],
+                "failures": {
+                    what: f"exit {m['exit_code']}: {m.get('failure')}"
+                    for what, m in (("in-process", inp), ("distributed", dist), ("auto", fifo))
+                    if m["exit_code"] != 0
+                },
             })  # fmt: skip
         say("\nLockstep, dome_real at the default rate (distributed, in-process and distributed "
             "at FORCETRACE_PRIORITY=auto in turn):\n\n| run | distributed RTF | in-process RTF "
@@ -136,6 +141,9 @@ def main() -> None:
             share_f = f / p if f is not None and p else None
             say(f"| {i} | {fmt(d, '.2f')} | {fmt(p, '.2f')} | {fmt(share, '.0%')} | "
                 f"{fmt(f, '.2f')} | {fmt(share_f, '.0%')} |\n")  # fmt: skip
+        for i, r in enumerate(data["lockstep"], 1):
+            for what, why in r["failures"].items():
+                say(f"\nlockstep run {i} ({what}) failed ({why}): its RTF is not a result\n")
         speed = 0.006 if args.quick else 0.0021  # dome_real's path: ~20 s / ~60 s of trace
         lock = run(tmp, "dome_real", f"path.speed={speed}")
         data["realtime"] = []
