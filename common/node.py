@@ -238,6 +238,7 @@ class NodeBase:
             session = open_session(cfg.zenoh.secured(role, self.keys.namespace))
         self.session = session
         self.stop_event = threading.Event()
+        self.run_ended = False  # the stop came from the run's control (its end), not a signal
         self._undeclare: list[Callable[[], None]] = []
         # every input's drop counts go into the summary (records/<service>.json)
         self.inputs: dict[str, Any] = {}
@@ -264,6 +265,7 @@ class NodeBase:
             self.bad_messages[self.keys.run_control].add(str(exc))
             return
         if msg.command == "stop" and not self.stop_event.is_set():
+            self.run_ended = True
             self.stop_event.set()
             if self._signals_installed:
                 os.kill(os.getpid(), signal.SIGTERM)

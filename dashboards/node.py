@@ -14,35 +14,28 @@ import argparse
 import logging
 import math
 import os
-import re
-import subprocess
-import sys
-import threading
+import signal
 import time
-import urllib.parse
-from collections import deque
-from pathlib import Path
-from typing import Any
 
 import rerun as rr
 import zenoh
 
 from common.config import load_scenario
-from common.errors import ForcetraceError, MessageError, ServiceError
+from common.errors import ForcetraceError, MessageError
 from common.keys import Keys, default_namespace, unpack_telemetry
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
 from common.node import (
     NodeBase,
     NodeConfig,
     build_parser,
-    die_with_parent,
     pin_process,
     query_bulk,
     serve,
     setup_logging,
 )
-from common.transport import free_port, require_auth, zenoh_args_from
+from common.transport import require_auth, zenoh_args_from
 from dashboards.live import DashboardCore
+from dashboards.viewer import WebViewer
 
 log = logging.getLogger(__name__)
 os.environ.setdefault("RERUN_ANALYTICS", "0")
@@ -53,9 +46,6 @@ IDLE_FLUSH_S = 0.3  # s without telemetry after which the buffered rows are sent
 # 25 states, 41 us every 200), and the most robot states held between two
 FLUSH_S = 0.5
 FLUSH_MAX_STATES = 250
-SERVER_START_S = 20.0  # s the web viewer's server may take to say it listens (a loaded machine)
-# its line saying so: "Listening for gRPC connections on ... rerun+http://HOST:PORT/relay"
-SERVER_LISTENING = re.compile(r"Listening for gRPC connections.*?rerun\+https?://[^/\s`]+/(\w+)")
 TYPES = {
     "state": RobotState,
     "truth": GroundTruth,
@@ -74,9 +64,6 @@ class DashboardNode(NodeBase):
         if args.save:
             sinks.append(rr.FileSink(args.save))
         url = None
-        self.server: subprocess.Popen[str] | None = None
-        if args.serve:
-            url = self._serve_web(args)
         if args.spawn:
             rr.spawn(connect=False, port=args.grpc_port or 9876)
             url = f"rerun+http://127.0.0.1:{args.grpc_port or 9876}/proxy"
@@ -146,91 +133,6 @@ class DashboardNode(NodeBase):
             log.info("dashboard stops: logged %s", self.core.counts)
         return 0
 
-    def _serve_web(self, args: argparse.Namespace) -> str:
-        """Rerun's gRPC proxy and web viewer as a child process bound to ``--bind`` (default
-        loopback: the SDK's own servers listen on every interface); returns the proxy's URL
-        the recording streams to."""
-        grpc_port = args.grpc_port or free_port()
-        web_port = args.web_port or 9090
-        exe = rerun_binary()
-        cmd = [exe, "--serve-web", "--bind", args.bind, "--port", str(grpc_port),
-               "--web-viewer-port", str(web_port), "--server-memory-limit", "512MiB"]  # fmt: skip
-        env = dict(os.environ, RERUN_ANALYTICS="0")
-        self.server = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            preexec_fn=die_with_parent, env=env, text=True, errors="replace",
-        )  # fmt: skip
-        self.track(self._stop_server)
-        endpoint = self._server_endpoint()
-        host = "127.0.0.1" if args.bind in ("127.0.0.1", "0.0.0.0", "::") else args.bind
-        self.grpc_url = f"rerun+http://{host}:{grpc_port}/{endpoint}"
-        log.info("web viewer: http://%s:%s/?url=%s", host, web_port,
-                 urllib.parse.quote(self.grpc_url, safe=""))  # fmt: skip
-        return self.grpc_url
-
-    def _server_endpoint(self) -> str:
-        """Wait until the viewer's server says it listens for gRPC (a viewer opened before
-        fails to fetch and does not retry), and return the endpoint it names (``relay``
-        in Rerun 0.47, ``proxy`` before). Its output is drained for good by a thread (the
-        last lines kept for an error); a server that exits first is a ServiceError."""
-        assert self.server is not None and self.server.stdout is not None
-        found: list[str] = []
-        ended: list[bool] = []
-        ready = threading.Event()
-        self._server_tail: deque[str] = deque(maxlen=20)
-
-        def drain(stream: Any) -> None:
-            for line in stream:
-                self._server_tail.append(line.rstrip())
-                m = SERVER_LISTENING.search(line)
-                if m and not ready.is_set():
-                    found.append(m.group(1))
-                    ready.set()
-            ended.append(True)
-            ready.set()  # the server's output ended: it exited (or is exiting)
-
-        threading.Thread(target=drain, args=(self.server.stdout,), daemon=True).start()
-        ready.wait(SERVER_START_S)
-        if found:
-            return found[0]
-        if ended:  # its output closed at its exit: the exit status follows within moments
-            try:
-                self.server.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                pass
-        if self.server.poll() is not None:
-            raise ServiceError(
-                f"dashboard: the web viewer's server ({self.server.args[0]}) exited "
-                f"{self.server.returncode}: {' | '.join(self._server_tail)}",
-                kind="viewer",
-            )
-        log.warning("the web viewer's server did not say it listens within %.0f s; "
-                    "assuming its gRPC endpoint is /proxy", SERVER_START_S)  # fmt: skip
-        return "proxy"
-
-    def _stop_server(self) -> None:
-        if self.server is not None and self.server.poll() is None:
-            self.server.terminate()
-            try:
-                self.server.wait(timeout=3)
-            except subprocess.TimeoutExpired:
-                self.server.kill()
-
-
-def rerun_binary() -> str:
-    """The Rerun viewer's own binary (rerun-sdk's ``rerun_cli`` package), not the ``rerun``
-    console script: that script runs the binary as a child of its own, which a stopped or
-    killed dashboard would leave behind serving its ports."""
-    try:
-        import rerun_cli
-
-        exe = Path(rerun_cli.__file__).parent / "rerun"
-        if exe.is_file():
-            return str(exe)
-    except ImportError:
-        pass
-    return str(Path(sys.executable).parent / "rerun")
-
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser("dashboard", __doc__ or "", auto_mode=True)
@@ -244,6 +146,11 @@ def main(argv: list[str] | None = None) -> int:
         "--bind", default="127.0.0.1",
         help="the address the web viewer and its gRPC proxy listen on (--serve; default "
         "loopback only: 0.0.0.0 to share the view on the network)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--linger", type=float, default=None, metavar="S",
+        help="--serve: seconds the web viewer keeps the run after it ends (default: until "
+        "Ctrl-C; 0: it closes with the run)",
     )  # fmt: skip
     args = parser.parse_args(argv)
     setup_logging(args.log_level, "dashboard")
@@ -259,4 +166,24 @@ def main(argv: list[str] | None = None) -> int:
     except ForcetraceError as exc:
         parser.exit(2, f"dashboard: error: {exc}\n")
     cfg = NodeConfig(scenario=scenario, zenoh=zargs, namespace=Keys(ns).namespace)
-    return serve(DashboardNode(cfg, args))
+    if not args.serve:
+        return serve(DashboardNode(cfg, args))
+    viewer = WebViewer(args.bind, args.grpc_port, args.web_port or 9090)
+    try:
+        viewer.start()
+        log.info("web viewer: %s", viewer.page_url)
+        args.viewer_url = viewer.grpc_url
+        node = DashboardNode(cfg, args)
+        code = serve(node)
+        if node.run_ended and args.linger != 0 and viewer.alive:
+            # the page keeps the whole run while its server lives: a server gone with the
+            # run would leave it on "Data source failed"
+            interrupted: list[int] = []
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda signum, _frame: interrupted.append(signum))
+            until = "until Ctrl-C" if args.linger is None else f"for {args.linger:.0f} s"
+            log.info("the run ended: the web viewer keeps it at %s %s", viewer.page_url, until)
+            viewer.keep_open(args.linger, lambda: bool(interrupted))
+        return code
+    finally:
+        viewer.stop()

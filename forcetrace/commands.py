@@ -24,10 +24,6 @@ from forcetrace.run import default_out, execute_run, exit_code, summary_line
 log = logging.getLogger("forcetrace")
 
 
-# the demo's web viewer (loopback only), connected to its gRPC proxy
-DEMO_VIEWER_URL = "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9876%2Fproxy"
-
-
 def _out(text: str) -> None:
     sys.stdout.write(text + "\n")
     sys.stdout.flush()
@@ -150,26 +146,55 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from dashboards.viewer import WebViewer
+
     scenario = load_scenario(args.scenario, ["mode=realtime", *args.set])
     out = Path(args.out) if args.out else default_out(scenario.name, "-demo")
     _out(f"demo: {scenario.name} in real-time mode, every service as its own process")
-    live = (
-        ["--spawn"]
-        if os.environ.get("DISPLAY")
-        else ["--serve", "--web-port", "9090", "--grpc-port", "9876"]
-    )
+    # without a display, the web viewer is the demo's own (not the dashboard's): it keeps
+    # the whole run for the open page after the dashboard exits with the run
+    viewer = None
+    live = ["--spawn"]
+    if not args.no_dashboard and not os.environ.get("DISPLAY"):
+        viewer = WebViewer(args.bind, args.grpc_port, args.web_port).start()
+        live = ["--viewer-url", viewer.grpc_url]
     if not args.no_dashboard:
-        where = "a native viewer" if live == ["--spawn"] else f"{DEMO_VIEWER_URL} (web viewer)"
+        where = "a native viewer" if viewer is None else f"{viewer.page_url} (web viewer)"
         _out(f"live dashboard: {where}")
-    outcome = execute_run(
-        scenario, out, namespace=args.namespace, zargs=zenoh_args_from(args),
-        log_level=args.service_log_level, dashboard=_dashboard_flags(args, out, live),
-    )  # fmt: skip
-    _finish_report(out, args)
-    _out(f"{scenario.name}: {summary_line(outcome.metrics)}")
-    _out(f"late ticks: {outcome.metrics.get('late_ticks', 'n/a')}")
-    _out(f"run folder: {out}")
+    try:
+        outcome = execute_run(
+            scenario, out, namespace=args.namespace, zargs=zenoh_args_from(args),
+            log_level=args.service_log_level, dashboard=_dashboard_flags(args, out, live),
+        )  # fmt: skip
+        _finish_report(out, args)
+        _out(f"{scenario.name}: {summary_line(outcome.metrics)}")
+        _out(f"late ticks: {outcome.metrics.get('late_ticks', 'n/a')}")
+        _out(f"run folder: {out}")
+        if viewer is not None and not outcome.interrupted:  # a Ctrl-C'd run closes it too
+            _keep_viewer(viewer, args.linger)
+    finally:
+        if viewer is not None:
+            viewer.stop()
     return exit_code(outcome)
+
+
+def _keep_viewer(viewer: Any, linger_s: float | None) -> None:
+    """After the run: the web viewer stays up for the open page, until Ctrl-C (at a
+    terminal; ``linger_s`` [s] if given, 0 not at all). Not at a terminal and no
+    ``--linger``: it closes with the demo."""
+    if linger_s == 0 or (linger_s is None and not sys.stdin.isatty()):
+        return
+    until = "Ctrl-C closes it" if linger_s is None else f"for {linger_s:.0f} s or until Ctrl-C"
+    _out(f"the web viewer keeps the run at {viewer.page_url} ({until})")
+    stopped: list[int] = []
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in old:
+        signal.signal(sig, lambda signum, _frame: stopped.append(signum))
+    try:
+        viewer.keep_open(linger_s, lambda: bool(stopped))
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _dashboard_flags(

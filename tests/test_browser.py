@@ -1,19 +1,21 @@
-"""A real browser: the dashboard serves Rerun's web viewer (loopback only) during a real-time
-run; Debian's headless Chromium (driven by playwright-core) opens it while the run goes on.
-The run must complete (exit 0, at the wall clock's pace) and the screenshot must be a live
-view of it: the part drawn in the 3-D view and the plots drawn with data (Rerun's welcome
-page or an error page has neither). `make test` installs chromium (apt) and playwright-core
-(npm)."""
+"""A real browser: ``forcetrace demo`` serves Rerun's web viewer (loopback only) for its
+real-time run; Debian's headless Chromium (driven by playwright-core) opens it while the run
+goes on. The run must complete (exit 0, at the wall clock's pace) and the screenshots must be
+live views of it: the part drawn in the 3-D view and the plots drawn with data (Rerun's
+welcome page or an error page has neither), no error toast, and no broken data stream in the
+page's own reports. `make test` installs chromium (apt) and playwright-core (npm)."""
 
 from __future__ import annotations
 
 import json
 import os
+import queue
 import re
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -75,12 +77,29 @@ def shows_contact(shot: Path) -> bool:
     return _pixels(shot)[1]["f_n"] >= SERIES_MIN_PX
 
 
+TOAST_MIN_PX = 8000  # px of a notification's grey in the top-right corner (a toast: ~28,000)
+
+
+def error_toast_px(shot: Path) -> int:
+    """Px of Rerun's notification grey (224, 223, 223) in the page's top-right corner, where
+    its toasts ("Data source failed: ...") show; ~400 without one."""
+    from PIL import Image
+
+    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    h, w, _ = img.shape
+    corner = img[: h // 7, int(w * 0.7) :]
+    return int((np.abs(corner - np.array((224, 223, 223))).sum(axis=2) < 12).sum())
+
+
 def live_view_problems(shot: Path) -> list[str]:
     """What a screenshot lacks of a live view: the part (shaded beige) in the 3-D view, and
     at least two plot series drawn in their colours (f_n blue once in contact, mu purple,
-    latency orange)."""
+    latency orange); and what it must not show: an error toast."""
     part, series = _pixels(shot)
     problems = []
+    toast = error_toast_px(shot)
+    if toast >= TOAST_MIN_PX:
+        problems.append(f"an error toast in the top-right corner ({toast} px of its grey)")
     if part < 3000:
         problems.append(f"no part in the 3-D view ({part} px of its colour)")
     drawn = [name for name, px in series.items() if px >= SERIES_MIN_PX]
@@ -91,7 +110,8 @@ def live_view_problems(shot: Path) -> list[str]:
 
 def test_live_view_problems_tells_a_welcome_page_from_a_live_view(tmp_path: Path) -> None:
     """The check itself: a page of the viewer's background with text and a blue button (as
-    Rerun's welcome page) fails; one with the part and two series passes."""
+    Rerun's welcome page) fails; one with the part and two series passes, and fails again
+    with an error toast in its corner."""
     from PIL import Image
 
     page = np.full((900, 1400, 3), 248, dtype=np.uint8)
@@ -110,6 +130,15 @@ def test_live_view_problems_tells_a_welcome_page_from_a_live_view(tmp_path: Path
     live[300:303, 900:1350] = (30, 120, 220)
     Image.fromarray(live).save(tmp_path / "contact.png")
     assert shows_contact(tmp_path / "contact.png")
+    live[30:110, 1050:1390] = (224, 223, 223)  # "Data source failed: ..." as Rerun shows it
+    live[45:55, 1065:1075] = (220, 40, 40)
+    Image.fromarray(live).save(tmp_path / "toast.png")
+    assert [p for p in live_view_problems(tmp_path / "toast.png") if "toast" in p]
+
+
+# what the page reports of a broken stream: a failed request for the viewer's data, or the
+# viewer's own error (fonts and the examples' manifest on the internet fail here and are not)
+STREAM_FAILED = re.compile(r"ReadMessages|Data source failed")
 
 
 @pytest.mark.skipif(
@@ -117,90 +146,117 @@ def test_live_view_problems_tells_a_welcome_page_from_a_live_view(tmp_path: Path
     or shutil.which("node") is None,
     reason="needs Debian's chromium and playwright-core (make test installs both)",
 )  # fmt: skip
-def test_web_viewer_shows_the_live_run_and_the_run_keeps_its_clock(tmp_path: Path) -> None:
+def test_the_demos_web_viewer_shows_the_live_run_and_keeps_it_after(tmp_path: Path) -> None:
+    """``forcetrace demo`` as a user runs it, its printed page opened in the browser while
+    the trace goes on: the run completes at the wall clock's pace (exit 0); after the run
+    the page still shows it, the trace with the contact force drawn, and no error toast (the
+    viewer is the demo's, up until Ctrl-C); the page never reports its data stream broken."""
     ns = f"ft-br/{uuid.uuid4().hex}"
     zport, gport, wport = free_ports(3)
     env = dict(os.environ, RERUN_ANALYTICS="0")
     auth = str(Secrets.create(tmp_path / "secrets").directory)
     out = tmp_path / "run"
-    run = subprocess.Popen(
-        [sys.executable, "-m", "forcetrace", "run", "dome_real", "--out", str(out),
-         "--namespace", ns, "--no-report", "--no-dashboard", "--listen", f"tcp/127.0.0.1:{zport}",
-         "--auth", auth,
-         # as the demo: real time; a slow trace (~25 s), so the run goes on while the page
-         # loads and the viewer catches up
-         "--set", "mode=realtime", "--set", "path.speed=0.005"],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "forcetrace", "demo", "--out", str(out), "--namespace", ns,
+         "--no-report", "--listen", f"tcp/127.0.0.1:{zport}", "--auth", auth,
+         "--grpc-port", str(gport), "--web-port", str(wport), "--linger", "120",
+         # a slow trace (~25 s), so the run goes on while the page loads and catches up
+         "--set", "path.speed=0.005"],
+        cwd=ROOT, env={k: v for k, v in env.items() if k != "DISPLAY"},
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    dash_log = tmp_path / "dashboard.log"
-    dash = subprocess.Popen(
-        [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "dome_real",
-         "--serve", "--grpc-port", str(gport), "--web-port", str(wport),
-         "--connect", f"tcp/127.0.0.1:{zport}", "--log-level", "INFO", "--auth", auth],
-        cwd=ROOT, env=env, stderr=dash_log.open("w"),
-    )  # fmt: skip
+    lines: queue.Queue[str] = queue.Queue()
+    said: list[str] = []
+    assert demo.stdout is not None
+    threading.Thread(target=lambda: [lines.put(x) for x in demo.stdout], daemon=True).start()  # type: ignore[union-attr]
+
+    def read_until(pattern: str, timeout_s: float) -> re.Match[str] | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                said.append(lines.get(timeout=0.2))
+            except queue.Empty:
+                if demo.poll() is not None and lines.empty():
+                    return None
+                continue
+            found = re.search(pattern, said[-1])
+            if found:
+                return found
+        return None
+
     shot = tmp_path / "viewer.png"
+    page_errors: list[str] = []
+    node_err = ""
     try:
         t0 = time.monotonic()
-        url = ""  # the one the dashboard prints, as a user opens it
-        while not url and time.monotonic() - t0 < 60 and dash.poll() is None:
-            time.sleep(0.2)
-            found = re.search(r"web viewer: (http://\S+)", dash_log.read_text())
-            url = found.group(1) if found else ""
-        assert url, dash_log.read_text()[-3000:]
+        found = read_until(r"live dashboard: (http://\S+) \(web viewer\)", 60)
+        assert found, "".join(said)[-3000:]
+        url = found.group(1)  # the one the demo prints, as a user opens it
         assert url.startswith(f"http://127.0.0.1:{wport}/?url="), url
         time.sleep(max(6.0 - (time.monotonic() - t0), 0.0))  # the run is under way
-        # the viewer and its proxy listen on loopback only
+        # the viewer and its relay listen on loopback only
         for port in (gport, wport):
             addrs = listening_addresses(port)
             assert addrs and addrs <= {"0100007F", "00000000000000000000000001000000"}, (
                 port, addrs,
             )  # fmt: skip
-        # the software-rendered viewer replays what it missed before it follows the run:
-        # shots every 8 s from 15 s on, and the first live one is the view the user sees;
-        # the browser stops at the first live shot of the trace itself (the contact force)
-        n_shots = 6
-        cmd = ["node", "screenshot.js", url, str(shot), "15000", str(n_shots), "8000"]
+        # the software-rendered viewer replays what it missed, and on two CPUs busy with
+        # the loop it falls behind the run (by ~30 s on a 2-vCPU VM) and catches up after:
+        # shots every 6 s from 5 s after the page started on, until one taken after the run
+        # ended (the demo says its viewer keeps the run) is a live view of the trace
+        n_shots = 20
+        cmd = ["node", "screenshot.js", url, str(shot), "5000", str(n_shots), "6000"]
         node = subprocess.Popen(
             cmd, cwd=BROWSER_DIR, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
         )
         shots: list[Path] = []
-        live: list[Path] = []
-        contact: list[Path] = []
+        during = 0  # shots taken while the run went on
+        final: Path | None = None  # the first shot after the run's end with the trace drawn
         try:
             assert node.stdout is not None
             for line in node.stdout:  # "shot I" once screenshot I is written
+                if line.startswith(("requestfailed ", "console-error ", "pageerror ")):
+                    page_errors.append(line.strip())
+                    continue
                 if not line.startswith("shot "):
                     continue
+                read_until(r"$^", 0.05)  # what the demo has said since
+                ended = any("the web viewer keeps the run" in x for x in said)
                 s = tmp_path / f"viewer-{int(line.split()[1])}.png"
                 shots.append(s)
-                if not live_view_problems(s):
-                    live.append(s)
-                    if shows_contact(s):
-                        contact.append(s)
-                        break
+                during += not ended
+                if ended and not live_view_problems(s) and shows_contact(s):
+                    final = s
+                    break
         finally:
             if node.poll() is None:
                 node.terminate()
             _, node_err = node.communicate(timeout=60)
+        (BROWSER_DIR / "last_page_errors.txt").write_text("".join(e + "\n" for e in page_errors))
         assert shots, f"the browser took no screenshot: {node_err[-2000:]}"
-        if not contact:  # every shot taken: the browser itself must have worked
-            assert node.returncode == 0 and len(shots) == n_shots, node_err[-2000:]
-        shot = live[0] if live else shots[-1]
-        # the one to look at: the last that shows the trace itself (the approach shows none)
-        shutil.copy(
-            contact[-1] if contact else shot, ROOT / "tests" / "browser" / "last_screenshot.png"
-        )
-        stdout, stderr = run.communicate(timeout=180)  # the trace ends by itself
+        shot = final or shots[-1]
+        shutil.copy(shot, BROWSER_DIR / "last_screenshot.png")  # the one to look at
+        demo.send_signal(signal.SIGINT)  # the user closes the viewer
+        demo.wait(timeout=60)
     finally:
-        dash.send_signal(signal.SIGTERM)
-        if run.poll() is None:
-            run.send_signal(signal.SIGINT)
-            run.wait(timeout=30)
-        dash.wait(timeout=30)
-    assert run.returncode == 0, stdout[-2000:] + stderr[-3000:]
+        if demo.poll() is None:
+            demo.send_signal(signal.SIGINT)
+            try:
+                demo.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                demo.kill()
+                demo.wait()
+    read_until(r"$^", 0.5)  # what is left of its output
+    assert demo.stderr is not None
+    err = demo.stderr.read()
+    assert demo.returncode == 0, "".join(said)[-2000:] + err[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "ok" and m["realtime_factor"] >= 0.95, m
+    broken = [e for e in page_errors if STREAM_FAILED.search(e)]
+    assert not broken, f"the page's data stream broke: {broken}"
     problems = live_view_problems(shot)
-    assert not problems, f"{problems} (screenshot: tests/browser/last_screenshot.png)"
-    assert contact, "no screenshot shows the contact force streamed live (tests/browser/)"
+    assert final is not None, (
+        f"{len(shots)} shots ({during} during the run), none after it a live view of the trace: "
+        f"{problems or 'no contact force drawn'} (screenshot: tests/browser/last_screenshot.png; "
+        f"the browser: {node_err[-500:]})"
+    )

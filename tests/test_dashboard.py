@@ -197,24 +197,82 @@ def test_a_stopped_or_killed_dashboard_leaves_no_viewer_server(tmp_path: Path, h
 
 
 def test_the_viewer_url_names_the_endpoint_its_server_announces_a_dead_server_is_named() -> None:
-    """The dashboard waits for the web viewer's server to say it listens (a page opened
-    before fails to fetch and never retries) and takes the gRPC endpoint from that line
-    (Rerun 0.47: /relay, before: /proxy); a server that exits first fails with its output."""
-    import types
+    """The web viewer's owner waits for its server to say it listens (a page opened before
+    fails to fetch and never retries) and takes the gRPC endpoint from that line (Rerun
+    0.47: /relay, before: /proxy, the line in ANSI colours); a server that exits first fails
+    with its output."""
+    from collections import deque
 
     from common.errors import ServiceError
-    from dashboards.node import DashboardNode
+    from dashboards.viewer import server_endpoint
 
-    def serving(script: str) -> types.SimpleNamespace:
-        return types.SimpleNamespace(server=subprocess.Popen(
-            ["sh", "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        ))  # fmt: skip
+    def serving(script: str) -> subprocess.Popen[str]:
+        return subprocess.Popen(
+            ["sh", "-c", script], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
 
-    line = ("INFO re_relay_server: Listening for gRPC connections on 127.0.0.1:4. Connect "
-            "by running `rerun --connect rerun+http://127.0.0.1:4/relay`")  # fmt: skip
-    node = serving(f"echo 'Telemetry initialized'; echo '{line}'; sleep 5")
-    assert DashboardNode._server_endpoint(node) == "relay"  # type: ignore[arg-type]
-    node.server.kill()
+    line = (
+        "\x1b[32m INFO\x1b[0m re_relay_server: Listening for gRPC connections on 127.0.0.1:4. "
+        "Connect by running `rerun --connect rerun+http://127.0.0.1:4/relay`"
+    )
+    seen: list[str] = []
+    server = serving(f"echo 'Telemetry initialized'; printf '%b\\n' '{line}'; sleep 5")
+    assert server_endpoint(server, deque(maxlen=5), seen.append) == "relay"
+    assert seen[0] == "Telemetry initialized" and "\x1b" not in seen[1], seen
+    server.kill()
     dead = serving("echo 'Error: address already in use'; exit 3")
     with pytest.raises(ServiceError, match="exited 3: Error: address already in use"):
-        DashboardNode._server_endpoint(dead)  # type: ignore[arg-type]
+        server_endpoint(dead, deque(maxlen=5))
+
+
+def test_a_served_dashboard_keeps_its_viewer_after_the_runs_stop_until_ctrl_c(
+    tmp_path: Path,
+) -> None:
+    """``--serve``: at the run's stop the dashboard leaves Zenoh but its web viewer stays up
+    (a page open on it keeps the run; a server gone would leave it on "Data source
+    failed"), until Ctrl-C, which closes it and leaves nothing serving its ports."""
+    from common.keys import Keys
+    from common.messages import RunControl, now_ns
+    from common.transport import ZenohArgs, open_session
+
+    grpc_port, web_port, zport = free_ports(3)
+    ns = f"ft-dk/{uuid.uuid4().hex}"
+    auth = str(Secrets.create(tmp_path / "secrets").directory)
+    launcher = open_session(
+        ZenohArgs(listen=(f"tcp/127.0.0.1:{zport}",), auth=auth).secured("launcher", ns)
+    )
+    dash = subprocess.Popen(
+        [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "plate_line",
+         "--serve", "--grpc-port", str(grpc_port), "--web-port", str(web_port), "--auth", auth,
+         "--connect", f"tcp/127.0.0.1:{zport}", "--log-level", "INFO"],
+        cwd=ROOT, env=dict(os.environ, RERUN_ANALYTICS="0"), stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not _viewer_servers(grpc_port):
+            time.sleep(0.1)
+        assert _viewer_servers(grpc_port), "the viewer's server never started"
+        time.sleep(2.0)  # the dashboard's session is up
+        stop = RunControl(tick=0, stamp=0.0, wall_ns=now_ns(), command="stop").encode()
+        keys = Keys(ns)
+        for _ in range(20):
+            launcher.put(keys.run_control, stop)
+            time.sleep(0.1)
+        time.sleep(3.0)
+        assert dash.poll() is None, "the dashboard exited with the run: its viewer with it"
+        assert _viewer_servers(grpc_port), "the viewer's server went with the run"
+        dash.send_signal(signal.SIGINT)
+        dash.wait(timeout=30)
+    finally:
+        launcher.close()
+        if dash.poll() is None:
+            dash.kill()
+            dash.wait()
+    assert dash.stderr is not None
+    err = dash.stderr.read()
+    assert dash.returncode == 0, err[-2000:]
+    assert "the run ended: the web viewer keeps it at http://127.0.0.1:" in err, err[-2000:]
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and _viewer_servers(grpc_port):
+        time.sleep(0.1)
+    assert _viewer_servers(grpc_port) == []
