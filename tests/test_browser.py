@@ -91,6 +91,15 @@ def error_toast_px(shot: Path) -> int:
     return int((np.abs(corner - np.array((224, 223, 223))).sum(axis=2) < 12).sum())
 
 
+def behind_note_px(shot: Path) -> int:
+    """Px of dark text where Rerun's top bar says how far the page is behind its data
+    ("24.4 s latency", right of its "Software rasterizer" note); 0 once it has caught up."""
+    from PIL import Image
+
+    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    return int((img[8:28, 200:300].sum(axis=2) < 600).sum())
+
+
 def live_view_problems(shot: Path) -> list[str]:
     """What a screenshot lacks of a live view: the part (shaded beige) in the 3-D view, and
     at least two plot series drawn in their colours (f_n blue once in contact, mu purple,
@@ -130,6 +139,10 @@ def test_live_view_problems_tells_a_welcome_page_from_a_live_view(tmp_path: Path
     live[300:303, 900:1350] = (30, 120, 220)
     Image.fromarray(live).save(tmp_path / "contact.png")
     assert shows_contact(tmp_path / "contact.png")
+    assert behind_note_px(tmp_path / "contact.png") == 0  # caught up: no note
+    live[12:24, 210:260:3] = (90, 90, 90)  # "24.4 s latency": the page behind its data
+    Image.fromarray(live).save(tmp_path / "behind.png")
+    assert behind_note_px(tmp_path / "behind.png") > 50
     live[30:110, 1050:1390] = (224, 223, 223)  # "Data source failed: ..." as Rerun shows it
     live[45:55, 1065:1075] = (220, 40, 40)
     Image.fromarray(live).save(tmp_path / "toast.png")
@@ -149,8 +162,9 @@ STREAM_FAILED = re.compile(r"ReadMessages|Data source failed")
 def test_the_demos_web_viewer_shows_the_live_run_and_keeps_it_after(tmp_path: Path) -> None:
     """``forcetrace demo`` as a user runs it, its printed page opened in the browser while
     the trace goes on: the run completes at the wall clock's pace (exit 0); after the run
-    the page still shows it, the trace with the contact force drawn, and no error toast (the
-    viewer is the demo's, up until Ctrl-C); the page never reports its data stream broken."""
+    the page catches up and shows the whole of it, the trace with the contact force drawn,
+    and no error toast (the viewer is the demo's, up until Ctrl-C); the page never reports
+    its data stream broken."""
     ns = f"ft-br/{uuid.uuid4().hex}"
     zport, gport, wport = free_ports(3)
     env = dict(os.environ, RERUN_ANALYTICS="0")
@@ -201,9 +215,10 @@ def test_the_demos_web_viewer_shows_the_live_run_and_keeps_it_after(tmp_path: Pa
                 port, addrs,
             )  # fmt: skip
         # the software-rendered viewer replays what it missed, and on two CPUs busy with
-        # the loop it falls behind the run (by ~30 s on a 2-vCPU VM) and catches up after:
-        # shots every 6 s from 5 s after the page started on, until one taken after the run
-        # ended (the demo says its viewer keeps the run) is a live view of the trace
+        # the loop it falls behind the run (by ~25-30 s on a 2-vCPU VM) and catches up after
+        # (within ~20 s): shots every 6 s from 5 s after the page started on, until one
+        # taken after the run ended (the demo says its viewer keeps the run) is a live view
+        # of the whole trace, the page no longer behind
         n_shots = 20
         cmd = ["node", "screenshot.js", url, str(shot), "5000", str(n_shots), "6000"]
         node = subprocess.Popen(
@@ -211,7 +226,8 @@ def test_the_demos_web_viewer_shows_the_live_run_and_keeps_it_after(tmp_path: Pa
         )
         shots: list[Path] = []
         during = 0  # shots taken while the run went on
-        final: Path | None = None  # the first shot after the run's end with the trace drawn
+        # the first shot after the run's end with the trace drawn, the page caught up
+        final: Path | None = None
         try:
             assert node.stdout is not None
             for line in node.stdout:  # "shot I" once screenshot I is written
@@ -225,7 +241,8 @@ def test_the_demos_web_viewer_shows_the_live_run_and_keeps_it_after(tmp_path: Pa
                 s = tmp_path / f"viewer-{int(line.split()[1])}.png"
                 shots.append(s)
                 during += not ended
-                if ended and not live_view_problems(s) and shows_contact(s):
+                live = not live_view_problems(s) and shows_contact(s)
+                if ended and live and behind_note_px(s) == 0:
                     final = s
                     break
         finally:
@@ -256,7 +273,7 @@ def test_the_demos_web_viewer_shows_the_live_run_and_keeps_it_after(tmp_path: Pa
     assert not broken, f"the page's data stream broke: {broken}"
     problems = live_view_problems(shot)
     assert final is not None, (
-        f"{len(shots)} shots ({during} during the run), none after it a live view of the trace: "
-        f"{problems or 'no contact force drawn'} (screenshot: tests/browser/last_screenshot.png; "
-        f"the browser: {node_err[-500:]})"
+        f"{len(shots)} shots ({during} during the run), none after it a live view of the whole "
+        f"trace: {problems or 'no contact force drawn' if not shows_contact(shot) else 'behind'} "
+        f"(screenshot: tests/browser/last_screenshot.png; the browser: {node_err[-500:]})"
     )
