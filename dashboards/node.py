@@ -35,7 +35,7 @@ from common.node import (
 )
 from common.transport import require_auth, zenoh_args_from
 from dashboards.live import DashboardCore
-from dashboards.viewer import WebViewer
+from dashboards.viewer import WebViewer, add_web_viewer_args
 
 log = logging.getLogger(__name__)
 os.environ.setdefault("RERUN_ANALYTICS", "0")
@@ -140,17 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--viewer-url", default=None, help="gRPC URL of a running viewer")
     parser.add_argument("--serve", action="store_true", help="serve the web viewer")
     parser.add_argument("--save", default=None, metavar="FILE.rrd")
-    parser.add_argument("--grpc-port", type=int, default=0)
-    parser.add_argument("--web-port", type=int, default=0)
-    parser.add_argument(
-        "--bind", default="127.0.0.1",
-        help="the address the web viewer and its gRPC proxy listen on (--serve; default "
-        "loopback only: 0.0.0.0 to share the view on the network)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--linger", type=float, default=None, metavar="S",
-        help="--serve: seconds the web viewer keeps the run after it ends (default: until "
-        "Ctrl-C; 0: it closes with the run)",
+    add_web_viewer_args(
+        parser, web_port=9090, grpc_port=0,
+        linger_default="with --serve, until Ctrl-C; 0: it closes with the run",
     )  # fmt: skip
     args = parser.parse_args(argv)
     setup_logging(args.log_level, "dashboard")
@@ -168,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = NodeConfig(scenario=scenario, zenoh=zargs, namespace=Keys(ns).namespace)
     if not args.serve:
         return serve(DashboardNode(cfg, args))
-    viewer = WebViewer(args.bind, args.grpc_port, args.web_port or 9090)
+    viewer = WebViewer(args.bind, args.grpc_port, args.web_port)
     try:
         viewer.start()
         log.info("web viewer: %s", viewer.page_url)

@@ -12,6 +12,7 @@ a browser opens ``page_url``.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 import re
@@ -37,6 +38,30 @@ SERVER_LISTENING = re.compile(r"Listening for gRPC connections.*?rerun\+https?:/
 # Rerun's log lines carry ANSI colours; its level is the word after the timestamp
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 MEMORY_LIMIT = "512MiB"  # the relay's history for a page opened late (oldest dropped beyond)
+
+
+def add_web_viewer_args(
+    parser: argparse.ArgumentParser, web_port: int, grpc_port: int, linger_default: str
+) -> None:
+    """The web viewer's flags (``--web-port``, ``--grpc-port``, ``--bind``, ``--linger``) on
+    a command that serves one; ``linger_default`` says what happens without ``--linger``."""
+    parser.add_argument("--web-port", type=int, default=web_port, help="the web viewer's page")
+    parser.add_argument(
+        "--grpc-port", type=int, default=grpc_port,
+        help="the web viewer's gRPC relay (0: a free port)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--bind", default="127.0.0.1",
+        help="the address the web viewer and its relay listen on (default loopback only: "
+        "0.0.0.0 shares them on the network)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--linger",
+        type=float,
+        default=None,
+        metavar="S",
+        help=f"seconds the web viewer keeps the run after it ends (default: {linger_default})",
+    )
 
 
 def rerun_binary() -> str:

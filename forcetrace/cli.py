@@ -150,16 +150,11 @@ def _add_compare(sub: Any) -> None:
 def _add_demo(sub: Any) -> None:
     d = sub.add_parser("demo", help="dome_real (a realistic cell) in real-time mode")
     _run_args(d, "dome_real")
-    d.add_argument("--web-port", type=int, default=9090, help="the web viewer's page")
-    d.add_argument("--grpc-port", type=int, default=9876, help="the web viewer's gRPC relay")
-    d.add_argument(
-        "--bind", default="127.0.0.1",
-        help="the address the web viewer listens on (default loopback only: 0.0.0.0 shares it)",
-    )  # fmt: skip
-    d.add_argument(
-        "--linger", type=float, default=None, metavar="S",
-        help="seconds the web viewer keeps the run after it ends (default: until Ctrl-C at a "
-        "terminal, none otherwise)",
+    from dashboards.viewer import add_web_viewer_args
+
+    add_web_viewer_args(
+        d, web_port=9090, grpc_port=9876,
+        linger_default="until Ctrl-C at a terminal, none otherwise",
     )  # fmt: skip
     d.set_defaults(func=commands.cmd_demo)
 

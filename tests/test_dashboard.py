@@ -139,7 +139,7 @@ def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
     dash.send_signal(signal.SIGTERM)
     dash.wait(timeout=20)
     rows = rrd_rows(rrd)
-    assert rows["/world/path"] == 1  # from the planner's queryable
+    assert rows["/world/path"] == 1, rows  # from the planner's queryable
     assert rows["/world/robot/link1"] > 10
     total = json.loads((out / "metrics.json").read_text())["total_ticks"]
     assert rows["/world/robot/link1"] < total / 20  # it missed the beginning
@@ -155,6 +155,13 @@ def _all_with(marker: str) -> list[int]:
             except OSError:
                 pass
     return pids
+
+
+def _wait_for_viewer_server(grpc_port: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not _viewer_servers(grpc_port):
+        time.sleep(0.1)
+    assert _viewer_servers(grpc_port), "the viewer's server never started"
 
 
 def _viewer_servers(grpc_port: int) -> list[int]:
@@ -179,10 +186,7 @@ def test_a_stopped_or_killed_dashboard_leaves_no_viewer_server(tmp_path: Path, h
         cwd=ROOT, env=env,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not _viewer_servers(grpc_port):
-            time.sleep(0.1)
-        assert _viewer_servers(grpc_port), "the viewer's server never started"
+        _wait_for_viewer_server(grpc_port)
         time.sleep(1.0)
         dash.send_signal(how)
         dash.wait(timeout=30)
@@ -248,10 +252,7 @@ def test_a_served_dashboard_keeps_its_viewer_after_the_runs_stop_until_ctrl_c(
         cwd=ROOT, env=dict(os.environ, RERUN_ANALYTICS="0"), stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not _viewer_servers(grpc_port):
-            time.sleep(0.1)
-        assert _viewer_servers(grpc_port), "the viewer's server never started"
+        _wait_for_viewer_server(grpc_port)
         time.sleep(2.0)  # the dashboard's session is up
         stop = RunControl(tick=0, stamp=0.0, wall_ns=now_ns(), command="stop").encode()
         keys = Keys(ns)
