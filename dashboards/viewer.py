@@ -35,6 +35,9 @@ log = logging.getLogger(__name__)
 SERVER_START_S = 20.0  # s the web viewer's server may take to say it listens (a loaded machine)
 # its line saying so: "Listening for gRPC connections on ... rerun+http://HOST:PORT/relay"
 SERVER_LISTENING = re.compile(r"Listening for gRPC connections.*?rerun\+https?://[^/\s`]+/(\w+)")
+# and its page's: "Hosting a web-viewer at http://HOST:PORT" (a busy port ends it after the
+# gRPC line: "Error: Failed to create server: Address already in use")
+PAGE_HOSTED = re.compile(r"Hosting a web-viewer at")
 # Rerun's log lines carry ANSI colours; its level is the word after the timestamp
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
 MEMORY_LIMIT = "512MiB"  # the relay's history for a page opened late (oldest dropped beyond)
@@ -82,12 +85,14 @@ def rerun_binary() -> str:
 def server_endpoint(
     server: subprocess.Popen[str], tail: deque[str], on_line: Callable[[str], None] | None = None
 ) -> str:
-    """Wait until the viewer's server says it listens for gRPC (a page opened before fails
-    to fetch and does not retry) and return the endpoint it names (``relay`` in Rerun 0.47,
-    ``proxy`` before). Its output is drained for good by a thread (the last lines kept in
-    ``tail``, each passed to ``on_line``); a server that exits first is a ServiceError."""
+    """Wait until the viewer's server says it listens for gRPC and hosts its page (a page
+    opened before fails to fetch and does not retry) and return the gRPC endpoint it names
+    (``relay`` in Rerun 0.47, ``proxy`` before). Its output is drained for good by a thread
+    (the last lines kept in ``tail``, each passed to ``on_line``); a server that exits first
+    (a port in use) is a ServiceError with its last lines."""
     assert server.stdout is not None
     found: list[str] = []
+    hosted: list[bool] = []
     ended: list[bool] = []
     ready = threading.Event()
 
@@ -98,30 +103,35 @@ def server_endpoint(
             if on_line is not None:
                 on_line(line)
             m = SERVER_LISTENING.search(line)
-            if m and not ready.is_set():
+            if m and not found:
                 found.append(m.group(1))
+            if PAGE_HOSTED.search(line):
+                hosted.append(True)
+            if found and hosted:
                 ready.set()
         ended.append(True)
         ready.set()  # the server's output ended: it exited (or is exiting)
 
     threading.Thread(target=drain, args=(server.stdout,), daemon=True).start()
     ready.wait(SERVER_START_S)
-    if found:
-        return found[0]
     if ended:  # its output closed at its exit: the exit status follows within moments
         try:
             server.wait(timeout=5.0)
         except subprocess.TimeoutExpired:
             pass
     if server.poll() is not None:
+        errors = [line for line in tail if line.startswith("Error")]
+        said = " | ".join(errors) if errors else " | ".join(tail)
         raise ServiceError(
-            f"the web viewer's server ({server.args[0]}) exited {server.returncode}: "
-            f"{' | '.join(tail)}",
+            f"the web viewer's server ({server.args[0]}) exited {server.returncode}: {said} "
+            "(--web-port / --grpc-port choose other ports)",
             kind="viewer",
         )
-    log.warning("the web viewer's server did not say it listens within %.0f s; "
-                "assuming its gRPC endpoint is /proxy", SERVER_START_S)  # fmt: skip
-    return "proxy"
+    if not (found and hosted):
+        log.warning("the web viewer's server did not say it listens and hosts its page within "
+                    "%.0f s; assuming its gRPC endpoint is /%s", SERVER_START_S,
+                    found[0] if found else "proxy")  # fmt: skip
+    return found[0] if found else "proxy"
 
 
 def _log_server_line(line: str) -> None:

@@ -170,7 +170,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         _out(f"{scenario.name}: {summary_line(outcome.metrics)}")
         _out(f"late ticks: {outcome.metrics.get('late_ticks', 'n/a')}")
         _out(f"run folder: {out}")
-        if viewer is not None and not outcome.interrupted:  # a Ctrl-C'd run closes it too
+        if viewer is not None and not viewer.alive:
+            log.warning("the web viewer's server exited during the run: %s",
+                        " | ".join(viewer.tail))  # fmt: skip
+        elif viewer is not None and not outcome.interrupted:  # a Ctrl-C'd run closes it too
             _keep_viewer(viewer, args.linger)
     finally:
         if viewer is not None:

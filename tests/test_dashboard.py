@@ -116,6 +116,10 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
 
 
 def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
+    """A dashboard started while a run goes on gets the path from the planner's queryable and
+    the states from then on (not the ones before it joined)."""
+    from common.config import load_scenario
+
     ns = f"ft-dl/{uuid.uuid4().hex}"
     port = free_port()
     out = tmp_path / "run"
@@ -123,26 +127,35 @@ def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
     proc = subprocess.Popen(
         [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(out),
          "--namespace", ns, "--no-report", "--no-dashboard", "--listen",
-         f"tcp/127.0.0.1:{port}", "--auth", auth],  # still running when the dashboard joins
+         f"tcp/127.0.0.1:{port}", "--auth", auth,
+         # a slow trace (~45 s of sim time, 10-20 s of wall time in lockstep): still going
+         # when the dashboard, started late, is up
+         "--set", "path.speed=0.004"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     time.sleep(6.0)  # the run is under way
     rrd = tmp_path / "late.rrd"
+    dash_log = tmp_path / "dashboard.log"
     dash = subprocess.Popen(
         [sys.executable, "-m", "dashboards", "--namespace", ns, "--scenario", "plate_line",
-         "--save", str(rrd), "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "WARNING",
+         "--save", str(rrd), "--connect", f"tcp/127.0.0.1:{port}", "--log-level", "INFO",
          "--auth", auth],
-        cwd=ROOT,
+        cwd=ROOT, stderr=dash_log.open("w"),
     )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and "dashboard: running" not in dash_log.read_text():
+        time.sleep(0.1)
+    assert proc.poll() is None, "the run ended before the late dashboard was up"
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
     dash.send_signal(signal.SIGTERM)
     dash.wait(timeout=20)
     rows = rrd_rows(rrd)
     assert rows["/world/path"] == 1, rows  # from the planner's queryable
-    assert rows["/world/robot/link1"] > 10
-    total = json.loads((out / "metrics.json").read_text())["total_ticks"]
-    assert rows["/world/robot/link1"] < total / 20  # it missed the beginning
+    assert rows["/world/robot/link1"] > 10, rows
+    m = json.loads((out / "metrics.json").read_text())
+    states = m["total_ticks"] / load_scenario(str(out / "scenario.toml")).run.control_ticks
+    assert rows["/world/robot/link1"] < 0.9 * states, (rows, states)  # it missed the start
 
 
 def _all_with(marker: str) -> list[int]:
@@ -201,10 +214,11 @@ def test_a_stopped_or_killed_dashboard_leaves_no_viewer_server(tmp_path: Path, h
 
 
 def test_the_viewer_url_names_the_endpoint_its_server_announces_a_dead_server_is_named() -> None:
-    """The web viewer's owner waits for its server to say it listens (a page opened before
-    fails to fetch and never retries) and takes the gRPC endpoint from that line (Rerun
-    0.47: /relay, before: /proxy, the line in ANSI colours); a server that exits first fails
-    with its output."""
+    """The web viewer's owner waits for its server to say it listens for gRPC and hosts its
+    page (a page opened before fails to fetch and never retries) and takes the gRPC endpoint
+    from that line (Rerun 0.47: /relay, before: /proxy; the lines in ANSI colours); a server
+    that exits first fails with its output, also one whose page's port was in use after it
+    said it listens for gRPC (Rerun 0.47's order)."""
     from collections import deque
 
     from common.errors import ServiceError
@@ -219,14 +233,25 @@ def test_the_viewer_url_names_the_endpoint_its_server_announces_a_dead_server_is
         "\x1b[32m INFO\x1b[0m re_relay_server: Listening for gRPC connections on 127.0.0.1:4. "
         "Connect by running `rerun --connect rerun+http://127.0.0.1:4/relay`"
     )
+    page = "INFO re_sdk::web_viewer: Hosting a web-viewer at http://127.0.0.1:5"
     seen: list[str] = []
-    server = serving(f"echo 'Telemetry initialized'; printf '%b\\n' '{line}'; sleep 5")
+    t0 = time.monotonic()
+    server = serving(
+        f"echo 'Telemetry initialized'; printf '%b\\n' '{line}'; echo '{page}'; sleep 5"
+    )
     assert server_endpoint(server, deque(maxlen=5), seen.append) == "relay"
+    assert time.monotonic() - t0 < 4.0  # at its lines, not at a timeout
     assert seen[0] == "Telemetry initialized" and "\x1b" not in seen[1], seen
     server.kill()
     dead = serving("echo 'Error: address already in use'; exit 3")
     with pytest.raises(ServiceError, match="exited 3: Error: address already in use"):
         server_endpoint(dead, deque(maxlen=5))
+    busy = serving(
+        f"printf '%b\\n' '{line}'; sleep 0.2; "
+        "echo 'Error: Failed to create server: Address already in use (os error 98)'; exit 1"
+    )
+    with pytest.raises(ServiceError, match="exited 1: .*Address already in use"):
+        server_endpoint(busy, deque(maxlen=5))
 
 
 def test_a_served_dashboard_keeps_its_viewer_after_the_runs_stop_until_ctrl_c(
