@@ -154,7 +154,7 @@ def _add_demo(sub: Any) -> None:
 
     add_web_viewer_args(
         d, web_port=9090, grpc_port=9876,
-        linger_default="until Ctrl-C at a terminal, none otherwise",
+        linger_default="until Enter or Ctrl-C at a terminal, none otherwise",
     )  # fmt: skip
     d.set_defaults(func=commands.cmd_demo)
 

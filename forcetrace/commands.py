@@ -8,6 +8,7 @@ import dataclasses
 import json
 import logging
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -181,20 +182,32 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return exit_code(outcome)
 
 
-def _keep_viewer(viewer: Any, linger_s: float | None) -> None:
-    """After the run: the web viewer stays up for the open page, until Ctrl-C (at a
-    terminal; ``linger_s`` [s] if given, 0 not at all). Not at a terminal and no
-    ``--linger``: it closes with the demo."""
-    if linger_s == 0 or (linger_s is None and not sys.stdin.isatty()):
+def _keep_viewer(viewer: Any, linger_s: float | None, stdin: Any = None) -> None:
+    """After the run: the web viewer stays up for the open page, at a terminal until Enter
+    or Ctrl-C (Enter leaves ``make demo`` without an "Interrupt"), ``linger_s`` [s] if given,
+    0 not at all. Not at a terminal and no ``--linger``: it closes with the demo."""
+    stdin = sys.stdin if stdin is None else stdin
+    interactive = stdin.isatty()
+    if linger_s == 0 or (linger_s is None and not interactive):
         return
-    until = "Ctrl-C closes it" if linger_s is None else f"for {linger_s:.0f} s or until Ctrl-C"
+    keys = "Enter or Ctrl-C closes it" if interactive else "Ctrl-C closes it"
+    until = keys if linger_s is None else f"for {linger_s:.0f} s; {keys}"
     _out(f"the web viewer keeps the run at {viewer.page_url} ({until})")
     stopped: list[int] = []
+
+    def closed() -> bool:
+        if stopped:
+            return True
+        if interactive and select.select([stdin], [], [], 0)[0]:
+            stdin.readline()
+            return True
+        return False
+
     old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     for sig in old:
         signal.signal(sig, lambda signum, _frame: stopped.append(signum))
     try:
-        viewer.keep_open(linger_s, lambda: bool(stopped))
+        viewer.keep_open(linger_s, closed)
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)

@@ -177,7 +177,7 @@ def test_the_demos_web_viewer_shows_the_live_run_and_keeps_it_after(tmp_path: Pa
          # a slow trace (~25 s), so the run goes on while the page loads and catches up
          "--set", "path.speed=0.005"],
         cwd=ROOT, env={k: v for k, v in env.items() if k != "DISPLAY"},
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     lines: queue.Queue[str] = queue.Queue()
     said: list[str] = []

@@ -302,3 +302,35 @@ def test_a_served_dashboard_keeps_its_viewer_after_the_runs_stop_until_ctrl_c(
     while time.monotonic() < deadline and _viewer_servers(grpc_port):
         time.sleep(0.1)
     assert _viewer_servers(grpc_port) == []
+
+
+def test_the_demos_viewer_stays_until_enter_at_a_terminal_and_not_without_one() -> None:
+    """After the run the demo keeps its web viewer up at a terminal until Enter (``make
+    demo`` then ends without make's "Interrupt"), and not at all without a terminal and
+    ``--linger``; the viewer is stopped by the demo afterwards, not here."""
+    import pty
+    import threading
+
+    from dashboards.viewer import WebViewer
+    from forcetrace.commands import _keep_viewer
+
+    viewer = WebViewer(grpc_port=1, web_port=2)
+    viewer.server = subprocess.Popen(["sleep", "30"], text=True)
+    viewer.page_url = "http://127.0.0.1:2/?url=x"
+    master, slave = pty.openpty()
+    try:
+        with os.fdopen(slave, "r") as tty:
+            threading.Timer(1.0, lambda: os.write(master, b"\n")).start()
+            t0 = time.monotonic()
+            _keep_viewer(viewer, 10.0, tty)  # (at most 10 s: no hang if Enter is missed)
+            waited = time.monotonic() - t0
+        assert 0.9 < waited < 5.0, waited
+        t0 = time.monotonic()
+        with open(os.devnull) as null:
+            _keep_viewer(viewer, None, null)
+        assert time.monotonic() - t0 < 0.5
+        assert viewer.alive
+    finally:
+        viewer.server.kill()
+        viewer.server.wait()
+        os.close(master)
