@@ -14,7 +14,6 @@ import argparse
 import logging
 import math
 import os
-import signal
 import time
 
 import rerun as rr
@@ -170,12 +169,9 @@ def main(argv: list[str] | None = None) -> int:
         if node.run_ended and args.linger != 0 and viewer.alive:
             # the page keeps the whole run while its server lives: a server gone with the
             # run would leave it on "Data source failed"
-            interrupted: list[int] = []
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda signum, _frame: interrupted.append(signum))
             until = "until Ctrl-C" if args.linger is None else f"for {args.linger:.0f} s"
             log.info("the run ended: the web viewer keeps it at %s %s", viewer.page_url, until)
-            viewer.keep_open(args.linger, lambda: bool(interrupted))
+            viewer.hold(args.linger)
         return code
     finally:
         viewer.stop()

@@ -16,6 +16,8 @@ import argparse
 import logging
 import os
 import re
+import select
+import signal
 import subprocess
 import sys
 import threading
@@ -191,17 +193,30 @@ class WebViewer:
                 self.server.kill()
                 self.server.wait()
 
-    def keep_open(self, linger_s: float | None, stopped: Callable[[], bool]) -> None:
-        """Keep serving until ``stopped()`` (the owner's Ctrl-C), ``linger_s`` [s] have
-        passed (None: no limit) or the server exits by itself (named in the log)."""
+    def hold(self, linger_s: float | None, stdin: IO[str] | None = None) -> None:
+        """Keep serving (in the main thread) until Ctrl-C or SIGTERM, a line on ``stdin``
+        (a terminal's Enter; None: not read), ``linger_s`` [s] (None: no limit), or the
+        server's own exit (named in the log); the signals' handlers are restored after."""
         deadline = time.monotonic() + linger_s if linger_s is not None else float("inf")
-        while not stopped() and time.monotonic() < deadline:
-            if not self.alive:
-                log.warning("the web viewer's server exited (%s): %s",
-                            self.server.returncode if self.server else None,
-                            " | ".join(self.tail))  # fmt: skip
-                return
-            time.sleep(0.1)
+        stopped: list[int] = []
+        old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        for sig in old:
+            signal.signal(sig, lambda signum, _frame: stopped.append(signum))
+        try:
+            while not stopped and time.monotonic() < deadline:
+                if not self.alive:
+                    log.warning("the web viewer's server exited (%s): %s",
+                                self.server.returncode if self.server else None,
+                                " | ".join(self.tail))  # fmt: skip
+                    return
+                if stdin is not None and select.select([stdin], [], [], 0.1)[0]:
+                    stdin.readline()
+                    return
+                if stdin is None:
+                    time.sleep(0.1)
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
 
     def __enter__(self) -> WebViewer:
         return self.start()

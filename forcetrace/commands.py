@@ -8,7 +8,6 @@ import dataclasses
 import json
 import logging
 import os
-import select
 import signal
 import subprocess
 import sys
@@ -193,24 +192,7 @@ def _keep_viewer(viewer: Any, linger_s: float | None, stdin: Any = None) -> None
     keys = "Enter or Ctrl-C closes it" if interactive else "Ctrl-C closes it"
     until = keys if linger_s is None else f"for {linger_s:.0f} s; {keys}"
     _out(f"the web viewer keeps the run at {viewer.page_url} ({until})")
-    stopped: list[int] = []
-
-    def closed() -> bool:
-        if stopped:
-            return True
-        if interactive and select.select([stdin], [], [], 0)[0]:
-            stdin.readline()
-            return True
-        return False
-
-    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-    for sig in old:
-        signal.signal(sig, lambda signum, _frame: stopped.append(signum))
-    try:
-        viewer.keep_open(linger_s, closed)
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
+    viewer.hold(linger_s, stdin if interactive else None)
 
 
 def _dashboard_flags(

@@ -51,12 +51,17 @@ def listening_addresses(port: int) -> set[str]:
 SERIES_MIN_PX = 80  # px of a series' colour for it to count as drawn
 
 
+def _rgb(shot: Path) -> np.ndarray:
+    """A screenshot as (height, width, 3) ints."""
+    from PIL import Image
+
+    return np.asarray(Image.open(shot).convert("RGB")).astype(int)
+
+
 def _pixels(shot: Path) -> tuple[int, dict[str, int]]:
     """(px of the part's beige in the 3-D view, px of each plot series' colour: f_n blue once
     in contact, mu purple, latency orange)."""
-    from PIL import Image
-
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    img = _rgb(shot)
     h, w, _ = img.shape
     left = img[h // 10 : 9 * h // 10, : int(w * 0.58)]
     right = img[h // 10 : 9 * h // 10, int(w * 0.62) :]
@@ -83,9 +88,7 @@ TOAST_MIN_PX = 8000  # px of a notification's grey in the top-right corner (a to
 def error_toast_px(shot: Path) -> int:
     """Px of Rerun's notification grey (224, 223, 223) in the page's top-right corner, where
     its toasts ("Data source failed: ...") show; ~400 without one."""
-    from PIL import Image
-
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    img = _rgb(shot)
     h, w, _ = img.shape
     corner = img[: h // 7, int(w * 0.7) :]
     return int((np.abs(corner - np.array((224, 223, 223))).sum(axis=2) < 12).sum())
@@ -94,9 +97,7 @@ def error_toast_px(shot: Path) -> int:
 def behind_note_px(shot: Path) -> int:
     """Px of dark text where Rerun's top bar says how far the page is behind its data
     ("24.4 s latency", right of its "Software rasterizer" note); 0 once it has caught up."""
-    from PIL import Image
-
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(int)
+    img = _rgb(shot)
     return int((img[8:28, 200:300].sum(axis=2) < 600).sum())
 
 
