@@ -173,6 +173,10 @@ STOP_GRACE_S = 1.5  # s: services asked to stop (a failure, Ctrl-C) before they 
 # (loop time, late commands) and stamps (latency) are lost
 DONE_GRACE_S = 15.0
 START_TIMEOUT_S = 60.0  # imports and model builds on a loaded machine
+# s: the loop starts once the dashboard is subscribed, so its recording holds the run from
+# its first tick (a dashboard still importing when a short run ended recorded neither the
+# path nor the start); past this the run goes on without waiting, and says so
+DASHBOARD_START_S = 30.0
 LAUNCHER_MODE = "router"  # see Launcher.__init__
 
 
@@ -558,7 +562,8 @@ class Launcher:
         scenario_file = self.out / "scenario.toml"
         scenario_file.write_text(scenario_to_toml(sc))
         session = open_session(self.zargs)
-        rec = Recorder(known=self.services, clock=self.clock)
+        known = self.services + (("dashboard",) if self.dashboard is not None else ())
+        rec = Recorder(known=known, clock=self.clock)
         subs = rec.subscribe(session, self.keys, remote=self.remote)
         t0 = time.monotonic()
         grace = STOP_GRACE_S
@@ -568,8 +573,15 @@ class Launcher:
             if self.dashboard is not None:
                 self._spawn("dashboard", scenario_file)
                 self.optional.add("dashboard")
+            # with a dashboard the robot side, whose first tick starts the run, waits for it
+            held = self.robot_side if self.dashboard is not None else None
             for name in self.local:
-                self._spawn(name, scenario_file)
+                if name != held:
+                    self._spawn(name, scenario_file)
+            if held is not None:
+                self._await_dashboard(rec)
+                if held in self.local:
+                    self._spawn(held, scenario_file)
             self._start_warmer()
             failure, interrupted = self._supervise(rec)
             t_end = time.monotonic()
@@ -591,6 +603,27 @@ class Launcher:
                     shutil.rmtree(d, ignore_errors=True)
             rec.save_remote(self.out / "records")
         return self._result(rec, planned_path, failure, interrupted, t_end - t0)
+
+    def _await_dashboard(self, rec: Recorder) -> None:
+        """Until the dashboard says "running" (subscribed, asking for the path), its exit,
+        Ctrl-C or ``DASHBOARD_START_S``: the last two named in the log, the run goes on."""
+        t0 = time.monotonic()
+        proc = self.procs["dashboard"]
+        while rec.stages.get("dashboard") != "running":
+            if self._stop.is_set():
+                return
+            if proc.poll() is not None:
+                log.warning("the dashboard exited at its start (code %s): no recording; see %s",
+                            proc.returncode, self.logs["dashboard"])  # fmt: skip
+                return
+            if time.monotonic() - t0 > DASHBOARD_START_S:
+                log.warning(
+                    "the dashboard did not start within %.0f s: the run goes on, its recording "
+                    "starts late (see %s)", DASHBOARD_START_S, self.logs["dashboard"],
+                )  # fmt: skip
+                return
+            time.sleep(0.02)
+        log.debug("dashboard running after %.2f s", time.monotonic() - t0)
 
     def _supervise(self, rec: Recorder) -> tuple[RunFailed | None, bool]:
         """Watch the run until it is done, interrupted or failed: (failure, interrupted)."""

@@ -56,18 +56,20 @@ def short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_recording_holds_every_entity_with_consistent_counts(short_run: Path) -> None:
     rows = rrd_rows(short_run / "recording.rrd")
+    dash_log = (short_run / "logs" / "dashboard.log").read_text()[-2000:]
     for entity in ENTITIES:
-        assert rows[entity] > 0, (entity, sorted(rows))
+        assert rows[entity] > 0, (entity, sorted(rows), dash_log)
     m = json.loads((short_run / "metrics.json").read_text())
     ticks = m["total_ticks"]  # the samples' ticks, up to the terminal phase
     simulated = json.loads((short_run / "records" / "robot_sim.json").read_text())["ticks"]
     assert ticks <= simulated <= ticks + 1500  # the robot ticks on until the run is stopped
-    # robot transforms every 20th tick of the whole run (the dashboard joins a little late)
-    assert 0.8 * ticks / 20 <= rows["/world/robot/link1"] <= simulated / 20 + 2
+    # robot transforms every 20th tick of the whole run: the robot's first tick waits for
+    # the dashboard (2 % for states its ring buffer drops on a loaded machine)
+    assert 0.98 * ticks / 20 <= rows["/world/robot/link1"] <= simulated / 20 + 2, dash_log
     cols = read_samples_csv(short_run / "samples.csv")
     step = round(m["control_period_s"] / 0.001)  # servo ticks per sample row
     contact = int(cols["in_contact"].sum()) * step
-    assert 0.8 * contact / 20 <= rows["/plots/path_error_mm"] <= contact / 20 + 2
+    assert 0.98 * contact / 20 <= rows["/plots/path_error_mm"] <= contact / 20 + 2, dash_log
 
 
 def test_report_pngs_show_the_samples(short_run: Path) -> None:
