@@ -177,6 +177,17 @@ def exit_code(outcome: RunOutcome) -> int:
     return 0
 
 
+def _trace_time(m: dict[str, Any]) -> str:
+    """The trace's simulated duration against the plan's: a trace held back (a held robot,
+    a late estimate, a slowed path) shows here, not only in the errors."""
+    f = functools.partial(format_metric, m)
+    text = f"trace {f('trace_time_s', '.2f')} s of {f('planned_trace_time_s', '.2f')} s planned"
+    done, planned = m.get("trace_time_s"), m.get("planned_trace_time_s")
+    if isinstance(done, int | float) and isinstance(planned, int | float) and planned > 0:
+        text += f" ({100.0 * (done / planned - 1.0):+.1f} %)"
+    return text
+
+
 def summary_line(m: dict[str, Any]) -> str:
     f = functools.partial(format_metric, m)
     return (
@@ -186,7 +197,7 @@ def summary_line(m: dict[str, Any]) -> str:
         f"normal error RMS {f('normal_error_rms_deg', '.3f')} deg "
         f"(max {f('normal_error_max_deg', '.2f')}), "
         f"no-contact ticks {f('no_contact_ticks', 'd')}, coverage {f('coverage', '.3f')}, "
-        f"real-time factor {f('realtime_factor', '.2f')}"
+        f"{_trace_time(m)}, real-time factor {f('realtime_factor', '.2f')}"
         + (
             f", State->Command latency p50 {f('latency_p50_us', '.0f')} us / p99 "
             f"{f('latency_p99_us', '.0f')} us"

@@ -705,3 +705,11 @@ def test_a_metric_that_is_not_a_number_prints_as_n_a() -> None:
     assert [format_metric(m, k, ".2f") for k in ("nan", "inf", "none", "missing", "ok")] == [
         "n/a", "n/a", "n/a", "n/a", "0.25",
     ]  # fmt: skip
+
+
+def test_the_summary_line_tells_a_trace_held_back_from_its_plan() -> None:
+    from forcetrace.run import summary_line
+
+    line = summary_line({"trace_time_s": 8.5, "planned_trace_time_s": 8.0, "coverage": 1.0})
+    assert "trace 8.50 s of 8.00 s planned (+6.2 %)" in line, line
+    assert "trace n/a s of n/a s planned" in summary_line({}), summary_line({})
