@@ -327,6 +327,14 @@ class NodeBase:
 
     phase_seen = ""  # the controller's last phase as this node saw it ("" if it does not)
 
+    def announce(self, stage: str) -> None:
+        """Say ``stage`` now (one heartbeat at once), not at the next beat."""
+        self.stage = stage
+        self._beat_pub.put(self._beat())
+
+    def _beat(self) -> bytes:
+        return msgpack.packb({"service": self.service, "tick": self.last_tick, "stage": self.stage})
+
     def start_heartbeat(self, period_s: float = 0.25) -> None:
         """Publish ``{ns}/heartbeat/<service>`` = last tick handled, a few times a second.
 
@@ -336,7 +344,7 @@ class NodeBase:
         tick 0 nothing waits, so the first messages go out as soon as the state comes)
         would otherwise stall the loop for good; every receiver takes a repeated tick
         idempotently."""
-        pub = self.publisher(self.keys.heartbeat(self.service))
+        pub = self._beat_pub = self.publisher(self.keys.heartbeat(self.service))
         lockstep = self.cfg.scenario.mode == "lockstep"
 
         def beat() -> None:
@@ -353,11 +361,7 @@ class NodeBase:
                     self.resent += bool(payloads)
                 seen = tick
                 try:
-                    pub.put(
-                        msgpack.packb(
-                            {"service": self.service, "tick": self.last_tick, "stage": self.stage}
-                        )
-                    )
+                    pub.put(self._beat())
                 except Exception:  # session closing
                     return
 

@@ -16,7 +16,6 @@ import math
 import os
 import time
 
-import rerun as rr
 import zenoh
 
 from common.config import load_scenario
@@ -33,7 +32,6 @@ from common.node import (
     setup_logging,
 )
 from common.transport import require_auth, zenoh_args_from
-from dashboards.live import DashboardCore
 from dashboards.viewer import WebViewer, add_web_viewer_args
 
 log = logging.getLogger(__name__)
@@ -58,6 +56,18 @@ class DashboardNode(NodeBase):
 
     def __init__(self, cfg: NodeConfig, args: argparse.Namespace) -> None:
         super().__init__(cfg)
+        # subscribed before Rerun is loaded (1.3 s of imports here): the ring holds what comes
+        # meanwhile, and a launcher waiting for a dashboard to run starts the robot at once
+        self._sub = self.session.declare_subscriber(
+            self.keys.telemetry_all, zenoh.handlers.RingChannel(256)
+        )
+        self.track(self._sub.undeclare)
+        self.prefix = self.keys.telemetry("")
+        self.announce("running")
+        import rerun as rr
+
+        from dashboards.live import DashboardCore
+
         self.rec = rr.RecordingStream("forcetrace", recording_id=cfg.namespace)
         sinks: list = []
         if args.save:
@@ -73,11 +83,6 @@ class DashboardNode(NodeBase):
         if sinks:
             self.rec.set_sinks(*sinks)
         self.core = DashboardCore(cfg.scenario, self.rec, flush_every=FLUSH_MAX_STATES)
-        self._sub = self.session.declare_subscriber(
-            self.keys.telemetry_all, zenoh.handlers.RingChannel(256)
-        )
-        self.track(self._sub.undeclare)
-        self.prefix = self.keys.telemetry("")
 
     def _try_path(self) -> None:
         """The path from the planner's queryable (chunked: common.bulk)."""
