@@ -642,8 +642,10 @@ def spin_wait(scenario: Scenario, service: str, sender: str | None) -> float:
 
 
 def pin_process(service: str) -> None:
-    """Pin this process to the CPUs ``FORCETRACE_AFFINITY`` (``service:cpu+cpu,...``) gives
-    ``service`` (the launcher sets a default: forcetrace.launcher.default_affinity)."""
+    """Pin this process's calling (main) thread to the CPUs ``FORCETRACE_AFFINITY``
+    (``service:cpu+cpu,...``) gives ``service`` (the launcher sets a default:
+    forcetrace.launcher.default_affinity). Zenoh's threads, started with the session before,
+    keep the process's CPUs: pinning them too measured no gain (docs/results.md)."""
     spec = os.environ.get("FORCETRACE_AFFINITY", "")
     try:
         cpus = affinity_cpus(spec, service)
