@@ -117,6 +117,32 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
     assert _procs_with(ns) == []
 
 
+def test_a_dashboard_dead_before_it_runs_does_not_hold_the_robot(tmp_path: Path) -> None:
+    """The robot side waits for the dashboard to run, not for one that died at its start."""
+    ns = f"ft-dd/{uuid.uuid4().hex}"
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(out),
+         "--namespace", ns, "--no-report", *SHORT],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    dash: list[int] = []
+    while time.monotonic() < deadline and not dash:
+        dash = [
+            p for p in _all_with(ns) if b"-m\0dashboards" in Path(f"/proc/{p}/cmdline").read_bytes()
+        ]
+        time.sleep(0.005)
+    assert dash
+    os.kill(dash[0], signal.SIGKILL)  # still importing: it has not said it runs
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert "the dashboard exited at its start" in err, err
+    assert (out / "logs" / "robot_sim.log").exists()
+    assert json.loads((out / "metrics.json").read_text())["no_contact_ticks"] == 0
+    assert _procs_with(ns) == []
+
+
 def test_dashboard_started_late_picks_up_path_and_state(tmp_path: Path) -> None:
     """A dashboard started while a run goes on gets the path from the planner's queryable and
     the states from then on (not the ones before it joined)."""
