@@ -573,15 +573,14 @@ class Launcher:
             if self.dashboard is not None:
                 self._spawn("dashboard", scenario_file)
                 self.optional.add("dashboard")
-            # with a dashboard the robot side, whose first tick starts the run, waits for it
-            held = self.robot_side if self.dashboard is not None else None
+            # the robot side last: its first tick starts the run, after the dashboard is up
             for name in self.local:
-                if name != held:
+                if name != self.robot_side:
                     self._spawn(name, scenario_file)
-            if held is not None:
+            if self.dashboard is not None:
                 self._await_dashboard(rec)
-                if held in self.local:
-                    self._spawn(held, scenario_file)
+            if self.robot_side in self.local:
+                self._spawn(self.robot_side, scenario_file)
             self._start_warmer()
             failure, interrupted = self._supervise(rec)
             t_end = time.monotonic()
@@ -605,8 +604,9 @@ class Launcher:
         return self._result(rec, planned_path, failure, interrupted, t_end - t0)
 
     def _await_dashboard(self, rec: Recorder) -> None:
-        """Until the dashboard says "running" (subscribed, asking for the path), its exit,
-        Ctrl-C or ``DASHBOARD_START_S``: the last two named in the log, the run goes on."""
+        """Until the dashboard says "running" (subscribed: its ring holds the telemetry while
+        it loads Rerun), its exit, Ctrl-C or ``DASHBOARD_START_S``; an exit or the timeout is
+        named in the log and the run goes on."""
         t0 = time.monotonic()
         proc = self.procs["dashboard"]
         while rec.stages.get("dashboard") != "running":

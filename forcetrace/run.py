@@ -183,7 +183,7 @@ def _trace_time(m: dict[str, Any]) -> str:
     f = functools.partial(format_metric, m)
     text = f"trace {f('trace_time_s', '.2f')} s of {f('planned_trace_time_s', '.2f')} s planned"
     done, planned = m.get("trace_time_s"), m.get("planned_trace_time_s")
-    if isinstance(done, int | float) and isinstance(planned, int | float) and planned > 0:
+    if "n/a" not in text and planned > 0:  # both finite numbers (format_metric's test)
         text += f" ({100.0 * (done / planned - 1.0):+.1f} %)"
     return text
 

@@ -99,14 +99,7 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
          "--namespace", ns, "--no-report", "--set", "path.speed=0.01"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 60
-    dash = []
-    while time.monotonic() < deadline and not dash:
-        dash = [
-            p for p in _all_with(ns) if b"-m\0dashboards" in Path(f"/proc/{p}/cmdline").read_bytes()
-        ]
-        time.sleep(0.1)
-    assert dash
+    dash = _dashboard_pids(ns)
     time.sleep(4.0)  # well into the run (~12 s of trace: many seconds of wall time)
     assert proc.poll() is None, "the run ended before the dashboard was killed"
     os.kill(dash[0], signal.SIGKILL)
@@ -126,14 +119,7 @@ def test_a_dashboard_dead_before_it_runs_does_not_hold_the_robot(tmp_path: Path)
          "--namespace", ns, "--no-report", *SHORT],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 60
-    dash: list[int] = []
-    while time.monotonic() < deadline and not dash:
-        dash = [
-            p for p in _all_with(ns) if b"-m\0dashboards" in Path(f"/proc/{p}/cmdline").read_bytes()
-        ]
-        time.sleep(0.005)
-    assert dash
+    dash = _dashboard_pids(ns, poll_s=0.005)
     os.kill(dash[0], signal.SIGKILL)  # still importing: it has not said it runs
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err
@@ -196,6 +182,19 @@ def _all_with(marker: str) -> list[int]:
             except OSError:
                 pass
     return pids
+
+
+def _dashboard_pids(ns: str, poll_s: float = 0.1, timeout_s: float = 60.0) -> list[int]:
+    """The run's dashboard processes (of namespace ``ns``) once one is there."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        dash = [
+            p for p in _all_with(ns) if b"-m\0dashboards" in Path(f"/proc/{p}/cmdline").read_bytes()
+        ]
+        if dash:
+            return dash
+        time.sleep(poll_s)
+    raise AssertionError(f"no dashboard of {ns} within {timeout_s:.0f} s")
 
 
 def _wait_for_viewer_server(grpc_port: int, timeout_s: float = 30.0) -> None:

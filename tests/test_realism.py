@@ -713,3 +713,5 @@ def test_the_summary_line_tells_a_trace_held_back_from_its_plan() -> None:
     line = summary_line({"trace_time_s": 8.5, "planned_trace_time_s": 8.0, "coverage": 1.0})
     assert "trace 8.50 s of 8.00 s planned (+6.2 %)" in line, line
     assert "trace n/a s of n/a s planned" in summary_line({}), summary_line({})
+    nan = summary_line({"trace_time_s": float("nan"), "planned_trace_time_s": 8.0})
+    assert "trace n/a s of 8.00 s planned," in nan and "nan" not in nan, nan
