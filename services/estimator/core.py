@@ -129,6 +129,7 @@ class EstimatorCore:
             f_n_vec = self.method.normal_force(t)
             f_n_norm = float(norm3(f_n_vec))
             n_raw = f_n_vec / f_n_norm if f_n_norm > 1e-9 else self.state.n_hat.copy()
+            self.state.emit = i == n - 1  # the state's estimate: its last sample's
             est = self.method.update(t, n_raw, f_n_norm)
         assert est is not None
         return est

@@ -101,7 +101,7 @@ class NormalMethod(ABC):
     def normal_force(self, t: Tick) -> np.ndarray:
         """The force vector [N, world] whose direction is the raw normal this tick."""
 
-    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
+    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate | None:
         """Algorithm 1's estimate: the raw normal low-passed (``filter``), updated in the
         trace while moving with a valid force once mu is learnt, an outlier dropped."""
         st, cfg = self.st, self.cfg
@@ -203,7 +203,7 @@ class ModelResidual(Algorithm1):
         tau = self.cfg.residual_tau
         self._alpha_dev = st.dt / (tau + st.dt) if tau > 0 else 1.0
 
-    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
+    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate | None:
         st, cfg = self.st, self.cfg
         state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
         loaded, moving = t.loaded, t.moving
@@ -295,7 +295,7 @@ class PoseFit(Algorithm1):
         mem = self.cfg.fit_memory
         self._forget = math.exp(-st.dt / mem) if mem > 0 else 0.0
 
-    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate:
+    def update(self, t: Tick, n_raw: np.ndarray, f_n: float) -> Estimate | None:
         st, cfg = self.st, self.cfg
         state, status, phase, f_s = t.state, t.status, t.phase, t.f_s
         loaded, moving = t.loaded, t.moving

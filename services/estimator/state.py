@@ -63,6 +63,9 @@ class EstimatorState:
         self.cos_max = math.cos(math.radians(cfg.max_step_deg))
         self.rejected = 0
         self.warmup = 0  # mu_k samples before the normal is first updated (set by the core)
+        # whether this sample's estimate is sent (the core: the last sample of a state only;
+        # the earlier ones update every filter but build no message)
+        self.emit = True
 
     def window_mean(self) -> float:
         """Weighted mean of the last min(count, m) mu_k, newest weighted by w_1 (eq. 32)."""
@@ -86,8 +89,11 @@ class EstimatorState:
 
     def estimate(
         self, state: Sample, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
-    ) -> Estimate:
-        """The output message of this tick (built by this process: not re-validated)."""
+    ) -> Estimate | None:
+        """The output message of this tick (built by this process: not re-validated), or
+        None for a sample whose estimate is not sent (``emit``)."""
+        if not self.emit:
+            return None
         return Estimate.unchecked(
             tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
             n_raw=n_raw, f_s_w=f_s, f_n=f_n, mu_bar=float(self.mu_bar),

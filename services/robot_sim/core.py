@@ -74,6 +74,7 @@ class SimCore:
             self._wp_quat = matrix_to_quat_wxyz(self.world_surface.R_base_wp)
             self._proxy_quat = np.zeros(4)
             self._wp_bodies.add(body)
+        self._wp_geoms = {g for g in range(m.ngeom) if int(m.geom_bodyid[g]) in self._wp_bodies}
         self._ball_radius = scenario.probe.radius
         self._ft_site = m.site("ft_site").id
         self._tip_site = m.site("tip_nominal").id
@@ -96,7 +97,22 @@ class SimCore:
         )
         self._touching: deque[bool] = deque(maxlen=self.control_ticks)  # per tick: contact
         self._jacp = np.zeros((3, m.nv))
+        self._jacp_arm_T = self._jacp[:, :7].T  # (a view: mj_jacSubtreeCom fills _jacp)
         self._f6 = np.zeros(6)
+        self._kd_over_kp = self._kd / self._kp
+        self._neg_dq_max = -self.dq_max
+        # views into MjData, made once (MuJoCo's buffers do not move; each attribute access
+        # makes a new array object, a few microseconds a servo tick)
+        d = self.data
+        self._qpos_arm = d.qpos[:7]
+        self._ctrl = d.ctrl
+        self._qfrc_arm = d.qfrc_applied[:7]
+        self._R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
+        self._tip_pos = d.site_xpos[self._tip_site]
+        self._R_wtip = d.site_xmat[self._tip_site].reshape(3, 3)
+        sd = d.sensordata
+        fa, ta = int(self._ft_force_adr), int(self._ft_torque_adr)
+        self._ft_sensordata = sd[fa : fa + 6] if ta == fa + 3 else None
         self.tick = 0
         self.clamped_count = 0
         q0 = np.asarray(scenario.robot.q0, dtype=float)
@@ -146,7 +162,7 @@ class SimCore:
 
     def clamp_command(self, dq_cmd: np.ndarray) -> tuple[np.ndarray, bool]:
         """The command clamped to velocity limits and to what keeps q_ref within the limits."""
-        dq = np.minimum(np.maximum(dq_cmd, -self.dq_max), self.dq_max)
+        dq = np.minimum(np.maximum(dq_cmd, self._neg_dq_max), self.dq_max)
         q_next = self.q_ref + dq * self.dt
         over = q_next > self.q_max
         under = q_next < self.q_min
@@ -171,7 +187,7 @@ class SimCore:
                 dq_cmd = np.zeros(7)
                 stale = True
         d = self.data
-        q = d.qpos[:7]
+        q = self._qpos_arm
         if not self.fault:
             self._check_limits()
         if self.fault:  # the robot's own stop: commands are ignored from now on
@@ -183,7 +199,7 @@ class SimCore:
         elif not self.fault:
             dq_cmd = self.command_path.push(dq_cmd)
         # the motion generator: toward the command within the acceleration and jerk limits
-        self.dq_target = np.asarray(dq_cmd, dtype=float).copy()
+        self.dq_target = dq_cmd.copy()
         dq_gen = self.motion.step(dq_cmd)
         dq, clamped = self.clamp_command(dq_gen)
         if clamped:
@@ -197,10 +213,10 @@ class SimCore:
         if clamped:
             self.clamped_count += 1
         # servo: tau = kp (q_ref - q) + kd (dq - dq_meas) == kp * ctrl - kp q - kd dq_meas
-        d.ctrl[:] = self.q_ref + (self._kd / self._kp) * dq
+        self._ctrl[:] = self.q_ref + self._kd_over_kp * dq
         # payload (probe) gravity compensation on the arm joints, like a configured tool load
         mujoco.mj_jacSubtreeCom(self.model, d, self._jacp, self._probe_body)
-        d.qfrc_applied[:7] = self._jacp[:, :7].T @ self._tool_lift_w
+        self._qfrc_arm[:] = self._jacp_arm_T @ self._tool_lift_w
         self._place_proxy()
         mujoco.mj_step(self.model, d)
         self.tick += 1
@@ -222,15 +238,11 @@ class SimCore:
     def _record_sample(self) -> None:
         """This tick's sensor reading and tip pose, for the next state's samples, and
         whether the probe touches the part (the truth counts contact per servo tick)."""
-        d = self.data
         self._touching.append(self._ball_touches())
-        R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
+        R_ws = self._R_ws
         wrench_s = self.reading()  # a new array each tick (the sensor model's copy)
         wrench_w = np.concatenate([R_ws @ wrench_s[:3], R_ws @ wrench_s[3:]])
-        self._samples.append((
-            wrench_s, wrench_w, d.site_xpos[self._tip_site].copy(),
-            d.site_xmat[self._tip_site].reshape(3, 3).copy(),
-        ))  # fmt: skip
+        self._samples.append((wrench_s, wrench_w, self._tip_pos.copy(), self._R_wtip.copy()))
 
     def _place_proxy(self) -> None:
         """Put the part's contact proxy (if its kind has one) under the ball where it is now:
@@ -252,9 +264,8 @@ class SimCore:
         """Force and workspace limits on what the robot itself measures: the F/T reading
         minus the tool's weight (low-passed over 5 ms), and the tip position."""
         d = self.data
-        R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
-        f_w = R_ws @ self.reading()[:3] - self._tool_weight_w
-        tip = d.site_xpos[self._tip_site]
+        f_w = self._R_ws @ self.reading()[:3] - self._tool_weight_w
+        tip = self._tip_pos
         reason = self.guard.check(f_w, tip)
         if reason:
             self.fault = f"robot: {reason} at tick {self.tick}: stopped and retracted"
@@ -293,6 +304,8 @@ class SimCore:
         MuJoCo's force/torque sensors give the force of the parent (flange) on the child
         (probe); the load the probe puts on the sensor is its negative.
         """
+        if self._ft_sensordata is not None:  # force and torque side by side: one slice
+            return -self._ft_sensordata
         sd = self.data.sensordata
         return -np.concatenate(
             [
@@ -345,13 +358,13 @@ class SimCore:
         )
 
     def _ball_touches(self) -> bool:
-        m, d, ball = self.model, self.data, self._ball_geom
-        for i in range(d.ncon):
-            c = d.contact[i]
-            if c.geom1 == ball or c.geom2 == ball:
-                other = c.geom2 if c.geom1 == ball else c.geom1
-                if m.geom_bodyid[other] in self._wp_bodies:
-                    return True
+        d = self.data
+        if not d.ncon:
+            return False
+        ball, part = self._ball_geom, self._wp_geoms
+        for g1, g2 in d.contact.geom.tolist():
+            if (g1 == ball and g2 in part) or (g2 == ball and g1 in part):
+                return True
         return False
 
     def contact_forces(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:

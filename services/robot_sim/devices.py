@@ -37,8 +37,11 @@ class FTSensorModel:
         step = cfg.drift * math.sqrt(dt)
         self._drift_step = np.array([step] * 3 + [step * DRIFT_LEVER] * 3)
         self._drift = np.zeros(6)
+        self._drifts = step > 0.0
         self._draws = np.empty((0, 6))
         self._draw_i = 0
+        self._noise_draws = np.empty((0, 6))  # the noise's normal draws, a block at a time
+        self._noise_i = 0
         self.period = 1.0 / cfg.rate
         self._last_sample_index = -1
         self._held = np.zeros(6)
@@ -50,7 +53,7 @@ class FTSensorModel:
 
     def advance(self) -> None:
         """One loop tick of ``dt`` passes (the drift walks)."""
-        if self._drift_step[0] > 0.0:
+        if self._drifts:
             if self._draw_i == len(self._draws):  # a block of the same draws, one call
                 self._draws = self._drift_rng.standard_normal((DRAW_BLOCK, 6))
                 self._draw_i = 0
@@ -62,7 +65,11 @@ class FTSensorModel:
         index = int(math.floor(time_s / self.period + 1e-9))
         if index != self._last_sample_index:
             self._last_sample_index = index
-            noise = self._noise_rng.standard_normal(6) * self._noise
+            if self._noise_i == len(self._noise_draws):  # the same stream, in order
+                self._noise_draws = self._noise_rng.standard_normal((DRAW_BLOCK, 6))
+                self._noise_i = 0
+            noise = self._noise_draws[self._noise_i] * self._noise
+            self._noise_i += 1
             self._held = np.asarray(true_load_s, dtype=float) + noise + self._bias + self._drift
         return self._held.copy()
 
@@ -124,20 +131,30 @@ class MotionGenerator:
         self.v = np.zeros(len(self.a_max))  # rad/s, the velocity it commands
         self.a = np.zeros(len(self.a_max))  # rad/s^2
         self.limited = False  # the last tick's target was not reached at once
+        # the target reached with an acceleration within one tick's jerk: a held target
+        # is kept with nothing else to compute (the usual servo tick between commands)
+        self._v_list: list[float] | None = None
 
     def reset(self, v: np.ndarray | None = None) -> None:
         self.v = np.zeros_like(self.a_max) if v is None else np.asarray(v, dtype=float).copy()
         self.a = np.zeros_like(self.a_max)
+        self._v_list = None
 
     def follow(self, v: np.ndarray, changed: np.ndarray) -> None:
         """The joints ``changed`` were held to ``v`` [rad/s] (a limit): go on from there."""
         self.v = np.where(changed, v, self.v)
         self.a = np.where(changed, 0.0, self.a)
+        self._v_list = None
 
     def step(self, target: np.ndarray) -> np.ndarray:
         """The joint velocity [rad/s] for this tick toward ``target`` [rad/s]."""
         dt, j_dt = self.dt, self._j_dt
         target = np.asarray(target, dtype=float)
+        if self._v_list is not None and target.tolist() == self._v_list:
+            # e = 0: reached at once (a_cap = 0 = |e / dt|, |0 - a| within the jerk's step)
+            self.a = (target - self.v) / dt
+            self.v = target.copy()
+            return target.copy()
         e = target - self.v
         # the acceleration from which the jerk limit brings it to zero exactly at the target
         a_cap = np.minimum(np.sqrt(self._two_j * np.abs(e)), self.a_max)
@@ -147,6 +164,8 @@ class MotionGenerator:
             self.limited = False
             self.a = a_direct
             self.v = target.copy()
+            small = np.count_nonzero(np.abs(a_direct) <= j_dt) == reach.size
+            self._v_list = self.v.tolist() if small else None
             return target.copy()
         a_want = np.sign(e) * np.minimum(np.abs(a_direct), a_cap)
         a = self.a + np.clip(a_want - self.a, -j_dt, j_dt)
@@ -156,4 +175,5 @@ class MotionGenerator:
         a = np.where(land, a_direct, a)
         self.limited = True
         self.v, self.a = v, a
+        self._v_list = None
         return v.copy()
