@@ -44,11 +44,13 @@ CLOCK_FIELDS = {"wall_ns", "command_latency_us"}  # what differs from run to run
 
 def record(name: str, out: Path) -> int:
     """Run ``name`` in process and write each core's inputs, encoded, to ``out``."""
+    from collections import deque
+
     import msgpack
 
     from common.config import load_scenario
     from common.messages import TERMINAL_PHASES
-    from services.controller.core import ControllerCore
+    from services.controller.core import ControllerCore, estimate_periods
     from services.estimator.core import EstimatorCore
     from services.planner.core import PlannerCore
     from services.robot_sim.core import SimCore
@@ -59,13 +61,15 @@ def record(name: str, out: Path) -> int:
     sim, est = SimCore(sc), EstimatorCore.from_scenario(sc)
     ctl = ControllerCore.from_path(sc, planner.path.to_msg())
     rows: list[list[bytes | None]] = []
-    status = estimate = None
+    status = None
+    lagged: deque = deque(maxlen=estimate_periods(sc))  # the estimate a command takes: the oldest
     while True:
         state = sim.state()
-        cmd, new_status = ctl.update(state, estimate)
-        prev_estimate, estimate = estimate, est.update(state, status)
+        used = lagged[0] if len(lagged) == lagged.maxlen else None
+        cmd, new_status = ctl.update(state, used)
+        lagged.append(est.update(state, status))
         rows.append([state.encode(), status.encode() if status else None,
-                     prev_estimate.encode() if prev_estimate else None, cmd.encode()])  # fmt: skip
+                     used.encode() if used else None, cmd.encode()])  # fmt: skip
         status = new_status
         if status.phase in TERMINAL_PHASES:
             break
@@ -78,6 +82,7 @@ def record(name: str, out: Path) -> int:
 
 def replay(name: str, core: str, inputs: Path, reps: int) -> dict[str, Any]:
     """Time ``core`` alone over the recorded ``inputs`` (best of ``reps``); hash its outputs."""
+
     import msgpack
     import numpy as np
 

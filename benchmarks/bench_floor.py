@@ -2,8 +2,9 @@
 
 The services' loop is State(k) -> controller -> Command(k) -> robot steps, with the
 estimator beside it (State(k) and Status(k-1) in, Estimate(k) out, the controller waiting for
-Estimate(k-1) in lockstep). This script runs that exact message pattern between separate
-Python processes over Zenoh with the services' transport settings (peer mesh on loopback,
+Estimate(k-1) in lockstep with ``run.estimate_lag = 1``; the default 2 takes that wait off
+the chain, which this floor does not model). This script runs that message pattern between
+separate Python processes over Zenoh with the services' transport settings (peer mesh on loopback,
 low-latency transport, no QoS, the same payload sizes, the controller pinned to a CPU of
 its own as the launcher does), but each process's work is a busy loop of a given length
 instead of MuJoCo, Pinocchio and msgpack. With the work set to what the services' cores

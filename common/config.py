@@ -936,6 +936,18 @@ class RunConfig:
     lockstep_timeout: float = setting(
         10.0, "s", "of wall time a lockstep peer may stay silent", lo=0.1, hi=600.0
     )
+    estimate_lag: int = setting(
+        2,
+        "periods",
+        "lockstep: the controller's command(k) takes the estimate of the state this many "
+        "control periods before (1: the last one, which the estimator must then finish "
+        "within the period the command waits for; 2: the estimator has a whole period "
+        "more, off the per-period chain, ~16 % faster distributed on a 2-vCPU VM, "
+        "docs/results.md); in real time the controller takes the newest estimate",
+        integer=True,
+        lo=1,
+        hi=4,
+    )
     spin_wait: float = setting(
         0.002,
         "s",

@@ -4,7 +4,8 @@ The per-tick dataflow is the distributed one, a tick k being a control period (N
 ticks; N = 1 at 1 kHz) (docs/architecture.md, the per-tick dataflow):
     trajectory  = planner (once)
     state(k), truth(k) = sim
-    command(k), status(k) = controller(state(k), estimate(k-N))   (setpoint from the trajectory)
+    command(k), status(k) = controller(state(k), estimate(k-L N)) (setpoint from the trajectory;
+                                                                   L: run.estimate_lag)
     estimate(k) = estimator(state(k), status(k-N))                (beside the controller)
     sim.step(command(k)) N times
 """
@@ -12,12 +13,13 @@ ticks; N = 1 at 1 kHz) (docs/architecture.md, the per-tick dataflow):
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from common.config import Scenario
 from common.messages import TERMINAL_PHASES, ControllerStatus, Estimate, PathMsg
 from common.runfolder import Samples
-from services.controller.core import ControllerCore
+from services.controller.core import ControllerCore, estimate_periods
 from services.estimator.core import EstimatorCore
 from services.planner.core import PlannerCore
 from services.robot_sim.core import SimCore
@@ -61,13 +63,17 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     est_rec: list[bytes] = []
     status: ControllerStatus | None = None
     estimate: Estimate | None = None
+    # the last run.estimate_lag estimates, oldest first: the controller takes the oldest
+    lagged: deque[Estimate] = deque(maxlen=estimate_periods(scenario))
     max_ticks = int(round(scenario.run.max_time / scenario.run.dt))
     t0 = time.perf_counter()
     while sim.tick < max_ticks:
         state = sim.state()
         truth = sim.truth()
-        cmd, new_status = ctl.update(state, estimate)  # estimate(k-1)
+        used = lagged[0] if len(lagged) == lagged.maxlen else None  # estimate(k-L)
+        cmd, new_status = ctl.update(state, used)
         estimate = est.update(state, status)  # status(k-1)
+        lagged.append(estimate)
         status = new_status
         samples.add(truth, estimate, status)
         sim_rec += (state.encode(), truth.encode())

@@ -61,19 +61,21 @@ def controller_open_loop(
     recorded: dict[int, ControllerStatus],
 ) -> dict[str, Any]:
     """The controller's core, open loop, on the recorded states and the replayed estimator's
-    estimates (the previous state's Estimate for State(k), as in lockstep): its statuses
+    estimates (for State(k) the Estimate of the state ``run.estimate_lag`` periods before,
+    as in lockstep; the previous state's for a real-time run's record): its statuses
     against the recorded ones (every field but the wall clock), its commands against the
     targets the robot followed (the next state's ``dq_target``: the command after the
     robot's link delay)."""
-    from services.controller.core import ControllerCore
+    from services.controller.core import ControllerCore, estimate_periods
 
     ctl = ControllerCore.from_path(sc, path)
+    lag = estimate_periods(sc)
     compared = identical = matched = n_cmd = 0
     dq_err: list[float] = []
     first_diff: int | None = None
     ticks = sorted(states)
     for i, k in enumerate(ticks):
-        cmd, status = ctl.update(states[k], estimates.get(ticks[i - 1]) if i > 0 else None)
+        cmd, status = ctl.update(states[k], estimates.get(ticks[i - lag]) if i >= lag else None)
         if k in recorded:
             compared += 1
             if same_message(status, recorded[k]):

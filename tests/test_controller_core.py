@@ -213,13 +213,15 @@ def test_the_controller_interpolates_the_trajectory_as_the_planner_would() -> No
     assert 0.0 < mid.s < traj.length and np.linalg.norm(mid.v_des) > 0.5 * sc.path.speed
 
 
-def test_estimate_of_the_previous_tick_drives_the_same_trace() -> None:
-    """The controller takes Estimate(k-1) (the estimator runs beside it): a whole in-process
-    dome_arc run completes with the accuracy of the integration bar (3x measured)."""
+@pytest.mark.parametrize("lag", [1, 2, 4])
+def test_an_estimate_periods_old_drives_the_same_trace(lag: int) -> None:
+    """The controller takes the estimate of the state ``run.estimate_lag`` periods before
+    (the estimator runs beside it): a whole in-process dome_arc run completes with the
+    accuracy of the integration bar (3x measured) at every allowed lag."""
     from common.runfolder import compute_metrics, samples_columns
     from forcetrace.inprocess import run_inprocess
 
-    sc = load_scenario("dome_arc")
+    sc = load_scenario("dome_arc", overrides=[f"run.estimate_lag={lag}"])
     res = run_inprocess(sc)
     assert res.failure is None
     m = compute_metrics(samples_columns(res.samples), res.path, sc.run.dt)

@@ -48,9 +48,16 @@ PREDICT_MAX_TICKS = 5  # the estimated normal is extrapolated this many ticks at
 TERMINAL = ("done", "failed")
 
 
+def estimate_periods(scenario: Scenario) -> int:
+    """How many control periods old the estimate a command takes is: ``run.estimate_lag``
+    in lockstep (exactly), 1 in real time (the newest; usually the previous state's)."""
+    return scenario.run.estimate_lag if scenario.mode == "lockstep" else 1
+
+
 class NormalPredictor:
     """The estimated normal brought to the current tick: the estimate is of an older tick
-    (k-1 in lockstep: the estimator runs beside the controller), so it is extrapolated
+    (run.estimate_lag periods in lockstep: the estimator runs beside the controller), so it
+    is extrapolated
     along its own rate between the last two estimates (at most PREDICT_MAX_TICKS)."""
 
     def __init__(self, enabled: bool, max_ticks: int = PREDICT_MAX_TICKS) -> None:
@@ -147,8 +154,10 @@ class ControllerCore:
         self.phases: dict[str, Phase] = {name: cls() for name, cls in PHASES.items()}
         # the force limit in contact: beyond it the probe is stuck or on the wrong side
         max_force = cfg.max_force or max(3.0 * self.f_des, self.f_des + 5.0)
-        # an estimate is one control period old at best (the estimator runs beside)
-        self.estimate_lag = self.dt_c - self.dt
+        # an estimate is one control period old at best (the estimator runs beside), in
+        # lockstep run.estimate_lag periods
+        self.estimate_periods = estimate_periods(scenario)
+        self.estimate_lag = self.estimate_periods * self.dt_c - self.dt
         self.monitors = (
             CollisionMonitor(self.tool, self.dt_c), ForceMonitor(max_force),
             EstimateAgeMonitor(cfg.estimate_timeout + self.estimate_lag, self.dt),
@@ -160,7 +169,7 @@ class ControllerCore:
         self.solver = Solver(cfg, self.kin, self.radius)
         self.reference = TraceReference(cfg, self.dt, self.dt_c, scenario.path.accel)
         self.predict = NormalPredictor(
-            cfg.predict_estimate, max(PREDICT_MAX_TICKS, self.step_ticks)
+            cfg.predict_estimate, max(PREDICT_MAX_TICKS, self.estimate_periods * self.step_ticks)
         )
 
     @classmethod
@@ -251,8 +260,9 @@ class ControllerCore:
     def update(
         self, state: RobotState, est: Estimate | None, sp: Setpoint | None = None
     ) -> tuple[JointVelocityCommand, ControllerStatus]:
-        """Command and status of ``state.tick`` from the newest estimate (``est``: the
-        previous state's in lockstep, the newest in real time; None before the first) and
+        """Command and status of ``state.tick`` from the newest estimate (``est``: that of
+        the state ``run.estimate_lag`` periods before in lockstep, the newest in real time;
+        None before the first) and
         the setpoint (from the trajectory when none is given; only the trace uses it)."""
         s = self._sense(state, est, sp)
         self._monitor(s, est)

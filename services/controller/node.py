@@ -2,8 +2,9 @@
 
 The only per-tick chain is State(k) -> controller -> Command(k): the setpoint comes from the
 planner's timed trajectory (fetched once from its queryable at start-up and interpolated
-here), the estimate is the newest one (lockstep: Estimate(k-1), so the estimator runs beside
-the controller; real time: whatever arrived last). The command goes out before the status.
+here), the estimate is the newest one (lockstep: exactly the estimate of the state
+``run.estimate_lag`` periods before, so the estimator runs beside the controller, off the
+chain; real time: whatever arrived last). The command goes out before the status.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import zenoh
 from common.errors import ServiceError
 from common.messages import Estimate, PathMsg, PhaseChange, RobotState, now_ns
 from common.node import NodeBase, NodeConfig, Timing, query_bulk, serve
-from services.controller.core import ControllerCore
+from services.controller.core import ControllerCore, estimate_periods
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +74,7 @@ class ControllerNode(NodeBase):
         log.info("approach planned; approaching")
         phase = core.phase
         step = sc.run.control_ticks  # servo ticks per state: Estimate(k - step) is the last
+        lag = estimate_periods(sc)  # lockstep: Estimate(k - lag step) is the one taken
         cached = (b"", b"")
         clock = time.time_ns
         while not self.stop_event.is_set():
@@ -90,9 +92,10 @@ class ControllerNode(NodeBase):
                 state = self.states.drain() or state
             k = state.tick
             # The newest estimate, not this tick's: the estimator runs beside the controller,
-            # off the critical path (lockstep: exactly Estimate(k-1), deterministic).
+            # off the critical path (lockstep: exactly the estimate run.estimate_lag states
+            # before, deterministic: the FIFO gives each in turn)
             if self.lockstep:
-                est = self.estimates.wait_tick(k - step) if k > 0 else None
+                est = self.estimates.wait_tick(k - lag * step) if k >= lag * step else None
             else:
                 est = self.estimates.drain()  # (too old in contact: the core's fault)
             t_est = clock()
