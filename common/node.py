@@ -151,6 +151,54 @@ def query_bulk(session: zenoh.Session, key: str, timeout_s: float = 0.5) -> byte
     return None
 
 
+class BulkFetch:
+    """A chunked payload (common.bulk) asked of its publisher's queryable and taken from its
+    puts as well: Zenoh's query routing can miss a live queryable for the whole of a start
+    (each get answered at once with no reply, while pub/sub works: eclipse-zenoh/zenoh#2516;
+    a controller's 200 queries over 10 s on a 2-core machine). While it waits, the node's
+    heartbeat names ``topic`` in its ``wants``, and the publisher puts the payload again
+    (``wanted``); whichever way it comes first is taken."""
+
+    def __init__(self, node: NodeBase, key: str, topic: str) -> None:
+        self.node, self.key, self.topic = node, key, topic
+        self._asm = Reassembler()
+        self._whole: bytes | None = None
+        self._sub = node.session.declare_subscriber(key, self._on_chunk)
+
+    def _on_chunk(self, sample: zenoh.Sample) -> None:  # (a Zenoh thread)
+        try:
+            whole = self._asm.add(sample.payload.to_bytes())
+        except ForcetraceError as exc:
+            log.warning("dropped a bad chunk on %s: %s", self.key, exc)
+            return
+        if whole is not None:
+            self._whole = whole
+
+    def poll(self, query_timeout_s: float) -> bytes | None:
+        """The payload if it came (put or reply to a query made now), else None."""
+        if self._whole is None:
+            payload = query_bulk(self.node.session, self.key, timeout_s=query_timeout_s)
+            if payload is not None and self._whole is None:
+                self._whole = payload
+            elif self._whole is None and self.topic not in self.node.wants:
+                self.node.wants.add(self.topic)  # no reply: ask for a put, at once
+                self.node.announce(self.node.stage)
+        return self._whole
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.node.wants.discard(self.topic)
+
+
+def wanted(beat_payload: bytes, topic: str) -> bool:
+    """Whether a heartbeat's payload says its node waits for ``topic`` (BulkFetch)."""
+    try:
+        beat = msgpack.unpackb(beat_payload)
+        return isinstance(beat, dict) and topic in beat.get("wants", ())
+    except (ValueError, TypeError, msgpack.UnpackException):
+        return False
+
+
 class Timing:
     """Per-tick wall-clock stamps of one node [ns, ``time.time_ns``: one clock for every
     process on a host], saved as ``records/<service>.timing.npz`` (tick + one column per
@@ -256,6 +304,8 @@ class NodeBase:
         # Beat from here on, so a supervisor tells "alive but still starting" (building its
         # model) from "never connected"; serve() switches the stage to "running".
         self.stage = "starting"
+        # what this node waits for from another (its heartbeat says so: BulkFetch)
+        self.wants: set[str] = set()
         self.start_heartbeat()
 
     def _on_run_control(self, sample: zenoh.Sample) -> None:
@@ -333,7 +383,12 @@ class NodeBase:
         self._beat_pub.put(self._beat())
 
     def _beat(self) -> bytes:
-        return msgpack.packb({"service": self.service, "tick": self.last_tick, "stage": self.stage})
+        beat: dict[str, Any] = {
+            "service": self.service, "tick": self.last_tick, "stage": self.stage
+        }  # fmt: skip
+        if self.wants:
+            beat["wants"] = sorted(self.wants)
+        return msgpack.packb(beat)
 
     def start_heartbeat(self, period_s: float = 0.25) -> None:
         """Publish ``{ns}/heartbeat/<service>`` = last tick handled, a few times a second.

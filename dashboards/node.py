@@ -23,11 +23,11 @@ from common.errors import ForcetraceError, MessageError
 from common.keys import Keys, default_namespace, unpack_telemetry
 from common.messages import ControllerStatus, Estimate, GroundTruth, PathMsg, RobotState
 from common.node import (
+    BulkFetch,
     NodeBase,
     NodeConfig,
     build_parser,
     pin_process,
-    query_bulk,
     serve,
     setup_logging,
 )
@@ -84,24 +84,30 @@ class DashboardNode(NodeBase):
             self.rec.set_sinks(*sinks)
         self.core = DashboardCore(cfg.scenario, self.rec, flush_every=FLUSH_MAX_STATES)
 
-    def _try_path(self) -> None:
-        """The path from the planner's queryable (chunked: common.bulk)."""
-        payload = query_bulk(self.session, self.keys.path, timeout_s=1.0)
-        if payload is not None:
-            try:
-                self.core.on_path(PathMsg.decode(payload))
-            except MessageError as exc:
-                log.warning("bad path message: %s", exc)
+    def _try_path(self, fetch: BulkFetch) -> bool:
+        """The path from the planner (its queryable or its puts: common.node.BulkFetch);
+        whether it came."""
+        payload = fetch.poll(query_timeout_s=1.0)
+        if payload is None:
+            return False
+        try:
+            self.core.on_path(PathMsg.decode(payload))
+        except MessageError as exc:
+            log.warning("bad path message: %s", exc)
+        return True
 
     def run(self) -> int:
         last_path_try = 0.0
         last_sample = math.inf
         last_flush = time.monotonic()
+        fetch: BulkFetch | None = BulkFetch(self, self.keys.path, "path")
         try:
             while not self.stop_event.is_set():
-                if self.core.path is None and time.monotonic() - last_path_try > 0.5:
+                if fetch is not None and time.monotonic() - last_path_try > 0.5:
                     last_path_try = time.monotonic()
-                    self._try_path()
+                    if self._try_path(fetch):
+                        fetch.close()
+                        fetch = None
                 sample = self._sub.try_recv()
                 if sample is None:
                     if time.monotonic() - last_sample > IDLE_FLUSH_S:
@@ -132,6 +138,8 @@ class DashboardNode(NodeBase):
                     handle(msg)
                     self.last_tick = msg.tick
         finally:
+            if fetch is not None:
+                fetch.close()
             self.core.flush()
             self.rec.flush()
             log.info("dashboard stops: logged %s", self.core.counts)

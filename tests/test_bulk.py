@@ -16,6 +16,7 @@ from common.errors import MessageError
 from common.messages import PathMsg
 from common.node import NodeConfig, query_bulk
 from common.transport import ZenohArgs
+from services.controller.node import ControllerNode, fetch_path
 from services.planner.node import PlannerNode
 from tests.test_zenoh_nodes import sessions
 
@@ -99,5 +100,38 @@ def test_a_20_m_path_of_100k_points_arrives_intact(namespace: str) -> None:
         assert np.array_equal(got.normals, expected.normals) and got.duration == expected.duration
     finally:
         node.close()
+        client.close()
+        server.close()
+
+
+def test_a_path_whose_queryable_is_not_found_comes_by_a_put_the_heartbeat_asks_for(
+    namespace: str,
+) -> None:
+    """Zenoh's query routing can miss a live queryable for a whole start (each get answered
+    at once, empty): the controller's heartbeat then asks, the planner puts the path again,
+    and the controller takes it from its subscription."""
+    import threading
+
+    sc = load_scenario("plate_line")
+    server, client = sessions()
+    planner = PlannerNode(NodeConfig(scenario=sc, zenoh=ZenohArgs(), namespace=namespace), server)
+    planner.queryable.undeclare()  # the routing's miss: no get finds it
+    ctl = ControllerNode(NodeConfig(scenario=sc, zenoh=ZenohArgs(), namespace=namespace), client)
+    serving = threading.Thread(target=planner.run, daemon=True)
+    serving.start()
+    try:
+        time.sleep(0.5)  # the planner's first put has gone by: only a second one can help
+        assert query_bulk(client, planner.keys.path, timeout_s=0.5) is None
+        t0 = time.monotonic()
+        got = fetch_path(ctl, 10.0)
+        assert time.monotonic() - t0 < 3.0  # the next beat's ask, one put (measured ~0.3 s)
+        expected = planner.core.path.to_msg()
+        assert np.array_equal(got.points, expected.points) and got.duration == expected.duration
+        assert not ctl.wants  # asked no more
+    finally:
+        planner.stop_event.set()
+        serving.join(2.0)
+        ctl.close()
+        planner.close()
         client.close()
         server.close()

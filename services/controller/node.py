@@ -16,29 +16,35 @@ import zenoh
 
 from common.errors import ServiceError
 from common.messages import Estimate, PathMsg, PhaseChange, RobotState, now_ns
-from common.node import NodeBase, NodeConfig, Timing, query_bulk, serve
+from common.node import BulkFetch, NodeBase, NodeConfig, Timing, serve
 from services.controller.core import ControllerCore, estimate_periods
 
 log = logging.getLogger(__name__)
 
 
-def fetch_path(session: zenoh.Session, key: str, timeout_s: float, stop: object) -> PathMsg:
-    """Ask the planner's queryable for the path until it answers or ``timeout_s`` passes
-    (each query given 1 s; a slow start is logged, attempt by attempt)."""
+def fetch_path(node: NodeBase, timeout_s: float) -> PathMsg:
+    """The path from the planner (its queryable, or its puts once the heartbeat asks: see
+    common.node.BulkFetch) until it comes or ``timeout_s`` passes (each query given 1 s;
+    a slow start is logged, attempt by attempt)."""
     t0 = time.monotonic()
     attempts = 0
-    while time.monotonic() - t0 < timeout_s and not stop.is_set():
-        payload = query_bulk(session, key, timeout_s=1.0)
-        attempts += 1
-        if payload is not None:
-            if attempts > 1:
-                log.info("path received after %d queries, %.1f s", attempts, time.monotonic() - t0)
-            return PathMsg.decode(payload)
-        if attempts % 5 == 0:
-            log.warning("no path from the planner yet (%.1f s, %d queries)",
-                        time.monotonic() - t0, attempts)  # fmt: skip
-        time.sleep(0.05)
-    raise ServiceError(f"no path from the planner on {key!r} within {timeout_s:g} s")
+    fetch = BulkFetch(node, node.keys.path, "path")
+    try:
+        while time.monotonic() - t0 < timeout_s and not node.stop_event.is_set():
+            payload = fetch.poll(query_timeout_s=1.0)
+            attempts += 1
+            if payload is not None:
+                if attempts > 1:
+                    log.info("path received after %d queries, %.1f s", attempts,
+                             time.monotonic() - t0)  # fmt: skip
+                return PathMsg.decode(payload)
+            if attempts % 5 == 0:
+                log.warning("no path from the planner yet (%.1f s, %d queries)",
+                            time.monotonic() - t0, attempts)  # fmt: skip
+            time.sleep(0.05)
+    finally:
+        fetch.close()
+    raise ServiceError(f"no path from the planner on {node.keys.path!r} within {timeout_s:g} s")
 
 
 class ControllerNode(NodeBase):
@@ -64,7 +70,7 @@ class ControllerNode(NodeBase):
         # approach planned from the arm's pose (seconds of IK on a busy machine); the
         # heartbeat says so, and the launcher waits as for a start-up
         self.stage = "planning"
-        path = fetch_path(self.session, self.keys.path, sc.run.lockstep_timeout, self.stop_event)
+        path = fetch_path(self, sc.run.lockstep_timeout)
         self.core = core = ControllerCore.from_path(sc, path)
         log.info("trajectory received: %d points, %.3f s", len(path.s), path.duration)
         pending: RobotState | None = self.states.recv()
