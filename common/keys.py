@@ -115,7 +115,11 @@ class Keys:
                 "(as the source)",
                 "every 20th tick of state, truth, estimate, status; 5 a put",
             ),
-            (self.heartbeat_all, "msgpack {service, tick}", "each service, 4 Hz: last tick"),
+            (
+                self.heartbeat_all,
+                "msgpack {service, tick, stage, wants}",
+                "each service, 4 Hz: last tick",
+            ),
             (self.alive_all, "liveliness", "one token per running service"),
         ]
 
