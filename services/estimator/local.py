@@ -94,8 +94,6 @@ class LocalDeviation(NormalMethod):
         if workpiece is None:
             raise ConfigError("estimator.method", "'local' needs the nominal workpiece")
         self._nominal = NominalPart(Surface(workpiece))
-        self._nominal_of: object = None  # the status the nominal point below is of
-        self._nominal_qm = (np.zeros(3), np.zeros(3))
         # mu's prior: the estimator's own mu0 if set, else the nominal part's friction
         cfg = self.cfg
         self.mu_prior = cfg.mu0 if cfg.mu0 > 0 else float(workpiece.friction)
@@ -217,10 +215,7 @@ class LocalDeviation(NormalMethod):
             st.hold_reference(status)
             return st.estimate(state, n_raw, f_s, f_n, False)
         # the nominal part where the controller's ball centre is (once per control period)
-        if status is not self._nominal_of:  # (the samples of one state share its status)
-            self._nominal_qm = self._nominal(status.x_cnt_hat + st.radius * status.n_used)
-            self._nominal_of = status
-        q, m = self._nominal_qm
+        q, m = self._nominal(status.x_cnt_hat + st.radius * status.n_used)
         if self.B is None or self.m is None:
             self.B = perpendicular_basis(m)
         elif m is not self.m:
