@@ -19,11 +19,28 @@ import numpy as np
 from common.config import RobotConfig, SensorConfig
 
 DRIFT_LEVER = 0.05  # m: torque drift [N m/sqrt(s)] = force drift x this (typical 0.1 N / 5 mN m)
-DRAW_BLOCK = 1024  # ticks of the drift's normal draws made at once (the same stream, in order)
+DRAW_BLOCK = 1024  # 6-vectors of normal draws made at once (the same stream, in order)
 
 
 def _streams(seed: int, n: int) -> list[np.random.Generator]:
     return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n)]
+
+
+class _Normals6:
+    """Standard-normal 6-vectors from ``rng``, drawn DRAW_BLOCK at a time: the same values in
+    the same order as one ``standard_normal(6)`` call each, for a fraction of the cost."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self._block = np.empty((0, 6))
+        self._i = 0
+
+    def next(self) -> np.ndarray:
+        if self._i == len(self._block):
+            self._block = self._rng.standard_normal((DRAW_BLOCK, 6))
+            self._i = 0
+        self._i += 1
+        return self._block[self._i - 1]
 
 
 class FTSensorModel:
@@ -31,17 +48,13 @@ class FTSensorModel:
 
     def __init__(self, cfg: SensorConfig, dt: float, seed: int) -> None:
         self.dt = dt
-        self._noise_rng, self._drift_rng = _streams(seed, 2)
+        self._noise_draws, self._drift_draws = (_Normals6(r) for r in _streams(seed, 2))
         self._noise = np.array([cfg.noise] * 3 + [cfg.torque_noise] * 3)
         self._bias = np.asarray(cfg.bias, dtype=float)
         step = cfg.drift * math.sqrt(dt)
         self._drift_step = np.array([step] * 3 + [step * DRIFT_LEVER] * 3)
         self._drift = np.zeros(6)
         self._drifts = step > 0.0
-        self._draws = np.empty((0, 6))
-        self._draw_i = 0
-        self._noise_draws = np.empty((0, 6))  # the noise's normal draws, a block at a time
-        self._noise_i = 0
         self.period = 1.0 / cfg.rate
         self._last_sample_index = -1
         self._held = np.zeros(6)
@@ -54,22 +67,14 @@ class FTSensorModel:
     def advance(self) -> None:
         """One loop tick of ``dt`` passes (the drift walks)."""
         if self._drifts:
-            if self._draw_i == len(self._draws):  # a block of the same draws, one call
-                self._draws = self._drift_rng.standard_normal((DRAW_BLOCK, 6))
-                self._draw_i = 0
-            self._drift += self._draws[self._draw_i] * self._drift_step
-            self._draw_i += 1
+            self._drift += self._drift_draws.next() * self._drift_step
 
     def read(self, true_load_s: np.ndarray, time_s: float) -> np.ndarray:
         """The reading at ``time_s``: a new sample if one is due, else the held one."""
         index = int(math.floor(time_s / self.period + 1e-9))
         if index != self._last_sample_index:
             self._last_sample_index = index
-            if self._noise_i == len(self._noise_draws):  # the same stream, in order
-                self._noise_draws = self._noise_rng.standard_normal((DRAW_BLOCK, 6))
-                self._noise_i = 0
-            noise = self._noise_draws[self._noise_i] * self._noise
-            self._noise_i += 1
+            noise = self._noise_draws.next() * self._noise
             self._held = np.asarray(true_load_s, dtype=float) + noise + self._bias + self._drift
         return self._held.copy()
 
