@@ -44,13 +44,12 @@ CLOCK_FIELDS = {"wall_ns", "command_latency_us"}  # what differs from run to run
 
 def record(name: str, out: Path) -> int:
     """Run ``name`` in process and write each core's inputs, encoded, to ``out``."""
-    from collections import deque
-
     import msgpack
 
     from common.config import load_scenario
     from common.messages import TERMINAL_PHASES
-    from services.controller.core import ControllerCore, estimate_periods
+    from forcetrace.inprocess import LaggedEstimates
+    from services.controller.core import ControllerCore
     from services.estimator.core import EstimatorCore
     from services.planner.core import PlannerCore
     from services.robot_sim.core import SimCore
@@ -62,12 +61,12 @@ def record(name: str, out: Path) -> int:
     ctl = ControllerCore.from_path(sc, planner.path.to_msg())
     rows: list[list[bytes | None]] = []
     status = None
-    lagged: deque = deque(maxlen=estimate_periods(sc))  # the estimate a command takes: the oldest
+    lagged = LaggedEstimates(sc)  # as forcetrace.inprocess hands the controller its estimate
     while True:
         state = sim.state()
-        used = lagged[0] if len(lagged) == lagged.maxlen else None
+        used = lagged.due
         cmd, new_status = ctl.update(state, used)
-        lagged.append(est.update(state, status))
+        lagged.push(est.update(state, status))
         rows.append([state.encode(), status.encode() if status else None,
                      used.encode() if used else None, cmd.encode()])  # fmt: skip
         status = new_status
@@ -82,7 +81,6 @@ def record(name: str, out: Path) -> int:
 
 def replay(name: str, core: str, inputs: Path, reps: int) -> dict[str, Any]:
     """Time ``core`` alone over the recorded ``inputs`` (best of ``reps``); hash its outputs."""
-
     import msgpack
     import numpy as np
 

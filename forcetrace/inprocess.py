@@ -50,6 +50,22 @@ def run_failure(status: ControllerStatus | None, max_time: float) -> str | None:
     return None
 
 
+class LaggedEstimates:
+    """The estimates as the controller takes them in lockstep: each state's estimate goes in
+    (``push``), and ``due`` is the one of the state ``estimate_periods`` states before (None
+    until there is one): what the distributed controller waits for."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self._q: deque[Estimate] = deque(maxlen=estimate_periods(scenario))
+
+    @property
+    def due(self) -> Estimate | None:
+        return self._q[0] if len(self._q) == self._q.maxlen else None
+
+    def push(self, estimate: Estimate) -> None:
+        self._q.append(estimate)
+
+
 def run_inprocess(scenario: Scenario) -> RunResult:
     planner = PlannerCore(scenario)
     scenario = scenario.resolved(planner.path.duration)  # run.max_time = 0: from the plan
@@ -63,17 +79,15 @@ def run_inprocess(scenario: Scenario) -> RunResult:
     est_rec: list[bytes] = []
     status: ControllerStatus | None = None
     estimate: Estimate | None = None
-    # the last run.estimate_lag estimates, oldest first: the controller takes the oldest
-    lagged: deque[Estimate] = deque(maxlen=estimate_periods(scenario))
+    lagged = LaggedEstimates(scenario)
     max_ticks = int(round(scenario.run.max_time / scenario.run.dt))
     t0 = time.perf_counter()
     while sim.tick < max_ticks:
         state = sim.state()
         truth = sim.truth()
-        used = lagged[0] if len(lagged) == lagged.maxlen else None  # estimate(k-L)
-        cmd, new_status = ctl.update(state, used)
+        cmd, new_status = ctl.update(state, lagged.due)  # estimate(k-L)
         estimate = est.update(state, status)  # status(k-1)
-        lagged.append(estimate)
+        lagged.push(estimate)
         status = new_status
         samples.add(truth, estimate, status)
         sim_rec += (state.encode(), truth.encode())
