@@ -57,8 +57,8 @@ def estimate_periods(scenario: Scenario) -> int:
 class NormalPredictor:
     """The estimated normal brought to the current tick: the estimate is of an older tick
     (run.estimate_lag periods in lockstep: the estimator runs beside the controller), so it
-    is extrapolated
-    along its own rate between the last two estimates (at most PREDICT_MAX_TICKS)."""
+    is extrapolated along its own rate between the last two estimates (at most
+    ``max_ticks``)."""
 
     def __init__(self, enabled: bool, max_ticks: int = PREDICT_MAX_TICKS) -> None:
         self.enabled = enabled
@@ -154,8 +154,8 @@ class ControllerCore:
         self.phases: dict[str, Phase] = {name: cls() for name, cls in PHASES.items()}
         # the force limit in contact: beyond it the probe is stuck or on the wrong side
         max_force = cfg.max_force or max(3.0 * self.f_des, self.f_des + 5.0)
-        # an estimate is one control period old at best (the estimator runs beside), in
-        # lockstep run.estimate_lag periods
+        # an estimate is one control period old at best (the estimator runs beside); in
+        # lockstep exactly run.estimate_lag periods
         self.estimate_periods = estimate_periods(scenario)
         self.estimate_lag = self.estimate_periods * self.dt_c - self.dt
         self.monitors = (
@@ -262,8 +262,8 @@ class ControllerCore:
     ) -> tuple[JointVelocityCommand, ControllerStatus]:
         """Command and status of ``state.tick`` from the newest estimate (``est``: that of
         the state ``run.estimate_lag`` periods before in lockstep, the newest in real time;
-        None before the first) and
-        the setpoint (from the trajectory when none is given; only the trace uses it)."""
+        None before the first) and the setpoint (from the trajectory when none is given;
+        only the trace uses it)."""
         s = self._sense(state, est, sp)
         self._monitor(s, est)
         self._reference(s)
