@@ -942,8 +942,9 @@ class RunConfig:
         "lockstep: the controller's command(k) takes the estimate of the state this many "
         "control periods before (1: the last one, which the estimator must then finish "
         "within the period the command waits for; 2: the estimator has a whole period "
-        "more, off the per-period chain, ~16 % faster distributed on a 2-vCPU VM, "
-        "docs/results.md); in real time the controller takes the newest estimate",
+        "more, off the per-period chain: ~14 % faster distributed on a 2-vCPU VM, the "
+        "median of ten pairs, docs/results.md); in real time the controller takes the "
+        "newest estimate",
         integer=True,
         lo=1,
         hi=4,
