@@ -943,7 +943,7 @@ class RunConfig:
         "control periods before (1: the last one, which the estimator must then finish "
         "within the period the command waits for; 2: the estimator has a whole period "
         "more, off the per-period chain: ~14 % faster distributed on a 2-vCPU VM, the "
-        "median of ten pairs, docs/results.md); in real time the controller takes the "
+        "median of nine pairs, docs/results.md); in real time the controller takes the "
         "newest estimate",
         integer=True,
         lo=1,
