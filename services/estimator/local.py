@@ -10,10 +10,12 @@ noise it has:
 - **the ball centre's height** above the nominal offset surface, ``z = e - c f_n + p``,
   from the joint angles and the tip's spring deflection (force / stiffness): along the
   motion this track gives the slope free of friction and of any bias in the force's
-  direction. The ball also sinks into the part: ``c`` [m/N] per newton (learnt in the
-  press, where the load ramps at rest) and a slow remainder ``p`` that wanders by
-  ``local_sink_walk`` (and is let go while the contact starts to slide, where it sinks
-  anew); the height's noise is the force noise's share, at least ``local_height_sigma``;
+  direction. The ball also sinks into the part: ``c`` [m/N] per newton and a slow
+  remainder ``p`` that wanders by ``local_sink_walk``; ``p`` is let go in the press and
+  while the contact starts to slide (where it sinks anew), so the press's sinking under the
+  rising load is ``p``'s and ``c`` stays near its prior (holding ``p`` in the press to learn
+  ``c`` there measured no different: docs/results.md); the height's noise is the force
+  noise's share, at least ``local_height_sigma``;
 - **the force's tilt** in the tangent plane, ``y = B^T f / (f . m) = -g - mu u`` (Coulomb
   friction opposes the slip ``u``, taken from the kinematics: the ball's travel and the
   probe's turn): across the slip it is the slope itself, along it the slope plus mu, so
@@ -62,7 +64,7 @@ GATE_CHI2 = 25.0  # a force tilt this unlikely (2 dof) is an impact or an edge: 
 KINEMATIC_SIGMA_M = 2e-6  # m: the joint angles' own share of the height's noise
 C_PRIOR = 1e-3  # m/N: the part's own give under load (beyond the tip's spring), a priori
 SLIP_TAU_S = 0.02  # s: memory of the slip direction (the friction force's direction)
-SETTLE_M = 0.002  # m: slid before the contact's sinking and friction have settled
+SETTLE_M = 0.002  # m: slip steps summed (noise too) before sinking and friction settle
 NX = 10  # the state: height, slope (2), curvature (2), mu, give, sink, sensor drift (2)
 
 
