@@ -579,6 +579,22 @@ def test_the_local_method_follows_a_reshaped_dome_beyond_its_cad() -> None:
     assert local["no_contact_ticks"] == 0 and local["coverage"] >= 0.98
 
 
+def test_the_local_methods_mu_holds_on_a_slow_trace() -> None:
+    """plate_real at 4 mm/s (half its path): the local filter's mu over the trace's second
+    half against the simulated part's 0.25. Along a gently curving path mu and the
+    sensor-drift state tilt the force nearly alike; with the measured slip's direction
+    (wandering at this speed, the friction not following) in the filter, mu fell to 0.214
+    (-14 %) while the drift state took the friction; with the planned direction, 0.252
+    (+0.8 %)."""
+    sc = load_scenario("plate_real", ["path.speed=0.004", "path.end=[0.0, 0.0]"])
+    r = run_inprocess(sc)
+    assert r.failure is None
+    c = samples_columns(r.samples)
+    trace = np.flatnonzero(c["phase"] == "trace")
+    mu = float(np.median(c["mu_hat"][trace[len(trace) // 2 :]]))
+    assert abs(mu / sc.world_workpiece.friction - 1.0) <= 0.05, mu
+
+
 def test_the_tangent_basis_is_carried_by_the_minimal_rotation() -> None:
     """The local method's tangent basis follows the nominal normal as it turns: still
     orthonormal and perpendicular to the new normal, and a direction perpendicular to both

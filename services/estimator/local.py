@@ -17,11 +17,17 @@ noise it has:
   ``c`` there measured no different: docs/results.md); the height's noise is the force
   noise's share, at least ``local_height_sigma``;
 - **the force's tilt** in the tangent plane, ``y = B^T f / (f . m) = -g - mu u`` (Coulomb
-  friction opposes the slip ``u``, taken from the kinematics: the ball's travel and the
-  probe's turn): across the slip it is the slope itself, along it the slope plus mu, so
-  the filter learns mu where the track pins the slope; its noise is the force noise over
-  the normal force. At rest it tells nothing (static friction may tilt it anywhere inside
-  its cone): only sliding samples count, once the contact has slid ``SETTLE_M``;
+  friction opposes the slip ``u``): across the slip it is the slope itself, along it the
+  slope plus mu, so the filter learns mu where the track pins the slope; its noise is the
+  force noise over the normal force. At rest it tells nothing (static friction may tilt it
+  anywhere inside its cone): only sliding samples count, once the contact has slid
+  ``SETTLE_M`` (the slip from the kinematics: the ball's travel and the probe's turn). The
+  direction ``u`` is the planned one, the step of the controller's desired contact point
+  from one status to the next, not the measured slip's: on a straight line mu and the
+  drift below tilt the force alike and only ``u``'s wander tells them apart, and at slow
+  speed the measured direction wanders by ~10 deg where the friction does not follow it,
+  so a regression on it drove mu to zero and the drift took the friction
+  (docs/results.md); the measured direction stands in until the plan has moved;
 - **the sensor's drift since its tare** ``b`` [N] (tangent basis): a random walk of
   ``local_force_drift`` per square-root second, zero at the tare, seen in the force's tilt
   as ``b / (f . m)``: over a long trace it grows past the force's noise, and the filter
@@ -51,7 +57,7 @@ import numpy as np
 from common.config import WorkpieceConfig
 from common.errors import ConfigError
 from common.geometry import cross3, norm3, perpendicular_basis
-from common.messages import Estimate
+from common.messages import ControllerStatus, Estimate
 from common.surfaces import Surface
 from common.tool import tip_deflection
 from services.estimator.methods import NominalPart, NormalMethod, Tick, register, split_slip
@@ -133,6 +139,8 @@ class LocalDeviation(NormalMethod):
         self._noise_along.restart()
         self._noise_across.restart()
         self._tick_filter = -1  # the servo tick of the filter's last step (the drift's clock)
+        self._x_des: tuple[int, np.ndarray] | None = None  # the last status's tick, x_des
+        self._planned: np.ndarray | None = None  # the plan's direction (world, unit)
 
     def away(self) -> None:
         """Off the part for a re-tare: the part's height, slope, curvature, mu and give are
@@ -239,6 +247,7 @@ class LocalDeviation(NormalMethod):
             self._slip = self._slip * self._slip_keep + B.T @ slip
             slid_step = float(norm3(slip))
         d = self._slip_direction()  # None at rest
+        self._plan_step(status)
         self._slid = 0.0 if d is None or phase != "trace" else self._slid + slid_step
         self._ball_prev = ball
         self._rot_prev = R_tip
@@ -286,7 +295,7 @@ class LocalDeviation(NormalMethod):
                 f_ref = status.f_des if status.f_des > cfg.f_min else f_m
                 H[0, 8] = H[1, 9] = 1.0 / f_ref
                 if d is not None and phase == "trace" and not settling:  # friction -mu u
-                    H[:, 5] = -d
+                    H[:, 5] = -self._friction_direction(d)
                     R = self._eye2 * (sigma_f / f_m) ** 2
                     valid = self._correct(H, y, R, gate=True)
                     if not valid:
@@ -302,6 +311,33 @@ class LocalDeviation(NormalMethod):
         n = m - self._g_out
         st.n_hat = n / norm3(n)
         return st.estimate(state, n_raw, f_s, f_n, valid)
+
+    def _plan_step(self, status: ControllerStatus) -> None:
+        """The planned motion's direction: the desired contact point's step since the
+        previous status (once per control period; a status the same tick as the last one
+        changes nothing, a lost one makes the step span two periods)."""
+        last = self._x_des
+        if last is not None and status.tick == last[0]:
+            return
+        x_des = status.x_des
+        if last is not None:
+            step = x_des - last[1]
+            size = float(norm3(step))
+            if size > 0.0:
+                self._planned = step / size
+        self._x_des = (status.tick, x_des.copy())
+
+    def _friction_direction(self, d: np.ndarray) -> np.ndarray:
+        """The slip direction the friction opposes (tangent basis, unit): the planned one
+        where the plan moves along the tangent plane, else the measured ``d``."""
+        u = self._planned
+        if u is None or self.B is None:
+            return d
+        uB = self.B.T @ u
+        size = math.hypot(float(uB[0]), float(uB[1]))
+        if size < 0.5:  # the plan's step mostly along the normal (a lift, a descent)
+            return d
+        return uB / size
 
     def _slip_direction(self) -> np.ndarray | None:
         """The contact point's slip direction in the tangent basis, from the kinematics
