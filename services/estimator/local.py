@@ -139,8 +139,9 @@ class LocalDeviation(NormalMethod):
         self._noise_along.restart()
         self._noise_across.restart()
         self._tick_filter = -1  # the servo tick of the filter's last step (the drift's clock)
-        self._x_des: tuple[int, np.ndarray] | None = None  # the last status's tick, x_des
-        self._planned: np.ndarray | None = None  # the plan's direction (world, unit)
+        self._plan_prev: tuple[int, np.ndarray] | None = None  # the last status's tick, x_des
+        self._plan_w: np.ndarray | None = None  # the plan's last direction (world, unit)
+        self._planned: np.ndarray | None = None  # the same in the tangent basis (unit)
 
     def away(self) -> None:
         """Off the part for a re-tare: the part's height, slope, curvature, mu and give are
@@ -295,7 +296,7 @@ class LocalDeviation(NormalMethod):
                 f_ref = status.f_des if status.f_des > cfg.f_min else f_m
                 H[0, 8] = H[1, 9] = 1.0 / f_ref
                 if d is not None and phase == "trace" and not settling:  # friction -mu u
-                    H[:, 5] = -self._friction_direction(d)
+                    H[:, 5] = -(d if self._planned is None else self._planned)
                     R = self._eye2 * (sigma_f / f_m) ** 2
                     valid = self._correct(H, y, R, gate=True)
                     if not valid:
@@ -313,31 +314,26 @@ class LocalDeviation(NormalMethod):
         return st.estimate(state, n_raw, f_s, f_n, valid)
 
     def _plan_step(self, status: ControllerStatus) -> None:
-        """The planned motion's direction: the desired contact point's step since the
-        previous status (once per control period; a status the same tick as the last one
-        changes nothing, a lost one makes the step span two periods)."""
-        last = self._x_des
+        """The slip direction the friction opposes, from the plan (tangent basis, unit): the
+        desired contact point's last nonzero step between two statuses, once per control
+        period (the basis changes only with the status too; a lost status makes the step
+        span two periods). None, so the measured direction stands in, until the plan has
+        moved, and where its step is mostly along the normal (a lift, a descent)."""
+        last = self._plan_prev
         if last is not None and status.tick == last[0]:
             return
-        x_des = status.x_des
         if last is not None:
-            step = x_des - last[1]
+            step = status.x_des - last[1]
             size = float(norm3(step))
             if size > 0.0:
-                self._planned = step / size
-        self._x_des = (status.tick, x_des.copy())
-
-    def _friction_direction(self, d: np.ndarray) -> np.ndarray:
-        """The slip direction the friction opposes (tangent basis, unit): the planned one
-        where the plan moves along the tangent plane, else the measured ``d``."""
-        u = self._planned
-        if u is None or self.B is None:
-            return d
-        uB = self.B.T @ u
-        size = math.hypot(float(uB[0]), float(uB[1]))
-        if size < 0.5:  # the plan's step mostly along the normal (a lift, a descent)
-            return d
-        return uB / size
+                self._plan_w = step / size
+        self._plan_prev = (status.tick, status.x_des)
+        self._planned = None
+        if self._plan_w is not None and self.B is not None:
+            uB = self.B.T @ self._plan_w
+            size = math.hypot(float(uB[0]), float(uB[1]))
+            if size >= 0.5:
+                self._planned = uB / size
 
     def _slip_direction(self) -> np.ndarray | None:
         """The contact point's slip direction in the tangent basis, from the kinematics
