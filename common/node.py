@@ -713,10 +713,12 @@ def pin_process(service: str) -> None:
 def serve(node: NodeBase) -> int:
     """Run a node until it ends or is stopped; save its record and close it."""
     node.install_signal_handlers()
-    tune_process(node.service, node.cfg.scenario.mode == "realtime")
-    node.stage = "running"
-    log.info("%s: running", node.service)
     try:
+        # inside the try: a stop that comes while the process is tuned (a collection can
+        # take a while) still closes the node, its viewer server and session with it
+        tune_process(node.service, node.cfg.scenario.mode == "realtime")
+        node.stage = "running"
+        log.info("%s: running", node.service)
         return node.run()  # type: ignore[attr-defined, no-any-return]
     except NodeStop:
         return node.exit_code

@@ -381,6 +381,48 @@ def test_a_stop_that_comes_as_the_loop_ends_does_not_cut_the_record_short(
     assert (tmp_path / "planner.msgpack").is_file()
 
 
+def test_a_stop_while_the_process_is_tuned_still_closes_the_node(
+    namespace: str, tmp_path: object, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A stop signal that comes before the loop starts, while serve() tunes the process
+    (its start-up collection took over a second on a loaded machine), still closes the
+    node: a dashboard stopped then kept its session and its viewer's stream open and hung
+    on exit instead of going."""
+    import os
+    import signal
+
+    import common.node as node_mod
+    from common.node import NodeBase, serve
+
+    class NeverRuns(NodeBase):
+        service = "planner"
+
+        def run(self) -> int:
+            raise AssertionError("the loop must not start after the stop")
+
+    closed: list[bool] = []
+
+    def tuned_when_stopped(service: str, realtime: bool = False) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(1.0)  # the handler runs here
+
+    monkeypatch.setattr(node_mod, "tune_process", tuned_when_stopped)
+    cfg = dataclasses.replace(node_config(namespace, "lockstep", 1.0), record_dir=str(tmp_path))
+    server, client = sessions()
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        node = NeverRuns(cfg, server)
+        node.track(lambda: closed.append(True))
+        code = serve(node)
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        server.close()
+        client.close()
+    assert code == node.exit_code
+    assert closed == [True]
+
+
 def test_a_stop_signal_while_the_node_holds_its_stop_event_does_not_deadlock(
     namespace: str,
 ) -> None:
