@@ -98,6 +98,73 @@ def test_sliding_friction_is_the_world_s_over_forces(mu: float, force: float) ->
     assert abs(ratio / mu - 1.0) <= 0.03, ratio
 
 
+@pytest.mark.parametrize("speed", [0.002, 0.015, 0.05])
+def test_sliding_friction_opposes_the_slip(speed: float) -> None:
+    """Coulomb's friction points against the slip, not only with mu's size: the probe held
+    on a plane and slid at 2-50 mm/s along x and at 60 deg to it (mu 0.4, 2 N), the
+    friction's mean direction within 0.1 deg of the slip's reverse (measured: within 0.02
+    deg), and the ball's own travel along the commanded line."""
+    for angle_deg in (0.0, 60.0):
+        pr = Presser(scenario_for("plane", friction=0.4))
+        point, normal = pr.surface_point(-0.02, 0.0)
+        target = pr.place(point, normal, preload=2.0 / pr.sc.probe.stiffness)
+        pr.hold(target, normal, 300)
+        a = math.radians(angle_deg)
+        d = np.array([math.cos(a), math.sin(a), 0.0])
+        off_deg, b0 = [], None
+        for i in range(1200):
+            pr.hold(target + speed * d * (i * pr.sim.dt), normal, 1, v_ff=speed * d)
+            t = pr.sim.truth()
+            assert t.in_contact
+            if i == 400:
+                b0 = t.ball_pos_w.copy()
+            if i > 400:
+                f_t = t.force_w - float(t.force_w @ normal) * normal
+                off_deg.append(
+                    math.degrees(math.atan2(float(np.cross(-d, f_t) @ normal), float(-d @ f_t)))
+                )
+        travel = pr.sim.truth().ball_pos_w - b0
+        assert abs(float(np.mean(off_deg))) < 0.1, (angle_deg, np.mean(off_deg))
+        assert angle_between_deg(travel - float(travel @ normal) * normal, d) < 0.1
+
+
+def test_sliding_friction_follows_a_jittering_slip() -> None:
+    """Coulomb's friction against the slip tick by tick while the arm's motion jitters, as a
+    force loop's response to sensor noise makes it (a 2 mm/s slide, 1 mm/s at 30 Hz along
+    the diagonal of the tangent plane, mu 0.4, 2 N): the friction of each step within 1.5
+    deg RMS of the slip after it, its mean within 0.35 deg of the mean of the slip's
+    directions (measured: 0.67 and 0.14 deg; with the contact's own friction damping at
+    every speed 2.62 and 0.69 deg, and in a closed-loop trace 12-15 and 1.7-3.4 deg)."""
+    pr = Presser(scenario_for("plane", friction=0.4))
+    point, normal = pr.surface_point(-0.02, 0.0)
+    target = pr.place(point, normal, preload=2.0 / pr.sc.probe.stiffness)
+    pr.hold(target, normal, 300)
+    d = np.array([1.0, 0.0, 0.0])
+    e = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+    w, amp, speed = 2.0 * math.pi * 30.0, 0.001, 0.002
+    forces, slips, last = [], [], None
+    for i in range(2000):
+        t = i * pr.sim.dt
+        v = speed * d + e * amp * math.cos(w * t)
+        pr.hold(target + speed * d * t + e * (amp / w) * math.sin(w * t), normal, 1, v_ff=v)
+        data = pr.sim.data
+        assert data.ncon == 1
+        adr = data.contact[0].efc_address
+        if last is not None and i > 500:
+            forces.append(last)  # a step's friction and the slip after it
+            slips.append(data.efc_vel[adr + 1 : adr + 3].copy())
+        last = data.efc_force[adr + 1 : adr + 3].copy()
+
+    def angle(x: np.ndarray) -> np.ndarray:
+        return np.degrees(np.arctan2(x[..., 1], x[..., 0]))
+
+    f, v = -np.array(forces), np.array(slips)
+    per_tick = (angle(f) - angle(v) + 180.0) % 360.0 - 180.0
+    coulomb = angle((v / np.linalg.norm(v, axis=1)[:, None]).mean(axis=0))
+    assert float(np.sqrt(np.mean(per_tick**2))) < 1.5
+    assert abs(float(angle(f.mean(axis=0)) - coulomb)) < 0.35
+
+
 def test_sliding_friction_ratio_is_steady() -> None:
     """Coulomb's friction tick by tick, not only on average (mu 0.5, 2 N, 15 mm/s)."""
     pr = Presser(scenario_for("plane", friction=0.5))

@@ -11,6 +11,7 @@ the probe axis with a spring and damper, like a real surface-finishing tool.
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import numpy as np
@@ -35,9 +36,36 @@ from common.surfaces.sine import MAX_FACET_LENGTH, Facet, sine_facets  # noqa: F
 # - a harder solimp (0.99) made the 10 g ball chatter at 100 Hz while sliding, and a time
 #   constant of 2 ms let it hop across the sine surface's facets (several contacts at once
 #   stiffen the contact). The series compliance is the probe tip's 2000 N/m either way.
+# - the friction's direction as Coulomb's, the slip's reverse, also while the arm's motion
+#   jitters: MuJoCo's saturated friction points against the reference acceleration of its
+#   rows (-b v, b the rows' reference damping) plus the solver's unconstrained acceleration,
+#   so where b v is small beside the latter, the direction follows the arm's jitter, not the
+#   slip. With the contact's own b (solref's, ~210 1/s), in a closed-loop trace at 2 mm/s
+#   (the slip jittering by 0.6 mm/s at 10-50 Hz: the force loop's response to the sensor's
+#   noise, through the arm) it lay 12-15 deg off the slip tick by tick and 1.7-3.4 deg off
+#   on average. So b is raised as the slip slows (friction_damping: b v >= FRICTION_SLIP_ACC,
+#   b <= FRICTION_DAMPING_MAX, never below the contact's own): at 2 mm/s 0.3-0.5 deg on
+#   average. A constant 1000 1/s did better at 2 mm/s (0.1 deg) but let the ball hop at
+#   100 mm/s with mu 0.5 (35 ticks off the plate) and moved the normal force by 15-22 % at
+#   1 N; 500 1/s constant still hopped (21 ticks). A solreffriction needs an explicit pair:
+#   the ball meets the part's geoms only through the pairs build_mjcf adds, and SimCore sets
+#   the pairs' damping every tick from the ball's speed (docs/design.md, simulation).
 IMPRATIO = 300.0
 SOLREF = (0.01, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
+FRICTION_SLIP_ACC = 2.0  # m/s^2: the friction rows' reference acceleration b v, at least
+FRICTION_DAMPING_MAX = 500.0  # 1/s
+CONTACT_DAMPING = 2.0 / (SOLIMP[1] * SOLREF[0])  # 1/s: solref's own (MuJoCo's b = 2 / (dmax tc))
+
+
+def friction_damping(slip_speed: float) -> float:
+    """The friction rows' reference damping [1/s] of a contact slipping at ``slip_speed``
+    [m/s]: FRICTION_SLIP_ACC / slip_speed within [CONTACT_DAMPING, FRICTION_DAMPING_MAX]."""
+    if slip_speed * FRICTION_DAMPING_MAX <= FRICTION_SLIP_ACC:
+        return FRICTION_DAMPING_MAX
+    return max(FRICTION_SLIP_ACC / slip_speed, CONTACT_DAMPING)
+
+
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda and FR3 datasheets
 
 
@@ -117,10 +145,26 @@ def tool_mjcf(model: Any, probe: ProbeConfig, flange_frame: str) -> list[str]:
         f'stiffness="{probe.stiffness}" damping="{probe.damping}" armature="0" '
         'frictionloss="0"/>',
         f'    <geom name="ball" type="sphere" size="{r}" mass="{probe.ball_mass}" '
-        'contype="2" conaffinity="1" condim="3" friction="0 0 0" rgba="0.8 0.2 0.2 1"/>',
+        'contype="0" conaffinity="0" condim="3" friction="0 0 0" rgba="0.8 0.2 0.2 1"/>',
         '    <site name="ball_center" pos="0 0 0" size="0.001"/>',
         "  </body>",
         "</body>",
+    ]
+
+
+def contact_pairs(cfg: WorkpieceConfig, part_mjcf: str) -> list[str]:
+    """The ball's contact pair with each of the part's geoms in ``part_mjcf`` (the geoms
+    carrying the part's contact attributes): Coulomb's friction ``cfg.friction``, the
+    contact's solref and solimp; the friction rows' reference damping (solreffriction) is
+    solref's until SimCore sets it from the slip."""
+    names = re.findall(r'<geom name="([^"]+)"[^>]*contype="1" conaffinity="2"', part_mjcf)
+    if not names:
+        raise ValueError("the part's MJCF names no contact geom")
+    mu = f"{cfg.friction:.17g}"
+    return [
+        f'<pair geom1="ball" geom2="{name}" condim="3" friction="{mu} {mu} 0 0 0" '
+        f'solref="{fmt(SOLREF)}" solimp="{fmt(SOLIMP)}" solreffriction="0 0"/>'
+        for name in names
     ]
 
 
@@ -136,6 +180,7 @@ def build_mjcf(
     wp = "\n      ".join(shape.mjcf_geoms(_contact_attrs(workpiece)))
     extra = "\n    ".join(shape.mjcf_world_bodies(_contact_attrs(workpiece)))
     assets = "\n    ".join(shape.mjcf_assets())
+    pairs = "\n    ".join(contact_pairs(workpiece, wp + extra))
     actuators = "\n    ".join(
         f'<general name="servo{i}" joint="{name}" biastype="affine" gainprm="{robot.servo_kp}" '
         f'biasprm="0 {-robot.servo_kp} {-robot.servo_kd}" forcerange="{-tl} {tl}" '
@@ -159,6 +204,9 @@ def build_mjcf(
     {extra}
 {arm}
   </worldbody>
+  <contact>
+    {pairs}
+  </contact>
   <actuator>
     {actuators}
   </actuator>
