@@ -666,13 +666,14 @@ class ControllerConfig:
         0.02, "m", "the retract's length along the normal", lo=0.0, hi=0.2
     )
     retare_interval: float = setting(
-        20.0,
+        10.0,
         "s",
         "of trace between re-tares: the probe lifts off by approach_offset along the "
         "normal, the sensor is tared in the air again and the trace resumes where it left "
         "(the trace's clock held meanwhile); the planner puts each lift at the path's "
         "sharpest turn near the due time (a raster's line change). A sensor drifting "
-        "0.01 N/sqrt(s) drifts 0.03 N RMS over 20 s; 0 (or tare = false): never",
+        "0.01 N/sqrt(s) drifts 0.022 N RMS over 10 s (0.032 N over 20 s); 0 (or tare = "
+        "false): never",
         zero_ok=True,
         lo=1.0,
         hi=86400.0,
