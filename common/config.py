@@ -817,7 +817,7 @@ class EstimatorConfig:
         hi=0.1,
     )
     local_output_tau: float = setting(
-        1.6,
+        0.8,
         "s",
         "local: low-pass of the slope passed on to the controller (its own noise would stir "
         "the motion it measures; chosen on the generator's development seeds 0-39, within "
