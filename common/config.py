@@ -821,7 +821,8 @@ class EstimatorConfig:
         "s",
         "local: low-pass of the slope passed on to the controller (its own noise would stir "
         "the motion it measures; chosen on the generator's development seeds 0-39, within "
-        "every target: none 8 of 40, 0.1 s 22, 0.2 s 22, 0.4 s 24, 0.8 s 24, 1.6 s 29)",
+        "every target: 0.2 s 32 of 40, 0.3 s 32, 0.5 s 32, 0.8 s 33, 1.6 s 32; the shorter, "
+        "the smaller the normal's lag and the larger the force's noise)",
         lo=0.0,
         hi=10.0,
     )
