@@ -244,6 +244,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     executor = RayCluster(args.ray, args.workers) if args.ray else LocalPool(args.workers)
     _out(f"sweep of {base.name}: {len(points)} points -> {out}")
     bar = Progress(len(points))
+    # Ctrl-C (SIGINT) ends the sweep keeping what finished, also where it was started with
+    # SIGINT ignored (a background job of a shell without job control, as `run` does too)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     # sweep() checks every point before anything runs (a bad key: exit 2, named)
     res = sweep(args.scenario, points, out, executor, base=args.set, rank=args.rank,
                 progress=bar.update)  # fmt: skip

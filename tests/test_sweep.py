@@ -77,14 +77,20 @@ def test_failed_points_are_rows_and_do_not_stop_the_sweep(tmp_path: Path) -> Non
 
 
 @pytest.mark.integration
-def test_ctrl_c_keeps_what_finished(tmp_path: Path) -> None:
+@pytest.mark.parametrize("inherited", ["default", "ignored"])
+def test_ctrl_c_keeps_what_finished(tmp_path: Path, inherited: str) -> None:
+    """SIGINT ends the sweep keeping what finished, also when the sweep starts with SIGINT
+    ignored (a background job of a shell without job control: Python then leaves it
+    ignored, and the sweep had run every point to the end and exited 0)."""
     out = tmp_path / "s"
     env = dict(os.environ, RERUN_ANALYTICS="0")
     forces = ",".join(f"{1.0 + 0.25 * i:g}" for i in range(16))  # 16 points: minutes of work
+    sigint = signal.SIG_IGN if inherited == "ignored" else signal.SIG_DFL
     proc = subprocess.Popen(
         [sys.executable, "-m", "forcetrace", "sweep", "plate_line", *SHORT, "--workers", "1",
          "--grid", f"task.force={forces}", "--out", str(out)],
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, sigint),
     )  # fmt: skip
     assert proc.stderr is not None
     seen = [proc.stderr.readline()]  # up to the first "[1/16] ..." line: one point finished
