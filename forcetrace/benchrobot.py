@@ -18,7 +18,10 @@ that change with the pose, and 0.1 N of noise (docs/realism.md). The driver's fo
 and ``sensor.source = "robot"`` read it.
 
 The hand's bodies stay in franky-sim's FR3 (its server drives the finger joints) but touch
-nothing and are hidden; the contact model is robot_sim's (elliptic cones, impratio, solref).
+nothing and are hidden; the contact model is robot_sim's (elliptic cones, impratio, solref,
+the ball's explicit pairs with the part), but for the friction damping robot_sim sets from
+the ball's speed each tick: franky-sim steps its own loop, so here it stays solref's (at slow
+slides the friction's direction follows the arm's jitter: docs/design.md).
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ from common.surfaces import Surface, make_shape
 from common.surfaces.base import fmt
 from services.robot_sim.core import contact_truth, probe_contacts
 from services.robot_sim.devices import FTSensorModel
-from services.robot_sim.model import IMPRATIO, SOLIMP, SOLREF, tool_mjcf
+from services.robot_sim.model import IMPRATIO, SOLIMP, SOLREF, contact_pairs, tool_mjcf
 
 log = logging.getLogger(__name__)
 
@@ -145,14 +148,23 @@ class Bench:
             pos=fmt(world.position),
             quat=fmt(matrix_to_quat_wxyz(rpy_to_matrix(world.rpy))),
         )
-        for g in shape.mjcf_geoms(attrs):
+        part_geoms = shape.mjcf_geoms(attrs)
+        part_bodies = shape.mjcf_world_bodies(attrs)
+        for g in part_geoms:
             el = _fragment(g)
             _soft_contact(el)
             wp.append(el)
-        for b in shape.mjcf_world_bodies(attrs):
+        for b in part_bodies:
             el = _fragment(b)
             _soft_contact(el)
             self.sim.worldbody.append(el)
+        # the ball meets the part through explicit pairs, as in robot_sim (its own geom
+        # collides with nothing by itself); their friction damping stays solref's here
+        contact = scene.find("contact")
+        if contact is None:
+            contact = ET.SubElement(scene, "contact")
+        for pair in contact_pairs(world, "\n".join([*part_geoms, *part_bodies])):
+            contact.append(_fragment(pair))
         asset = scene.find("asset")
         for a in shape.mjcf_assets():
             asset.append(_fragment(a))  # type: ignore[union-attr]
