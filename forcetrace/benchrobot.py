@@ -46,12 +46,11 @@ from common.surfaces.base import fmt
 from services.robot_sim.core import contact_truth, probe_contacts
 from services.robot_sim.devices import FTSensorModel
 from services.robot_sim.model import (
-    CONTACT_DAMPING,
     IMPRATIO,
     SOLIMP,
     SOLREF,
+    PairFrictionDamping,
     contact_pairs,
-    friction_damping,
     tool_mjcf,
 )
 
@@ -242,28 +241,18 @@ class Bench:
         self.slide = m.jnt_qposadr[m.joint("tip_slide").id]
         self.f_adr = m.sensor_adr[m.sensor("ft_force").id]
         self.t_adr = m.sensor_adr[m.sensor("ft_torque").id]
-        self._ball_prev = self.d.site_xpos[self.ball_site].copy()
-        self._pair_b = CONTACT_DAMPING
+        self._friction = PairFrictionDamping(
+            m.pair_solreffriction, self.d.site_xpos[self.ball_site], float(m.opt.timestep)
+        )
         joints = [m.joint(f"robot0_fr3_joint{i}").id for i in range(1, 8)]
         self._dof = np.array([m.jnt_dofadr[j] for j in joints])
         self._qadr = np.array([m.jnt_qposadr[j] for j in joints])
-
-    def _set_friction_damping(self) -> None:
-        """The contact pairs' friction damping for the next step from the ball's speed over
-        the last, as robot_sim sets it (services.robot_sim.model.friction_damping)."""
-        p = self.d.site_xpos[self.ball_site]
-        speed = float(np.linalg.norm(p - self._ball_prev)) / float(self.m.opt.timestep)
-        self._ball_prev = p.copy()
-        b = friction_damping(speed) if self.d.ncon else CONTACT_DAMPING
-        if b != self._pair_b:
-            self._pair_b = b
-            self.m.pair_solreffriction[:, 1] = 0.0 if b == CONTACT_DAMPING else -b
 
     def _after_step(self, _sim: Any) -> None:
         # the robot's time as the driver sees it: the id of the state sent after this step
         # (franky-sim counts from the client's connection; a private field, read only)
         self.steps = int(getattr(self._server, "_FrankaServer__message_id", self.steps + 1))
-        self._set_friction_damping()
+        self._friction.update(bool(self.d.ncon))  # for the next step, as robot_sim's
         sd = self.d.sensordata
         true_s = -np.concatenate([sd[self.f_adr : self.f_adr + 3], sd[self.t_adr : self.t_adr + 3]])
         self.ft_model.advance()

@@ -9,7 +9,6 @@ gravity compensation, as the Panda's own controller does for a configured tool).
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 
 import mujoco
@@ -30,7 +29,7 @@ from services.robot_sim.devices import (
     FTSensorModel,
     MotionGenerator,
 )
-from services.robot_sim.model import CONTACT_DAMPING, build_mjcf, friction_damping
+from services.robot_sim.model import PairFrictionDamping, build_mjcf
 
 log = logging.getLogger(__name__)
 
@@ -65,9 +64,6 @@ class SimCore:
         self._probe_body = m.body("probe").id
         self._ball_geom = m.geom("ball").id
         self._wp_body = m.body("workpiece").id
-        # the ball's contact pairs with the part's geoms: their friction damping [1/s]
-        self._pair_sref = m.pair_solreffriction  # a view: written as the ball's speed changes
-        self._pair_b = CONTACT_DAMPING
         # kinds whose contact is a proxy the simulator places each tick (common/surfaces)
         self._shape = self.world_surface.shape
         self._proxy_mocap = -1
@@ -113,8 +109,10 @@ class SimCore:
         self._qfrc_arm = d.qfrc_applied[:7]
         self._R_ws = d.site_xmat[self._ft_site].reshape(3, 3)
         self._tip_pos = d.site_xpos[self._tip_site]
-        self._ball_pos = d.site_xpos[self._ball_site]  # (of the state before each step)
-        self._ball_prev = self._ball_pos.copy()
+        # the ball's contact pairs' friction damping from its speed (the state before each step)
+        self._friction = PairFrictionDamping(
+            m.pair_solreffriction, d.site_xpos[self._ball_site], self.dt
+        )
         self._R_wtip = d.site_xmat[self._tip_site].reshape(3, 3)
         sd = d.sensordata
         fa, ta = int(self._ft_force_adr), int(self._ft_torque_adr)
@@ -224,7 +222,7 @@ class SimCore:
         mujoco.mj_jacSubtreeCom(self.model, d, self._jacp, self._probe_body)
         self._qfrc_arm[:] = self._jacp_arm_T @ self._tool_lift_w
         self._place_proxy()
-        self._set_friction_damping()
+        self._friction.update(bool(d.ncon))
         mujoco.mj_step(self.model, d)
         self.tick += 1
         self.sensor.advance()
@@ -364,21 +362,6 @@ class SimCore:
             robot_errors=self.fault,
         )
 
-    def _set_friction_damping(self) -> None:
-        """The contact pairs' friction damping for this tick from the ball's speed over the
-        last (the slip's: the part stands still; model.friction_damping), the contact's own
-        while the ball touches nothing."""
-        p, q = self._ball_pos, self._ball_prev
-        dx, dy, dz = float(p[0] - q[0]), float(p[1] - q[1]), float(p[2] - q[2])
-        q[:] = p
-        if not self.data.ncon:
-            b = CONTACT_DAMPING
-        else:
-            b = friction_damping(math.sqrt(dx * dx + dy * dy + dz * dz) / self.dt)
-        if b != self._pair_b:
-            self._pair_b = b
-            self._pair_sref[:, 1] = 0.0 if b == CONTACT_DAMPING else -b
-
     def _ball_touches(self) -> bool:
         d = self.data
         if not d.ncon:
@@ -426,7 +409,7 @@ class SimCore:
         self.data.qvel[:] = 0.0
         self.q_ref = np.asarray(q, dtype=float).copy()
         mujoco.mj_forward(self.model, self.data)
-        self._ball_prev[:] = self._ball_pos  # at rest here
+        self._friction.restart()  # at rest here
         self.motion.reset()  # at rest, and the next state's samples are of this pose
         self._samples.clear()
         self._touching.clear()

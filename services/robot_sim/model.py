@@ -11,6 +11,7 @@ the probe axis with a spring and damper, like a real surface-finishing tool.
 
 from __future__ import annotations
 
+import math
 import re
 from typing import Any
 
@@ -64,6 +65,37 @@ def friction_damping(slip_speed: float) -> float:
     if slip_speed * FRICTION_DAMPING_MAX <= FRICTION_SLIP_ACC:
         return FRICTION_DAMPING_MAX
     return max(FRICTION_SLIP_ACC / slip_speed, CONTACT_DAMPING)
+
+
+class PairFrictionDamping:
+    """Sets the ball's contact pairs' friction damping (``pair_solreffriction``, a view of
+    the compiled model's) each tick from the ball centre's speed over the last tick
+    (``ball_pos``, a view of its site's position; the part stands still, so it is the
+    slip's): friction_damping while the ball touches, the contact's own otherwise. Written
+    only when it changes; 0 stands for solref's own."""
+
+    def __init__(self, pair_solreffriction: np.ndarray, ball_pos: np.ndarray, dt: float) -> None:
+        self._sref = pair_solreffriction
+        self._pos = ball_pos
+        self._prev = ball_pos.copy()
+        self._dt = dt
+        self.b = CONTACT_DAMPING  # 1/s, as the pairs are built (solreffriction "0 0")
+
+    def restart(self) -> None:
+        """The ball at rest where it is now (after a teleport)."""
+        self._prev[:] = self._pos
+
+    def update(self, touching: bool) -> None:
+        p, q = self._pos, self._prev
+        dx, dy, dz = float(p[0] - q[0]), float(p[1] - q[1]), float(p[2] - q[2])
+        q[:] = p
+        if not touching:
+            b = CONTACT_DAMPING
+        else:
+            b = friction_damping(math.sqrt(dx * dx + dy * dy + dz * dz) / self._dt)
+        if b != self.b:
+            self.b = b
+            self._sref[:, 1] = 0.0 if b == CONTACT_DAMPING else -b
 
 
 TORQUE_LIMITS = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # N m, Panda and FR3 datasheets
