@@ -602,6 +602,30 @@ class ControllerConfig:
         "meanwhile, so the first contact does not overshoot (0: a step)",
         non_negative=True,
     )
+    survey_radius: float = setting(
+        0.0,
+        "m",
+        "after the first press, before the trace: the probe slides once round a circle of "
+        "this radius through the path's first point under the force loop, holding its "
+        "orientation, so the estimator sees the friction from every direction and measures "
+        "the part's slope and mu there before the trace starts from rest (the static press "
+        "tells nothing of either); 0: straight into the trace. It pays where the CAD is "
+        "degrees off at the start or the friction far from the CAD's, and costs where the "
+        "CAD is within the sensor's reach (docs/results.md): 0.0015 m is a starting point",
+        zero_ok=True,
+        lo=2e-4,
+        hi=0.02,
+    )
+    survey_speed: float = setting(
+        0.01,
+        "m/s",
+        "the survey's peak speed round its circle (a minimum-jerk turn: the circle takes "
+        "1.875 x its circumference / this, 1.8 s for 1.5 mm at 10 mm/s; at 20 mm/s the "
+        "friction's direction lags the slip's turn by degrees and the measured slope by "
+        "0.2-0.4 deg more)",
+        lo=0.001,
+        hi=0.1,
+    )
     settle_tau: float = setting(
         0.05, "s", "low-pass on the normal force for the settle test", lo=0.0, hi=1.0
     )
@@ -771,7 +795,12 @@ class EstimatorConfig:
         0.05, "rad", "local: the prior on the part's slope deviation from its CAD", lo=1e-4, hi=1.0
     )
     local_curvature_sigma: float = setting(
-        1.0, "1/m", "local: the prior on the part's curvature deviation", lo=0.0, hi=1e4
+        10.0,
+        "1/m",
+        "local: the prior on the part's curvature deviation, each entry of the symmetric "
+        "2x2 (a 1 mm bump of 15 mm radius curves ~9 1/m, a 2 mm warp over 100 mm ~8 1/m)",
+        lo=0.0,
+        hi=1e4,
     )
     local_tilt_walk: float = setting(
         0.05,
@@ -781,9 +810,12 @@ class EstimatorConfig:
         hi=100.0,
     )
     local_curvature_walk: float = setting(
-        1.0,
+        10.0,
         "1/(m sqrt(m))",
-        "local: how fast the curvature deviation may wander along the path",
+        "local: how fast the curvature deviation may wander along the path (the "
+        "generator's development seeds 0-39: 1, 10, 30, 100 -> 33, 33, 33, 34 of 40 within "
+        "every target; dome_raster's ideal sensor 0.16, 0.16, 0.22, 0.54 deg: a loose walk "
+        "follows what the filter does not model, at the raster's turns)",
         lo=0.0,
         hi=1e6,
     )

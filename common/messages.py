@@ -26,8 +26,11 @@ from common.errors import MessageError
 SCHEMA_VERSION = 2
 # "failed": terminal, like "done", after a phase could not complete (the reason goes with it)
 PHASES = (
-    "approach", "tare", "seek", "press", "trace", "lift", "retract", "done", "failed",
+    "approach", "tare", "seek", "press", "survey", "trace", "lift", "retract", "done",
+    "failed",
 )  # fmt: skip
+# in contact and sliding under the force loop: the survey's circle at the path's start, the trace
+SLIDING_PHASES = ("survey", "trace")
 TERMINAL_PHASES = ("done", "failed")
 
 M = TypeVar("M", bound="Message")

@@ -501,8 +501,11 @@ def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes
     assert len(presses) == 4
     peaks = [float(np.max(f_err[p])) for p in presses]
     assert max(peaks[1:]) < 1.5 * peaks[0] + 0.05, peaks
+    from services.estimator.local import I_B
+
     # the local filter kept the part's height, slope, curvature, mu and give over each lift
     # and zeroed the sensor's drift at the re-tare
     assert len(kept) == 3
     for before, during in kept:
-        assert np.array_equal(before[:8], during[:8]) and not during[8:].any()
+        assert np.array_equal(before[: I_B.start], during[: I_B.start])
+        assert not during[I_B].any()

@@ -291,3 +291,33 @@ def test_on_the_simulated_arm_the_torque_keeps_the_normal_where_the_force_channe
             assert core.lateral is not None and 0.6 < core.lateral.weight < 0.95  # 0.86
     assert errors[False] > 1.4  # measured 2.1 deg: the check sees the drift
     assert errors[True] < 0.75  # measured 0.25 deg
+
+
+def test_the_local_filter_carries_a_quadratic_deviation_along_any_turning_path() -> None:
+    """The local filter's surface deviation is e + g.p + p^T K p / 2 in the tangent plane (K
+    symmetric): moved on by tangent steps that turn (a circle, a polyline's corner), its
+    predicted height and slope are the quadratic's own at the point reached, whatever the
+    order of the steps (a curvature state along the path, k = dg/ds, was right only while
+    the path went straight)."""
+    from common.config import load_scenario
+    from services.estimator.local import I_K, NX
+
+    core = EstimatorCore.from_scenario(load_scenario("plate_real"))
+    f = core.method
+    e0, g, K = 1e-4, np.array([0.01, -0.02]), np.array([[3.0, -1.5], [-1.5, 0.5]])
+    rng = np.random.default_rng(0)
+    for order in range(3):
+        f.x = np.zeros(NX)
+        f.x[0], f.x[1:3], f.x[I_K] = e0, g, [K[0, 0], K[0, 1], K[1, 1]]
+        f.P = np.zeros((NX, NX))
+        steps = rng.normal(size=(24, 2)) * 5e-4  # m: a wandering path
+        if order == 1:
+            steps = steps[::-1]
+        p = np.zeros(2)
+        for d in steps:
+            f._delta = d.copy()
+            f._predict()
+            p += d
+            assert f.x[0] == pytest.approx(e0 + g @ p + 0.5 * p @ K @ p, abs=1e-15)
+            assert np.allclose(f.x[1:3], g + K @ p, atol=1e-15)
+        assert np.array_equal(f.x[I_K], [K[0, 0], K[0, 1], K[1, 1]])

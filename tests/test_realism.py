@@ -579,6 +579,40 @@ def test_the_local_method_follows_a_reshaped_dome_beyond_its_cad() -> None:
     assert local["no_contact_ticks"] == 0 and local["coverage"] >= 0.98
 
 
+def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
+    """Generator seed 28: a plane CAD over a warped sheet, its normal 3 deg off the CAD's
+    where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s) normal 0.74 deg,
+    lateral 0.062 mm, force 0.043 N; without it 1.50 deg, 0.134 mm, 0.037 N (the first
+    0.3 s of trace carry 2.7 deg: the filter starts from the CAD and the static press tells
+    nothing). The circle runs once, between the first press and the trace, within its
+    radius of the touch point's circle."""
+    sc = random_scenario(28)
+    on = dataclasses.replace(
+        sc, controller=dataclasses.replace(sc.controller, survey_radius=0.0015)
+    )
+    r = run_inprocess(on)
+    assert r.failure is None
+    c = samples_columns(r.samples)
+    phases = [p for i, p in enumerate(c["phase"]) if i == 0 or p != c["phase"][i - 1]]
+    assert phases.count("survey") == 1
+    assert phases[phases.index("survey") - 1] == "press"
+    assert phases[phases.index("survey") + 1] == "trace"
+    circle = np.flatnonzero(c["phase"] == "survey")
+    x_des = np.stack([c["x_des"], c["y_des"], c["z_des"]], axis=1)[circle]
+    reach = np.linalg.norm(x_des - x_des[0], axis=1).max()
+    assert 2.9e-3 <= reach <= 3.0e-3 + 1e-9  # the circle's diameter
+    with_survey = compute_metrics(c, r.path, on.run.dt, r.wall_s)
+    r0 = run_inprocess(sc)
+    assert r0.failure is None
+    c0 = samples_columns(r0.samples)
+    assert "survey" not in set(c0["phase"])  # off unless asked for
+    without = compute_metrics(c0, r0.path, sc.run.dt, r0.wall_s)
+    assert with_survey["normal_error_rms_deg"] <= 1.0
+    assert with_survey["normal_error_rms_deg"] <= 0.7 * without["normal_error_rms_deg"]
+    assert with_survey["lateral_error_rms_mm"] <= 0.1
+    assert with_survey["force_error_rms_n"] <= 0.08
+
+
 def test_the_local_methods_mu_holds_on_a_slow_trace() -> None:
     """plate_real at 4 mm/s (half its path): the local filter's mu over the trace's second
     half against the simulated part's 0.25. Along a gently curving path mu and the

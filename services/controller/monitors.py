@@ -16,7 +16,7 @@ from services.controller.state import TickData
 COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
 COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
 COLLISION_TAU = 0.03  # s, low-pass of the reading for the collision test
-IN_CONTACT = ("seek", "press", "trace", "lift", "retract")
+IN_CONTACT = ("seek", "press", "survey", "trace", "lift", "retract")
 
 
 class Fault(NamedTuple):
@@ -88,7 +88,7 @@ class EstimateAgeMonitor:
         self.dt = dt
 
     def check(self, phase: str, s: TickData, est: Estimate | None) -> Fault | None:
-        if phase not in ("seek", "press", "trace"):
+        if phase not in ("seek", "press", "survey", "trace"):
             return None
         tick = s.tick
         age = (tick - (est.tick if est is not None else -1)) * self.dt

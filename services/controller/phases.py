@@ -15,6 +15,9 @@ point's velocity for the solver) and moves the controller on by ``ctl.enter(name
   threshold, within ``seek_distance`` beyond the nominal surface.
 - ``press``: hold the point until the low-passed normal force stays within the tolerance for
   ``settle_time``.
+- ``survey`` (the first touch only; ``controller.survey_radius``): once round a small circle
+  through the path's first point under the force loop, so the estimator measures the part's
+  slope and mu there before the trace starts.
 - ``trace``: hybrid force-motion along the path (:mod:`.law`), until the planner says done;
   at each of the path's planned re-tare points (``controller.retare_interval``) it goes to
 - ``lift``: up along the normal by ``approach_offset``, the trace's clock held; then tare,
@@ -31,7 +34,7 @@ import numpy as np
 from common.approach import JointMove, min_jerk, plan_approach
 from common.config import ControllerConfig
 from common.errors import KinematicsError
-from common.geometry import angle_between_deg, capped, norm3
+from common.geometry import angle_between_deg, capped, norm3, perpendicular_basis
 from common.kinematics import ArmKinematics
 from common.messages import Setpoint
 from common.surfaces import Surface
@@ -329,10 +332,12 @@ class Press(ContactPhase):
         if abs(ctl.f_des - f_settle) > tol:
             self.settled_since = tick
         elif (tick - self.settled_since) * ctl.dt >= cfg.settle_time:
-            ctl.enter("trace", tick)
-            if ctl.st.trace_tick < 0:
-                ctl.st.trace_tick = tick
+            if ctl.st.trace_tick < 0 and cfg.survey_radius > 0.0:
+                ctl.enter("survey", tick)  # the first touch: measure the part there first
+            elif ctl.st.trace_tick < 0:
+                start_trace(ctl, tick)
             else:  # back from a re-tare: the trace's clock resumes where the lift left it
+                ctl.enter("trace", tick)
                 ctl.reference.resume(tick, ctl.st.trace_tick, tick - ctl.st.lift_tick)
         if ctl.phase == "press" and ctl.elapsed(tick) > cfg.press_time_max:
             ctl.fail(
@@ -340,6 +345,64 @@ class Press(ContactPhase):
                 f"{cfg.press_time_max:.1f} s (low-passed {f_settle:.3f} N, wanted "
                 f"{ctl.f_des:.3f} +- {tol:.3f} N)", s.x_ee, s.n,
             )  # fmt: skip
+
+
+def start_trace(ctl: Host, tick: int) -> None:
+    """The trace begins at ``tick``: its clock starts there."""
+    ctl.enter("trace", tick)
+    ctl.st.trace_tick = tick
+
+
+@register
+class Survey(ContactPhase):
+    """Once round a circle of ``controller.survey_radius`` through the touch point, in the
+    tangent plane of the touch normal, under the force loop as in the trace but holding the
+    probe's orientation and force direction (the touch normal), then the trace from the
+    same point. Sliding every way, the friction
+    turns with the slip while the slope stays: the estimator tells the two apart before the
+    trace starts, where from rest it could not (static friction may tilt the force anywhere
+    inside its cone) and a straight start confounds them along the motion. The angle
+    follows a minimum-jerk curve, 0 to 2 pi, so the slide starts and ends at rest."""
+
+    name = "survey"
+
+    def __init__(self) -> None:
+        self._entered = -1
+        self._centre = np.zeros(3)
+        self._b1 = np.array([1.0, 0.0, 0.0])
+        self._b2 = np.array([0.0, 1.0, 0.0])
+
+    def duration(self, ctl: Host) -> float:
+        """The circle's time [s]: its circumference at a mean speed of survey_speed /
+        1.875 (a minimum-jerk curve's peak over its mean)."""
+        cfg = ctl.cfg
+        return 1.875 * 2.0 * np.pi * cfg.survey_radius / cfg.survey_speed
+
+    def run(self, ctl: Host, s: TickData) -> Motion:
+        st, cfg = ctl.st, ctl.cfg
+        if self._entered != st.phase_tick:  # a new survey: the circle from the touch point
+            self._entered = st.phase_tick
+            B = perpendicular_basis(st.touch_normal)
+            self._b1, self._b2 = B[:, 0].copy(), B[:, 1].copy()
+            self._centre = st.touch_point + cfg.survey_radius * self._b1
+        T = self.duration(ctl)
+        u = min(ctl.elapsed(s.tick) / T, 1.0)
+        phi, rate = min_jerk(u)
+        phi, dphi = 2.0 * np.pi * phi, 2.0 * np.pi * rate / T  # rad, rad/s
+        c, sn = float(np.cos(phi)), float(np.sin(phi))
+        rho = cfg.survey_radius
+        s.x_des = self._centre - rho * (c * self._b1 + sn * self._b2)
+        s.v_path = rho * dphi * (sn * self._b1 - c * self._b2)
+        return super().run(ctl, s)
+
+    def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
+        """The touch normal: the probe keeps its orientation and force direction while the
+        estimator measures (the estimate it would follow is what the circle is for)."""
+        return ctl.st.touch_normal
+
+    def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
+        if ctl.elapsed(s.tick) >= self.duration(ctl):
+            start_trace(ctl, s.tick)
 
 
 @register

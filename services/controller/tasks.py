@@ -149,7 +149,7 @@ class Solver:
         n_align: np.ndarray, q_posture: np.ndarray, omega_ff: np.ndarray, phase: str,
     ) -> np.ndarray:  # fmt: skip
         """Joint velocities [rad/s] for the task point's ``v_total`` [m/s] in ``phase``."""
-        in_contact = phase in ("press", "trace")
+        in_contact = phase in ("press", "survey", "trace")
         dq_task, Jp, Jt = self.contact.solve(J, n, v_total, in_contact)
         posture = self.posture.velocity(q, q_posture, J.J6)
         dq = self.alignment.combine(

@@ -43,7 +43,7 @@ import numpy as np
 
 from common.config import EstimatorConfig, ProbeConfig, Scenario, WorkpieceConfig
 from common.geometry import norm3
-from common.messages import ControllerStatus, Estimate, RobotState
+from common.messages import SLIDING_PHASES, ControllerStatus, Estimate, RobotState
 from common.tool import ComAcceleration, ToolModel
 from services.estimator import local as _local  # noqa: F401 (registers "local")
 from services.estimator.methods import NormalMethod, Tick, make_method
@@ -98,7 +98,8 @@ class EstimatorCore:
                 "v_des": status.v_des,
                 "measured": status.v_measured,
             }[cfg.velocity]
-            phase = status.phase
+            # the survey's circle is measured as the trace is: in contact, sliding
+            phase = "trace" if status.phase in SLIDING_PHASES else status.phase
         else:
             v_hat, phase = np.zeros(3), "approach"
         speed = float(norm3(v_hat))

@@ -2,9 +2,11 @@
 
 The real surface near the contact is the nominal one (``[workpiece]``) raised by a height
 ``e`` along the nominal normal ``m``; its slope ``g`` (a vector in the tangent plane) tilts
-the real normal to ``n = (m - g) / ||m - g||`` and its change along the path ``k = dg/ds``
-follows the real part's other curvature. A Kalman filter over the travelled arc length
-``s`` estimates ``x = [e, g (2), k (2), mu, c, p, b (2)]`` from what contact tells, each with the
+the real normal to ``n = (m - g) / ||m - g||``, and its curvature's deviation ``K`` (a
+symmetric 2x2) turns the slope as the contact moves: a tangent step ``d`` takes
+``e -> e + g.d + d^T K d / 2`` and ``g -> g + K d``, the local quadratic surface, right for
+a path that turns as for a straight one. A Kalman filter over the travelled arc length
+estimates ``x = [e, g (2), K (3), mu, c, p, b (2)]`` from what contact tells, each with the
 noise it has:
 
 - **the ball centre's height** above the nominal offset surface, ``z = e - c f_n + p``,
@@ -39,6 +41,11 @@ noise it has:
   with the CAD the estimate stays on it; where they do not, the filter follows them with
   the lag their noise allows.
 
+In the survey (``controller.survey_radius``: a small circle through the path's first point
+before the trace) the force's tilt is read against the slip's own direction of each sample,
+not the plan's nor the slip's 20 ms memory: round the circle the slip turns ~10 rad/s, and
+both lag it by degrees.
+
 The force noise is measured, not assumed: the spread of successive new sensor samples
 (``force_noise`` until the first ones), along the nominal normal (the height's share) and
 in the tangent plane (the tilt's) apart, since the force across the probe is also read from
@@ -71,7 +78,13 @@ KINEMATIC_SIGMA_M = 2e-6  # m: the joint angles' own share of the height's noise
 C_PRIOR = 1e-3  # m/N: the part's own give under load (beyond the tip's spring), a priori
 SLIP_TAU_S = 0.02  # s: memory of the slip direction (the friction force's direction)
 SETTLE_M = 0.002  # m: slip steps summed (noise too) before sinking and friction settle
-NX = 10  # the state: height, slope (2), curvature (2), mu, give, sink, sensor drift (2)
+SURVEY_OUTPUT_TAU = 0.1  # s: the output low-pass in the survey (controller.survey_radius)
+# the state: height, slope (2), curvature (the symmetric 2x2's three entries), mu, give,
+# sink, sensor drift (2)
+NX = 11
+I_K = slice(3, 6)  # K00, K01, K11
+I_MU, I_C, I_P = 6, 7, 8
+I_B = slice(9, 11)
 
 
 def transport(B: np.ndarray, m_old: np.ndarray, m_new: np.ndarray) -> np.ndarray:
@@ -106,7 +119,7 @@ class LocalDeviation(NormalMethod):
         cfg = self.cfg
         self.mu_prior = cfg.mu0 if cfg.mu0 > 0 else float(workpiece.friction)
         self._q_diag = np.array(
-            [0.0] + [cfg.local_tilt_walk**2] * 2 + [cfg.local_curvature_walk**2] * 2
+            [0.0] + [cfg.local_tilt_walk**2] * 2 + [cfg.local_curvature_walk**2] * 3
             + [cfg.local_mu_walk**2, 0.0, cfg.local_sink_walk**2, 0.0, 0.0]
         )  # fmt: skip  # per metre travelled (the drift walks in time: _drift)
         # N^2 per axis, refined by measurement: along the nominal normal, in its tangent plane
@@ -116,6 +129,8 @@ class LocalDeviation(NormalMethod):
         self._slip_keep = math.exp(-st.dt / SLIP_TAU_S)
         tau = cfg.local_output_tau
         self._out_alpha = st.dt / (tau + st.dt) if tau > 0 else 1.0
+        tau_s = min(tau, SURVEY_OUTPUT_TAU)
+        self._survey_alpha = st.dt / (tau_s + st.dt) if tau_s > 0 else 1.0
         self._eye = np.eye(NX)
         self._eye2 = np.eye(2)
         self.reset()
@@ -126,6 +141,7 @@ class LocalDeviation(NormalMethod):
         self.B: np.ndarray | None = None
         self.m: np.ndarray | None = None
         self._g_out: np.ndarray | None = None  # the slope passed on (world, low-passed)
+        self._surveyed = False  # the last status was the survey's
         self._restart_track()
 
     def _restart_track(self) -> None:
@@ -133,6 +149,7 @@ class LocalDeviation(NormalMethod):
         self._ball_prev: np.ndarray | None = None
         self._delta = np.zeros(2)  # m: tangent travel since the last filter step
         self._slip = np.zeros(2)  # m: the contact's recent slip (tangent basis), decaying
+        self._slip_step = np.zeros(2)  # m: the last sample's slip (tangent basis)
         self._rot_prev: np.ndarray | None = None
         self._slid = 0.0  # m: slid since the contact last started to slip
         self._wrench_prev = b""  # the last sample's bytes (none)
@@ -143,19 +160,30 @@ class LocalDeviation(NormalMethod):
         self._plan_w: np.ndarray | None = None  # the plan's last direction (world, unit)
         self._planned: np.ndarray | None = None  # the same in the tangent basis (unit)
 
+    def _forget_curvature(self) -> None:
+        """Back to the curvature's prior when the survey ends: its circle is 2-3 mm across,
+        too small to measure a curvature against the force's noise, and what it took up
+        there the trace would first have to unlearn (kept: 2 of 12 development seeds worse
+        by 0.2-0.3 deg, none better); the height, slope and mu it measured are kept."""
+        assert self.P is not None
+        self.x[I_K] = 0.0
+        self.P[I_K, :] = 0.0
+        self.P[:, I_K] = 0.0
+        self.P[3, 3] = self.P[4, 4] = self.P[5, 5] = self.cfg.local_curvature_sigma**2
+
     def away(self) -> None:
         """Off the part for a re-tare: the part's height, slope, curvature, mu and give are
         kept; the track restarts where the ball touches down again; the drift is zero at
         the new tare (exactly known), and walks from the first sample after it."""
         self._restart_track()
-        self.x[8:10] = 0.0
+        self.x[I_B] = 0.0
         if self.P is not None:
-            self.P[8:10, :] = 0.0
-            self.P[:, 8:10] = 0.0
+            self.P[I_B, :] = 0.0
+            self.P[:, I_B] = 0.0
 
     @property
     def mu(self) -> float:
-        return min(max(float(self.x[5]), 0.0), self.cfg.mu_max)
+        return min(max(float(self.x[I_MU]), 0.0), self.cfg.mu_max)
 
     @property
     def force_noise(self) -> tuple[float, float]:
@@ -181,8 +209,8 @@ class LocalDeviation(NormalMethod):
         """The drift's walk since the filter's last step (time, not travel)."""
         if self.P is not None and self._tick_filter >= 0 and self._drift_var_rate > 0:
             q = self._drift_var_rate * (tick - self._tick_filter) * self.st.dt
-            self.P[8, 8] += q
             self.P[9, 9] += q
+            self.P[10, 10] += q
         self._tick_filter = tick
 
     def _predict(self) -> None:
@@ -190,10 +218,13 @@ class LocalDeviation(NormalMethod):
         ds = float(math.hypot(d[0], d[1]))
         if ds == 0.0 or self.P is None:
             return
+        # the local surface e + g.p + p^T K p / 2 moved on by the tangent step d
+        d0, d1 = float(d[0]), float(d[1])
         F = self._eye.copy()
-        F[0, 1:3] = d
-        F[0, 3:5] = 0.5 * ds * d
-        F[1, 3] = F[2, 4] = ds
+        F[0, 1], F[0, 2] = d0, d1
+        F[0, 3], F[0, 4], F[0, 5] = 0.5 * d0 * d0, d0 * d1, 0.5 * d1 * d1
+        F[1, 3], F[1, 4] = d0, d1
+        F[2, 4], F[2, 5] = d0, d1
         self.x = F @ self.x
         P = F @ self.P @ F.T
         P.flat[:: NX + 1] += self._q_diag * ds  # the random walks over ds, on the diagonal
@@ -225,6 +256,9 @@ class LocalDeviation(NormalMethod):
                 self.reset()
             st.hold_reference(status)
             return st.estimate(state, n_raw, f_s, f_n, False)
+        if self._surveyed and status.phase != "survey" and self.P is not None:
+            self._forget_curvature()
+        self._surveyed = status.phase == "survey"
         # the nominal part where the controller's ball centre is (once per control period)
         q, m = self._nominal(status.x_cnt_hat + st.radius * status.n_used)
         if self.B is None or self.m is None:
@@ -247,7 +281,14 @@ class LocalDeviation(NormalMethod):
             slip = step - st.radius * cross3(turn, st.n_hat)
             self._slip = self._slip * self._slip_keep + B.T @ slip
             slid_step = float(norm3(slip))
+            self._slip_step = B.T @ slip
         d = self._slip_direction()  # None at rest
+        if d is not None and self._surveyed:
+            # round the survey's circle the slip turns ~10 rad/s: its direction this step
+            # (the memory's lags it by ~10 deg, the plan's by the tracking's lag)
+            size = math.hypot(float(self._slip_step[0]), float(self._slip_step[1]))
+            if size > 0.0:
+                d = self._slip_step / size
         self._plan_step(status)
         self._slid = 0.0 if d is None or phase != "trace" else self._slid + slid_step
         self._ball_prev = ball
@@ -262,10 +303,11 @@ class LocalDeviation(NormalMethod):
             sigma_along, sigma_f = self.force_noise
             z_h = float(np.dot(ball - q, m)) - st.radius
             if self.P is None:  # the first contact: the CAD as the prior, the height measured
-                self.x = np.array([z_h, 0.0, 0.0, 0.0, 0.0, self.mu_prior, 0.0, 0.0, 0.0, 0.0])
+                self.x = np.zeros(NX)
+                self.x[0], self.x[I_MU] = z_h, self.mu_prior
                 self.P = np.diag(
                     [E_PRIOR_M**2] + [cfg.local_tilt_sigma**2] * 2
-                    + [cfg.local_curvature_sigma**2] * 2 + [MU_PRIOR**2, C_PRIOR**2, 0.0]
+                    + [cfg.local_curvature_sigma**2] * 3 + [MU_PRIOR**2, C_PRIOR**2, 0.0]
                     + [0.0, 0.0]  # the drift: none at the first contact (the tare just before)
                 )  # fmt: skip
                 self._delta = np.zeros(2)
@@ -275,16 +317,16 @@ class LocalDeviation(NormalMethod):
             self._drift(state.tick)
             self._predict()
             f_m = float(np.dot(f_s, m))
-            give = 1.0 / st.stiffness + max(float(self.x[6]), 0.0)
+            give = 1.0 / st.stiffness + max(float(self.x[I_C]), 0.0)
             sigma_h = max(math.hypot(sigma_along * give, KINEMATIC_SIGMA_M), cfg.local_height_sigma)
             H_h = np.zeros((1, NX))
             H_h[0, 0] = 1.0
-            H_h[0, 6] = -f_m
-            H_h[0, 7] = 1.0
+            H_h[0, I_C] = -f_m
+            H_h[0, I_P] = 1.0
             settling = self._slid < SETTLE_M
             if settling:  # the contact sinks anew as it starts to slide: no slope from it
-                self.P[7, :] = self.P[:, 7] = 0.0
-                self.P[7, 7] = E_PRIOR_M**2
+                self.P[I_P, :] = self.P[:, I_P] = 0.0
+                self.P[I_P, I_P] = E_PRIOR_M**2
             self._correct(H_h, np.array([z_h]), np.array([[sigma_h**2]]), gate=False)
             if f_m > cfg.f_min:
                 y = B.T @ f_s / f_m
@@ -294,21 +336,25 @@ class LocalDeviation(NormalMethod):
                 # measured one, its noise would tell mu from the drift where nothing does
                 # (errors in variables: mu pulled to zero)
                 f_ref = status.f_des if status.f_des > cfg.f_min else f_m
-                H[0, 8] = H[1, 9] = 1.0 / f_ref
+                H[0, 9] = H[1, 10] = 1.0 / f_ref
                 if d is not None and phase == "trace" and not settling:  # friction -mu u
-                    H[:, 5] = -(d if self._planned is None else self._planned)
+                    planned = None if self._surveyed else self._planned
+                    H[:, I_MU] = -(d if planned is None else planned)
                     R = self._eye2 * (sigma_f / f_m) ** 2
                     valid = self._correct(H, y, R, gate=True)
                     if not valid:
                         st.rejected += 1
         # the slope's estimate, low-passed over local_output_tau: the filter's own noise,
         # passed on to the controller, would stir the motion it measures
+        # (in the survey over SURVEY_OUTPUT_TAU: its circle is there to converge before the
+        # trace, and nothing is traced meanwhile)
         G = B @ self.x[1:3]
         if self._g_out is None:
             self._g_out = G
         else:
+            alpha = self._survey_alpha if status.phase == "survey" else self._out_alpha
             self._g_out = self._g_out - float(np.dot(self._g_out, m)) * m
-            self._g_out = self._g_out + self._out_alpha * (G - self._g_out)
+            self._g_out = self._g_out + alpha * (G - self._g_out)
         n = m - self._g_out
         st.n_hat = n / norm3(n)
         return st.estimate(state, n_raw, f_s, f_n, valid)
