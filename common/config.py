@@ -813,9 +813,10 @@ class EstimatorConfig:
         10.0,
         "1/(m sqrt(m))",
         "local: how fast the curvature deviation may wander along the path (the "
-        "generator's development seeds 0-39: 1, 10, 30, 100 -> 33, 33, 33, 34 of 40 within "
-        "every target; dome_raster's ideal sensor 0.16, 0.16, 0.22, 0.54 deg: a loose walk "
-        "follows what the filter does not model, at the raster's turns)",
+        "generator's development seeds 0-39 with the prior of 10 1/m: 10, 30, 100 -> 33, "
+        "33, 34 of 40 within every target; dome_raster's ideal sensor 0.16, 0.22 (at 3 "
+        "1/m), 0.54 deg: a loose walk follows what the filter does not model, at the "
+        "raster's turns)",
         lo=0.0,
         hi=1e6,
     )
