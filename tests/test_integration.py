@@ -117,6 +117,29 @@ def test_distributed_runs_give_the_in_process_samples(name: str) -> None:
         assert diff <= 1e-9, (key, diff)
 
 
+def test_the_survey_runs_distributed_as_in_process_and_measures_the_tilted_plate() -> None:
+    """plate_real (its CAD 2 deg off) with the survey circle before the trace
+    (``controller.survey_radius``): every service its own process, the in-process samples
+    to the bit, the new phase between the press and the trace. Measured: normal 0.176 deg
+    RMS with it, 0.522 without (the built-ins' table), lateral 0.0089 mm, force 0.025 N."""
+    survey = "controller.survey_radius=0.0015"
+    out = run_scenario("plate_real", survey)
+    m = metrics(out)
+    assert m["status"] == "ok" and m["failure"] is None and m["transport"] == "zenoh", m
+    assert m["normal_error_rms_deg"] <= 0.6 * MEASURED["plate_real"]["normal_error_rms_deg"], m
+    assert m["lateral_error_rms_mm"] <= 0.03 and m["force_error_rms_n"] <= 0.075, m
+    a = read_samples_csv(out / "samples.csv")
+    b = read_samples_csv(run_scenario("plate_real", survey, inprocess=True) / "samples.csv")
+    assert (a["phase"] == b["phase"]).all()
+    phases = [p for i, p in enumerate(a["phase"]) if i == 0 or p != a["phase"][i - 1]]
+    assert phases[phases.index("survey") - 1 : phases.index("survey") + 2] == [
+        "press", "survey", "trace",
+    ]  # fmt: skip
+    for key in a:
+        if key != "phase":
+            assert np.array_equal(a[key], b[key], equal_nan=True), key
+
+
 def test_a_raster_covers_the_dome_crown_in_process() -> None:
     """dome_raster (5 lines 8 mm apart, turned 0.3 rad, semicircle turns): the built-in's
     measured figures (benchmarks/results/builtins.json), bounds 3x."""
