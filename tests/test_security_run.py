@@ -64,11 +64,16 @@ class Rogue(threading.Thread):
         self.error = ""
 
     def run(self) -> None:
-        try:
-            session = open_session(self.args)
-        except zenoh.ZError as exc:  # a client that cannot open its link fails to open
-            self.error = str(exc)
-            return
+        # tried until the run's launcher listens (a fast machine may run the whole trace
+        # in the seconds a fixed wait would give it), or the test says stop
+        while True:
+            try:
+                session = open_session(self.args)
+                break
+            except zenoh.ZError as exc:  # a client that cannot open its link fails to open
+                self.error = str(exc)
+                if self.stop.wait(0.05):
+                    return
         self.joined = bool(list(session.info.routers_zid()) + list(session.info.peers_zid()))
         tick = [0]
 
@@ -116,8 +121,7 @@ def test_rogue_sessions_change_nothing_in_a_run(tmp_path: Path) -> None:
                "--no-dashboard", "--auth", auth, "--listen", ep, *SHORT)  # fmt: skip
     ref = _cli("run", "plate_line", "--out", str(tmp_path / "ref"), "--inprocess", "--no-report",
                *SHORT)  # fmt: skip
-    time.sleep(3.0)  # the launcher listens
-    anon = Rogue(ep, ns, None, None)
+    anon = Rogue(ep, ns, None, None)  # each joins as soon as the launcher listens
     other = Rogue(ep, ns, str(secrets.directory), "estimator")
     for r in (anon, other):
         r.start()
