@@ -96,11 +96,13 @@ def test_dashboard_death_leaves_the_run_intact(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "forcetrace", "run", "plate_line", "--out", str(out),
-         "--namespace", ns, "--no-report", "--set", "path.speed=0.01"],
+         "--namespace", ns, "--no-report", "--set", "path.speed=0.005"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     dash = _dashboard_pids(ns)
-    time.sleep(4.0)  # well into the run (~12 s of trace: many seconds of wall time)
+    # well into the run (~24 s of trace: 4 s of wall time at the 6x of a fast hour, plus
+    # the start-up)
+    time.sleep(4.0)
     assert proc.poll() is None, "the run ended before the dashboard was killed"
     os.kill(dash[0], signal.SIGKILL)
     _, err = proc.communicate(timeout=300)

@@ -324,7 +324,7 @@ def _wait_gone(ns: str, seconds: float) -> list[int]:
 def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     proc, ns, out = _start(tmp_path)
     _wait_under_way(out)
-    time.sleep(1.5)  # well into the run
+    time.sleep(1.0)  # into the run (dome_arc runs ~3 s of wall time past this in a fast hour)
     victim = _service_pid(ns, "estimator")
     os.kill(victim, signal.SIGKILL)
     _, stderr = proc.communicate(timeout=30)
@@ -336,7 +336,7 @@ def test_a_dying_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "failed" and "estimator" in m["failure"]
     rows = (out / "samples.csv").read_text().count("\n") - 1
-    assert rows > 100, rows  # ~1.5 s of loop: a few hundred control periods
+    assert rows > 100, rows  # ~1 s of loop or more: a few hundred control periods
 
 
 @pytest.mark.realtime
@@ -361,7 +361,7 @@ def test_a_frozen_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
     """A service that stops answering (SIGSTOP: alive, silent) ends the run, named."""
     proc, ns, out = _start(tmp_path, "--set", "run.lockstep_timeout=3.0")
     _wait_under_way(out)
-    time.sleep(1.5)
+    time.sleep(1.0)
     victim = _service_pid(ns, "controller")
     os.kill(victim, signal.SIGSTOP)
     t0 = time.monotonic()
@@ -379,7 +379,7 @@ def test_a_frozen_service_stops_the_run_and_is_named(tmp_path: Path) -> None:
 def test_ctrl_c_stops_everything_quickly_with_a_complete_run_folder(tmp_path: Path) -> None:
     proc, ns, out = _start(tmp_path)
     _wait_under_way(out)
-    time.sleep(1.5)
+    time.sleep(1.0)
     t0 = time.monotonic()
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=30)
