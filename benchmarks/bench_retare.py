@@ -31,16 +31,17 @@ KEYS = (
 )  # fmt: skip
 
 
-def one(job: tuple[int, float]) -> dict:
+def one(job: tuple[int, float, tuple[str, ...]]) -> dict:
     from common.config import load_scenario
     from common.runfolder import compute_metrics, samples_columns
     from forcetrace.inprocess import run_inprocess
 
-    seed, interval = job
+    seed, interval, extra = job
     sc = load_scenario(
         "dome_real",
-        [f"seed={seed}", f"path.speed={SPEED}", f"controller.retare_interval={interval:g}"],
-    )
+        [f"seed={seed}", f"path.speed={SPEED}", f"controller.retare_interval={interval:g}",
+         *extra],
+    )  # fmt: skip
     res = run_inprocess(sc)
     m = compute_metrics(samples_columns(res.samples), res.path, sc.run.dt)
     row = {"seed": seed, "interval_s": interval, "failure": res.failure}
@@ -61,9 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=seeds_arg, default=seeds_arg("1-6"))
     ap.add_argument("--intervals", default="0,10,20")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--set", action="append", default=[], help="KEY=VALUE on every run")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="the JSON written")
     args = ap.parse_args(argv)
     intervals = [float(x) for x in args.intervals.split(",")]
-    jobs = [(s, r) for s in args.seeds for r in intervals]
+    jobs = [(s, r, tuple(args.set)) for s in args.seeds for r in intervals]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         rows = list(pool.map(one, jobs))
@@ -94,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python benchmarks/bench_retare.py " + " ".join(argv or sys.argv[1:]),
         "seconds": time.perf_counter() - t0, "summary": summary, "rows": rows,
     }  # fmt: skip
-    RESULTS.write_text(json.dumps(out, indent=1) + "\n")
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
     return 0
 
 

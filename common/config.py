@@ -795,10 +795,13 @@ class EstimatorConfig:
         0.05, "rad", "local: the prior on the part's slope deviation from its CAD", lo=1e-4, hi=1.0
     )
     local_curvature_sigma: float = setting(
-        10.0,
+        1.0,
         "1/m",
         "local: the prior on the part's curvature deviation, each entry of the symmetric "
-        "2x2 (a 1 mm bump of 15 mm radius curves ~9 1/m, a 2 mm warp over 100 mm ~8 1/m)",
+        "2x2 (the generator's development seeds 0-39 with a walk of 10: 1, 3, 10 1/m -> 33 "
+        "of 40 within every target each, normal mean 0.583 / 0.581 / 0.580 deg; the "
+        "minute-long drifting dome_real, re-tared every 10 s: 0.431 / 0.460 / 0.482 deg, a "
+        "looser prior letting the sensor's drift pass for curvature)",
         lo=0.0,
         hi=1e4,
     )
@@ -813,10 +816,10 @@ class EstimatorConfig:
         10.0,
         "1/(m sqrt(m))",
         "local: how fast the curvature deviation may wander along the path (the "
-        "generator's development seeds 0-39 with the prior of 10 1/m: 10, 30, 100 -> 33, "
-        "33, 34 of 40 within every target; dome_raster's ideal sensor 0.16, 0.22 (at 3 "
-        "1/m), 0.54 deg: a loose walk follows what the filter does not model, at the "
-        "raster's turns)",
+        "generator's development seeds 0-39: 1 -> 33 of 40 within every target, normal mean "
+        "0.596 deg, 10 -> 33, 0.583; with a prior of 10 1/m, 30 -> 33, 100 -> 34, but "
+        "dome_raster's ideal sensor 0.54 deg against 0.16: a loose walk follows what the "
+        "filter does not model, at the raster's turns)",
         lo=0.0,
         hi=1e6,
     )
