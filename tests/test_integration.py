@@ -120,8 +120,8 @@ def test_distributed_runs_give_the_in_process_samples(name: str) -> None:
 def test_the_survey_runs_distributed_as_in_process_and_measures_the_tilted_plate() -> None:
     """plate_real (its CAD 2 deg off) with the survey circle before the trace
     (``controller.survey_radius``): every service its own process, the in-process samples
-    to the bit, the new phase between the press and the trace. Measured: normal 0.176 deg
-    RMS with it, 0.522 without (the built-ins' table), lateral 0.0089 mm, force 0.025 N."""
+    to the bit, the new phase between the press and the trace. Measured: normal 0.192 deg
+    RMS with it, 0.528 without (the built-ins' table), lateral 0.010 mm, force 0.025 N."""
     survey = "controller.survey_radius=0.0015"
     out = run_scenario("plate_real", survey)
     m = metrics(out)

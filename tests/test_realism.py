@@ -581,8 +581,8 @@ def test_the_local_method_follows_a_reshaped_dome_beyond_its_cad() -> None:
 
 def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
     """Generator seed 28: a plane CAD over a warped sheet, its normal 3 deg off the CAD's
-    where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s) normal 0.72 deg,
-    lateral 0.061 mm, force 0.043 N; without it 1.50 deg, 0.134 mm, 0.038 N (the first
+    where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s) normal 0.71 deg,
+    lateral 0.061 mm, force 0.043 N; without it 1.50 deg, 0.133 mm, 0.037 N (the first
     0.3 s of trace carry 2.7 deg: the filter starts from the CAD and the static press tells
     nothing). The circle runs once, between the first press and the trace, within its
     radius of the touch point's circle."""
