@@ -321,3 +321,18 @@ def test_the_local_filter_carries_a_quadratic_deviation_along_any_turning_path()
             assert f.x[0] == pytest.approx(e0 + g @ p + 0.5 * p @ K @ p, abs=1e-15)
             assert np.allclose(f.x[1:3], g + K @ p, atol=1e-15)
         assert np.array_equal(f.x[I_K], [K[0, 0], K[0, 1], K[1, 1]])
+
+
+def test_the_curvature_prior_is_the_same_along_every_direction() -> None:
+    """The tangent basis's orientation is arbitrary, so the curvature's prior and walk must
+    not depend on it: with the off-diagonal entry at half the diagonals' variance, the
+    curvature along any direction u, u^T K u, has the prior's own variance (the former
+    equal shares gave up to 1.5 x along the diagonals, and the minute-long drifting
+    dome_real measured 0.431 deg against 0.416 re-tared every 10 s)."""
+    from services.estimator.local import K_SHARE
+
+    P = np.diag(K_SHARE)  # per unit of the prior's variance
+    for angle in np.linspace(0.0, np.pi, 13):
+        u0, u1 = np.cos(angle), np.sin(angle)
+        a = np.array([u0 * u0, 2.0 * u0 * u1, u1 * u1])  # u^T K u = a . [K00, K01, K11]
+        assert a @ P @ a == pytest.approx(1.0, abs=1e-12)

@@ -84,6 +84,10 @@ SURVEY_OUTPUT_TAU = 0.1  # s: the output low-pass in the survey (controller.surv
 NX = 11
 I_K = slice(3, 6)  # K00, K01, K11
 I_MU, I_C, I_P = 6, 7, 8
+# the variances of K00, K01, K11 per unit of the prior's (and the walk's): the off-diagonal
+# half the diagonal's, so the curvature along any direction of travel, u^T K u, has the same
+# variance (an isotropic prior: the tangent basis's orientation is arbitrary)
+K_SHARE = np.array([1.0, 0.5, 1.0])
 I_B = slice(9, 11)
 
 
@@ -119,7 +123,7 @@ class LocalDeviation(NormalMethod):
         cfg = self.cfg
         self.mu_prior = cfg.mu0 if cfg.mu0 > 0 else float(workpiece.friction)
         self._q_diag = np.array(
-            [0.0] + [cfg.local_tilt_walk**2] * 2 + [cfg.local_curvature_walk**2] * 3
+            [0.0] + [cfg.local_tilt_walk**2] * 2 + list(cfg.local_curvature_walk**2 * K_SHARE)
             + [cfg.local_mu_walk**2, 0.0, cfg.local_sink_walk**2, 0.0, 0.0]
         )  # fmt: skip  # per metre travelled (the drift walks in time: _drift)
         # N^2 per axis, refined by measurement: along the nominal normal, in its tangent plane
@@ -169,7 +173,7 @@ class LocalDeviation(NormalMethod):
         self.x[I_K] = 0.0
         self.P[I_K, :] = 0.0
         self.P[:, I_K] = 0.0
-        self.P[3, 3] = self.P[4, 4] = self.P[5, 5] = self.cfg.local_curvature_sigma**2
+        self.P[I_K, I_K] = np.diag(self.cfg.local_curvature_sigma**2 * K_SHARE)
 
     def away(self) -> None:
         """Off the part for a re-tare: the part's height, slope, curvature, mu and give are
@@ -307,7 +311,8 @@ class LocalDeviation(NormalMethod):
                 self.x[0], self.x[I_MU] = z_h, self.mu_prior
                 self.P = np.diag(
                     [E_PRIOR_M**2] + [cfg.local_tilt_sigma**2] * 2
-                    + [cfg.local_curvature_sigma**2] * 3 + [MU_PRIOR**2, C_PRIOR**2, 0.0]
+                    + list(cfg.local_curvature_sigma**2 * K_SHARE)
+                    + [MU_PRIOR**2, C_PRIOR**2, 0.0]
                     + [0.0, 0.0]  # the drift: none at the first contact (the tare just before)
                 )  # fmt: skip
                 self._delta = np.zeros(2)
