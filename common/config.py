@@ -797,11 +797,12 @@ class EstimatorConfig:
     local_curvature_sigma: float = setting(
         1.0,
         "1/m",
-        "local: the prior on the part's curvature deviation, each entry of the symmetric "
-        "2x2 (the generator's development seeds 0-39 with a walk of 10: 1, 3, 10 1/m -> 33 "
-        "of 40 within every target each, normal mean 0.583 / 0.581 / 0.580 deg; the "
-        "minute-long drifting dome_real, re-tared every 10 s: 0.431 / 0.460 / 0.482 deg, a "
-        "looser prior letting the sensor's drift pass for curvature)",
+        "local: the prior on the part's curvature deviation along any direction (the "
+        "symmetric 2x2's diagonal entries; the off-diagonal at half their variance). The "
+        "generator's development seeds 0-39 with a walk of 10: 1, 3, 10 1/m -> 33 of 40 "
+        "within every target each, normal mean 0.583 / 0.581 / 0.580 deg; the minute-long "
+        "drifting dome_real, re-tared every 10 s: 0.431 / 0.460 / 0.482 deg (the entries "
+        "then drawn alike), a looser prior letting the sensor's drift pass for curvature",
         lo=0.0,
         hi=1e4,
     )
