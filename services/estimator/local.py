@@ -88,7 +88,8 @@ I_MU, I_C, I_P = 6, 7, 8
 # half the diagonal's, so the curvature along any direction of travel, u^T K u, has the same
 # variance (an isotropic prior: the tangent basis's orientation is arbitrary)
 K_SHARE = np.array([1.0, 0.5, 1.0])
-I_B = slice(9, 11)
+I_B0 = 9  # the drift's first
+I_B = slice(I_B0, I_B0 + 2)
 
 
 def transport(B: np.ndarray, m_old: np.ndarray, m_new: np.ndarray) -> np.ndarray:
@@ -213,8 +214,8 @@ class LocalDeviation(NormalMethod):
         """The drift's walk since the filter's last step (time, not travel)."""
         if self.P is not None and self._tick_filter >= 0 and self._drift_var_rate > 0:
             q = self._drift_var_rate * (tick - self._tick_filter) * self.st.dt
-            self.P[9, 9] += q
-            self.P[10, 10] += q
+            self.P[I_B0, I_B0] += q
+            self.P[I_B0 + 1, I_B0 + 1] += q
         self._tick_filter = tick
 
     def _predict(self) -> None:
@@ -283,9 +284,9 @@ class LocalDeviation(NormalMethod):
             dR = R_tip @ self._rot_prev.T
             turn = 0.5 * np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
             slip = step - st.radius * cross3(turn, st.n_hat)
-            self._slip = self._slip * self._slip_keep + B.T @ slip
-            slid_step = float(norm3(slip))
             self._slip_step = B.T @ slip
+            self._slip = self._slip * self._slip_keep + self._slip_step
+            slid_step = float(norm3(slip))
         d = self._slip_direction()  # None at rest
         if d is not None and self._surveyed:
             # round the survey's circle the slip turns ~10 rad/s: its direction this step
@@ -341,7 +342,7 @@ class LocalDeviation(NormalMethod):
                 # measured one, its noise would tell mu from the drift where nothing does
                 # (errors in variables: mu pulled to zero)
                 f_ref = status.f_des if status.f_des > cfg.f_min else f_m
-                H[0, 9] = H[1, 10] = 1.0 / f_ref
+                H[0, I_B0] = H[1, I_B0 + 1] = 1.0 / f_ref
                 if d is not None and phase == "trace" and not settling:  # friction -mu u
                     planned = None if self._surveyed else self._planned
                     H[:, I_MU] = -(d if planned is None else planned)
