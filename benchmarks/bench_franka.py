@@ -111,6 +111,13 @@ def killed_controller(tmp: Path, during: str) -> dict[str, Any]:
         "named": "service 'controller' failed" in stderr,
         "speed_share_before_kill": float(z["speed_share"][before].max()),
         "rest_within_s": float(z["wall_s"][moving].max() - t_kill) if moving.any() else 0.0,
+        # in the robot's own time (its 1 ms servo ticks, which the host's load does not
+        # stretch on a real arm), from the bench's last tick before the kill
+        "rest_within_robot_ms": (
+            float(z["robot_ms"][moving].max() - z["robot_ms"][~after].max())
+            if moving.any()
+            else 0.0
+        ),
         "peak_force_after_kill_n": float(z["f_n"][after].max()),
         "force_set_n": 2.0,
     }
