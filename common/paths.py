@@ -327,10 +327,20 @@ class PlannedPath:
             )  # fmt: skip
         except KinematicsError as exc:
             if "did not converge" in str(exc):
+                first = self.points[0] + r * self.normals[0]
+                try:
+                    kin.solve_ik(first, -self.normals[0], q, iterations=400, tol=1e-7)
+                except KinematicsError:
+                    raise PathError(
+                        f"the path's first point {np.round(self.points[0], 4).tolist()} m is "
+                        "out of the arm's reach with the probe along the surface normal (and "
+                        "the stand-off point above it)"
+                    ) from None
                 raise PathError(
                     f"the stand-off point {np.round(standoff, 4).tolist()} m above the path's "
                     "first point is out of the arm's reach with the probe along the surface "
-                    "normal"
+                    "normal (the point itself is within it: a smaller "
+                    f"controller.approach_offset than {ctl.approach_offset:g} m may do)"
                 ) from None
             raise PathError(f"no safe approach: {exc}") from None
         q = move.waypoints[-1]

@@ -104,7 +104,8 @@ def test_rejections() -> None:
         PlannerCore(_with_path(end=(-0.06, 0.0)))
     far = load_scenario("plate_line")
     far = dataclasses.replace(far, workpiece=far.workpiece.replace(position=(1.2, 0.0, 0.1)))
-    with pytest.raises(PathError, match="out of the arm's reach"):
+    # the path's first point itself, not only the stand-off above it, named
+    with pytest.raises(PathError, match=r"the path's first point .* out of the arm's reach"):
         PlannerCore(far)
     dome = Scenario(workpiece=WorkpieceConfig(kind="dome"), path=PathConfig(start=(-0.2, 0.0)))
     with pytest.raises(PathError, match="off the dome surface"):
