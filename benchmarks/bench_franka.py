@@ -6,8 +6,10 @@ controller killed mid-trace, how fast franky-sim's joints come to rest and the c
 force meanwhile.
 
     python benchmarks/bench_franka.py [--runs 5] [--sensors netft,robot] [--out FILE]
+    python benchmarks/bench_franka.py --killed-only      # the killed controller alone
 
-Writes ``benchmarks/results/franka.json`` (machine, commit, date, command, every row).
+Writes ``benchmarks/results/franka.json`` (machine, commit, date, command, every row), or with
+``--killed-only`` ``benchmarks/results/franka_killed.json``.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.bench_builtins import commit, machine  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "franka.json"
+KILLED_RESULTS = ROOT / "benchmarks" / "results" / "franka_killed.json"
 FRANKA = ["--robot", "franka", "--robot-address", "127.0.0.1", "--set", "robot.model=fr3",
           "--truth", "127.0.0.1:49153", "--no-report"]  # fmt: skip
 FT = {"netft": ["--ft", "netft://127.0.0.1"], "robot": ["--ft", "robot"]}
@@ -139,10 +142,16 @@ def _cmdline(pid: str) -> bytes:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument(
+        "--out", type=Path, default=None,
+        help="the JSON written (default: results/franka.json; with --killed-only "
+        "results/franka_killed.json, so the full runs' file is not overwritten)",
+    )  # fmt: skip
     ap.add_argument("--sensors", default="netft,robot", help="netft, robot or both")
     ap.add_argument("--killed-only", action="store_true", help="only the killed controller")
     args = ap.parse_args()
+    if args.out is None:
+        args.out = KILLED_RESULTS if args.killed_only else RESULTS
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         sensors = [x for x in args.sensors.split(",") if x]
