@@ -32,6 +32,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_builtins import commit, machine  # noqa: E402
+from forcetrace.benchrobot import stop_after  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results" / "franka.json"
 KILLED_RESULTS = ROOT / "benchmarks" / "results" / "franka_killed.json"
@@ -105,23 +106,16 @@ def killed_controller(tmp: Path, during: str) -> dict[str, Any]:
     finally:
         stop(bench)
     z = np.load(log_file)
-    after = z["wall_s"] >= t_kill
-    moving = after & (z["speed_share"] >= 0.01)
+    rest = stop_after(z, t_kill)
     before = (z["wall_s"] < t_kill) & (z["wall_s"] > t_kill - 0.5)
     return {
         "during": during,
         "exit": run.returncode,
         "named": "service 'controller' failed" in stderr,
         "speed_share_before_kill": float(z["speed_share"][before].max()),
-        "rest_within_s": float(z["wall_s"][moving].max() - t_kill) if moving.any() else 0.0,
-        # in the robot's own time (its 1 ms servo ticks, which the host's load does not
-        # stretch on a real arm), from the bench's last tick before the kill
-        "rest_within_robot_ms": (
-            float(z["robot_ms"][moving].max() - z["robot_ms"][~after].max())
-            if moving.any()
-            else 0.0
-        ),
-        "peak_force_after_kill_n": float(z["f_n"][after].max()),
+        "rest_within_s": rest.wall_s,
+        "rest_within_robot_ms": rest.robot_ms,  # the robot's own servo ticks
+        "peak_force_after_kill_n": rest.peak_force_n,
         "force_set_n": 2.0,
     }
 

@@ -322,6 +322,33 @@ class Bench:
         np.savez(path, robot_ms=a[:, 0], wall_s=a[:, 1], speed_share=a[:, 2], f_n=a[:, 3])
 
 
+@dataclass(frozen=True)
+class Stop:
+    """How the bench's arm came to rest after ``t_kill`` (a ``time.monotonic()`` instant),
+    from the motion log :meth:`Bench.save_log` writes."""
+
+    robot_ms: float  # the last tick with a joint at or above the share, in the robot's ticks
+    wall_s: float  # the same step by the wall clock (the bench's lag included)
+    peak_force_n: float  # the contact force's peak after the instant
+
+
+def stop_after(log: Any, t_kill: float, share: float = 0.01) -> Stop:
+    """The stop after ``t_kill`` in a motion log (``np.load`` of the npz): the last step
+    with a joint at or above ``share`` of its speed limit, counted in the robot's own 1 ms
+    servo ticks from the last step before the instant (a real arm's clock does not stall
+    with the host's load; franky-sim's steps bunch by tens of ms on a busy machine) and by
+    the wall clock; 0 where nothing moved after it."""
+    after = log["wall_s"] >= t_kill
+    moving = after & (log["speed_share"] >= share)
+    if not moving.any():
+        return Stop(0.0, 0.0, float(log["f_n"][after].max()) if after.any() else 0.0)
+    return Stop(
+        robot_ms=float(log["robot_ms"][moving].max() - log["robot_ms"][~after].max()),
+        wall_s=float(log["wall_s"][moving].max() - t_kill),
+        peak_force_n=float(log["f_n"][after].max()),
+    )
+
+
 def main(sc: Scenario, host: str = "127.0.0.1", log_file: str = "") -> int:
     """Serve until SIGINT/SIGTERM; ``log_file``: the per-step motion log (npz) at exit."""
     bench = Bench(sc, host, keep_log=bool(log_file))

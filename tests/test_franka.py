@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
+from forcetrace.benchrobot import stop_after  # noqa: E402
 from services.franka.core import FrankaCore  # noqa: E402
 
 
@@ -345,18 +346,12 @@ def test_a_killed_controller_stops_the_arm_within_100_ms(tmp_path: Path) -> None
     assert run.returncode == 1, stderr[-2000:]
     assert "service 'controller' failed" in stderr, stderr[-2000:]
     z = np.load(log_file)
-    after = z["wall_s"] >= t_kill
-    moving = after & (z["speed_share"] >= 0.01)
-    # the stop in the robot's own time (its servo ticks, 1 ms each), from the last tick the
-    # bench stepped before the kill: a real arm's clock does not stall with the host's load,
-    # the simulated one does (the bench's steps bunch by tens of ms on a loaded machine)
-    ms_kill = float(z["robot_ms"][~after].max())
-    stop_ms = float(z["robot_ms"][moving].max()) - ms_kill if moving.any() else 0.0
-    stop_wall_s = float(z["wall_s"][moving].max()) - t_kill if moving.any() else 0.0
+    # the stop in the robot's own servo ticks (the bench's clock lags the wall's under load)
+    stop = stop_after(z, t_kill)
     # measured on the 2-vCPU VM: see docs/franka.md
-    assert stop_ms <= 100, (stop_ms, stop_wall_s)
-    assert stop_wall_s <= 0.5, (stop_ms, stop_wall_s)  # the wall clock, with the bench's lag
-    assert float(z["f_n"][after].max()) <= 1.5 * 2.0
+    assert stop.robot_ms <= 100, stop
+    assert stop.wall_s <= 0.5, stop  # the wall clock, with the bench's lag
+    assert stop.peak_force_n <= 1.5 * 2.0
     before = (z["wall_s"] < t_kill) & (z["wall_s"] > t_kill - 1.0)
     assert float(z["f_n"][before].mean()) > 1.5  # it was tracing, in contact
 

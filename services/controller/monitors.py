@@ -9,14 +9,16 @@ from typing import NamedTuple
 import numpy as np
 
 from common.geometry import norm3
-from common.messages import Estimate
+from common.messages import SLIDING_PHASES, Estimate
 from common.tool import ToolModel
 from services.controller.state import TickData
 
 COLLISION_FORCE = 5.0  # N: a change of the reading this large in the approach is a collision
 COLLISION_REF_TICKS = 100  # the approach's reference reading is taken after this many ticks
 COLLISION_TAU = 0.03  # s, low-pass of the reading for the collision test
-IN_CONTACT = ("seek", "press", "survey", "trace", "lift", "retract")
+IN_CONTACT = ("seek", "press", *SLIDING_PHASES, "lift", "retract")
+# where the controller leans on the estimate: in contact up to the end of the sliding
+ESTIMATE_PHASES = ("seek", "press", *SLIDING_PHASES)
 
 
 class Fault(NamedTuple):
@@ -88,7 +90,7 @@ class EstimateAgeMonitor:
         self.dt = dt
 
     def check(self, phase: str, s: TickData, est: Estimate | None) -> Fault | None:
-        if phase not in ("seek", "press", "survey", "trace"):
+        if phase not in ESTIMATE_PHASES:
             return None
         tick = s.tick
         age = (tick - (est.tick if est is not None else -1)) * self.dt

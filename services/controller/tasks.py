@@ -20,7 +20,11 @@ import numpy as np
 from common.config import ControllerConfig
 from common.geometry import capped, cross3, perpendicular_basis, skew
 from common.kinematics import ArmKinematics
+from common.messages import SLIDING_PHASES
 from common.tool import ToolModel
+
+# the phases the contact task holds the point against the part in (pressing, sliding)
+CONTACT_PHASES = ("press", *SLIDING_PHASES)
 
 MAX_TIP_SPEED = 0.1  # m/s, cap on the Cartesian command
 LIMIT_ZONE = 0.15  # rad from a joint limit where the posture pushes away from it
@@ -149,7 +153,7 @@ class Solver:
         n_align: np.ndarray, q_posture: np.ndarray, omega_ff: np.ndarray, phase: str,
     ) -> np.ndarray:  # fmt: skip
         """Joint velocities [rad/s] for the task point's ``v_total`` [m/s] in ``phase``."""
-        in_contact = phase in ("press", "survey", "trace")
+        in_contact = phase in CONTACT_PHASES
         dq_task, Jp, Jt = self.contact.solve(J, n, v_total, in_contact)
         posture = self.posture.velocity(q, q_posture, J.J6)
         dq = self.alignment.combine(
