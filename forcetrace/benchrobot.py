@@ -337,11 +337,17 @@ def stop_after(log: Any, t_kill: float, share: float = 0.01) -> Stop:
     with a joint at or above ``share`` of its speed limit, counted in the robot's own 1 ms
     servo ticks from the last step before the instant (a real arm's clock does not stall
     with the host's load; franky-sim's steps bunch by tens of ms on a busy machine) and by
-    the wall clock; 0 where nothing moved after it."""
+    the wall clock; 0 where nothing moved after it. ValueError where the log holds no step
+    before the instant or none after it (nothing to measure a stop from)."""
     after = log["wall_s"] >= t_kill
+    if after.all() or not after.any():
+        raise ValueError(
+            f"the motion log has {int((~after).sum())} steps before the instant and "
+            f"{int(after.sum())} after it: a stop needs both"
+        )
     moving = after & (log["speed_share"] >= share)
     if not moving.any():
-        return Stop(0.0, 0.0, float(log["f_n"][after].max()) if after.any() else 0.0)
+        return Stop(0.0, 0.0, float(log["f_n"][after].max()))
     return Stop(
         robot_ms=float(log["robot_ms"][moving].max() - log["robot_ms"][~after].max()),
         wall_s=float(log["wall_s"][moving].max() - t_kill),

@@ -303,6 +303,22 @@ def test_an_address_that_never_answers_is_named_in_seconds(tmp_path: Path) -> No
     assert time.monotonic() - t0 < 20  # measured 7.5 s under load (a 3 s connect timeout)
 
 
+def test_the_stop_is_counted_in_the_robot_s_ticks_and_needs_steps_on_both_sides() -> None:
+    """A bench whose steps bunch in wall time: the stop in its own ticks (2 ms), the wall's
+    figure with the lag (38.5 ms); a log that ends before the kill measures nothing."""
+    log = {
+        "robot_ms": np.array([100.0, 101.0, 102.0, 103.0, 104.0, 105.0]),
+        "wall_s": np.array([0.000, 0.001, 0.002, 0.040, 0.041, 0.042]),
+        "speed_share": np.array([0.5, 0.5, 0.3, 0.2, 0.005, 0.0]),
+        "f_n": np.array([2.0, 2.0, 2.1, 1.9, 1.0, 0.5]),
+    }
+    stop = stop_after(log, t_kill=0.0015)
+    assert stop.robot_ms == 2.0 and stop.wall_s == pytest.approx(0.0385)
+    assert stop.peak_force_n == 2.1
+    with pytest.raises(ValueError, match="0 after it"):
+        stop_after(log, t_kill=1.0)
+
+
 @pytest.mark.realtime
 def test_a_killed_controller_stops_the_arm_within_100_ms(tmp_path: Path) -> None:
     """The controller killed mid-trace: franky-sim's joints below 1 % of their speed limits
