@@ -85,7 +85,8 @@ def main() -> int:
     sys.stdout.write(table(rows, "generator") + "\n" + summary + "\n")
     keep = ("label", "seed", "kind", "start", "shape", "force", "refused", "failure",
             "lateral_error_rms_mm", "force_error_rms_n", "normal_error_rms_deg",
-            "no_contact_ticks", "coverage", "touch_force_peak_ratio")  # fmt: skip
+            "used_normal_error_rms_deg", "no_contact_ticks", "coverage",
+            "touch_force_peak_ratio")  # fmt: skip
     args.out.write_text(json.dumps({
         "machine": machine(), "commit": commit(), "date": dt.date.today().isoformat(),
         "command": " ".join(["python benchmarks/bench_generator.py", *sys.argv[1:]]),

@@ -863,6 +863,14 @@ class EstimatorConfig:
         lo=0.0,
         hi=10.0,
     )
+    local_estimate_tau: float = setting(
+        0.1,
+        "s",
+        "local: low-pass of the slope in the estimate itself (the normal reported and "
+        "scored; 0: the filter's own)",
+        lo=0.0,
+        hi=10.0,
+    )
     force_noise: float = setting(
         0.1,
         "N",

@@ -403,6 +403,9 @@ class Estimate(Message):
     """Output of the estimator for ``tick``: surface normal, mu_bar and normal force."""
 
     n_hat: np.ndarray = arr((3,))  # filtered estimated outward normal (world)
+    # the normal the controller aligns the probe with and presses along (world): n_hat, or
+    # n_hat low-passed where the method's own noise would stir the motion it measures
+    n_cmd: np.ndarray = arr((3,))
     n_raw: np.ndarray = arr((3,))  # this tick's unfiltered estimate
     f_s_w: np.ndarray = arr((3,))  # N, surface force on the probe, world, gravity removed
     f_n: float = 0.0  # N, friction-compensated normal force magnitude ||f_n_hat||

@@ -26,7 +26,7 @@ CONTRACT_COLUMNS = [
 EXTRA_COLUMNS = [
     "tick", "x_hat_cnt", "y_hat_cnt", "z_hat_cnt", "deflection", "f_n_hat", "alignment_deg",
     "n_raw_x", "n_raw_y", "n_raw_z", "estimate_valid", "axis_x", "axis_y", "axis_z",
-    "period_ticks", "contact_ticks",
+    "period_ticks", "contact_ticks", "n_used_x", "n_used_y", "n_used_z",
 ]  # fmt: skip
 COLUMNS = CONTRACT_COLUMNS + EXTRA_COLUMNS
 
@@ -47,7 +47,7 @@ class Samples:
                 *status.x_des,
                 *c,
                 *nt,
-                *status.n_used,
+                *est.n_hat,
                 *est.f_s_w,
                 truth.f_n,
                 truth.f_t,
@@ -64,6 +64,7 @@ class Samples:
                 *truth.probe_axis_w,
                 truth.period_ticks,
                 truth.contact_ticks,
+                *status.n_used,
             ]
         )
 
@@ -102,6 +103,7 @@ SUMMARY_METRICS: tuple[tuple[str, str, str], ...] = (
     ("force_error_rms_n", "normal force error RMS [N]", ".4f"),
     ("normal_error_rms_deg", "normal error RMS [deg]", ".3f"),
     ("normal_error_max_deg", "normal error max [deg]", ".2f"),
+    ("used_normal_error_rms_deg", "controller's normal error RMS [deg]", ".3f"),
     ("no_contact_ticks", "trace ticks without contact", "d"),
     ("coverage", "path coverage", ".3f"),
     ("mu_hat_final", "mu_hat at the end", ".3f"),
@@ -301,9 +303,19 @@ def compute_metrics(
         in_contact
     ]
     n_hat = np.stack([cols["n_hat_x"], cols["n_hat_y"], cols["n_hat_z"]], axis=1)[trace][in_contact]
+    # the normal the controller followed (a run folder written before it had its own
+    # columns recorded it as n_hat)
+    used = "n_used_x" if "n_used_x" in cols else "n_hat_x"
+    u = used[:-1]
+    n_used = np.stack([cols[u + "x"], cols[u + "y"], cols[u + "z"]], axis=1)[trace][in_contact]
     ang = (
         np.array([angle_between_deg(a, b) for a, b in zip(n_true, n_hat)])
         if len(n_hat)
+        else np.array([np.nan])
+    )
+    ang_used = (
+        np.array([angle_between_deg(a, b) for a, b in zip(n_true, n_used)])
+        if len(n_used)
         else np.array([np.nan])
     )
     lateral = (
@@ -331,6 +343,8 @@ def compute_metrics(
         force_error_max_n=float(np.max(np.abs(f_err))),
         normal_error_rms_deg=float(np.sqrt(np.mean(ang**2))),
         normal_error_max_deg=float(np.max(ang)),
+        used_normal_error_rms_deg=float(np.sqrt(np.mean(ang_used**2))),
+        used_normal_error_max_deg=float(np.max(ang_used)),
         alignment_rms_deg=float(np.sqrt(np.mean(align**2))),
         alignment_max_deg=float(np.max(align)),
         no_contact_fraction=float(lost / max(ticks, 1)),

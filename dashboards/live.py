@@ -254,21 +254,21 @@ class DashboardCore:
         self._lat = []
 
     def on_estimate(self, msg: Estimate) -> None:
-        self._cols["plots/mu_hat"].add(msg.stamp, scalars=msg.mu_bar)
+        t = msg.stamp
+        self._cols["plots/mu_hat"].add(t, scalars=msg.mu_bar)
+        n_true = self._n_true.pop(msg.tick, None)
+        if n_true is not None:  # the estimate's error, as metrics.json's normal error
+            self._cols["world/normal/estimated"].add(
+                t, origins=self.trace[-1], vectors=msg.n_hat * 0.02
+            )
+            self._cols["plots/normal_error_deg"].add(
+                t, scalars=angle_between_deg(n_true, msg.n_hat)
+            )
         self._count("estimate")
 
     def on_status(self, msg: ControllerStatus) -> None:
         t = msg.stamp
         self._cols["plots/force/f_des"].add(t, scalars=msg.f_des)
-        if self.trace:
-            self._cols["world/normal/estimated"].add(
-                t, origins=self.trace[-1], vectors=msg.n_used * 0.02
-            )
-        n_true = self._n_true.pop(msg.tick, None)
-        if n_true is not None:
-            self._cols["plots/normal_error_deg"].add(
-                t, scalars=angle_between_deg(n_true, msg.n_used)
-            )
         for store in (self._n_true,):
             for k in [k for k in store if k < msg.tick - 200]:
                 del store[k]

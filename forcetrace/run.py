@@ -195,7 +195,8 @@ def summary_line(m: dict[str, Any]) -> str:
         f"(max {f('lateral_error_max_mm', '.3f')}), "
         f"force error RMS {f('force_error_rms_n', '.4f')} N, "
         f"normal error RMS {f('normal_error_rms_deg', '.3f')} deg "
-        f"(max {f('normal_error_max_deg', '.2f')}), "
+        f"(max {f('normal_error_max_deg', '.2f')}; the controller's "
+        f"{f('used_normal_error_rms_deg', '.3f')}), "
         f"no-contact ticks {f('no_contact_ticks', 'd')}, coverage {f('coverage', '.3f')}, "
         f"{_trace_time(m)}, real-time factor {f('realtime_factor', '.2f')}"
         + (

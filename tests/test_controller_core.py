@@ -29,8 +29,8 @@ def _controller(sc: Scenario) -> tuple[ControllerCore, PlannerCore]:
 
 def _estimate(tick: int, n: np.ndarray) -> Estimate:
     return Estimate(
-        tick=tick, stamp=0.0, wall_ns=now_ns(), n_hat=n, n_raw=n, f_s_w=np.zeros(3), f_n=0.0,
-        mu_bar=0.0, mu_k=0.0, valid=False,
+        tick=tick, stamp=0.0, wall_ns=now_ns(), n_hat=n, n_cmd=n, n_raw=n, f_s_w=np.zeros(3),
+        f_n=0.0, mu_bar=0.0, mu_k=0.0, valid=False,
     )  # fmt: skip
 
 

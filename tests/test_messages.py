@@ -49,7 +49,8 @@ def test_round_trip_is_bit_exact() -> None:
             normal_w=np.full(3, np.nan), force_w=np.zeros(3), ball_pos_w=np.ones(3),
             probe_axis_w=np.array([0, 0, -1.0]),
         ),
-        Estimate(tick=1, stamp=0.001, wall_ns=1, n_hat=np.array([0, 0, 1.0]), n_raw=np.ones(3),
+        Estimate(tick=1, stamp=0.001, wall_ns=1, n_hat=np.array([0, 0, 1.0]),
+                 n_cmd=np.array([0, 0, 1.0]), n_raw=np.ones(3),
                  f_s_w=np.ones(3), mu_bar=0.3, valid=True),
         Setpoint(tick=1, stamp=0.0, wall_ns=1, x_des=np.ones(3), v_des=np.zeros(3),
                  n_nom=np.array([0, 0, 1.0]), s=0.1, length=0.2, done=True),
@@ -203,7 +204,8 @@ def test_absurd_ticks_are_rejected() -> None:
 
 
 def test_unchecked_needs_every_field_and_round_trips_like_the_checked_one() -> None:
-    kw = dict(tick=1, stamp=0.001, wall_ns=1, n_hat=np.array([0, 0, 1.0]), n_raw=np.ones(3),
+    kw = dict(tick=1, stamp=0.001, wall_ns=1, n_hat=np.array([0, 0, 1.0]),
+              n_cmd=np.array([0, 0, 1.0]), n_raw=np.ones(3),
               f_s_w=np.ones(3), f_n=2.0, mu_bar=0.3, mu_k=0.2, valid=True)  # fmt: skip
     fast = Estimate.unchecked(**kw)
     assert Estimate.decode(fast.encode()) == Estimate(**kw)

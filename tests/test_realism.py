@@ -538,9 +538,9 @@ def test_matrix_to_rpy_inverts_rpy_to_matrix() -> None:
 # --- estimation and the baselines -----------------------------------------------------------
 def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None:
     """dome_real: 2 deg turned, 2 mm high, 0.1 N noise, 1 N bias, drift, 500 Hz, 2 ms delay,
-    1 % loss. Measured (the default estimator, local): lateral 0.052 mm, force 0.035 N,
-    normal 0.85 deg, probe alignment 1.10 deg; nominal normal 2.05 deg (2.4x; the fit
-    0.57 deg)."""
+    1 % loss. Measured (the default estimator, local): lateral 0.033 mm, force 0.030 N,
+    normal 0.435 deg (the controller's, low-passed, 0.623), probe alignment 1.10 deg; the
+    controller on the nominal normal 2.05 deg (3.3x)."""
     sc = load_scenario("dome_real")
     est, f0 = _metrics(sc)
     assert f0 is None
@@ -550,19 +550,23 @@ def test_realistic_dome_meets_the_targets_and_beats_the_nominal_normal() -> None
     assert est["no_contact_ticks"] == 0 and est["coverage"] >= 0.98
     assert est["alignment_rms_deg"] <= 2.5
     nominal, _ = _metrics(load_scenario("dome_real", ["task.normal_source=nominal"]))
-    assert nominal["normal_error_rms_deg"] >= 2 * est["normal_error_rms_deg"]
+    assert nominal["used_normal_error_rms_deg"] >= 2 * est["used_normal_error_rms_deg"]
+    assert nominal["used_normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
 
 
 def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
     """plate_real (tilted 2 deg, drifting sensor): the traced contact points pin the plane,
     so the normal does not rest on the drifting force alone. Measured: fit 0.53 deg (0.26
     with the contact points weighed as 50 um each, which the generator's curved parts did
-    not bear), model 0.90, nominal 1.97 deg."""
+    not bear), model 0.90, nominal 1.97 deg, as the controller used them; the estimates
+    themselves (before the controller's extrapolation to its own tick): fit 0.34, model
+    0.42 deg."""
     fit, f0 = _metrics(load_scenario("plate_real", ["estimator.method=fit"]))
     model, f1 = _metrics(load_scenario("plate_real", ["estimator.method=model"]))
     assert f0 is None and f1 is None
     assert fit["normal_error_rms_deg"] <= 0.8
-    assert fit["normal_error_rms_deg"] <= 0.8 * model["normal_error_rms_deg"]
+    assert fit["used_normal_error_rms_deg"] <= 0.8 * model["used_normal_error_rms_deg"]
+    assert fit["normal_error_rms_deg"] <= 0.95 * model["normal_error_rms_deg"]
     assert fit["lateral_error_rms_mm"] <= 0.045  # measured 0.015
 
 
@@ -581,11 +585,12 @@ def test_the_local_method_follows_a_reshaped_dome_beyond_its_cad() -> None:
 
 def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
     """Generator seed 28: a plane CAD over a warped sheet, its normal 3 deg off the CAD's
-    where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s) normal 0.71 deg,
-    lateral 0.061 mm, force 0.043 N; without it 1.50 deg, 0.133 mm, 0.037 N (the first
-    0.3 s of trace carry 2.7 deg: the filter starts from the CAD and the static press tells
-    nothing). The circle runs once, between the first press and the trace, within its
-    radius of the touch point's circle."""
+    where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s) the estimate
+    0.66 deg and the controller's low-passed normal 0.70, lateral 0.060 mm, force 0.043 N;
+    without it 0.83 and 1.49 deg, 0.132 mm, 0.038 N (the first 0.3 s of trace carry 2.7
+    deg: the filter starts from the CAD and the static press tells nothing). The circle
+    runs once, between the first press and the trace, within its radius of the touch
+    point's circle."""
     sc = random_scenario(28)
     on = dataclasses.replace(
         sc, controller=dataclasses.replace(sc.controller, survey_radius=0.0015)
@@ -608,7 +613,8 @@ def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
     assert "survey" not in set(c0["phase"])  # off unless asked for
     without = compute_metrics(c0, r0.path, sc.run.dt, r0.wall_s)
     assert with_survey["normal_error_rms_deg"] <= 1.0
-    assert with_survey["normal_error_rms_deg"] <= 0.7 * without["normal_error_rms_deg"]
+    assert with_survey["normal_error_rms_deg"] <= without["normal_error_rms_deg"]
+    assert with_survey["used_normal_error_rms_deg"] <= 0.7 * without["used_normal_error_rms_deg"]
     assert with_survey["lateral_error_rms_mm"] <= 0.1
     assert with_survey["force_error_rms_n"] <= 0.08
 

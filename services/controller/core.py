@@ -72,14 +72,14 @@ class NormalPredictor:
         prev = self._prev
         if prev is None or est.tick > prev[0]:
             if prev is not None and est.tick > prev[0]:
-                self._rate = (est.n_hat - prev[1]) / (est.tick - prev[0])
-            self._prev = (est.tick, est.n_hat)
+                self._rate = (est.n_cmd - prev[1]) / (est.tick - prev[0])
+            self._prev = (est.tick, est.n_cmd)
         if not self.enabled or self._rate is None:
-            return est.n_hat
+            return est.n_cmd
         lag = min(tick - est.tick, self.max_ticks)
         if lag <= 0:
-            return est.n_hat
-        n = est.n_hat + lag * self._rate
+            return est.n_cmd
+        n = est.n_cmd + lag * self._rate
         return n / norm3(n)
 
 

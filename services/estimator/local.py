@@ -136,6 +136,8 @@ class LocalDeviation(NormalMethod):
         self._out_alpha = st.dt / (tau + st.dt) if tau > 0 else 1.0
         tau_s = min(tau, SURVEY_OUTPUT_TAU)
         self._survey_alpha = st.dt / (tau_s + st.dt) if tau_s > 0 else 1.0
+        tau_e = cfg.local_estimate_tau
+        self._est_alpha = st.dt / (tau_e + st.dt) if tau_e > 0 else 1.0
         self._eye = np.eye(NX)
         self._eye2 = np.eye(2)
         self.reset()
@@ -146,6 +148,7 @@ class LocalDeviation(NormalMethod):
         self.B: np.ndarray | None = None
         self.m: np.ndarray | None = None
         self._g_out: np.ndarray | None = None  # the slope passed on (world, low-passed)
+        self._g_est: np.ndarray | None = None  # the slope estimated (world, low-passed)
         self._surveyed = False  # the last status was the survey's
         self._restart_track()
 
@@ -362,6 +365,13 @@ class LocalDeviation(NormalMethod):
             self._g_out = self._g_out - float(np.dot(self._g_out, m)) * m
             self._g_out = self._g_out + alpha * (G - self._g_out)
         n = m - self._g_out
+        st.n_cmd = n / norm3(n)
+        if self._g_est is None:
+            self._g_est = G
+        else:
+            self._g_est = self._g_est - float(np.dot(self._g_est, m)) * m
+            self._g_est = self._g_est + self._est_alpha * (G - self._g_est)
+        n = m - self._g_est
         st.n_hat = n / norm3(n)
         return st.estimate(state, n_raw, f_s, f_n, valid)
 

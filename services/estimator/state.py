@@ -57,6 +57,9 @@ class EstimatorState:
         self.mu_bar = cfg.mu0
         self.mu_k = cfg.mu0
         self.n_hat = np.array([0.0, 0.0, 1.0])
+        # the normal the controller follows (None: n_hat itself; a method that low-passes
+        # what it passes on sets it)
+        self.n_cmd: np.ndarray | None = None
         self.s1 = self.n_hat.copy()  # the normal filter's state (Brown's s1, s2)
         self.s2 = self.n_hat.copy()
         self.alpha = dt / (cfg.filter_tau + dt) if cfg.filter_tau > 0 else 1.0
@@ -86,6 +89,7 @@ class EstimatorState:
         """Outside the trace the estimate is the controller's reference normal N."""
         n_ref = status.n_used if status is not None else self.n_hat
         self.n_hat = np.asarray(n_ref, dtype=float) / max(norm3(n_ref), 1e-12)
+        self.n_cmd = None
 
     def estimate(
         self, state: Sample, n_raw: np.ndarray, f_s: np.ndarray, f_n: float, valid: bool
@@ -94,8 +98,9 @@ class EstimatorState:
         None for a sample whose estimate is not sent (``emit``)."""
         if not self.emit:
             return None
+        n_cmd = self.n_hat if self.n_cmd is None else self.n_cmd
         return Estimate.unchecked(
             tick=state.tick, stamp=state.stamp, wall_ns=now_ns(), n_hat=self.n_hat.copy(),
-            n_raw=n_raw, f_s_w=f_s, f_n=f_n, mu_bar=float(self.mu_bar),
+            n_cmd=n_cmd.copy(), n_raw=n_raw, f_s_w=f_s, f_n=f_n, mu_bar=float(self.mu_bar),
             mu_k=float(self.mu_k), valid=valid,
         )  # fmt: skip
