@@ -614,6 +614,8 @@ def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
     without = compute_metrics(c0, r0.path, sc.run.dt, r0.wall_s)
     assert with_survey["normal_error_rms_deg"] <= 1.0
     assert with_survey["normal_error_rms_deg"] <= without["normal_error_rms_deg"]
+    # the estimate does not wait for the controller's 0.8 s low-pass of it
+    assert without["normal_error_rms_deg"] <= 0.75 * without["used_normal_error_rms_deg"]
     assert with_survey["used_normal_error_rms_deg"] <= 0.7 * without["used_normal_error_rms_deg"]
     assert with_survey["lateral_error_rms_mm"] <= 0.1
     assert with_survey["force_error_rms_n"] <= 0.08
