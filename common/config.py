@@ -717,13 +717,24 @@ class ControllerConfig:
         "m a too, as the estimator does",
     )
     force_window: float = setting(
-        0.002,
+        0.004,
         "s",
         "the force loop reads the mean of the sensor samples of this last stretch of servo "
-        "ticks (1 tick: the newest sample; the generator's development seeds 0-39 at 250 Hz: "
-        "1 tick 26 of 40 within every target, force error mean 0.0428 N; 2 ticks 27, 0.0407; "
-        "4 ticks 28, 0.0404, but sine_surface at 100 mm/s 0.1015 N against 0.0941)",
+        "ticks, at most (1 tick: the newest sample; the generator's development seeds 0-39 "
+        "at 250 Hz: 1 tick 26 of 40 within every target, force error mean 0.0428 N; 2 ticks "
+        "27, 0.0407; 4 ticks 28, 0.0404, but sine_surface at 100 mm/s 0.1015 N against "
+        "0.0941: hence force_window_travel)",
         lo=0.0,
+        hi=0.1,
+    )
+    force_window_travel: float = setting(
+        0.0002,
+        "m",
+        "the force window shortened so that the probe travels at most this far along the "
+        "path at its planned speed (path.speed) meanwhile: a fast trace meets the part's "
+        "features sooner than a slow one and wants the shorter lag (0: force_window alone)",
+        zero_ok=True,
+        lo=1e-6,
         hi=0.1,
     )
 

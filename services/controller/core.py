@@ -110,6 +110,16 @@ class ForceWindow:
         return np.add.reduce(buf[-n:], axis=0) / n  # np.mean's sum and division
 
 
+def force_window_s(scenario: Scenario) -> float:
+    """The force loop's window [s]: ``controller.force_window``, shortened to the time the
+    probe takes to travel ``controller.force_window_travel`` at the planned ``path.speed``."""
+    cfg = scenario.controller
+    speed = scenario.path.speed
+    if cfg.force_window_travel > 0.0 and speed > 0.0:
+        return min(cfg.force_window, cfg.force_window_travel / speed)
+    return cfg.force_window
+
+
 class ControllerCore:
     def __init__(
         self,
@@ -129,7 +139,7 @@ class ControllerCore:
         self.kin = ArmKinematics(scenario.probe, scenario.robot.model)
         self.tool = ToolModel(scenario.probe)
         self._com_acc = ComAcceleration(self.tool, scenario.probe.length, self.dt, self.step_ticks)
-        self._force_window = ForceWindow(cfg.force_window, self.dt)
+        self._force_window = ForceWindow(force_window_s(scenario), self.dt)
         self.surface = Surface(scenario.workpiece)  # the nominal part: all the controller knows
         self.radius = scenario.probe.radius
         self.k_probe = scenario.probe.stiffness
