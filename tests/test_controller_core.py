@@ -487,10 +487,11 @@ def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes
     assert abs(float(np.mean(f_err[late])) - 0.2) < 0.02
     for seg in segments[1:]:
         assert abs(float(np.mean(f_err[seg]))) < 0.02
-        # measured: 0.03-0.04 N at most in the first half second (0.08-0.11 N when the
-        # trace's speed came back at once; the touch-down pressed from 10 mm up at 2x f_des
-        # when the contact test's filters still held the trace's force)
-        assert float(np.max(np.abs(f_err[seg[: int(0.5 / sc.run.control_dt)]]))) < 0.1
+        # measured: 0.07 N at most in the first half second as the speed ramps up, 0.16 N
+        # where the press had left the force 0.04 N high (the trace's speed coming back at
+        # once added 0.05-0.07 N; the touch-down pressed from 10 mm up at 2x f_des when the
+        # contact test's filters still held the trace's force)
+        assert float(np.max(np.abs(f_err[seg[: int(0.5 / sc.run.control_dt)]]))) < 0.25
         # measured: the normal within 0.03-0.16 deg in the first half second after touching
         # down
         head = seg[: int(0.5 / sc.run.control_dt)]
@@ -509,3 +510,15 @@ def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes
     for before, during in kept:
         assert np.array_equal(before[: I_B.start], during[: I_B.start])
         assert not during[I_B].any()
+
+
+def test_the_force_window_shortens_with_the_planned_speed() -> None:
+    """``controller.force_window`` (4 ms) at most, ``force_window_travel`` (0.2 mm) of travel
+    at ``path.speed``: 2 ms at 100 mm/s, the full 4 ms at 15 mm/s; 0 travel: no bound."""
+    from services.controller.core import force_window_s
+
+    fast = load_scenario("sine_surface", ["path.speed=0.1"])
+    assert force_window_s(fast) == pytest.approx(0.002)
+    assert force_window_s(load_scenario("plate_line")) == pytest.approx(0.004)
+    free = load_scenario("sine_surface", ["path.speed=0.1", "controller.force_window_travel=0"])
+    assert force_window_s(free) == pytest.approx(0.004)

@@ -558,14 +558,14 @@ def test_fit_sees_the_tilted_plate_through_the_drift() -> None:
     """plate_real (tilted 2 deg, drifting sensor): the traced contact points pin the plane,
     so the normal does not rest on the drifting force alone. Measured: fit 0.53 deg (0.26
     with the contact points weighed as 50 um each, which the generator's curved parts did
-    not bear), model 0.90, nominal 1.97 deg, as the controller used them; the estimates
-    themselves (before the controller's extrapolation to its own tick): fit 0.34, model
-    0.42 deg."""
+    not bear), model 0.90, nominal 1.97 deg, as the controller used them (on the 4 ms force
+    window: fit 0.55, model 0.67); the estimates themselves (before the controller's
+    extrapolation to its own tick): fit 0.34, model 0.42 deg."""
     fit, f0 = _metrics(load_scenario("plate_real", ["estimator.method=fit"]))
     model, f1 = _metrics(load_scenario("plate_real", ["estimator.method=model"]))
     assert f0 is None and f1 is None
     assert fit["normal_error_rms_deg"] <= 0.8
-    assert fit["used_normal_error_rms_deg"] <= 0.8 * model["used_normal_error_rms_deg"]
+    assert fit["used_normal_error_rms_deg"] <= 0.9 * model["used_normal_error_rms_deg"]
     assert fit["normal_error_rms_deg"] <= 0.95 * model["normal_error_rms_deg"]
     assert fit["lateral_error_rms_mm"] <= 0.045  # measured 0.015
 
