@@ -305,19 +305,15 @@ def compute_metrics(
     n_hat = np.stack([cols["n_hat_x"], cols["n_hat_y"], cols["n_hat_z"]], axis=1)[trace][in_contact]
     # the normal the controller followed (a run folder written before it had its own
     # columns recorded it as n_hat)
-    used = "n_used_x" if "n_used_x" in cols else "n_hat_x"
-    u = used[:-1]
+    u = "n_used_" if "n_used_x" in cols else "n_hat_"
     n_used = np.stack([cols[u + "x"], cols[u + "y"], cols[u + "z"]], axis=1)[trace][in_contact]
-    ang = (
-        np.array([angle_between_deg(a, b) for a, b in zip(n_true, n_hat)])
-        if len(n_hat)
-        else np.array([np.nan])
-    )
-    ang_used = (
-        np.array([angle_between_deg(a, b) for a, b in zip(n_true, n_used)])
-        if len(n_used)
-        else np.array([np.nan])
-    )
+
+    def angles(n: np.ndarray) -> np.ndarray:  # deg, against the true normal
+        if not len(n):
+            return np.array([np.nan])
+        return np.array([angle_between_deg(a, b) for a, b in zip(n_true, n)])
+
+    ang, ang_used = angles(n_hat), angles(n_used)
     lateral = (
         lateral_error(contact_pts, n_true, path.points) if len(contact_pts) else np.array([np.nan])
     )

@@ -108,6 +108,24 @@ def transport(B: np.ndarray, m_old: np.ndarray, m_new: np.ndarray) -> np.ndarray
     return np.stack([b1, b2], axis=1)
 
 
+def tangent_lowpass(
+    prev: np.ndarray | None, g: np.ndarray, m: np.ndarray, alpha: float
+) -> np.ndarray:
+    """One step of a first-order low-pass of the slope ``g`` (world, in the tangent plane of
+    the nominal normal ``m``): the previous output (None: none yet, ``g`` itself) first
+    brought into ``m``'s tangent plane, as ``m`` turns along the path."""
+    if prev is None:
+        return g
+    prev = prev - float(np.dot(prev, m)) * m
+    return prev + alpha * (g - prev)
+
+
+def normal_from_slope(m: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """The real normal (unit, world) of a surface of slope ``g`` against the nominal ``m``."""
+    n = m - g
+    return n / norm3(n)
+
+
 @register("local")
 class LocalDeviation(NormalMethod):
     """A Kalman filter on the part's local height, slope and curvature deviation from the
@@ -353,26 +371,16 @@ class LocalDeviation(NormalMethod):
                     valid = self._correct(H, y, R, gate=True)
                     if not valid:
                         st.rejected += 1
-        # the slope's estimate, low-passed over local_output_tau: the filter's own noise,
-        # passed on to the controller, would stir the motion it measures
-        # (in the survey over SURVEY_OUTPUT_TAU: its circle is there to converge before the
-        # trace, and nothing is traced meanwhile)
+        # the slope passed on to the controller, low-passed over local_output_tau: the
+        # filter's own noise would stir the motion it measures (in the survey over
+        # SURVEY_OUTPUT_TAU: its circle is there to converge before the trace, and nothing
+        # is traced meanwhile); the estimate's own, over local_estimate_tau
         G = B @ self.x[1:3]
-        if self._g_out is None:
-            self._g_out = G
-        else:
-            alpha = self._survey_alpha if status.phase == "survey" else self._out_alpha
-            self._g_out = self._g_out - float(np.dot(self._g_out, m)) * m
-            self._g_out = self._g_out + alpha * (G - self._g_out)
-        n = m - self._g_out
-        st.n_cmd = n / norm3(n)
-        if self._g_est is None:
-            self._g_est = G
-        else:
-            self._g_est = self._g_est - float(np.dot(self._g_est, m)) * m
-            self._g_est = self._g_est + self._est_alpha * (G - self._g_est)
-        n = m - self._g_est
-        st.n_hat = n / norm3(n)
+        alpha = self._survey_alpha if status.phase == "survey" else self._out_alpha
+        self._g_out = tangent_lowpass(self._g_out, G, m, alpha)
+        self._g_est = tangent_lowpass(self._g_est, G, m, self._est_alpha)
+        st.n_cmd = normal_from_slope(m, self._g_out)
+        st.n_hat = normal_from_slope(m, self._g_est)
         return st.estimate(state, n_raw, f_s, f_n, valid)
 
     def _plan_step(self, status: ControllerStatus) -> None:
