@@ -224,7 +224,8 @@ def test_fixed_normal_baseline_is_at_least_3x_worse(name: str) -> None:
         run_scenario(name, "task.normal_update=false", "controller.max_force=30", inprocess=True)
     )
     assert fixed["tracking_error_rms_mm"] >= 3 * est["tracking_error_rms_mm"], (fixed, est)
-    assert fixed["normal_error_rms_deg"] >= 3 * est["normal_error_rms_deg"]
+    # the normal the controller pressed along (the estimator still estimates beside it)
+    assert fixed["used_normal_error_rms_deg"] >= 3 * est["used_normal_error_rms_deg"]
     assert fixed["force_error_rms_n"] >= 3 * est["force_error_rms_n"]
 
 

@@ -44,27 +44,37 @@ from common.surfaces.sine import MAX_FACET_LENGTH, Facet, sine_facets  # noqa: F
 #   slip. With the contact's own b (solref's, ~210 1/s), in a closed-loop trace at 2 mm/s
 #   (the slip jittering by 0.6 mm/s at 10-50 Hz: the force loop's response to the sensor's
 #   noise, through the arm) it lay 12-15 deg off the slip tick by tick and 1.7-3.4 deg off
-#   on average. So b is raised as the slip slows (friction_damping: b v >= FRICTION_SLIP_ACC,
-#   b <= FRICTION_DAMPING_MAX, never below the contact's own): at 2 mm/s 0.3-0.5 deg on
-#   average. A constant 1000 1/s did better at 2 mm/s (0.1 deg) but let the ball hop at
-#   100 mm/s with mu 0.5 (35 ticks off the plate) and moved the normal force by 15-22 % at
-#   1 N; 500 1/s constant still hopped (21 ticks). A solreffriction needs an explicit pair:
-#   the ball meets the part's geoms only through the pairs build_mjcf adds, and SimCore sets
-#   the pairs' damping every tick from the ball's speed (docs/design.md, simulation).
+#   on average. So b v is held at FRICTION_SLIP_ACC (b within [FRICTION_DAMPING_MIN,
+#   FRICTION_DAMPING_MAX]: constant from 4 to 150 mm/s);
+# - the same reference acceleration lifts the normal force: the solver raises f_n above
+#   what the penetration alone gives so that the cone admits more of the friction its rows
+#   ask for, 0.1-0.15 N per m/s^2 at mu 0.8 (benchmarks/bench_friction.py's f_n at a held
+#   depth). With b at solref's own above 9.5 mm/s, b v grew with the speed: at 1 N and
+#   mu 0.8 the held depth's force was 1.20 / 1.31 / 2.08 N at 5 / 15 / 50 mm/s, so the ball
+#   rose out of the part as it sped up (0.34 mm on a cylinder at 4.5 N between 5 and 40
+#   mm/s: a false slope and a force step at every speed change), and the growing pull drove
+#   the hops at 100 mm/s (mu 0.8 on the plate: 15 ticks without contact; the sine's chord
+#   facets at 50 mm/s: 26). With b v held at 3 m/s^2 the force at a held depth is 1.32 N
+#   from 5 to 50 mm/s (within 0.2 %), 0 ticks lost in both, and the direction at 50 mm/s
+#   within 0.11 deg of the slip (0.02 with the growing pull; 2 m/s^2: 0.16, the generator's
+#   normals 0-12 % worse). A solreffriction needs an explicit pair: the ball meets the
+#   part's geoms only through the pairs build_mjcf adds, and SimCore sets the pairs' damping
+#   every tick from the ball's speed (docs/design.md, simulation).
 IMPRATIO = 300.0
 SOLREF = (0.01, 1.0)
 SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
-FRICTION_SLIP_ACC = 2.0  # m/s^2: the friction rows' reference acceleration b v, at least
-FRICTION_DAMPING_MAX = 500.0  # 1/s
+FRICTION_SLIP_ACC = 3.0  # m/s^2: the friction rows' reference acceleration b v
+FRICTION_DAMPING_MAX = 750.0  # 1/s
+FRICTION_DAMPING_MIN = 20.0  # 1/s
 CONTACT_DAMPING = 2.0 / (SOLIMP[1] * SOLREF[0])  # 1/s: solref's own (MuJoCo's b = 2 / (dmax tc))
 
 
 def friction_damping(slip_speed: float) -> float:
     """The friction rows' reference damping [1/s] of a contact slipping at ``slip_speed``
-    [m/s]: FRICTION_SLIP_ACC / slip_speed within [CONTACT_DAMPING, FRICTION_DAMPING_MAX]."""
+    [m/s]: FRICTION_SLIP_ACC / slip_speed within [FRICTION_DAMPING_MIN, FRICTION_DAMPING_MAX]."""
     if slip_speed * FRICTION_DAMPING_MAX <= FRICTION_SLIP_ACC:
         return FRICTION_DAMPING_MAX
-    return max(FRICTION_SLIP_ACC / slip_speed, CONTACT_DAMPING)
+    return max(FRICTION_SLIP_ACC / slip_speed, FRICTION_DAMPING_MIN)
 
 
 class PairFrictionDamping:
