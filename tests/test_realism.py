@@ -773,3 +773,19 @@ def test_the_summary_line_tells_a_trace_held_back_from_its_plan() -> None:
     assert "trace n/a s of n/a s planned" in summary_line({}), summary_line({})
     nan = summary_line({"trace_time_s": float("nan"), "planned_trace_time_s": 8.0})
     assert "trace n/a s of 8.00 s planned," in nan and "nan" not in nan, nan
+
+
+def test_a_hard_press_does_not_mislead_the_local_filter() -> None:
+    """Generator seed 31 (a cylinder 1 % smaller than its CAD, realistic sensor) pressed
+    with 15 N instead of its 1.3 N: the ball sinks ~6.5 mm into the simulated part, and
+    as it starts to slide it sinks anew by 0.2-0.3 mm, which the track's heights read as a
+    10-14 deg slope. The filter lets its slope go after a run of force tilts it dropped,
+    and counts the start's settling in the ball's net travel, not in its noisy steps
+    (measured: the controller's normal 1.58 deg RMS, the estimate 2.9; before, 4.69 and 5.78
+    with every force tilt dropped from 0.3 s into the trace on)."""
+    sc = random_scenario(31)
+    sc = dataclasses.replace(sc, task=dataclasses.replace(sc.task, force=15.0))
+    m, failure = _metrics(sc)
+    assert failure is None, failure
+    assert m["used_normal_error_rms_deg"] < 3.2, m
+    assert m["normal_error_rms_deg"] < 4.5, m

@@ -74,10 +74,13 @@ from services.estimator.torque import NoiseMeter
 E_PRIOR_M = 0.005  # m: the first height, before any is measured (a fixture's error)
 MU_PRIOR = 0.3  # the friction coefficient's prior spread about the nominal part's
 GATE_CHI2 = 25.0  # a force tilt this unlikely (2 dof) is an impact or an edge: dropped
+# s: force tilts dropped without a break for this long say the filter is wrong, not they
+REJECT_RUN_S = 0.05
 KINEMATIC_SIGMA_M = 2e-6  # m: the joint angles' own share of the height's noise
 C_PRIOR = 1e-3  # m/N: the part's own give under load (beyond the tip's spring), a priori
 SLIP_TAU_S = 0.02  # s: memory of the slip direction (the friction force's direction)
-SETTLE_M = 0.002  # m: slip steps summed (noise too) before sinking and friction settle
+SETTLE_M = 0.001  # m: the ball's net travel since it started to slip before sinking and
+# friction settle (2 mm: the generator's normals 1-4 % worse, at 15 N 8 % better)
 SURVEY_OUTPUT_TAU = 0.1  # s: the output low-pass in the survey (controller.survey_radius)
 # the state: height, slope (2), curvature (the symmetric 2x2's three entries), mu, give,
 # sink, sensor drift (2)
@@ -178,6 +181,8 @@ class LocalDeviation(NormalMethod):
         self._slip_step = np.zeros(2)  # m: the last sample's slip (tangent basis)
         self._rot_prev: np.ndarray | None = None
         self._slid = 0.0  # m: slid since the contact last started to slip
+        self._slide_from: np.ndarray | None = None  # m: the ball centre where it started
+        self._reject_from = -1  # the servo tick of the first force tilt dropped in a row
         self._wrench_prev = b""  # the last sample's bytes (none)
         self._noise_along.restart()
         self._noise_across.restart()
@@ -196,6 +201,22 @@ class LocalDeviation(NormalMethod):
         self.P[I_K, :] = 0.0
         self.P[:, I_K] = 0.0
         self.P[I_K, I_K] = np.diag(self.cfg.local_curvature_sigma**2 * K_SHARE)
+
+    def _reopen(self) -> None:
+        """Back to the slope's and curvature's priors, when the force has disagreed with the
+        filter beyond its gate for ``REJECT_RUN_S`` without a break: an impact or an edge
+        lasts a few samples, a filter misled (by the track's heights where the contact sank
+        anew as it started to slide) stays wrong, and would go on dropping the very
+        measurements that would set it right. The height, mu, give, sink and drift are
+        kept; the slope is let go (with its correlations), so the next force tilts set it."""
+        assert self.P is not None
+        cfg = self.cfg
+        idx = np.r_[1:6]
+        self.P[idx, :] = 0.0
+        self.P[:, idx] = 0.0
+        self.P[1:3, 1:3] = np.eye(2) * cfg.local_tilt_sigma**2
+        self.P[I_K, I_K] = np.diag(cfg.local_curvature_sigma**2 * K_SHARE)
+        self.st.reopened += 1
 
     def away(self) -> None:
         """Off the part for a re-tare: the part's height, slope, curvature, mu and give are
@@ -297,7 +318,6 @@ class LocalDeviation(NormalMethod):
         a = state.tip_rot_w[:, 2]
         ball = state.tip_pos_w - tip_deflection(f_s, a, st.stiffness) * a
         R_tip = state.tip_rot_w
-        slid_step = 0.0
         if self._ball_prev is not None and self._rot_prev is not None:
             step = ball - self._ball_prev
             self._delta += B.T @ step
@@ -307,7 +327,6 @@ class LocalDeviation(NormalMethod):
             slip = step - st.radius * cross3(turn, st.n_hat)
             self._slip_step = B.T @ slip
             self._slip = self._slip * self._slip_keep + self._slip_step
-            slid_step = float(norm3(slip))
         d = self._slip_direction()  # None at rest
         if d is not None and self._surveyed:
             # round the survey's circle the slip turns ~10 rad/s: its direction this step
@@ -316,7 +335,16 @@ class LocalDeviation(NormalMethod):
             if size > 0.0:
                 d = self._slip_step / size
         self._plan_step(status)
-        self._slid = 0.0 if d is None or phase != "trace" else self._slid + slid_step
+        # the ball's net travel in the tangent plane since it started to slip (a sum of the
+        # steps would count the deflection's noise, 0.05 mm a sample at 0.1 N, as travel)
+        if d is None or phase != "trace":
+            self._slide_from = None
+            self._slid = 0.0
+        else:
+            if self._slide_from is None:
+                self._slide_from = ball
+            travel = B.T @ (ball - self._slide_from)
+            self._slid = math.hypot(float(travel[0]), float(travel[1]))
         self._ball_prev = ball
         self._rot_prev = R_tip
         raw = state.wrench_s.tobytes()  # a held sample repeats the same bytes
@@ -369,8 +397,16 @@ class LocalDeviation(NormalMethod):
                     H[:, I_MU] = -(d if planned is None else planned)
                     R = self._eye2 * (sigma_f / f_m) ** 2
                     valid = self._correct(H, y, R, gate=True)
-                    if not valid:
+                    if valid:
+                        self._reject_from = -1
+                    else:
                         st.rejected += 1
+                        if self._reject_from < 0:
+                            self._reject_from = state.tick
+                        elif (state.tick - self._reject_from) * st.dt >= REJECT_RUN_S:
+                            self._reopen()
+                            valid = self._correct(H, y, R, gate=False)
+                            self._reject_from = -1
         # the slope passed on to the controller, low-passed over local_output_tau: the
         # filter's own noise would stir the motion it measures (in the survey over
         # SURVEY_OUTPUT_TAU: its circle is there to converge before the trace, and nothing

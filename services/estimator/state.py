@@ -65,6 +65,7 @@ class EstimatorState:
         self.alpha = dt / (cfg.filter_tau + dt) if cfg.filter_tau > 0 else 1.0
         self.cos_max = math.cos(math.radians(cfg.max_step_deg))
         self.rejected = 0
+        self.reopened = 0  # the local filter's slope let go after a run of dropped tilts
         self.warmup = 0  # mu_k samples before the normal is first updated (set by the core)
         # whether this sample's estimate is sent (the core: the last sample of a state only;
         # the earlier ones update every filter but build no message)
