@@ -243,7 +243,13 @@ class PathConfig:
     )
     speed: float = setting(0.015, "m/s", "speed along the path", lo=1e-4, hi=0.2)
     accel: float = setting(
-        0.1, "m/s^2", "bound on every acceleration along and normal to the path", lo=1e-3, hi=10.0
+        0.05,
+        "m/s^2",
+        "bound on every acceleration along and normal to the path (0.1: the force loop "
+        "lags the contact's break-away at the start and every speed change, the generator's "
+        "force 3-7 % worse)",
+        lo=1e-3,
+        hi=10.0,
     )
     turn_accel: float = setting(
         2.0,

@@ -55,7 +55,7 @@ def test_speed_profile_bounded_acceleration_and_duration() -> None:
 def test_speed_profile_slows_where_the_path_curves() -> None:
     """On a sine surface the crests bound the speed to sqrt(accel / kappa); a polyline corner
     is passed far slower than the cruise; every acceleration stays within path.accel."""
-    sc = load_scenario("sine_surface", ["path.speed=0.1", "path.turn_accel=0"])
+    sc = load_scenario("sine_surface", ["path.speed=0.1", "path.turn_accel=0", "path.accel=0.1"])
     path = PlannerCore(sc, check_reach=False).path
     assert not path.profile.turn_limited
     p = sc.workpiece.params
@@ -190,7 +190,7 @@ def test_speed_profile_bounds_the_probes_turn_acceleration() -> None:
     inflections) the speed is bounded so that v^2 beta <= turn_accel, beta the change of the
     window-averaged turn per metre; beta matches the analytic sine's; the note says so; a
     dome's arc (constant turn) is not slowed."""
-    sc = load_scenario("sine_surface", ["path.speed=0.1", "path.turn_accel=2"])
+    sc = load_scenario("sine_surface", ["path.speed=0.1", "path.turn_accel=2", "path.accel=0.1"])
     path = PlannerCore(sc, check_reach=False).path
     a, lam = sc.workpiece.params.amplitude, sc.workpiece.params.wavelength
     k = 2 * math.pi / lam
@@ -209,7 +209,9 @@ def test_speed_profile_bounds_the_probes_turn_acceleration() -> None:
     assert v.max() < 0.07  # the cruise never reaches 100 mm/s between the inflections
     assert "path.turn_accel 2 rad/s^2" in path.speed_note
     assert "planned peak" in path.speed_note
-    dome = PlannerCore(load_scenario("dome_arc", ["path.speed=0.1"]), check_reach=False).path
+    dome = PlannerCore(
+        load_scenario("dome_arc", ["path.speed=0.1", "path.accel=0.1"]), check_reach=False
+    ).path
     assert not dome.profile.turn_limited
     assert dome.profile.v.max() == pytest.approx(0.1)
 

@@ -111,6 +111,7 @@ class TruthLink:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.settimeout(0.1)
         self.by_ms: deque[tuple[int, GroundTruth]] = deque(maxlen=400)
+        self._lock = threading.Lock()  # the receiver appends while the loop looks up
         self._stop = threading.Event()
         self.sock.sendto(TRUTH_REQUEST, self.addr)
         self._th = threading.Thread(target=self._rx, daemon=True, name="truth")
@@ -126,11 +127,14 @@ class TruthLink:
                 msg = GroundTruth.decode(data)
             except MessageError:
                 continue
-            self.by_ms.append((msg.tick, msg))
+            with self._lock:
+                self.by_ms.append((msg.tick, msg))
 
     def at(self, robot_ms: int) -> GroundTruth | None:
         """The newest truth at or before ``robot_ms``."""
-        for ms, msg in reversed(self.by_ms):
+        with self._lock:  # a copy: iterating the deque while the receiver appends raises
+            records = list(self.by_ms)
+        for ms, msg in reversed(records):
             if ms <= robot_ms:
                 return msg
         return None
