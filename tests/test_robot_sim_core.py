@@ -92,8 +92,9 @@ def test_sliding_friction_is_the_world_s_over_forces(mu: float, force: float) ->
     trace speed, where MuJoCo's soft friction is weakest), |f_t|/|f_n| within 3 % of
     world.friction at 1, 5 and 20 N (measured: within 0.5 % at each; impratio 1 gave 0.27
     for mu 0.5 at 5 N and 0.08 for every mu at 20 N; benchmarks/bench_friction.py has the
-    grid over 2-50 mm/s). The normal force at the depth pressed at rest: within 15 % of the
-    press's (measured: 1.144 N for 1 N at mu 0.8, the friction rows' pull on it)."""
+    grid over 2-50 mm/s). The normal force at the depth pressed at rest: within 25 % of the
+    press's (measured: at most 14.4 %, 1.144 N for 1 N at mu 0.8: the friction rows' pull on
+    it)."""
     ratio, f_n = sliding_friction(mu, force, speed=0.002)
     assert abs(f_n / force - 1.0) < 0.25, f_n
     assert abs(ratio / mu - 1.0) <= 0.03, ratio

@@ -148,6 +148,11 @@ class EstimatorCore:
     def rejected(self) -> int:
         return self.state.rejected
 
+    @property
+    def reopened(self) -> int:
+        """Times the local filter let its slope go after a run of dropped force tilts."""
+        return self.state.reopened
+
     def window_mean(self) -> float:
         return self.state.window_mean()
 

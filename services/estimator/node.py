@@ -42,8 +42,9 @@ class EstimatorNode(NodeBase):
         try:
             self.follow_states(self.states, self.statuses, compute, publish, self.pub)
         finally:
-            log.info("estimator stops at tick %d: %d updates rejected by the gate",
-                     self.last_tick, self.core.rejected)  # fmt: skip
+            log.info("estimator stops at tick %d: %d updates rejected by the gate, the slope "
+                     "let go %d times after a run of them", self.last_tick, self.core.rejected,
+                     self.core.reopened)  # fmt: skip
         return 0
 
 

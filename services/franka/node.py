@@ -132,11 +132,10 @@ class TruthLink:
 
     def at(self, robot_ms: int) -> GroundTruth | None:
         """The newest truth at or before ``robot_ms``."""
-        with self._lock:  # a copy: iterating the deque while the receiver appends raises
-            records = list(self.by_ms)
-        for ms, msg in reversed(records):
-            if ms <= robot_ms:
-                return msg
+        with self._lock:  # iterating the deque while the receiver appends would raise
+            for ms, msg in reversed(self.by_ms):
+                if ms <= robot_ms:
+                    return msg
         return None
 
     def close(self) -> None:
