@@ -722,6 +722,15 @@ class ControllerConfig:
         "the force loop reads the surface's force less the tool's inertial force "
         "m a too, as the estimator does",
     )
+    servo_lead: bool = setting(
+        True,
+        "",
+        "the command leads the joint servo's lag behind the planned motion (M(q) qdd / "
+        "robot.servo_kp through the servo's own time constant servo_kd / servo_kp; M the "
+        "arm's inertia with its rotors and the tool): the lag of the shoulder and the "
+        "elbow as the probe turns through a fillet presses the ball into the part and "
+        "lifts it",
+    )
     force_window: float = setting(
         0.004,
         "s",

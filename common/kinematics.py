@@ -172,6 +172,11 @@ class ArmKinematics:
             self.model, self.data, self.tip_id, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         )
 
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """The arm's joint-space inertia M(q) [kg m^2] (7x7, the links only: no rotors, no
+        tool), Pinocchio's composite rigid body algorithm."""
+        return pin.crba(self.model, self.data, q).copy()  # (Pinocchio 3+: both triangles)
+
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pin.framesForwardKinematics(self.model, self.data, q)
         return self.tip_pose()

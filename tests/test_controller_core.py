@@ -522,3 +522,48 @@ def test_the_force_window_shortens_with_the_planned_speed() -> None:
     assert force_window_s(load_scenario("plate_line")) == pytest.approx(0.004)
     free = load_scenario("sine_surface", ["path.speed=0.1", "controller.force_window_travel=0"])
     assert force_window_s(free) == pytest.approx(0.004)
+
+
+def _follow_joint_plan(lead: bool) -> tuple[float, float]:
+    """robot_sim's servo (MuJoCo, the Panda) commanded at the control rate with a planned
+    joint velocity that rises and falls (0.3 rad/s on every joint, sin^2 over 0.4 s, as the
+    shoulder swings when the probe turns through a fillet), with or without
+    :class:`ServoLead`: the worst joint error [rad] and tip error [m] against the plan."""
+    from common.geometry import skew
+    from common.tool import ToolModel
+    from services.controller.tasks import ServoLead
+
+    sc = load_scenario("dome_arc", ["robot.workspace_margin=2.0"])
+    sim, kin, tool = SimCore(sc), ArmKinematics(sc.probe), ToolModel(sc.probe)
+    dt_c = sc.run.control_dt
+    robot = sc.robot
+    servo = ServoLead(kin, robot.servo_kp, robot.servo_kd, robot.armature, tool.mass, dt_c)
+    com_from_tip = sc.probe.length - float(tool.com_s[2])
+    amplitude, duration = np.array([0.3, 0.3, -0.3, 0.3, 0.3, 0.3, 0.3]), 0.4
+    q_plan = sim.state().q.copy()
+    worst_q = worst_p = 0.0
+    for k in range(int(0.8 / dt_c)):
+        dq = amplitude * np.sin(np.pi * min(k * dt_c, duration) / duration) ** 2
+        q = sim.state().q
+        cmd = dq
+        if lead:
+            kin.update(q)
+            J6, axis = kin.tip_jacobian(), kin.tip_pose()[1][:, 2]
+            cmd = dq + servo(q, J6[:3] - skew(-com_from_tip * axis) @ J6[3:], dq)
+        sim.step_period(cmd)
+        q_plan = q_plan + dq * dt_c
+        q = sim.state().q
+        worst_q = max(worst_q, float(np.abs(q - q_plan).max()))
+        worst_p = max(worst_p, float(np.linalg.norm(kin.forward(q)[0] - kin.forward(q_plan)[0])))
+    return worst_q, worst_p
+
+
+def test_the_servo_lead_keeps_the_arm_on_an_accelerating_plan() -> None:
+    """The joint servo trails an accelerating plan by M qdd / K (measured: 0.81 mrad, the
+    tip 0.37 mm behind); led by ServoLead it follows within 0.22 mrad (tip 0.11 mm). Bounds:
+    the lag without at least 0.5 mrad (the simulated servo lags as the real one does), with
+    the lead at least 2.5x less on the joints and 2x less at the tip."""
+    lag_q, lag_p = _follow_joint_plan(lead=False)
+    led_q, led_p = _follow_joint_plan(lead=True)
+    assert lag_q > 5e-4, lag_q
+    assert led_q < lag_q / 2.5 and led_p < lag_p / 2.0, (lag_q, led_q, lag_p, led_p)

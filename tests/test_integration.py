@@ -194,6 +194,20 @@ def test_example_cad_parts_meet_the_targets(name: str) -> None:
     assert m["normal_error_max_deg"] <= 3 * normal_max, m
 
 
+def test_the_servo_lead_takes_most_of_the_fillet_s_force_error() -> None:
+    """fillet_cross turns the probe 30 deg through a 25 mm fillet: the shoulder and the
+    elbow accelerate, the joint servo trails them and the ball is pressed in and lifted.
+    Measured in-process: force error RMS 0.0232 N without the servo lead, 0.0144 N with it
+    (max 0.143 -> 0.110 N), the other errors alike. Bounds: the lead's RMS at most 0.8x and
+    its max at most 0.9x of the same run without."""
+    led = metrics(run_scenario("fillet_cross", inprocess=True))
+    lag = metrics(run_scenario("fillet_cross", "controller.servo_lead=false", inprocess=True))
+    assert led["status"] == "ok" and lag["status"] == "ok", (led, lag)
+    assert led["force_error_rms_n"] <= 0.8 * lag["force_error_rms_n"], (led, lag)
+    assert led["force_error_max_n"] <= 0.9 * lag["force_error_max_n"], (led, lag)
+    assert led["lateral_error_rms_mm"] <= 1.2 * lag["lateral_error_rms_mm"] + 0.001, (led, lag)
+
+
 def test_a_tessellated_dome_traces_like_the_analytic_one(tessellated_dome) -> None:
     """dome_arc on the dome tessellated at 0.5 mm (313,640 triangles) against the analytic
     dome, same seed: every RMS metric within 10 % (and a little: 2 um, 0.03 deg), the mesh

@@ -42,7 +42,7 @@ from services.controller.monitors import CollisionMonitor, EstimateAgeMonitor, F
 from services.controller.phases import CONTACT_FILTER_TAU, PHASES, Motion, Phase
 from services.controller.reference import TraceReference
 from services.controller.state import ControllerState, TickData
-from services.controller.tasks import Jacobians, Solver
+from services.controller.tasks import Jacobians, ServoLead, Solver
 
 PREDICT_MAX_TICKS = 5  # the estimated normal is extrapolated this many ticks at most
 TERMINAL = ("done", "failed")
@@ -177,6 +177,13 @@ class ControllerCore:
         feedback_speed_max = max(0.5 * scenario.path.speed, 0.002)  # m/s
         self.law = HybridLaw(cfg, self.dt_c, self.f_des, feedback_speed_max)
         self.solver = Solver(cfg, self.kin, self.radius)
+        if cfg.servo_lead:
+            robot = scenario.robot
+            lead = ServoLead(
+                self.kin, robot.servo_kp, robot.servo_kd, robot.armature, self.tool.mass,
+                self.dt_c,
+            )  # fmt: skip
+            self.solver.lead_servo(lead, scenario.probe.length - float(self.tool.com_s[2]))
         self.reference = TraceReference(cfg, self.dt, self.dt_c, scenario.path.accel)
         self.predict = NormalPredictor(
             cfg.predict_estimate, max(PREDICT_MAX_TICKS, self.estimate_periods * self.step_ticks)
@@ -336,7 +343,7 @@ class ControllerCore:
         n_align = self.st.touch_normal if phase in ("approach", "seek", "press") else s.n
         return self.solver.solve(
             s.q, s.J, s.n, motion.v_total, n_align, self.st.q_posture, self.reference.omega_ff,
-            phase,
+            phase, s.v_path,
         )  # fmt: skip
 
     def _emit(

@@ -9,6 +9,10 @@ null space, the posture in what is left; then the joint velocity limits.
   -J_w^T [n_ee]x n (``"nullspace"``, eq. 49).
 - :class:`PostureTask`: toward the stand-off configuration and away from the joint limits,
   only in the self-motion that moves neither the tip nor the probe axis.
+- :class:`ServoLead`: the arm's joint servo trails its reference by M(q) qdd / K where the
+  motion accelerates; the command leads by that lag's rate, taken from the planned motion
+  alone (the path's velocity and the alignment's fed-forward turn), so no feedback noise
+  is differentiated.
 """
 
 from __future__ import annotations
@@ -106,6 +110,53 @@ class PostureTask:
         return posture - J6.T @ np.linalg.solve(J6J6t, J6 @ posture)
 
 
+class ServoLead:
+    """The lead [rad/s] that cancels the joint servo's lag behind a planned motion.
+
+    A joint servo of stiffness K [N m/rad] and damping D [N m s/rad] (``robot.servo_kp``,
+    ``robot.servo_kd``; on a Franka its own joint impedance) holds the arm on the planned
+    q(t) only if its reference leads it by e with K e + D de/dt = M(q) qdd: M the arm's
+    inertia with its rotors (``robot.armature``) and the tool as a point mass at its
+    centre of mass. Turning the probe through a fillet asks the shoulder and the elbow for
+    most of that acceleration (the flange swings around the ball), and the lag they leave
+    moves the ball along the normal, which the force loop sees only as force. The lead is
+    de/dt, with qdd the rate of the planned joint velocity ``dq_ff`` passed through the
+    servo's own time constant D / K; ``dt_c`` [s] is the control period."""
+
+    def __init__(
+        self, kin: ArmKinematics, stiffness: float, damping: float, armature: float,
+        tool_mass: float, dt_c: float,
+    ) -> None:  # fmt: skip
+        self.kin = kin
+        self.inv_k = 1.0 / stiffness
+        self.armature = armature * np.eye(7)
+        self.tool_mass = tool_mass
+        self.dt_c = dt_c
+        self.a = dt_c / (damping / stiffness + dt_c)
+        self.reset()
+
+    def reset(self) -> None:
+        """From rest: no planned motion yet, no lag."""
+        self._dq_prev = np.zeros(7)
+        self._qdd = np.zeros(7)
+        self._lag = np.zeros(7)
+
+    def inertia(self, q: np.ndarray, J_com: np.ndarray) -> np.ndarray:
+        """M(q) [kg m^2] with the rotors and the tool (``J_com``: 3x7, the linear
+        Jacobian at the tool's centre of mass)."""
+        return self.kin.mass_matrix(q) + self.armature + self.tool_mass * (J_com.T @ J_com)
+
+    def __call__(self, q: np.ndarray, J_com: np.ndarray, dq_ff: np.ndarray) -> np.ndarray:
+        """The lead to add to this period's command, from the planned joint velocity
+        ``dq_ff`` [rad/s] of this period."""
+        self._qdd += self.a * ((dq_ff - self._dq_prev) / self.dt_c - self._qdd)
+        self._dq_prev = dq_ff.copy()
+        lag = self.inv_k * (self.inertia(q, J_com) @ self._qdd)
+        lead = (lag - self._lag) / self.dt_c
+        self._lag = lag
+        return lead
+
+
 class AlignmentTask:
     """The probe axis toward -``n_align``: a task below the contact point's, or the paper's
     null-space gradient (eq. 49)."""
@@ -113,6 +164,9 @@ class AlignmentTask:
     def __init__(self, cfg: ControllerConfig) -> None:
         self.cfg = cfg
         self._eye7 = np.eye(7)
+        # the last combine's maps of the alignment task (basis, 2x7 Jacobian, its
+        # pseudo-inverse in the primary task's null space); None where it was not a task
+        self.planned: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def combine(
         self, J: Jacobians, n_align: np.ndarray, omega_ff: np.ndarray, dq_task: np.ndarray,
@@ -121,6 +175,7 @@ class AlignmentTask:
         """dq [rad/s]: the primary task's ``dq_task`` with the alignment and the posture in
         its null space (``approach``: before contact)."""
         cfg = self.cfg
+        self.planned = None
         if cfg.alignment == "task" and not approach:
             # the two tilts of the probe (its rotation about its own axis is free) toward
             # -n, with the nominal normal's rate as feed-forward, in the null space of the
@@ -132,6 +187,7 @@ class AlignmentTask:
             J2N = J2 @ null1
             J2Np = J2N.T @ inv_sym2(J2N @ J2N.T, ALIGN_DAMPING**2)
             dq = dq_task + J2Np @ (B.T @ omega - J2 @ dq_task)
+            self.planned = (B, J2, J2Np)
             return dq + (null1 - J2Np @ J2N) @ posture
         grad_g = -J.Jw.T @ cross3(J.a, n_align)  # eq. 49: -J_w^T [n_ee]x n
         alpha = cfg.alpha_free if approach else cfg.alpha
@@ -147,18 +203,49 @@ class Solver:
         self.posture = PostureTask(cfg, kin)
         self.alignment = AlignmentTask(cfg)
         self._inv_dq_max = 1.0 / kin.dq_max
+        self.radius = radius
+        self.lead: ServoLead | None = None
+        self._tool_com = 0.0  # m, the tool's centre of mass back from the tip along the axis
+
+    def lead_servo(self, lead: ServoLead, tool_com_from_tip: float) -> None:
+        """Lead the joint servo's lag (:class:`ServoLead`); ``tool_com_from_tip`` [m]."""
+        self.lead = lead
+        self._tool_com = tool_com_from_tip
+
+    def _lead(
+        self, q: np.ndarray, J: Jacobians, n: np.ndarray, Jp: np.ndarray,
+        v_planned: np.ndarray | None, omega_ff: np.ndarray, phase: str,
+    ) -> np.ndarray:  # fmt: skip
+        """The servo lead of this period: the planned joint velocity is the path's velocity
+        in the tangent plane and the alignment's fed-forward turn through the same maps as
+        the command (zero out of the trace: the lead then decays with the plan's end)."""
+        assert self.lead is not None
+        dq_ff = np.zeros(7)
+        if v_planned is not None and phase in SLIDING_PHASES:
+            v = v_planned - n * float(n @ v_planned)
+            dq_ff = Jp @ v
+            planned = self.alignment.planned
+            if planned is not None:
+                B, J2, J2Np = planned
+                dq_ff = dq_ff + J2Np @ (B.T @ omega_ff - J2 @ dq_ff)
+        J_com = J.Jv - skew(-self._tool_com * J.a) @ J.Jw  # the point tip - c a
+        return self.lead(q, J_com, dq_ff)
 
     def solve(
         self, q: np.ndarray, J: Jacobians, n: np.ndarray, v_total: np.ndarray,
         n_align: np.ndarray, q_posture: np.ndarray, omega_ff: np.ndarray, phase: str,
+        v_planned: np.ndarray | None = None,
     ) -> np.ndarray:  # fmt: skip
-        """Joint velocities [rad/s] for the task point's ``v_total`` [m/s] in ``phase``."""
+        """Joint velocities [rad/s] for the task point's ``v_total`` [m/s] in ``phase``
+        (``v_planned`` [m/s]: the path's own velocity, which the servo lead follows)."""
         in_contact = phase in CONTACT_PHASES
         dq_task, Jp, Jt = self.contact.solve(J, n, v_total, in_contact)
         posture = self.posture.velocity(q, q_posture, J.J6)
         dq = self.alignment.combine(
             J, n_align, omega_ff, dq_task, Jp, Jt, posture, phase == "approach"
         )
+        if self.lead is not None:
+            dq = dq + self._lead(q, J, n, Jp, v_planned, omega_ff, phase)
         scale = float((np.abs(dq) * self._inv_dq_max).max())
         if scale > 1.0:
             dq = dq / scale
