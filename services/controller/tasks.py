@@ -217,13 +217,14 @@ class Solver:
         v_planned: np.ndarray | None, omega_ff: np.ndarray, phase: str,
     ) -> np.ndarray:  # fmt: skip
         """The servo lead of this period: the planned joint velocity is the path's velocity
-        in the tangent plane and the alignment's fed-forward turn through the same maps as
-        the command (zero out of the trace: the lead then decays with the plan's end)."""
+        and the alignment's fed-forward turn through the same maps as the command (zero out
+        of the trace: the lead then decays with the plan's end)."""
         assert self.lead is not None
         dq_ff = np.zeros(7)
         if v_planned is not None and phase in SLIDING_PHASES:
-            v = v_planned - n * float(n @ v_planned)
-            dq_ff = Jp @ v
+            # the path's own velocity, tangent to the nominal part: not projected on the
+            # measured normal, whose noise the lead would differentiate twice
+            dq_ff = Jp @ v_planned
             planned = self.alignment.planned
             if planned is not None:
                 B, J2, J2Np = planned
