@@ -203,7 +203,6 @@ class Solver:
         self.posture = PostureTask(cfg, kin)
         self.alignment = AlignmentTask(cfg)
         self._inv_dq_max = 1.0 / kin.dq_max
-        self.radius = radius
         self.lead: ServoLead | None = None
         self._tool_com = 0.0  # m, the tool's centre of mass back from the tip along the axis
 
@@ -213,8 +212,8 @@ class Solver:
         self._tool_com = tool_com_from_tip
 
     def _lead(
-        self, q: np.ndarray, J: Jacobians, n: np.ndarray, Jp: np.ndarray,
-        v_planned: np.ndarray | None, omega_ff: np.ndarray, phase: str,
+        self, q: np.ndarray, J: Jacobians, Jp: np.ndarray, v_planned: np.ndarray | None,
+        omega_ff: np.ndarray, phase: str,
     ) -> np.ndarray:  # fmt: skip
         """The servo lead of this period: the planned joint velocity is the path's velocity
         and the alignment's fed-forward turn through the same maps as the command (zero out
@@ -246,7 +245,7 @@ class Solver:
             J, n_align, omega_ff, dq_task, Jp, Jt, posture, phase == "approach"
         )
         if self.lead is not None:
-            dq = dq + self._lead(q, J, n, Jp, v_planned, omega_ff, phase)
+            dq = dq + self._lead(q, J, Jp, v_planned, omega_ff, phase)
         scale = float((np.abs(dq) * self._inv_dq_max).max())
         if scale > 1.0:
             dq = dq / scale
