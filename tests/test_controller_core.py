@@ -529,7 +529,6 @@ def _follow_joint_plan(lead: bool) -> tuple[float, float]:
     joint velocity that rises and falls (0.3 rad/s on every joint, sin^2 over 0.4 s, as the
     shoulder swings when the probe turns through a fillet), with or without
     :class:`ServoLead`: the worst joint error [rad] and tip error [m] against the plan."""
-    from common.geometry import skew
     from common.tool import ToolModel
     from services.controller.tasks import ServoLead
 
@@ -537,8 +536,9 @@ def _follow_joint_plan(lead: bool) -> tuple[float, float]:
     sim, kin, tool = SimCore(sc), ArmKinematics(sc.probe), ToolModel(sc.probe)
     dt_c = sc.run.control_dt
     robot = sc.robot
-    servo = ServoLead(kin, robot.servo_kp, robot.servo_kd, robot.armature, tool.mass, dt_c)
-    com_from_tip = sc.probe.length - float(tool.com_s[2])
+    servo = ServoLead(
+        kin, robot.servo_kp, robot.servo_kd, robot.armature, tool, sc.probe.length, dt_c
+    )
     amplitude, duration = np.array([0.3, 0.3, -0.3, 0.3, 0.3, 0.3, 0.3]), 0.4
     q_plan = sim.state().q.copy()
     worst_q = worst_p = 0.0
@@ -548,8 +548,8 @@ def _follow_joint_plan(lead: bool) -> tuple[float, float]:
         cmd = dq
         if lead:
             kin.update(q)
-            J6, axis = kin.tip_jacobian(), kin.tip_pose()[1][:, 2]
-            cmd = dq + servo(q, J6[:3] - skew(-com_from_tip * axis) @ J6[3:], dq)
+            J6 = kin.tip_jacobian()
+            cmd = dq + servo(q, Jacobians(J6, J6[:3], J6[3:], kin.tip_pose()[1][:, 2]), dq)
         sim.step_period(cmd)
         q_plan = q_plan + dq * dt_c
         q = sim.state().q

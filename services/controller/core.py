@@ -176,14 +176,13 @@ class ControllerCore:
         self.f_settle = LowPass(cfg.settle_tau, self.dt_c)
         feedback_speed_max = max(0.5 * scenario.path.speed, 0.002)  # m/s
         self.law = HybridLaw(cfg, self.dt_c, self.f_des, feedback_speed_max)
-        self.solver = Solver(cfg, self.kin, self.radius)
-        if cfg.servo_lead:
-            robot = scenario.robot
-            lead = ServoLead(
-                self.kin, robot.servo_kp, robot.servo_kd, robot.armature, self.tool.mass,
-                self.dt_c,
-            )  # fmt: skip
-            self.solver.lead_servo(lead, scenario.probe.length - float(self.tool.com_s[2]))
+        robot = scenario.robot
+        lead = (
+            ServoLead(self.kin, robot.servo_kp, robot.servo_kd, robot.armature, self.tool,
+                      scenario.probe.length, self.dt_c)
+            if cfg.servo_lead else None
+        )  # fmt: skip
+        self.solver = Solver(cfg, self.kin, self.radius, lead)
         self.reference = TraceReference(cfg, self.dt, self.dt_c, scenario.path.accel)
         self.predict = NormalPredictor(
             cfg.predict_estimate, max(PREDICT_MAX_TICKS, self.estimate_periods * self.step_ticks)

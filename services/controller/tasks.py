@@ -121,16 +121,18 @@ class ServoLead:
     most of that acceleration (the flange swings around the ball), and the lag they leave
     moves the ball along the normal, which the force loop sees only as force. The lead is
     de/dt, with qdd the rate of the planned joint velocity ``dq_ff`` passed through the
-    servo's own time constant D / K; ``dt_c`` [s] is the control period."""
+    servo's own time constant D / K; ``dt_c`` [s] is the control period, ``length`` [m] the
+    probe's (sensor to tip)."""
 
     def __init__(
         self, kin: ArmKinematics, stiffness: float, damping: float, armature: float,
-        tool_mass: float, dt_c: float,
+        tool: ToolModel, length: float, dt_c: float,
     ) -> None:  # fmt: skip
         self.kin = kin
         self.inv_k = 1.0 / stiffness
         self.armature = armature * np.eye(7)
-        self.tool_mass = tool_mass
+        self.tool_mass = tool.mass
+        self.com_from_tip = length - float(tool.com_s[2])  # m, back along the probe axis
         self.dt_c = dt_c
         self.a = dt_c / (damping / stiffness + dt_c)
         self.reset()
@@ -141,17 +143,18 @@ class ServoLead:
         self._qdd = np.zeros(7)
         self._lag = np.zeros(7)
 
-    def inertia(self, q: np.ndarray, J_com: np.ndarray) -> np.ndarray:
-        """M(q) [kg m^2] with the rotors and the tool (``J_com``: 3x7, the linear
-        Jacobian at the tool's centre of mass)."""
+    def inertia(self, q: np.ndarray, J: Jacobians) -> np.ndarray:
+        """M(q) [kg m^2] with the rotors and the tool (a point mass at its centre of mass,
+        ``com_from_tip`` back from the tip along the probe axis; ``J``: the tip's)."""
+        J_com = J.Jv - skew(-self.com_from_tip * J.a) @ J.Jw
         return self.kin.mass_matrix(q) + self.armature + self.tool_mass * (J_com.T @ J_com)
 
-    def __call__(self, q: np.ndarray, J_com: np.ndarray, dq_ff: np.ndarray) -> np.ndarray:
+    def __call__(self, q: np.ndarray, J: Jacobians, dq_ff: np.ndarray) -> np.ndarray:
         """The lead to add to this period's command, from the planned joint velocity
-        ``dq_ff`` [rad/s] of this period."""
+        ``dq_ff`` [rad/s] of this period (``J``: the tip's Jacobians at ``q``)."""
         self._qdd += self.a * ((dq_ff - self._dq_prev) / self.dt_c - self._qdd)
         self._dq_prev = dq_ff.copy()
-        lag = self.inv_k * (self.inertia(q, J_com) @ self._qdd)
+        lag = self.inv_k * (self.inertia(q, J) @ self._qdd)
         lead = (lag - self._lag) / self.dt_c
         self._lag = lag
         return lead
@@ -198,18 +201,16 @@ class AlignmentTask:
 class Solver:
     """The task stack, scaled into the joint velocity limits."""
 
-    def __init__(self, cfg: ControllerConfig, kin: ArmKinematics, radius: float) -> None:
+    def __init__(
+        self, cfg: ControllerConfig, kin: ArmKinematics, radius: float,
+        lead: ServoLead | None = None,
+    ) -> None:  # fmt: skip
+        """``lead``: the joint servo's lag led (:class:`ServoLead`), or not (None)."""
         self.contact = ContactPointTask(cfg, radius)
         self.posture = PostureTask(cfg, kin)
         self.alignment = AlignmentTask(cfg)
         self._inv_dq_max = 1.0 / kin.dq_max
-        self.lead: ServoLead | None = None
-        self._tool_com = 0.0  # m, the tool's centre of mass back from the tip along the axis
-
-    def lead_servo(self, lead: ServoLead, tool_com_from_tip: float) -> None:
-        """Lead the joint servo's lag (:class:`ServoLead`); ``tool_com_from_tip`` [m]."""
         self.lead = lead
-        self._tool_com = tool_com_from_tip
 
     def _lead(
         self, q: np.ndarray, J: Jacobians, Jp: np.ndarray, v_planned: np.ndarray | None,
@@ -228,8 +229,7 @@ class Solver:
             if planned is not None:
                 B, J2, J2Np = planned
                 dq_ff = dq_ff + J2Np @ (B.T @ omega_ff - J2 @ dq_ff)
-        J_com = J.Jv - skew(-self._tool_com * J.a) @ J.Jw  # the point tip - c a
-        return self.lead(q, J_com, dq_ff)
+        return self.lead(q, J, dq_ff)
 
     def solve(
         self, q: np.ndarray, J: Jacobians, n: np.ndarray, v_total: np.ndarray,

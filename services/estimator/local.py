@@ -85,6 +85,7 @@ SURVEY_OUTPUT_TAU = 0.1  # s: the output low-pass in the survey (controller.surv
 # the state: height, slope (2), curvature (the symmetric 2x2's three entries), mu, give,
 # sink, sensor drift (2)
 NX = 11
+I_G = slice(1, 3)  # the slope
 I_K = slice(3, 6)  # K00, K01, K11
 I_MU, I_C, I_P = 6, 7, 8
 # the variances of K00, K01, K11 per unit of the prior's (and the walk's): the off-diagonal
@@ -196,11 +197,16 @@ class LocalDeviation(NormalMethod):
         too small to measure a curvature against the force's noise, and what it took up
         there the trace would first have to unlearn (kept: 2 of 12 development seeds worse
         by 0.2-0.3 deg, none better); the height, slope and mu it measured are kept."""
-        assert self.P is not None
         self.x[I_K] = 0.0
-        self.P[I_K, :] = 0.0
-        self.P[:, I_K] = 0.0
-        self.P[I_K, I_K] = np.diag(self.cfg.local_curvature_sigma**2 * K_SHARE)
+        self._release(I_K, self.cfg.local_curvature_sigma**2 * K_SHARE)
+
+    def _release(self, idx: slice, variances: np.ndarray) -> None:
+        """The states ``idx`` back to their prior ``variances``, uncorrelated with the rest
+        (their estimate kept)."""
+        assert self.P is not None
+        self.P[idx, :] = 0.0
+        self.P[:, idx] = 0.0
+        self.P[idx, idx] = np.diag(variances)
 
     def _reopen(self) -> None:
         """Back to the slope's and curvature's priors, when the force has disagreed with the
@@ -209,13 +215,9 @@ class LocalDeviation(NormalMethod):
         anew as it started to slide) stays wrong, and would go on dropping the very
         measurements that would set it right. The height, mu, give, sink and drift are
         kept; the slope is let go (with its correlations), so the next force tilts set it."""
-        assert self.P is not None
         cfg = self.cfg
-        idx = np.r_[1:6]
-        self.P[idx, :] = 0.0
-        self.P[:, idx] = 0.0
-        self.P[1:3, 1:3] = np.eye(2) * cfg.local_tilt_sigma**2
-        self.P[I_K, I_K] = np.diag(cfg.local_curvature_sigma**2 * K_SHARE)
+        self._release(I_G, np.full(2, cfg.local_tilt_sigma**2))
+        self._release(I_K, cfg.local_curvature_sigma**2 * K_SHARE)
         self.st.reopened += 1
 
     def away(self) -> None:
