@@ -609,18 +609,38 @@ class ControllerConfig:
         non_negative=True,
     )
     survey_radius: float = setting(
-        0.0,
+        0.0015,
         "m",
         "after the first press, before the trace: the probe slides once round a circle of "
         "this radius through the path's first point under the force loop, holding its "
         "orientation, so the estimator sees the friction from every direction and measures "
         "the part's slope and mu there before the trace starts from rest (the static press "
-        "tells nothing of either); 0: straight into the trace. It pays where the CAD is "
-        "degrees off at the start or the friction far from the CAD's, and costs where the "
-        "CAD is within the sensor's reach (docs/results.md): 0.0015 m is a starting point",
+        "tells nothing of either; docs/results.md: the generator's normals 22-35 % and "
+        "lateral errors 20-40 % lower with it); 0: straight into the trace (no circle on "
+        "the part: a polishing pass that must not mark the start)",
         zero_ok=True,
         lo=2e-4,
         hi=0.02,
+    )
+    survey_retare: bool = setting(
+        True,
+        "",
+        "after the survey circle the probe lifts off and the sensor is tared in the air "
+        "again before the trace starts (the trace's clock held meanwhile, as for a "
+        "re-tare), then touches down along the surveyed normal: the trace then carries no "
+        "more of the sensor's drift since its tare than without the survey (the circle and "
+        "the lift take ~2-4 s); what the estimator measured round the circle is kept. Off "
+        "(or controller.tare off): the trace starts where the circle ends",
+    )
+    survey_force: float = setting(
+        5.0,
+        "N",
+        "the normal force of the survey circle, at most (and of the press before it) when "
+        "the re-tare after it is on, task.force if lower: pressed at 15 N the ball sinks "
+        "millimetres into a soft part and the circle measures the sink, not the slope "
+        "(docs/results.md); the trace then presses at task.force from its own touch",
+        lo=0.5,
+        hi=100.0,
     )
     survey_speed: float = setting(
         0.01,

@@ -260,7 +260,7 @@ def test_a_late_estimate_holds_the_motion_then_the_trace_resumes() -> None:
     """An estimate older than controller.estimate_hold (10 ms) in the trace stops the motion
     along the path (the tip slows to a standstill, the force loop goes on); when estimates
     come again within estimate_timeout the trace resumes and completes, no contact lost."""
-    sc = load_scenario("plate_line")
+    sc = load_scenario("plate_line", ["controller.survey_radius=0"])  # its fake estimates
     planner = PlannerCore(sc)
     ctl = ControllerCore.from_path(sc, planner.path.to_msg())
     sim = SimCore(sc)
@@ -304,7 +304,7 @@ def test_after_a_hold_the_trace_resumes_from_the_arm_without_a_lurch() -> None:
     follows the arm, so the trace resumes from where the arm is: no contact lost, the tip
     never faster than 1.5 x the path speed, and the trace completes (the reported lurch was
     116 mm/s at 15 mm/s after a 7.5 mm gap)."""
-    sc = load_scenario("plate_line")
+    sc = load_scenario("plate_line", ["controller.survey_radius=0"])  # its fake estimates
     planner = PlannerCore(sc)
     ctl = ControllerCore.from_path(sc, planner.path.to_msg())
     sim = SimCore(sc)
@@ -432,7 +432,10 @@ def test_a_re_tare_in_the_air_removes_what_the_sensor_drifted_and_the_trace_goes
     from forcetrace.inprocess import RunResult, run_failure
     from services.estimator.core import EstimatorCore
 
-    sc = load_scenario("plate_line", ["controller.retare_interval=2.5"])
+    # the path's three lifts alone (the survey circle's own re-tare is another test's)
+    sc = load_scenario(
+        "plate_line", ["controller.retare_interval=2.5", "controller.survey_radius=0"]
+    )
     planner = PlannerCore(sc)
     sc = sc.resolved(planner.path.duration)
     path = planner.path.to_msg()

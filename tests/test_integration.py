@@ -119,21 +119,24 @@ def test_distributed_runs_give_the_in_process_samples(name: str) -> None:
 
 def test_the_survey_runs_distributed_as_in_process_and_measures_the_tilted_plate() -> None:
     """plate_real (its CAD 2 deg off) with the survey circle before the trace
-    (``controller.survey_radius``): every service its own process, the in-process samples
-    to the bit, the new phase between the press and the trace. Measured: normal 0.192 deg
-    RMS with it, 0.528 without (the built-ins' table), lateral 0.010 mm, force 0.025 N."""
+    (``controller.survey_radius``, on by default, named here): every service its own
+    process, the in-process samples to the bit, the circle and the re-tare's lift between
+    the first press and the trace. Measured: normal 0.239 deg RMS with it (the built-ins'
+    table), 0.475 without, lateral 0.009 mm, force 0.029 N."""
     survey = "controller.survey_radius=0.0015"
     out = run_scenario("plate_real", survey)
     m = metrics(out)
     assert m["status"] == "ok" and m["failure"] is None and m["transport"] == "zenoh", m
-    assert m["normal_error_rms_deg"] <= 0.6 * MEASURED["plate_real"]["normal_error_rms_deg"], m
-    assert m["lateral_error_rms_mm"] <= 0.03 and m["force_error_rms_n"] <= 0.075, m
+    assert m["normal_error_rms_deg"] <= 1.5 * MEASURED["plate_real"]["normal_error_rms_deg"], m
+    assert m["normal_error_rms_deg"] <= 0.36, m  # without the circle: 0.475 deg
+    assert m["lateral_error_rms_mm"] <= 0.03 and m["force_error_rms_n"] <= 0.09, m
     a = read_samples_csv(out / "samples.csv")
     b = read_samples_csv(run_scenario("plate_real", survey, inprocess=True) / "samples.csv")
     assert (a["phase"] == b["phase"]).all()
     phases = [p for i, p in enumerate(a["phase"]) if i == 0 or p != a["phase"][i - 1]]
-    assert phases[phases.index("survey") - 1 : phases.index("survey") + 2] == [
-        "press", "survey", "trace",
+    # the circle, then off the part for a re-tare and down again before the trace
+    assert phases[phases.index("survey") - 1 : phases.index("survey") + 6] == [
+        "press", "survey", "lift", "tare", "seek", "press", "trace",
     ]  # fmt: skip
     for key in a:
         if key != "phase":
@@ -197,11 +200,15 @@ def test_example_cad_parts_meet_the_targets(name: str) -> None:
 def test_the_servo_lead_takes_most_of_the_fillet_s_force_error() -> None:
     """fillet_cross turns the probe 30 deg through a 25 mm fillet: the shoulder and the
     elbow accelerate, the joint servo trails them and the ball is pressed in and lifted.
-    Measured in-process: force error RMS 0.0232 N without the servo lead, 0.0144 N with it
-    (max 0.143 -> 0.110 N), the other errors alike. Bounds: the lead's RMS at most 0.8x and
-    its max at most 0.9x of the same run without."""
-    led = metrics(run_scenario("fillet_cross", inprocess=True))
-    lag = metrics(run_scenario("fillet_cross", "controller.servo_lead=false", inprocess=True))
+    Measured in-process, without the survey circle (whose second touch would set the
+    max): force error RMS 0.0232 N without the servo lead, 0.0144 N with it (max 0.143 ->
+    0.110 N), the other errors alike. Bounds: the lead's RMS at most 0.8x and its max at
+    most 0.9x of the same run without."""
+    plain = "controller.survey_radius=0"
+    led = metrics(run_scenario("fillet_cross", plain, inprocess=True))
+    lag = metrics(
+        run_scenario("fillet_cross", plain, "controller.servo_lead=false", inprocess=True)
+    )
     assert led["status"] == "ok" and lag["status"] == "ok", (led, lag)
     assert led["force_error_rms_n"] <= 0.8 * lag["force_error_rms_n"], (led, lag)
     assert led["force_error_max_n"] <= 0.9 * lag["force_error_max_n"], (led, lag)

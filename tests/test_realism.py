@@ -433,7 +433,9 @@ def test_the_stand_off_configuration_leaves_the_joints_room_along_the_path() -> 
     configuration IK reaches from the start folds the elbow to 1.1 deg of its limit along
     the path, and the trace ran into it 6.5 mm short of the end. The approach now goes to a
     stand-off configuration that leaves every joint PATH_MARGIN of room along the path, and
-    the trace runs within every target (measured 0.004 mm, 0.017 N, 0.07 deg)."""
+    the trace runs within every target (measured 0.012 mm, 0.025 N, 0.25 deg; without the
+    survey circle 0.004 mm, 0.017 N, 0.07 deg: a plate only moved, where the circle pins the
+    start's normal to the sensor's noise)."""
     sc = random_scenario(9039)
     kin, path, move = _approach(sc)
     targets = path_targets(path.points, path.normals, sc.probe.radius)
@@ -444,8 +446,8 @@ def test_the_stand_off_configuration_leaves_the_joints_room_along_the_path() -> 
     m, failure = _metrics(sc)
     assert failure is None, failure
     assert m["coverage"] > 0.99 and m["no_contact_ticks"] == 0
-    assert m["lateral_error_rms_mm"] < 0.012 and m["force_error_rms_n"] < 0.05
-    assert m["normal_error_rms_deg"] < 0.2
+    assert m["lateral_error_rms_mm"] < 0.035 and m["force_error_rms_n"] < 0.075
+    assert m["normal_error_rms_deg"] < 0.75
 
 
 def test_a_trace_the_arm_cannot_finish_fails_naming_the_joint(
@@ -585,23 +587,25 @@ def test_the_local_method_follows_a_reshaped_dome_beyond_its_cad() -> None:
 
 def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
     """Generator seed 28: a plane CAD over a warped sheet, its normal 3 deg off the CAD's
-    where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s) the estimate
-    0.66 deg and the controller's low-passed normal 0.70, lateral 0.060 mm, force 0.043 N;
-    without it 0.83 and 1.49 deg, 0.132 mm, 0.038 N (the first 0.3 s of trace carry 2.7
-    deg: the filter starts from the CAD and the static press tells nothing). The circle
-    runs once, between the first press and the trace, within its radius of the touch
-    point's circle."""
-    sc = random_scenario(28)
-    on = dataclasses.replace(
-        sc, controller=dataclasses.replace(sc.controller, survey_radius=0.0015)
-    )
+    where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s, then the re-tare's
+    lift) the estimate 0.33 deg and the controller's low-passed normal 0.95, lateral 0.067
+    mm, force 0.034 N; without it 0.96 and 1.51 deg, 0.139 mm, 0.032 N (the first 0.3 s of
+    trace carry 2.7 deg: the filter starts from the CAD and the static press tells
+    nothing). The circle runs once, between the first press and the trace, within its
+    radius of the touch point's circle."""
+    on = random_scenario(28)  # the survey is on by default
+    assert on.controller.survey_radius == 0.0015 and on.controller.survey_retare
+    sc = dataclasses.replace(on, controller=dataclasses.replace(on.controller, survey_radius=0.0))
     r = run_inprocess(on)
     assert r.failure is None
     c = samples_columns(r.samples)
     phases = [p for i, p in enumerate(c["phase"]) if i == 0 or p != c["phase"][i - 1]]
     assert phases.count("survey") == 1
     assert phases[phases.index("survey") - 1] == "press"
-    assert phases[phases.index("survey") + 1] == "trace"
+    # then off the part for a re-tare and down again: the circle's drift is not the trace's
+    assert phases[phases.index("survey") + 1 : phases.index("survey") + 6] == [
+        "lift", "tare", "seek", "press", "trace",
+    ]  # fmt: skip
     circle = np.flatnonzero(c["phase"] == "survey")
     x_des = np.stack([c["x_des"], c["y_des"], c["z_des"]], axis=1)[circle]
     reach = np.linalg.norm(x_des - x_des[0], axis=1).max()
@@ -610,7 +614,7 @@ def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
     r0 = run_inprocess(sc)
     assert r0.failure is None
     c0 = samples_columns(r0.samples)
-    assert "survey" not in set(c0["phase"])  # off unless asked for
+    assert "survey" not in set(c0["phase"])  # survey_radius 0: straight into the trace
     without = compute_metrics(c0, r0.path, sc.run.dt, r0.wall_s)
     assert with_survey["normal_error_rms_deg"] <= 1.0
     assert with_survey["normal_error_rms_deg"] <= without["normal_error_rms_deg"]
@@ -780,12 +784,14 @@ def test_a_hard_press_does_not_mislead_the_local_filter() -> None:
     with 15 N instead of its 1.3 N: the ball sinks ~6.5 mm into the simulated part, and
     as it starts to slide it sinks anew by 0.2-0.3 mm, which the track's heights read as a
     10-14 deg slope. The filter lets its slope go after a run of force tilts it dropped,
-    and counts the start's settling in the ball's net travel, not in its noisy steps
-    (measured: the controller's normal 1.58 deg RMS, the estimate 2.9; before, 4.69 and 5.78
-    with every force tilt dropped from 0.3 s into the trace on)."""
+    and counts the start's settling in the ball's net travel, not in its noisy steps; the
+    survey circle presses at most controller.survey_force (5 N) and the trace presses 15 N
+    from its own touch (measured: the controller's normal 0.39 deg RMS, the estimate 0.62,
+    force 0.078 N; the circle at 15 N: 3.27 and 5.94 deg, 0.37 N; no circle: 1.07 and 2.18
+    deg; with every force tilt dropped from 0.3 s into the trace on, 4.69 and 5.78)."""
     sc = random_scenario(31)
     sc = dataclasses.replace(sc, task=dataclasses.replace(sc.task, force=15.0))
     m, failure = _metrics(sc)
     assert failure is None, failure
-    assert m["used_normal_error_rms_deg"] < 3.2, m
-    assert m["normal_error_rms_deg"] < 4.5, m
+    assert m["used_normal_error_rms_deg"] < 1.2, m
+    assert m["normal_error_rms_deg"] < 1.9, m

@@ -293,9 +293,10 @@ class Press(ContactPhase):
 
     def ramp_time(self, ctl: Host) -> float:
         """The set-point's rise [s]: a minimum-jerk curve from the touch's force to the
-        task's whose steepest rate is ``press_rate`` (0: a step)."""
+        press's target (:func:`press_target`) whose steepest rate is ``press_rate`` (0: a
+        step)."""
         rate = ctl.cfg.press_rate
-        return 1.875 * max(ctl.f_des - self.f_entry, 0.0) / rate if rate > 0.0 else 0.0
+        return 1.875 * max(press_target(ctl) - self.f_entry, 0.0) / rate if rate > 0.0 else 0.0
 
     def ramping(self, ctl: Host, tick: int) -> bool:
         return ctl.elapsed(tick) < self.ramp_time(ctl)
@@ -308,9 +309,10 @@ class Press(ContactPhase):
         the rise)."""
         T = self.ramp_time(ctl)
         t = ctl.elapsed(s.tick)
+        f_target = press_target(ctl)
         if t >= T:
-            return ctl.f_des
-        return self.f_entry + (ctl.f_des - self.f_entry) * min_jerk(t / T)[0]
+            return f_target
+        return self.f_entry + (f_target - self.f_entry) * min_jerk(t / T)[0]
 
     def admittance(self, ctl: Host, s: TickData, terms: LawTerms, f_contact: float) -> Any:
         """The admittance as in the trace once the set-point is reached; while it rises,
@@ -320,7 +322,7 @@ class Press(ContactPhase):
         if not self.ramping(ctl, s.tick):
             return super().admittance(ctl, s, terms, f_contact)
         T = self.ramp_time(ctl)
-        rate = (ctl.f_des - self.f_entry) / T * min_jerk(ctl.elapsed(s.tick) / T)[1]  # N/s
+        rate = (press_target(ctl) - self.f_entry) / T * min_jerk(ctl.elapsed(s.tick) / T)[1]
         v_adm = terms.v_adm - (rate / ctl.k_probe) * s.n
         speed = float(np.linalg.norm(v_adm))
         cap = ctl.cfg.seek_speed
@@ -328,11 +330,12 @@ class Press(ContactPhase):
 
     def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
         cfg, tick = ctl.cfg, s.tick
-        tol = max(cfg.settle_tolerance * ctl.f_des, 4.0 * ctl.filtered_threshold(cfg.settle_tau))
-        if abs(ctl.f_des - f_settle) > tol:
+        f_target = press_target(ctl)
+        tol = max(cfg.settle_tolerance * f_target, 4.0 * ctl.filtered_threshold(cfg.settle_tau))
+        if abs(f_target - f_settle) > tol:
             self.settled_since = tick
         elif (tick - self.settled_since) * ctl.dt >= cfg.settle_time:
-            if ctl.st.trace_tick < 0 and cfg.survey_radius > 0.0:
+            if surveying_next(ctl):
                 ctl.enter("survey", tick)  # the first touch: measure the part there first
             elif ctl.st.trace_tick < 0:
                 start_trace(ctl, tick)
@@ -343,8 +346,24 @@ class Press(ContactPhase):
             ctl.fail(
                 tick, f"press: the normal force did not settle within "
                 f"{cfg.press_time_max:.1f} s (low-passed {f_settle:.3f} N, wanted "
-                f"{ctl.f_des:.3f} +- {tol:.3f} N)", s.x_ee, s.n,
+                f"{f_target:.3f} +- {tol:.3f} N)", s.x_ee, s.n,
             )  # fmt: skip
+
+
+def press_target(ctl: Host) -> float:
+    """The force [N] a press rises to: the task's, but at most ``controller.survey_force``
+    before the survey circle when a re-tare follows it (the trace then starts from a press
+    of its own): a hard press sinks the ball into the part, and the circle slid through
+    that sink measures the sink, not the slope."""
+    cfg = ctl.cfg
+    if surveying_next(ctl) and cfg.survey_retare and cfg.tare and cfg.survey_force > 0.0:
+        return min(ctl.f_des, cfg.survey_force)
+    return ctl.f_des
+
+
+def surveying_next(ctl: Host) -> bool:
+    """The next slide is the survey circle's: the first touch, with a survey asked for."""
+    return ctl.st.trace_tick < 0 and ctl.cfg.survey_radius > 0.0
 
 
 def start_trace(ctl: Host, tick: int) -> None:
@@ -395,14 +414,24 @@ class Survey(ContactPhase):
         s.v_path = rho * dphi * (sn * self._b1 - c * self._b2)
         return super().run(ctl, s)
 
+    def force_setpoint(self, ctl: Host, s: TickData) -> float:
+        """The press's target (:func:`press_target`): the circle's force."""
+        return press_target(ctl)
+
     def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
         """The touch normal: the probe keeps its orientation and force direction while the
         estimator measures (the estimate it would follow is what the circle is for)."""
         return ctl.st.touch_normal
 
     def after_command(self, ctl: Host, s: TickData, f_settle: float) -> None:
-        if ctl.elapsed(s.tick) >= self.duration(ctl):
-            start_trace(ctl, s.tick)
+        if ctl.elapsed(s.tick) < self.duration(ctl):
+            return
+        start_trace(ctl, s.tick)
+        if ctl.cfg.survey_retare and ctl.cfg.tare:
+            # the circle took seconds of the sensor's drift: off the part and tared again
+            # before the path's first metre (its clock held), down along what was measured
+            normal = s.est_n if s.est_n is not None else s.n
+            lift_for_retare(ctl, s, ctl.st.touch_point, normal, ctl.st.touch_nominal)
 
 
 @register
@@ -426,13 +455,7 @@ class Trace(ContactPhase):
             and sp.s >= ctl.retare_s[st.retare_next]
         ):
             st.retare_next += 1
-            st.lift_tick = tick
-            st.touch_point = np.asarray(sp.x_des, dtype=float).copy()
-            st.touch_normal = np.asarray(s.n, dtype=float).copy()
-            st.touch_nominal = np.asarray(sp.n_nom, dtype=float).copy()
-            st.retract_from = s.x_ee.copy()
-            st.retract_normal = st.touch_normal
-            ctl.enter("lift", tick)
+            lift_for_retare(ctl, s, sp.x_des, s.n, sp.n_nom)
             return
         if sp is not None and sp.done:
             gap = ctl.reference.end_point - s.x_cnt_hat
@@ -455,6 +478,22 @@ class Trace(ContactPhase):
                     tick, f"trace: not done after {t:.1f} s (planned {planned:.1f} s)",
                     s.x_ee, s.n,
                 )  # fmt: skip
+
+
+def lift_for_retare(
+    ctl: Host, s: TickData, point: np.ndarray, normal: np.ndarray, nominal: np.ndarray
+) -> None:
+    """Off the part for a re-tare from this tick (the trace's clock held until the probe
+    is back): it rises along ``normal`` and comes down again along it to ``point`` (the
+    path point where the trace resumes; ``nominal`` the part's normal there)."""
+    st = ctl.st
+    st.lift_tick = s.tick
+    st.touch_point = np.asarray(point, dtype=float).copy()
+    st.touch_normal = np.asarray(normal, dtype=float).copy()
+    st.touch_nominal = np.asarray(nominal, dtype=float).copy()
+    st.retract_from = s.x_ee.copy()
+    st.retract_normal = st.touch_normal
+    ctl.enter("lift", s.tick)
 
 
 def move_off(

@@ -154,6 +154,8 @@ class ServoLead:
         ``dq_ff`` [rad/s] of this period (``J``: the tip's Jacobians at ``q``)."""
         self._qdd += self.a * ((dq_ff - self._dq_prev) / self.dt_c - self._qdd)
         self._dq_prev = dq_ff.copy()
+        if not self._qdd.any() and not self._lag.any():
+            return self._lag.copy()  # at rest and no plan yet (approach, tare, press): none
         lag = self.inv_k * (self.inertia(q, J) @ self._qdd)
         lead = (lag - self._lag) / self.dt_c
         self._lag = lag

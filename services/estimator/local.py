@@ -92,6 +92,8 @@ I_MU, I_C, I_P = 6, 7, 8
 # half the diagonal's, so the curvature along any direction of travel, u^T K u, has the same
 # variance (an isotropic prior: the tangent basis's orientation is arbitrary)
 K_SHARE = np.array([1.0, 0.5, 1.0])
+I_P_SLICE = slice(I_P, I_P + 1)  # the sink, as a block
+SINK_PRIOR_VAR = np.array([E_PRIOR_M**2])  # m^2: the sink's variance where it sinks anew
 I_B0 = 9  # the drift's first
 I_B = slice(I_B0, I_B0 + 2)
 
@@ -227,8 +229,7 @@ class LocalDeviation(NormalMethod):
         self._restart_track()
         self.x[I_B] = 0.0
         if self.P is not None:
-            self.P[I_B, :] = 0.0
-            self.P[:, I_B] = 0.0
+            self._release(I_B, np.zeros(2))
 
     @property
     def mu(self) -> float:
@@ -382,8 +383,7 @@ class LocalDeviation(NormalMethod):
             H_h[0, I_P] = 1.0
             settling = self._slid < SETTLE_M
             if settling:  # the contact sinks anew as it starts to slide: no slope from it
-                self.P[I_P, :] = self.P[:, I_P] = 0.0
-                self.P[I_P, I_P] = E_PRIOR_M**2
+                self._release(I_P_SLICE, SINK_PRIOR_VAR)
             self._correct(H_h, np.array([z_h]), np.array([[sigma_h**2]]), gate=False)
             if f_m > cfg.f_min:
                 y = B.T @ f_s / f_m
