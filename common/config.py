@@ -589,6 +589,13 @@ class ControllerConfig:
     approach_speed: float = setting(
         0.1, "m/s", "peak tip speed of the approach; cap of the retract", positive=True
     )
+    move_accel: float = setting(
+        0.5,
+        "m/s^2",
+        "peak acceleration of the moves off the part (a re-tare's lift, the retract): a "
+        "minimum-jerk move, followed with k_ee",
+        positive=True,
+    )
     approach_tolerance: float = setting(
         0.0002, "m", "stand-off reached within this", lo=1e-5, hi=0.01
     )
@@ -750,6 +757,13 @@ class ControllerConfig:
         "arm's inertia with its rotors and the tool): the lag of the shoulder and the "
         "elbow as the probe turns through a fillet presses the ball into the part and "
         "lifts it",
+    )
+    servo_lead_load: bool = setting(
+        True,
+        "",
+        "the servo lead leads the joints' yield to the part's force too (J^T f / "
+        "robot.servo_kp through the same time constant, f measured): the friction that "
+        "builds as the ball starts to slide bends the arm along the normal",
     )
     force_window: float = setting(
         0.004,

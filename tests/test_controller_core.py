@@ -561,6 +561,62 @@ def _follow_joint_plan(lead: bool) -> tuple[float, float]:
     return worst_q, worst_p
 
 
+def _hold_under_a_rising_load(lead: bool) -> tuple[float, float]:
+    """robot_sim's servo (MuJoCo, the Panda) holding the arm still, commanded at the control
+    rate, while a force across the probe acts on its ball: 0 -> 2.5 N over 0.1 s, held 0.3 s
+    (the friction mu f_n building as the ball starts to slide), with or without
+    :class:`ServoLead` told the force: the ball's worst and last distance [m] from where it
+    was held."""
+    import mujoco
+
+    from common.tool import ToolModel
+    from services.controller.tasks import ServoLead
+
+    sc = load_scenario("dome_arc", ["robot.workspace_margin=2.0"])
+    sim, kin, tool = SimCore(sc), ArmKinematics(sc.probe), ToolModel(sc.probe)
+    dt_c, robot = sc.run.control_dt, sc.robot
+    servo = ServoLead(
+        kin, robot.servo_kp, robot.servo_kd, robot.armature, tool, sc.probe.length, dt_c
+    )
+    m, d = sim.model, sim.data
+    ball = int(m.geom_bodyid[m.geom("ball").id])
+    q0 = sim.state().q.copy()
+    kin.update(q0)
+    p0, R0 = kin.tip_pose()
+    across = perpendicular_basis(R0[:, 2])[:, 0]  # perpendicular to the probe's axis
+    worst = last = 0.0
+    for k in range(int(0.4 / dt_c)):
+        f_w = 2.5 * min(k * dt_c / 0.1, 1.0) * across
+        tip = d.site_xpos[m.site("ball_center").id]
+        d.xfrc_applied[ball, :3] = f_w
+        d.xfrc_applied[ball, 3:] = np.cross(tip - d.xipos[ball], f_w)  # the force at the tip
+        q = sim.state().q
+        cmd = np.zeros(7)
+        if lead:
+            kin.update(q)
+            J6 = kin.tip_jacobian()
+            J = Jacobians(J6, J6[:3], J6[3:], kin.tip_pose()[1][:, 2])
+            cmd = servo(q, J, np.zeros(7), f_w, np.zeros(3))
+        sim.step_period(cmd)
+        last = float(np.linalg.norm(kin.forward(sim.state().q)[0] - p0))
+        worst = max(worst, last)
+    mujoco.mj_forward(m, d)
+    return worst, last
+
+
+def test_the_servo_lead_holds_the_ball_under_the_contact_s_force() -> None:
+    """A force across the probe bends the arm through its joint servo's stiffness: 2.5 N
+    at the ball moves it 0.55 mm (measured: worst 0.552, last 0.533 mm); told the force,
+    ServoLead holds it within 0.01 mm (worst 0.0086 mm, last 0.03 um). Bounds: without, at
+    least 0.2 mm (the simulated servo yields as a joint servo does); with, at least 20x
+    less at worst and 300x less at the end."""
+    yield_worst, yield_last = _hold_under_a_rising_load(lead=False)
+    led_worst, led_last = _hold_under_a_rising_load(lead=True)
+    assert yield_worst > 2e-4, yield_worst
+    assert led_worst < yield_worst / 20.0, (yield_worst, led_worst)
+    assert led_last < yield_last / 300.0, (yield_last, led_last)
+
+
 def test_the_servo_lead_keeps_the_arm_on_an_accelerating_plan() -> None:
     """The joint servo trails an accelerating plan by M qdd / K (measured: 0.81 mrad, the
     tip 0.37 mm behind); led by ServoLead it follows within 0.22 mrad (tip 0.11 mm). Bounds:

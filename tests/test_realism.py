@@ -464,6 +464,31 @@ def test_a_trace_the_arm_cannot_finish_fails_naming_the_joint(
     assert "from its limit" in failure, failure
 
 
+def test_a_re_tare_lift_from_an_outstretched_arm_rises_without_ringing() -> None:
+    """Generator seed 30039 (a reshaped sine far out, from Franka's ready pose): the lift
+    after the survey circle was a step to the approach speed fed back alone, which rang the
+    outstretched arm's joint servo: the ball rose 17 mm of its 10 mm, came down into the
+    part and the run failed ("lift: contact force 8.1 N over the limit 7.8 N"). As a
+    minimum-jerk move it rises 9.75 mm (the 10 mm less the probe's spring relaxing) and
+    no more, and the trace runs within every target (measured 0.013 mm, 0.029 N, 0.20 deg).
+    Bounds: the lift's peak at most 1.1x approach_offset; 3x the measured errors."""
+    sc = random_scenario(30039)
+    r = run_inprocess(sc)
+    assert r.failure is None, r.failure
+    cols = samples_columns(r.samples)
+    lift = np.flatnonzero(np.asarray(cols["phase"]) == "lift")
+    assert lift.size > 0
+    ball = ("x_hat_cnt", "y_hat_cnt", "z_hat_cnt")
+    x = np.stack([np.asarray(cols[k], dtype=float)[lift] for k in ball], axis=1)
+    n = np.array([float(cols[k][lift[0]]) for k in ("n_used_x", "n_used_y", "n_used_z")])
+    rise = (x - x[0]) @ n
+    assert rise.max() <= 1.1 * sc.controller.approach_offset, rise.max()
+    m = compute_metrics(cols, r.path, sc.run.dt, r.wall_s)
+    assert m["coverage"] > 0.99 and m["no_contact_ticks"] == 0, m
+    assert m["lateral_error_rms_mm"] < 0.04 and m["force_error_rms_n"] < 0.09, m
+    assert m["normal_error_rms_deg"] < 0.6, m
+
+
 def test_a_start_under_the_part_is_refused_naming_why() -> None:
     with pytest.raises(PathError, match=r"starts \d+ mm under the part's surface"):
         PlannerCore(load_scenario("plate_line", ["workpiece.position=[0.55, 0.0, 0.25]"]))

@@ -340,9 +340,10 @@ class ControllerCore:
     def _solve(self, s: TickData, motion: Motion) -> np.ndarray:
         phase = self.st.phase
         n_align = self.st.touch_normal if phase in ("approach", "seek", "press") else s.n
+        load = (s.f_s, s.x_cnt_hat - s.x_ee) if self.cfg.servo_lead_load else None
         return self.solver.solve(
             s.q, s.J, s.n, motion.v_total, n_align, self.st.q_posture, self.reference.omega_ff,
-            phase, s.v_path,
+            phase, s.v_path, load,
         )  # fmt: skip
 
     def _emit(

@@ -27,6 +27,7 @@ point's velocity for the solver) and moves the controller on by ``ctl.enter(name
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, NamedTuple, Protocol
 
 import numpy as np
@@ -500,11 +501,26 @@ def move_off(
     ctl: Host, s: TickData, normal: np.ndarray, distance: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Off the part: the ball centre's error [m] to the point ``distance`` along ``normal``
-    from where it left the part (``retract_from``), and the velocity toward it [m/s],
-    capped at the approach speed."""
-    assert ctl.st.retract_from is not None
-    e = ctl.st.retract_from + normal * distance - s.x_ee
-    return e, capped(ctl.cfg.k_ee * e, ctl.cfg.approach_speed)
+    from where it left the part (``retract_from``), and the velocity toward it [m/s]: a
+    minimum-jerk move from the phase's start, its peak speed at most ``approach_speed`` and
+    its peak acceleration at most ``move_accel``, followed with the position feedback. A
+    step to the full speed, fed back alone, rang the joint servo of an outstretched arm:
+    the ball rose 17 mm of a 10 mm lift and came down into the part."""
+    cfg, st = ctl.cfg, ctl.st
+    assert st.retract_from is not None
+    T = move_off_time(cfg, distance)
+    tau = ctl.elapsed(s.tick) / T if T > 0.0 else 1.0
+    pos, rate = min_jerk(tau)
+    x_ref = st.retract_from + normal * (distance * pos)
+    v_ff = normal * (distance * rate / T) if tau < 1.0 else np.zeros(3)
+    v = capped(v_ff + cfg.k_ee * (x_ref - s.x_ee), cfg.approach_speed)
+    return st.retract_from + normal * distance - s.x_ee, v
+
+
+def move_off_time(cfg: ControllerConfig, distance: float) -> float:
+    """The duration [s] of a move off the part over ``distance`` [m]: a minimum-jerk
+    profile's peak speed is 1.875 and its peak acceleration 5.77 times the mean's."""
+    return max(1.875 * distance / cfg.approach_speed, math.sqrt(5.7735 * distance / cfg.move_accel))
 
 
 @register

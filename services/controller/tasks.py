@@ -10,9 +10,10 @@ null space, the posture in what is left; then the joint velocity limits.
 - :class:`PostureTask`: toward the stand-off configuration and away from the joint limits,
   only in the self-motion that moves neither the tip nor the probe axis.
 - :class:`ServoLead`: the arm's joint servo trails its reference by M(q) qdd / K where the
-  motion accelerates; the command leads by that lag's rate, taken from the planned motion
-  alone (the path's velocity and the alignment's fed-forward turn), so no feedback noise
-  is differentiated.
+  motion accelerates, and yields by -J^T f / K to the contact's force f; the command leads
+  by that lag's rate, the acceleration taken from the planned motion alone (the path's
+  velocity and the alignment's fed-forward turn), so no feedback noise is differentiated,
+  the force measured and passed through the servo's own time constant.
 """
 
 from __future__ import annotations
@@ -119,10 +120,14 @@ class ServoLead:
     inertia with its rotors (``robot.armature``) and the tool as a point mass at its
     centre of mass. Turning the probe through a fillet asks the shoulder and the elbow for
     most of that acceleration (the flange swings around the ball), and the lag they leave
-    moves the ball along the normal, which the force loop sees only as force. The lead is
-    de/dt, with qdd the rate of the planned joint velocity ``dq_ff`` passed through the
-    servo's own time constant D / K; ``dt_c`` [s] is the control period, ``length`` [m] the
-    probe's (sensor to tip)."""
+    moves the ball along the normal, which the force loop sees only as force. The part's
+    force on the probe loads the joints too: with tau = J_c^T f (J_c the contact point's
+    Jacobian), K e + D de/dt = M(q) qdd - tau, so the friction that builds up as the ball
+    starts to slide (mu f_n across a 0.1 m probe) bends the arm by a tenth of a millimetre,
+    through the servo's stiffness, along the normal as well. The lead is de/dt, with qdd
+    the rate of the planned joint velocity ``dq_ff`` and tau passed through the servo's own
+    time constant D / K; ``dt_c`` [s] is the control period, ``length`` [m] the probe's
+    (sensor to tip)."""
 
     def __init__(
         self, kin: ArmKinematics, stiffness: float, damping: float, armature: float,
@@ -141,6 +146,7 @@ class ServoLead:
         """From rest: no planned motion yet, no lag."""
         self._dq_prev = np.zeros(7)
         self._qdd = np.zeros(7)
+        self._tau = np.zeros(7)
         self._lag = np.zeros(7)
 
     def inertia(self, q: np.ndarray, J: Jacobians) -> np.ndarray:
@@ -149,14 +155,24 @@ class ServoLead:
         J_com = J.Jv - skew(-self.com_from_tip * J.a) @ J.Jw
         return self.kin.mass_matrix(q) + self.armature + self.tool_mass * (J_com.T @ J_com)
 
-    def __call__(self, q: np.ndarray, J: Jacobians, dq_ff: np.ndarray) -> np.ndarray:
+    def __call__(
+        self, q: np.ndarray, J: Jacobians, dq_ff: np.ndarray,
+        f_w: np.ndarray | None = None, lever_w: np.ndarray | None = None,
+    ) -> np.ndarray:  # fmt: skip
         """The lead to add to this period's command, from the planned joint velocity
-        ``dq_ff`` [rad/s] of this period (``J``: the tip's Jacobians at ``q``)."""
+        ``dq_ff`` [rad/s] of this period (``J``: the tip's Jacobians at ``q``) and the
+        part's force on the probe ``f_w`` [N, world] at ``lever_w`` [m, world] from the tip
+        (None: no contact)."""
         self._qdd += self.a * ((dq_ff - self._dq_prev) / self.dt_c - self._qdd)
         self._dq_prev = dq_ff.copy()
-        if not self._qdd.any() and not self._lag.any():
-            return self._lag.copy()  # at rest and no plan yet (approach, tare, press): none
-        lag = self.inv_k * (self.inertia(q, J) @ self._qdd)
+        if f_w is not None and lever_w is not None:
+            tau = J.Jv.T @ f_w + J.Jw.T @ cross3(lever_w, f_w)
+            self._tau += self.a * (tau - self._tau)
+        elif self._tau.any():
+            self._tau -= self.a * self._tau  # off the part: the servo springs back
+        if not self._qdd.any() and not self._lag.any() and not self._tau.any():
+            return self._lag.copy()  # at rest, no plan and no load yet (approach, tare): none
+        lag = self.inv_k * (self.inertia(q, J) @ self._qdd - self._tau)
         lead = (lag - self._lag) / self.dt_c
         self._lag = lag
         return lead
@@ -216,11 +232,12 @@ class Solver:
 
     def _lead(
         self, q: np.ndarray, J: Jacobians, Jp: np.ndarray, v_planned: np.ndarray | None,
-        omega_ff: np.ndarray, phase: str,
+        omega_ff: np.ndarray, phase: str, load: tuple[np.ndarray, np.ndarray] | None,
     ) -> np.ndarray:  # fmt: skip
         """The servo lead of this period: the planned joint velocity is the path's velocity
         and the alignment's fed-forward turn through the same maps as the command (zero out
-        of the trace: the lead then decays with the plan's end)."""
+        of the trace: the lead then decays with the plan's end); ``load``: the part's force
+        on the probe [N, world] and its lever from the tip [m, world], in contact."""
         assert self.lead is not None
         dq_ff = np.zeros(7)
         if v_planned is not None and phase in SLIDING_PHASES:
@@ -231,15 +248,19 @@ class Solver:
             if planned is not None:
                 B, J2, J2Np = planned
                 dq_ff = dq_ff + J2Np @ (B.T @ omega_ff - J2 @ dq_ff)
+        if load is not None and phase in CONTACT_PHASES:
+            return self.lead(q, J, dq_ff, *load)
         return self.lead(q, J, dq_ff)
 
     def solve(
         self, q: np.ndarray, J: Jacobians, n: np.ndarray, v_total: np.ndarray,
         n_align: np.ndarray, q_posture: np.ndarray, omega_ff: np.ndarray, phase: str,
-        v_planned: np.ndarray | None = None,
+        v_planned: np.ndarray | None = None, load: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray:  # fmt: skip
         """Joint velocities [rad/s] for the task point's ``v_total`` [m/s] in ``phase``
-        (``v_planned`` [m/s]: the path's own velocity, which the servo lead follows)."""
+        (``v_planned`` [m/s]: the path's own velocity, which the servo lead follows;
+        ``load``: the part's force on the probe [N, world] and its lever from the tip [m,
+        world], which the servo yields to)."""
         in_contact = phase in CONTACT_PHASES
         dq_task, Jp, Jt = self.contact.solve(J, n, v_total, in_contact)
         posture = self.posture.velocity(q, q_posture, J.J6)
@@ -247,7 +268,7 @@ class Solver:
             J, n_align, omega_ff, dq_task, Jp, Jt, posture, phase == "approach"
         )
         if self.lead is not None:
-            dq = dq + self._lead(q, J, Jp, v_planned, omega_ff, phase)
+            dq = dq + self._lead(q, J, Jp, v_planned, omega_ff, phase, load)
         scale = float((np.abs(dq) * self._inv_dq_max).max())
         if scale > 1.0:
             dq = dq / scale
