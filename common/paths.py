@@ -27,7 +27,8 @@ from common.surfaces import Surface
 from common.trajectory import SpeedProfile, path_tangents
 
 MIN_LENGTH = 0.001  # m
-REACH_CHECKS = 9  # IK checks spread along the path
+REACH_CHECKS = 9  # IK checks spread along the path, at least
+REACH_STEP = 0.002  # m: at most this far apart (the arm follows the path point to point)
 
 
 def _xy_curve(cfg: PathConfig, surface: Surface) -> np.ndarray:
@@ -312,8 +313,9 @@ class PlannedPath:
         return head + ("; slowed " + "; ".join(limits) if limits else "")
 
     def check_reach(self, scenario: Scenario) -> None:
-        """Limit-aware IK (several starts) at the stand-off pose and at points along the
-        path, the probe along -normal; PathError naming the first point that fails."""
+        """Limit-aware IK (several starts) at the stand-off pose, and along the path every
+        ``REACH_STEP`` (followed from the last point, several starts where that is lost),
+        the probe along -normal; PathError naming the first point that fails."""
         kin = ArmKinematics(scenario.probe, scenario.robot.model)
         q = np.asarray(scenario.robot.q0, dtype=float)
         r = scenario.probe.radius
@@ -344,9 +346,17 @@ class PlannedPath:
                 ) from None
             raise PathError(f"no safe approach: {exc}") from None
         q = move.waypoints[-1]
-        idx = np.unique(np.linspace(0, len(self.s) - 1, REACH_CHECKS).astype(int))
+        # every REACH_STEP of the path, followed from the stand-off configuration as the
+        # trace does (a reach of its own from several starts only where that is lost): a
+        # stretch out of reach between sparse checks was found by the trace, mid-way
+        count = max(REACH_CHECKS, int(np.ceil(float(self.s[-1]) / REACH_STEP)) + 1)
+        idx = np.unique(np.linspace(0, len(self.s) - 1, count).astype(int))
         for i in idx:
             target = self.points[i] + r * self.normals[i]
+            q_next = kin.follow_ik(target, -self.normals[i], q, tol=1e-7)
+            if q_next is not None:
+                q = q_next
+                continue
             try:
                 q = kin.solve_ik(target, -self.normals[i], q, iterations=400, tol=1e-7)
             except KinematicsError:

@@ -521,6 +521,24 @@ def test_reach_check_names_the_first_unreachable_point() -> None:
         PlannerCore(sc)
 
 
+def test_a_stretch_out_of_reach_between_sparse_checks_is_refused(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Generator seed 30001 (the fillet mesh far out, a sine path up its 30 deg turn):
+    from s = 38 mm on the pose is out of reach with the probe along the normal, between
+    two of nine checks along the 71 mm path, and the trace found it: the arm's smallest
+    singular value 0.147 -> 0.033, the joints at 2.6 rad/s for a 37 mm/s trace, contact
+    lost and hit again at 15.4 N, the robot's force limit. Followed every 2 mm, the planner
+    refuses it before it starts, naming the point; with the checks as sparse as before it
+    does not (the check is what refuses)."""
+    from common import paths
+
+    with pytest.raises(PathError, match=r"s = 0\.03\d m\) is out of the arm's reach"):
+        PlannerCore(random_scenario(30001))
+    monkeypatch.setattr(paths, "REACH_STEP", 1.0)
+    PlannerCore(random_scenario(30001))
+
+
 # --- metrics ----------------------------------------------------------------------------------
 def test_lateral_error_ignores_the_offset_along_the_normal() -> None:
     poly = np.array([[x, 0.0, 0.0] for x in np.linspace(0, 0.1, 101)])
