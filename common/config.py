@@ -762,8 +762,10 @@ class ControllerConfig:
         True,
         "",
         "the servo lead leads the joints' yield to the part's force too (J^T f / "
-        "robot.servo_kp through the same time constant, f measured): the friction that "
-        "builds as the ball starts to slide bends the arm along the normal",
+        "robot.servo_kp through the same time constant; f the model's: the set force "
+        "along the normal and Coulomb's friction, the estimator's mu, against the planned "
+        "slip): the friction that builds as the ball starts to slide bends the arm along "
+        "the normal",
     )
     force_window: float = setting(
         0.004,

@@ -829,12 +829,14 @@ def test_a_hard_press_does_not_mislead_the_local_filter() -> None:
     10-14 deg slope. The filter lets its slope go after a run of force tilts it dropped,
     and counts the start's settling in the ball's net travel, not in its noisy steps; the
     survey circle presses at most controller.survey_force (5 N) and the trace presses 15 N
-    from its own touch (measured: the controller's normal 0.39 deg RMS, the estimate 0.62,
+    from its own touch (measured: the controller's normal 0.40 deg RMS, the estimate 0.41,
     force 0.078 N; the circle at 15 N: 3.27 and 5.94 deg, 0.37 N; no circle: 1.07 and 2.18
-    deg; with every force tilt dropped from 0.3 s into the trace on, 4.69 and 5.78)."""
+    deg; with every force tilt dropped from 0.3 s into the trace on, 4.69 and 5.78; the
+    servo's yield led from the measured force instead of the contact's model: 1.16 and 2.09
+    deg, 0.128 N)."""
     sc = random_scenario(31)
     sc = dataclasses.replace(sc, task=dataclasses.replace(sc.task, force=15.0))
     m, failure = _metrics(sc)
     assert failure is None, failure
     assert m["used_normal_error_rms_deg"] < 1.2, m
-    assert m["normal_error_rms_deg"] < 1.9, m
+    assert m["normal_error_rms_deg"] < 1.25, m

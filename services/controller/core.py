@@ -144,6 +144,7 @@ class ControllerCore:
         self.radius = scenario.probe.radius
         self.k_probe = scenario.probe.stiffness
         self.f_des = scenario.task.force
+        self._mu = scenario.workpiece.friction  # the CAD's until measured
         self.normal_source = scenario.task.normal_source
         self.q0 = np.asarray(scenario.robot.q0, dtype=float)
         self.workspace_margin = scenario.robot.workspace_margin  # m: the robot's own box
@@ -314,6 +315,8 @@ class ControllerCore:
             tip_deflection(f_s, J.a, self.k_probe) if (cfg.compensate_deflection and tared) else 0.0
         )
         x_ee = p_tip - deflection * J.a  # ball centre estimate
+        if est is not None and est.valid and est.mu_bar > 0.0:
+            self._mu = float(est.mu_bar)  # the friction the estimator measures
         return TickData(tick, state, q, J, f_s, x_ee, self.predict(tick, est), sp)
 
     def _monitor(self, s: TickData, est: Estimate | None) -> None:
@@ -340,11 +343,24 @@ class ControllerCore:
     def _solve(self, s: TickData, motion: Motion) -> np.ndarray:
         phase = self.st.phase
         n_align = self.st.touch_normal if phase in ("approach", "seek", "press") else s.n
-        load = (s.f_s, s.x_cnt_hat - s.x_ee) if self.cfg.servo_lead_load else None
+        load = self._load(s) if self.cfg.servo_lead_load else None
         return self.solver.solve(
             s.q, s.J, s.n, motion.v_total, n_align, self.st.q_posture, self.reference.omega_ff,
             phase, s.v_path, load,
         )  # fmt: skip
+
+    def _load(self, s: TickData) -> tuple[np.ndarray, np.ndarray]:
+        """The part's force on the probe [N, world] the servo lead leads the joints' yield
+        to, and its lever from the tip [m, world]: the model's, not the reading's (the set
+        force along the normal in use and Coulomb's friction against the planned slip, mu
+        the estimator's): led from the measured force, the lead closed a loop through the
+        contact's own stiffness where the ball sticks, which at 10-15 N stirred the motion
+        (generator seed 31 at 15 N: the estimate 0.6 -> 2.1 deg)."""
+        f = self.law.f_des * s.n
+        speed = norm3(s.v_path)
+        if speed > 1e-9:
+            f = f - (self._mu * self.law.f_des / speed) * s.v_path
+        return f, s.x_cnt_hat - s.x_ee
 
     def _emit(
         self, state: RobotState, s: TickData, motion: Motion, dq: np.ndarray

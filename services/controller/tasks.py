@@ -13,7 +13,8 @@ null space, the posture in what is left; then the joint velocity limits.
   motion accelerates, and yields by -J^T f / K to the contact's force f; the command leads
   by that lag's rate, the acceleration taken from the planned motion alone (the path's
   velocity and the alignment's fed-forward turn), so no feedback noise is differentiated,
-  the force measured and passed through the servo's own time constant.
+  the force the contact's model (the controller's) passed through the servo's own time
+  constant.
 """
 
 from __future__ import annotations
