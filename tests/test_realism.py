@@ -770,23 +770,22 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 # the first four seeds (a dome and a plane from Franka's ready pose and the default start, two
 # mesh parts whose real mesh is their CAD scaled by 1-10 %): lateral [mm], force [N] and
 # normal [deg] error RMS, measured by
-# `python benchmarks/bench_generator.py --first 0 --count 4` (2026-12-18)
+# `python benchmarks/bench_generator.py --first 0 --count 4` (a928270, 2026-12-25)
 GENERATED_MEASURED = {
-    0: (0.0280, 0.0228, 0.516),
-    1: (0.0156, 0.0299, 0.284),
-    2: (0.0623, 0.1019, 1.469),
-    3: (0.0454, 0.0400, 0.715),
+    0: (0.0053, 0.0291, 0.133),
+    1: (0.0208, 0.0415, 0.349),
+    2: (0.0195, 0.0457, 1.005),
+    3: (0.0233, 0.0514, 0.442),
 }
 
 
 @pytest.mark.parametrize("seed", sorted(GENERATED_MEASURED))
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
-    Seed 2 (a mesh part, its real mesh 10 % higher than its CAD: a sine path at 39 mm/s
-    across the fillet) misses the normal and force targets (1.5 deg, 0.11 N), with the
-    friction simulated as set (Coulomb's, static friction holding what the press left
-    tangentially), see docs/results.md; benchmarks/bench_generator.py runs the held-out
-    seeds and reports every miss."""
+    Seed 2 (a mesh part, its real mesh scaled from its CAD: a sine path across the fillet)
+    misses the normal target by 0.005 deg, seed 3 (a mesh scaled from its CAD, 2.1 N) the
+    force target by 0.0014 N (0.044 N with sensor.drift = 0), see docs/results.md;
+    benchmarks/bench_generator.py runs the held-out seeds and reports every miss."""
     sc = random_scenario(seed)
     try:
         PlannerCore(sc)
