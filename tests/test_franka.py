@@ -134,7 +134,12 @@ def bench():  # type: ignore[no-untyped-def]
     proc.wait(timeout=10)
 
 
-FRANKA = ["--robot", "franka", "--robot-address", "127.0.0.1", "--set", "robot.model=fr3"]
+# the driver's own checks: without the survey circle (the lockstep tiers and bench_franka
+# measure it), each run's ~4 s of circle and second touch at franky-sim's half-speed clock
+FRANKA = [
+    "--robot", "franka", "--robot-address", "127.0.0.1", "--set", "robot.model=fr3",
+    "--set", "controller.survey_radius=0",
+]  # fmt: skip
 
 
 @pytest.mark.realtime
@@ -333,6 +338,7 @@ def test_a_killed_controller_stops_the_arm_within_100_ms(tmp_path: Path) -> None
     run = subprocess.Popen(
         [sys.executable, "-m", "forcetrace", "run", "plate_real", "--robot", "franka",
          "--robot-address", host, "--set", "robot.model=fr3", "--ft", f"netft://{host}",
+         "--set", "controller.survey_radius=0",
          "--truth", f"{host}:49153", "--out", str(out), "--no-report", "--namespace", ns],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(os.environ, PYTHONPATH=str(ROOT)),
