@@ -926,10 +926,13 @@ class EstimatorConfig:
         hi=10.0,
     )
     local_estimate_tau: float = setting(
-        0.1,
+        0.0,
         "s",
         "local: low-pass of the slope in the estimate itself (the normal reported and "
-        "scored; 0: the filter's own)",
+        "scored; 0: the filter's own, already weighed against its noise). The generator's "
+        "development seeds 0-49 at 0 / 0.1 s: 45 / 45 within every target, normal mean "
+        "0.396 / 0.397 deg; its bumps and dents among seeds 100-399 (17 with 37 and 42): "
+        "11 / 10, 0.728 / 0.946 deg (a low-pass on the filter's output only adds lag)",
         lo=0.0,
         hi=10.0,
     )
