@@ -767,6 +767,15 @@ class ControllerConfig:
         "slip): the friction that builds as the ball starts to slide bends the arm along "
         "the normal",
     )
+    surface_feedforward: bool = setting(
+        True,
+        "",
+        "in the trace the motion follows the estimator's own normal along the normal in "
+        "use: the velocity along it that keeps the tangential motion on the surface the "
+        "estimate measures (the normal in use is low-passed, and a slope it lags is "
+        "otherwise met by the admittance as force error: k_adm 0.01 (m/s)/N, 2 deg at "
+        "20 mm/s ~0.07 N)",
+    )
     force_window: float = setting(
         0.004,
         "s",

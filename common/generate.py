@@ -245,16 +245,37 @@ def start_beside(workpiece: dict[str, Any], rng: np.random.Generator) -> list[fl
     return _start_at(target, np.array([0.0, 0.0, -1.0]))
 
 
+def starts_in_part(workpiece: dict[str, Any], q0: list[float] | None) -> bool:
+    """Whether the probe's ball at ``q0`` (None: the default start) is in the part (its
+    centre under the surface, or nearer it than the ball's radius): no cell is set up with
+    its part round the tool."""
+    from common.approach import clearance_violation
+    from common.config import ProbeConfig, RobotConfig
+    from common.kinematics import ArmKinematics
+    from common.surfaces import Surface
+
+    probe = ProbeConfig()
+    q = np.asarray(RobotConfig().q0 if q0 is None else q0, dtype=float)
+    ball = ArmKinematics(probe).forward(q)[0]
+    surface = Surface(scenario_from_dict({"workpiece": workpiece}).workpiece)
+    return clearance_violation(surface, ball[None, :], probe.radius) is not None
+
+
 def start_pose(workpiece: dict[str, Any], seed: int) -> tuple[str, list[float] | None]:
-    """(how, robot.q0) of a seed's start, from its own stream; None: the default start."""
+    """(how, robot.q0) of a seed's start, from its own stream; None: the default start. A
+    start inside the part or touching it (``starts_in_part``: a part placed round the
+    default or ready pose) is one above it instead."""
     rng = np.random.default_rng([seed, 0x57A7])
     kind = START_KINDS[int(rng.integers(len(START_KINDS)))]
     if kind == "default":
-        return kind, None
-    if kind == "ready":
-        return kind, list(FRANKA_READY)
-    q0 = start_beside(workpiece, rng) if kind == "beside" else start_above(workpiece)
-    return (kind, q0) if q0 is not None else ("above", start_above(workpiece))
+        kind, q0 = kind, None
+    elif kind == "ready":
+        kind, q0 = kind, list(FRANKA_READY)
+    else:
+        q0 = start_beside(workpiece, rng) if kind == "beside" else start_above(workpiece)
+    if kind != "above" and (q0 is None and kind != "default" or starts_in_part(workpiece, q0)):
+        return "above", start_above(workpiece)
+    return kind, q0
 
 
 def random_scenario_dict(seed: int) -> dict[str, Any]:

@@ -628,6 +628,16 @@ def test_the_local_method_follows_a_reshaped_dome_beyond_its_cad() -> None:
     assert local["no_contact_ticks"] == 0 and local["coverage"] >= 0.98
 
 
+def test_the_local_method_follows_a_dent_without_a_lag_of_its_own() -> None:
+    """Generator seed 338: a 0.88 mm dent, 15 mm in radius, on the dome a polyline crosses at
+    23 mm/s. The estimate is the filter's own slope, weighed against its noise; a low-pass
+    of 0.1 s on it lagged the dent's slope. Measured 0.339 deg (the low-passed 0.685)."""
+    local, f0 = _metrics(random_scenario(338))
+    assert f0 is None
+    assert local["normal_error_rms_deg"] <= 0.5
+    assert local["lateral_error_rms_mm"] <= 0.1 and local["force_error_rms_n"] <= 0.1
+
+
 def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
     """Generator seed 28: a plane CAD over a warped sheet, its normal 3 deg off the CAD's
     where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s, then the re-tare's
@@ -753,6 +763,20 @@ def test_generator_draws_real_parts_of_another_shape_and_starts_of_every_kind() 
         "plate warped", "mesh scaled",
     }  # fmt: skip
     assert starts == set(generate.START_KINDS)
+
+
+def test_a_generated_start_is_never_in_the_part() -> None:
+    """A drawn start whose ball would be in the part (held-out 30016: the default pose 13
+    mm under a 22 mm panel's surface, which the planner refuses; seed 6: the ball 3.6 mm
+    into a sine part, the tip's spring taking 7.2 N) is drawn above the part instead."""
+    data = random_scenario_dict(30016)
+    assert generate.starts_in_part(data["workpiece"], None)
+    assert generate.start_pose(data["workpiece"], 30016)[0] == "above"
+    assert not generate.starts_in_part(data["workpiece"], data["robot"]["q0"])
+    PlannerCore(random_scenario(30016))  # an approach exists: not refused
+    for s in range(40):
+        data = random_scenario_dict(s)
+        assert not generate.starts_in_part(data["workpiece"], data["robot"].get("q0")), s
 
 
 def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:

@@ -317,7 +317,8 @@ class ControllerCore:
         x_ee = p_tip - deflection * J.a  # ball centre estimate
         if est is not None and est.valid and est.mu_bar > 0.0:
             self._mu = float(est.mu_bar)  # the friction the estimator measures
-        return TickData(tick, state, q, J, f_s, x_ee, self.predict(tick, est), sp)
+        n_fast = est.n_hat if est is not None else None
+        return TickData(tick, state, q, J, f_s, x_ee, self.predict(tick, est), n_fast, sp)
 
     def _monitor(self, s: TickData, est: Estimate | None) -> None:
         n = self.current.normal(self, s.est_n, s.sp)

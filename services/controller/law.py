@@ -26,6 +26,20 @@ FORCE_INTEGRAL_MAX = 2.0  # N s
 POSITION_INTEGRAL_MAX = 2e-4  # m s
 
 
+def surface_feedforward(n: np.ndarray, n_fast: np.ndarray, v_t: np.ndarray) -> np.ndarray:
+    """The velocity [m/s, world] along the normal in use ``n`` that takes the tangential
+    motion ``v_t`` (perpendicular to ``n``) onto the plane of the surface's faster-measured
+    normal ``n_fast``: (v_t + a n) . n_fast = 0. Zero where the two agree; none where they
+    are far apart (more than ~25 deg: the estimate is not to be followed there)."""
+    c = float(np.dot(n_fast, n))
+    if c < FEEDFORWARD_COS_MIN:
+        return np.zeros(3)
+    return (-float(np.dot(n_fast, v_t)) / c) * n
+
+
+FEEDFORWARD_COS_MIN = 0.9  # cos of the largest angle between the two normals followed
+
+
 class LowPass:
     """First-order low-pass of a scalar (time constant ``tau`` [s], step ``dt`` [s])."""
 

@@ -40,7 +40,7 @@ from common.kinematics import ArmKinematics
 from common.messages import Setpoint
 from common.surfaces import Surface
 from common.tool import Tare, ToolModel, TrackedTare
-from services.controller.law import HybridLaw, LawTerms, LowPass
+from services.controller.law import HybridLaw, LawTerms, LowPass, surface_feedforward
 from services.controller.reference import TraceReference
 from services.controller.state import ControllerState, TickData
 
@@ -221,6 +221,9 @@ class ContactPhase(Phase):
         f_settle = ctl.f_settle(s.f_n)
         v_adm = self.admittance(ctl, s, terms, f_contact)
         v_total = law.command(terms, v_adm, s.n)
+        v_ff = self.feedforward(ctl, s, terms)
+        if v_ff is not None:
+            v_total = v_total + v_ff
         # the phase now current: a seek that touched is a press already, a fault a retract
         ctl.current.after_command(ctl, s, f_settle)
         return Motion(None, terms.v_des, v_total)
@@ -228,6 +231,10 @@ class ContactPhase(Phase):
     def force_setpoint(self, ctl: Host, s: TickData) -> float:
         """The law's normal force set-point [N] this tick: the task's."""
         return ctl.f_des
+
+    def feedforward(self, ctl: Host, s: TickData, terms: LawTerms) -> np.ndarray | None:
+        """This phase's velocity [m/s] added along the normal in use (None: none)."""
+        return None
 
     def admittance(self, ctl: Host, s: TickData, terms: LawTerms, f_contact: float) -> Any:
         """This phase's admittance velocity [m/s]; the integrators run (not while the
@@ -438,6 +445,18 @@ class Survey(ContactPhase):
 @register
 class Trace(ContactPhase):
     name = "trace"
+
+    def feedforward(self, ctl: Host, s: TickData, terms: LawTerms) -> np.ndarray | None:
+        """Along the normal in use, the motion that keeps the tangential one on the surface
+        the estimate measures (``controller.surface_feedforward``; the estimate's own
+        normal, which the normal in use follows low-passed)."""
+        if (
+            not ctl.cfg.surface_feedforward
+            or s.est_n_fast is None
+            or ctl.normal_source != "estimate"
+        ):
+            return None
+        return surface_feedforward(s.n, s.est_n_fast, terms.Omega_m @ terms.v_des)
 
     def normal(self, ctl: Host, est_n: np.ndarray | None, sp: Setpoint | None) -> Any:
         source = ctl.normal_source

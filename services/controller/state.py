@@ -48,6 +48,7 @@ class TickData:
     f_s: np.ndarray  # N, the contact force (tared, the tool's weight removed)
     x_ee: np.ndarray  # m, the ball centre with the tip's deflection
     est_n: np.ndarray | None  # the estimated normal brought to this tick
+    est_n_fast: np.ndarray | None  # the estimate's own normal (n_hat: not low-passed)
     sp: Setpoint | None  # the trajectory's setpoint (trace only)
     n: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the normal in use
     x_cnt_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m, eq. 6
