@@ -626,3 +626,20 @@ def test_the_servo_lead_keeps_the_arm_on_an_accelerating_plan() -> None:
     led_q, led_p = _follow_joint_plan(lead=True)
     assert lag_q > 5e-4, lag_q
     assert led_q < lag_q / 2.5 and led_p < lag_p / 2.0, (lag_q, led_q, lag_p, led_p)
+
+
+def test_the_surface_feedforward_keeps_the_motion_on_the_measured_surface() -> None:
+    """Along the normal in use, the velocity that puts the tangential motion in the plane
+    of the estimate's own normal; none where they agree or are far apart."""
+    from services.controller.law import surface_feedforward
+
+    n = np.array([0.0, 0.0, 1.0])
+    v_t = np.array([0.02, 0.0, 0.0])  # m/s
+    tilt = np.radians(2.0)
+    n_fast = np.array([-np.sin(tilt), 0.0, np.cos(tilt)])  # the surface rises along x
+    v_ff = surface_feedforward(n, n_fast, v_t)
+    assert abs(float(np.dot(v_t + v_ff, n_fast))) < 1e-15
+    assert np.allclose(v_ff, [0.0, 0.0, 0.02 * np.tan(tilt)], atol=1e-15)
+    assert not surface_feedforward(n, n, v_t).any()
+    far = np.array([-np.sin(0.5), 0.0, np.cos(0.5)])  # 29 deg: not followed
+    assert not surface_feedforward(n, far, v_t).any()

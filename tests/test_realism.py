@@ -29,6 +29,7 @@ from common.config import (
     SensorConfig,
     WorldConfig,
     load_scenario,
+    scenario_from_dict,
     scenario_to_toml,
 )
 from common.errors import ConfigError, KinematicsError, PathError
@@ -638,6 +639,20 @@ def test_the_local_method_follows_a_dent_without_a_lag_of_its_own() -> None:
     assert local["lateral_error_rms_mm"] <= 0.1 and local["force_error_rms_n"] <= 0.1
 
 
+def test_the_trace_follows_a_bump_the_normal_in_use_lags() -> None:
+    """Generator seed 359: a 0.79 mm bump, 24 mm in radius, crossed at 36 mm/s at 4.2 N.
+    The normal the controller follows is low-passed (0.8 s); along it the motion follows
+    the estimate's own normal (controller.surface_feedforward), or the admittance meets the
+    slope it lags as force. Measured: force 0.033 N, without the feed-forward 0.069."""
+    on, f0 = _metrics(random_scenario(359))
+    data = random_scenario_dict(359)
+    data.setdefault("controller", {})["surface_feedforward"] = False
+    off, f1 = _metrics(scenario_from_dict(data))
+    assert f0 is None and f1 is None
+    assert on["force_error_rms_n"] <= 0.05
+    assert off["force_error_rms_n"] >= 1.5 * on["force_error_rms_n"]
+
+
 def test_the_survey_measures_a_warped_plate_before_the_trace_starts() -> None:
     """Generator seed 28: a plane CAD over a warped sheet, its normal 3 deg off the CAD's
     where the probe touches. Measured: with the survey (1.5 mm, 10 mm/s, then the re-tare's
@@ -794,21 +809,20 @@ def test_generated_scenarios_round_trip_through_toml(tmp_path: Path) -> None:
 # the first four seeds (a dome and a plane from Franka's ready pose and the default start, two
 # mesh parts whose real mesh is their CAD scaled by 1-10 %): lateral [mm], force [N] and
 # normal [deg] error RMS, measured by
-# `python benchmarks/bench_generator.py --first 0 --count 4` (a928270, 2026-12-25)
+# `python benchmarks/bench_generator.py --first 0 --count 4` (bb6c810, 2026-12-25)
 GENERATED_MEASURED = {
-    0: (0.0053, 0.0291, 0.133),
-    1: (0.0208, 0.0415, 0.349),
-    2: (0.0195, 0.0457, 1.005),
-    3: (0.0233, 0.0514, 0.442),
+    0: (0.0053, 0.0292, 0.161),
+    1: (0.0206, 0.0413, 0.370),
+    2: (0.0194, 0.0409, 0.887),
+    3: (0.0232, 0.0511, 0.437),
 }
 
 
 @pytest.mark.parametrize("seed", sorted(GENERATED_MEASURED))
 def test_generated_scenarios_trace_or_are_refused(seed: int) -> None:
     """Never a hang, never a silent success: refused before start, or traced and measured.
-    Seed 2 (a mesh part, its real mesh scaled from its CAD: a sine path across the fillet)
-    misses the normal target by 0.005 deg, seed 3 (a mesh scaled from its CAD, 2.1 N) the
-    force target by 0.0014 N (0.044 N with sensor.drift = 0), see docs/results.md;
+    Seed 3 (a mesh part, its real mesh scaled from its CAD, 2.1 N) misses the force target
+    by 0.0011 N (0.044 N with sensor.drift = 0), see docs/results.md;
     benchmarks/bench_generator.py runs the held-out seeds and reports every miss."""
     sc = random_scenario(seed)
     try:
