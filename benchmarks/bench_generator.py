@@ -2,11 +2,13 @@
 traces within every target, the refused (no reachable approach or path) and the failed,
 with the start pose each drew. In-process lockstep runs on a process pool.
 
-Seeds used while developing: 0-49 (the tests use 0-3), and 9006, 9039, 9055 and 9068 of the
-held-out ranges, whose failures became tests (an approach out of the workspace box, a
-trace into a joint limit, a start inside a cylinder's simulated cap); held out: the rest
-from 9000 onward (9000-9039 the first set, 9040-9079 the second: ``--first 9040``). Every
-run's first contact (``touch_force_peak_ratio``) is summarised too.
+Seeds used while developing: 0-49 (the tests use 0-3), the bumps and dents among 100-399
+(docs/results.md names them), and 9006, 9039, 9055 and 9068 of the held-out ranges, whose
+failures became tests (an approach out of the workspace box, a trace into a joint limit, a
+start inside a cylinder's simulated cap), and the few docs/results.md names as looked at;
+held out: the rest from 9000 onward (9000-9039 the first set, 9040-9079 the second:
+``--first 9040``; 9080, 20000 and 30000 more). Every run's first contact
+(``touch_force_peak_ratio``) is summarised too.
 
     python benchmarks/bench_generator.py [--first 9000] [--count 40] [--workers 2]
                                          [--set KEY=VALUE ...] [--out FILE]
