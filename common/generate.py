@@ -267,13 +267,14 @@ def start_pose(workpiece: dict[str, Any], seed: int) -> tuple[str, list[float] |
     default or ready pose) is one above it instead."""
     rng = np.random.default_rng([seed, 0x57A7])
     kind = START_KINDS[int(rng.integers(len(START_KINDS)))]
-    if kind == "default":
-        kind, q0 = kind, None
-    elif kind == "ready":
-        kind, q0 = kind, list(FRANKA_READY)
-    else:
+    q0: list[float] | None = None
+    if kind == "ready":
+        q0 = list(FRANKA_READY)
+    elif kind != "default":
         q0 = start_beside(workpiece, rng) if kind == "beside" else start_above(workpiece)
-    if kind != "above" and (q0 is None and kind != "default" or starts_in_part(workpiece, q0)):
+    if kind == "above":
+        return kind, q0
+    if (kind == "beside" and q0 is None) or starts_in_part(workpiece, q0):
         return "above", start_above(workpiece)
     return kind, q0
 
