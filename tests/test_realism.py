@@ -632,7 +632,7 @@ def test_the_local_method_follows_a_reshaped_dome_beyond_its_cad() -> None:
 def test_the_local_method_follows_a_dent_without_a_lag_of_its_own() -> None:
     """Generator seed 338: a 0.88 mm dent, 15 mm in radius, on the dome a polyline crosses at
     23 mm/s. The estimate is the filter's own slope, weighed against its noise; a low-pass
-    of 0.1 s on it lagged the dent's slope. Measured 0.339 deg (the low-passed 0.685)."""
+    of 0.1 s on it lagged the dent's slope. Measured 0.324 deg (the low-passed 0.688)."""
     local, f0 = _metrics(random_scenario(338))
     assert f0 is None
     assert local["normal_error_rms_deg"] <= 0.5

@@ -26,6 +26,9 @@ FORCE_INTEGRAL_MAX = 2.0  # N s
 POSITION_INTEGRAL_MAX = 2e-4  # m s
 
 
+FEEDFORWARD_COS_MIN = 0.9  # cos of the largest angle between the two normals followed
+
+
 def surface_feedforward(n: np.ndarray, n_fast: np.ndarray, v_t: np.ndarray) -> np.ndarray:
     """The velocity [m/s, world] along the normal in use ``n`` that takes the tangential
     motion ``v_t`` (perpendicular to ``n``) onto the plane of the surface's faster-measured
@@ -35,9 +38,6 @@ def surface_feedforward(n: np.ndarray, n_fast: np.ndarray, v_t: np.ndarray) -> n
     if c < FEEDFORWARD_COS_MIN:
         return np.zeros(3)
     return (-float(np.dot(n_fast, v_t)) / c) * n
-
-
-FEEDFORWARD_COS_MIN = 0.9  # cos of the largest angle between the two normals followed
 
 
 class LowPass:
